@@ -27,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch_sh  # noqa: E402
 from tests.oracle import sh_numpy as oracle  # noqa: E402
 from torch_sh.brdf import GGX, BRDFTexture, Phong  # noqa: E402
-from torch_sh.glossy import shade_specular  # noqa: E402
 from torch_sh.scenes import procedural_sky, sphere_scene  # noqa: E402
+from torch_sh.shading.sh_specular import shade_specular  # noqa: E402
 
 ENVMAPS = Path(os.environ.get("TORCH_SH_ENVMAPS",
                               Path(__file__).resolve().parents[2] / "shared" / "data" / "envmaps"))

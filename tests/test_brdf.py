@@ -20,9 +20,9 @@ from torch_sh.brdf import (
     dir_to_parabolic,
     parabolic_to_dir,
     project_brdf,
-    rotate_about_z,
     sample_brdf_texture,
 )
+from torch_sh.rotation import rotate_about_z
 
 F64 = torch.float64
 Y00 = 0.5 / math.sqrt(math.pi)

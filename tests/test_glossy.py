@@ -9,8 +9,8 @@ import torch_sh
 from tests.conftest import random_dirs
 from tests.oracle import sh_numpy as oracle
 from torch_sh.brdf import GGX, BRDFTexture, Lambert, Phong
-from torch_sh.glossy import local_frames, orthonormal_basis, shade_specular
 from torch_sh.scenes import random_bandlimited, sky_radiance
+from torch_sh.shading.sh_specular import local_frames, orthonormal_basis, shade_specular
 
 F64 = torch.float64
 
@@ -238,3 +238,30 @@ def test_material_ids_may_be_integers_and_are_validated():
     torch_sh.GBuffer(normal=s["normal"], material=s["material"])
     with pytest.raises(ValueError, match="material"):
         torch_sh.GBuffer(normal=s["normal"], material=s["material"].expand(1, 2, 8, 8))
+
+
+def test_package_layout_and_aliases():
+    """torch_sh.glossy is an alias of shading.sh_specular; brdf and shading are packages
+    re-exporting their public names; one z-turn (rotation.rotate_about_z) serves all."""
+    import torch_sh.brdf
+    import torch_sh.glossy
+    import torch_sh.rotation
+    import torch_sh.shading
+    import torch_sh.shading.sh_specular as sh
+
+    assert torch_sh.glossy.__all__ == sh.__all__
+    for name in sh.__all__:
+        assert getattr(torch_sh.glossy, name) is getattr(sh, name)
+    assert torch_sh.brdf.rotate_about_z is torch_sh.rotation.rotate_about_z
+    assert sh.rotate_about_z is torch_sh.rotation.rotate_about_z
+    for mod, names in ((torch_sh.brdf, ["BRDF", "Lambert", "Phong", "BlinnPhong", "GGX",
+                                        "CustomBRDF", "as_brdf", "project_brdf",
+                                        "default_quadrature", "dir_to_parabolic",
+                                        "parabolic_to_dir", "rotate_about_z",
+                                        "sample_brdf_texture", "BRDFTexture"]),
+                       (torch_sh.shading, ["GBuffer", "ShadingPlan", "SpecularPlan",
+                                           "SpecularGroup", "DeferredShader", "shade_diffuse",
+                                           "normals_from_depth", "BACKENDS"])):
+        assert sorted(mod.__all__) == sorted(names)
+        for name in names:
+            assert getattr(mod, name) is not None

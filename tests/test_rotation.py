@@ -16,6 +16,7 @@ from torch_sh.rotation import (
     check_rotation,
     nearest_rotation,
     rotate,
+    rotate_about_z,
     rotate_z,
     rotate_zonal,
     rotation_from_axis_angle,
@@ -407,6 +408,11 @@ def test_rotate_z_and_zonal_gradcheck():
     n = torch.randn(3, 3, generator=g, dtype=F64, requires_grad=True)
     assert gradcheck(rotate_z, (c, a))
     assert gradcheck(rotate_zonal, (z, n))
+    # rotate_about_z: (cos, sin) as independent inputs, broadcast over extra leading dims
+    cs = a.detach().cos().expand(2, 3).clone().requires_grad_()
+    sn = a.detach().sin().expand(2, 3).clone().requires_grad_()
+    assert rotate_about_z(c, cs, sn).shape == (2, 3, 2, 9)
+    assert gradcheck(rotate_about_z, (c, cs, sn))
 
 
 # --------------------------------------------------------------------------- module

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-import torch_sh.shading as S
+import torch_sh.shading.diffuse as S
+import torch_sh.shading.plan as SP
 from tests.conftest import TOL
 from tests.oracle import sh_numpy as O
 from torch_sh.convolution import irradiance
@@ -193,7 +194,7 @@ def test_masked_pixels_are_not_evaluated(monkeypatch):
 @pytest.mark.parametrize("grad", [False, True])
 def test_tiled_plan_runs_and_gathers(monkeypatch, grad):
     """Full tiles are shaded in place, partly covered ones gathered, empty ones skipped."""
-    monkeypatch.setattr(S, "_TILE", 16)
+    monkeypatch.setattr(SP, "_TILE", 16)
     n, alb = gbuffer_tensors(B=2, H=12, W=10, zero=False)
     c = lighting(Bl=2)
     mask = torch.zeros(2, 1, 12, 10, dtype=torch.bool)

@@ -38,6 +38,7 @@ from .projection import (
 from .rotation import (
     SHRotation,
     rotate,
+    rotate_about_z,
     rotate_z,
     rotate_zonal,
     rotation_from_axis_angle,
@@ -59,8 +60,9 @@ __all__ = [
     "project_latlong", "project_samples", "render_angular", "render_cubemap", "render_latlong",
     "window", "window_factors", "dering_lambda",
     # rotation
-    "SHRotation", "rotate", "rotate_z", "rotate_zonal", "rotation_from_axis_angle",
-    "rotation_from_euler", "rotation_from_quaternion", "rotation_matrices",
+    "SHRotation", "rotate", "rotate_about_z", "rotate_z", "rotate_zonal",
+    "rotation_from_axis_angle", "rotation_from_euler", "rotation_from_quaternion",
+    "rotation_matrices",
     # convolution
     "clamped_cosine", "irradiance", "irradiance_matrix", "phong_lobe", "vmf_lobe",
     "zonal_convolve",

@@ -54,8 +54,9 @@ from torch import Tensor, nn
 from ._checks import check_coeffs, check_dirs, check_float_tensor, check_l_max, l_max_of
 
 __all__ = ["rotation_matrices", "rotate", "apply_blocks", "blocks_to_dense", "rotate_z",
-           "rotate_zonal", "nearest_rotation", "check_rotation", "rotation_from_quaternion",
-           "rotation_from_axis_angle", "rotation_from_euler", "SHRotation"]
+           "rotate_about_z", "rotate_zonal", "nearest_rotation", "check_rotation",
+           "rotation_from_quaternion", "rotation_from_axis_angle", "rotation_from_euler",
+           "SHRotation"]
 
 #: Default tolerance on ``max |RᵀR − I|`` for a matrix to be accepted as a rotation.
 ROTATION_ATOL = 1e-5
@@ -555,31 +556,65 @@ class _RotateCoeffs(torch.autograd.Function):
         return g.sum_to_size(ctx.coeffs_shape), None, None, None
 
 
+def rotate_about_z(coeffs: Tensor, cos_phi: Tensor, sin_phi: Tensor) -> Tensor:
+    """Rotate coefficients about ``+z`` by the angle φ given as ``(cos φ, sin φ)``:
+    ``(*, C, K), (*), (*) → (*, C, K)``; the coefficients of ``g(w) = f(Rz(−φ) w)`` (f
+    turned by ``+φ``, x toward y), equal to ``rotate(coeffs, Rz(φ))`` at O(K) cost.
+
+    Per ``m > 0`` a 2×2 turn of the pair ``(c_m, c_{−m})`` (cos ↔ sin, no Condon–Shortley
+    phase): ``c'_m = cos(mφ) c_m − sin(mφ) c_{−m}``, ``c'_{−m} = sin(mφ) c_m + cos(mφ)
+    c_{−m}``, from ``Y_lm(Rz(φ) w) = cos(mφ) Y_lm(w) − sin(mφ) Y_l,−m(w)``. ``cos(mφ),
+    sin(mφ)`` come from ``(cos φ, sin φ)`` by the Chebyshev recurrence (no trigonometry),
+    so ``(cos φ, sin φ)`` may be read off a frame (no ``atan2``, nothing singular); they are
+    used as given (not normalised). Their shape broadcasts with ``coeffs.shape[:-2]``.
+
+    The one turn about z of the library (:func:`rotate_z`, the shader's frames, the reduced
+    BRDF textures). It works on whole rows ``(l, ±m)`` of the K-major view of ``coeffs``, so
+    the result is a view of a K-major tensor (call ``.contiguous()`` if needed).
+    Differentiable w.r.t. all three.
+    """
+    L = _check_channel_coeffs(coeffs)
+    dt, dev = coeffs.dtype, coeffs.device
+    c = torch.as_tensor(cos_phi, dtype=dt, device=dev)[..., None]   # (*, 1): against C
+    s = torch.as_tensor(sin_phi, dtype=dt, device=dev)[..., None]
+    zonal, plus, minus = _z_rows(L, dev)
+    batch = torch.broadcast_shapes(coeffs.shape[:-1], c.shape, s.shape)
+    extra = len(batch) + 1 - coeffs.ndim                            # cos, sin with more dims
+    x = coeffs.reshape((1,) * extra + coeffs.shape).movedim(-1, 0)  # (K, *, C) view
+    shape = (x.shape[0], *batch)
+    out = torch.empty(shape, dtype=dt, device=dev)
+    out.index_copy_(0, zonal, x.index_select(0, zonal).expand(zonal.numel(), *shape[1:]))
+    cm, sm = torch.ones_like(c), torch.zeros_like(c)
+    for kp, km in zip(plus, minus):                                 # m = 1 … L
+        cm, sm = cm * c - sm * s, sm * c + cm * s                   # cos(mφ), sin(mφ)
+        bp, bm = x.index_select(0, kp), x.index_select(0, km)
+        out.index_copy_(0, kp, (bp * cm - bm * sm).expand(kp.numel(), *shape[1:]))
+        out.index_copy_(0, km, (bm * cm + bp * sm).expand(km.numel(), *shape[1:]))
+    return out.movedim(0, -1)
+
+
 def rotate_z(coeffs: Tensor, angle: Tensor) -> Tensor:
     """Rotate coefficients about ``+z`` by ``angle`` (radians, x toward y): ``(*, C, K), (*) →
     (*, C, K)``; equal to ``rotate(coeffs, Rz(angle))`` at O(K) cost.
 
-    Per ``m > 0`` a 2×2 turn of the pair ``(c_m, c_{−m})`` (cos ↔ sin):
-    ``c'_m = cos(mα) c_m − sin(mα) c_{−m}``, ``c'_{−m} = sin(mα) c_m + cos(mα) c_{−m}``.
-    ``angle``'s shape broadcasts with ``coeffs.shape[:-2]``. Differentiable.
+    :func:`rotate_about_z` with ``(cos angle, sin angle)``; ``angle``'s shape broadcasts
+    with ``coeffs.shape[:-2]``. Differentiable.
     """
-    L = _check_channel_coeffs(coeffs)
+    _check_channel_coeffs(coeffs)
     angle = torch.as_tensor(angle, dtype=coeffs.dtype, device=coeffs.device)
-    ms, partner, sign = _z_tables(L, coeffs.device)
-    a = angle[..., None, None] * ms.to(coeffs.dtype)            # (*, 1, K) of |m| α
-    return torch.cos(a) * coeffs + sign.to(coeffs.dtype) * torch.sin(a) * coeffs[..., partner]
+    return rotate_about_z(coeffs, torch.cos(angle), torch.sin(angle))
 
 
 @lru_cache(maxsize=32)
-def _z_tables(L: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-    """``|m|``, the index of ``(l, −m)`` and the sign of the sine term, per flat index."""
-    ms = [m for l in range(L + 1) for m in range(-l, l + 1)]
-    ls = [l for l in range(L + 1) for _ in range(2 * l + 1)]
-    partner = [l * (l + 1) - m for l, m in zip(ls, ms)]
-    sign = [-1.0 if m > 0 else (1.0 if m < 0 else 0.0) for m in ms]
-    return (torch.tensor([abs(m) for m in ms], dtype=torch.float64, device=device),
-            torch.tensor(partner, device=device),
-            torch.tensor(sign, dtype=torch.float64, device=device))
+def _z_rows(L: int, device: torch.device) -> tuple[Tensor, tuple, tuple]:
+    """Flat indices of the rows ``(l, 0)``, and per ``m = 1 … L`` of ``(l, m)`` and
+    ``(l, −m)`` for ``l = m … L``."""
+    zonal = torch.tensor([l * (l + 1) for l in range(L + 1)], device=device)
+    plus = tuple(torch.tensor([l * (l + 1) + m for l in range(m, L + 1)], device=device)
+                 for m in range(1, L + 1))
+    minus = tuple(torch.tensor([l * (l + 1) - m for l in range(m, L + 1)], device=device)
+                  for m in range(1, L + 1))
+    return zonal, plus, minus
 
 
 def rotate_zonal(zonal: Tensor, axis: Tensor) -> Tensor:

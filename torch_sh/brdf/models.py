@@ -1,0 +1,295 @@
+"""BRDFs in the local frame: :class:`BRDF` and Lambert, Phong, Blinn–Phong, GGX, custom.
+
+Convention (:mod:`torch_sh.brdf`): local frame ``z`` = surface normal; ``wi`` (toward the
+light) and ``wo`` (toward the viewer) are unit ``(*, 3)`` vectors in it. A BRDF returns
+``(*, P)`` *parts* (see :class:`BRDF`), 0 when either direction is at or below the horizon
+(``z ≤ 0``). Each BRDF's ``_nodes`` is the quadrature of :func:`~torch_sh.brdf.project_brdf`
+(rules in :mod:`torch_sh.brdf.quadrature`).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import torch
+from torch import Tensor
+
+from .._checks import check_dirs, check_float_tensor, check_real
+from .quadrature import (
+    _azimuth,
+    _gl_segment,
+    _half_vector_breaks,
+    _half_vector_nodes,
+    _hemisphere_nodes,
+    _power_lobe_segment,
+    _rings,
+)
+
+__all__ = ["BRDF", "Lambert", "Phong", "BlinnPhong", "GGX", "CustomBRDF", "as_brdf"]
+
+_INV_PI = 1.0 / math.pi
+
+
+# ----------------------------------------------------------------------------- helpers
+def _pair(wi: Tensor, wo: Tensor) -> tuple[Tensor, Tensor]:
+    check_dirs(wi, "wi")
+    check_dirs(wo, "wo")
+    if wi.dtype != wo.dtype:
+        raise TypeError(f"wi and wo must share a dtype, got {wi.dtype} and {wo.dtype}")
+    try:
+        shape = torch.broadcast_shapes(wi.shape, wo.shape)
+    except RuntimeError:
+        raise ValueError(f"wi and wo must broadcast, got {tuple(wi.shape)} and "
+                         f"{tuple(wo.shape)}") from None
+    return wi.expand(shape), wo.expand(shape)
+
+
+def _half(wi: Tensor, wo: Tensor) -> Tensor:
+    h = wi + wo
+    n2 = (h * h).sum(-1, keepdim=True)
+    return h / torch.where(n2 > 0, n2, 1).sqrt()
+
+
+# ----------------------------------------------------------------------------- BRDFs
+class BRDF:
+    """Base class: ``brdf(wi, wo)`` → ``(*, P)`` parts in the local frame (z = normal).
+
+    Subclasses set ``parts`` (P) and ``isotropic`` and implement ``_eval`` (unit inputs,
+    both above the horizon handled by the caller) and ``_nodes`` (the quadrature of
+    :func:`project_brdf`). The shaded BRDF is ``f = Σ_p w_p f_p`` with the per-pixel
+    weights of :meth:`part_weights`.
+    """
+
+    parts: int = 1
+    isotropic: bool = True
+
+    def __call__(self, wi: Tensor, wo: Tensor) -> Tensor:
+        """``(*, 3), (*, 3) → (*, P)`` (batch dims broadcast); 0 if ``wi_z ≤ 0`` or ``wo_z ≤ 0``."""
+        wi, wo = _pair(wi, wo)
+        up = (wi[..., 2] > 0) & (wo[..., 2] > 0)
+        f = self._eval(wi, wo)
+        return torch.where(up[..., None], f, 0)
+
+    def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _nodes(self, wo: Tensor, n_polar: int, n_az: int, l_max: int
+               ) -> tuple[Tensor, Tensor]:
+        return _hemisphere_nodes(wo, n_polar, n_az)
+
+    def part_weights(self, specular: Tensor) -> Tensor:
+        """Per-pixel weights ``(*, C) → (*, C, P)`` of the parts: ``f_c = Σ_p W[c, p] f_p``.
+
+        For ``P = 1`` the part is scaled by the colour (albedo or specular colour).
+        """
+        check_float_tensor(specular, "specular")
+        return specular[..., None]
+
+    def combine(self, parts: Tensor, specular: Tensor) -> Tensor:
+        """``(*, P), (*, C) → (*, C)``: the BRDF value ``Σ_p W[c, p] parts[p]``."""
+        return (self.part_weights(specular) * parts[..., None, :]).sum(-1)
+
+    def with_roughness(self, roughness: float) -> BRDF:
+        raise ValueError(f"{type(self).__name__} has no roughness parameter: a texture over "
+                         "roughness values needs a BRDF with one (GGX)")
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class Lambert(BRDF):
+    """Lambertian BRDF ``f = 1/π`` (albedo is applied by the shader through
+    :meth:`part_weights`). P = 1, isotropic. Its texture is exact: the clamped cosine
+    ``b_l0 = A_l/π · √((2l+1)/(4π))``, ``b_lm = 0`` for m ≠ 0 (Ramamoorthi & Hanrahan 2001)."""
+
+    def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
+        return torch.full_like(wi[..., :1], _INV_PI)
+
+
+class Phong(BRDF):
+    """Normalised Phong BRDF ``f = (s + 2)/(2π) · max(cos α, 0)^s``, ``α`` the angle between
+    ``wi`` and the mirror direction of ``wo``, ``r = (−wo_x, −wo_y, wo_z)`` in the local
+    frame (Phong 1975; energy-normalised as in Lafortune & Willems 1994: ``∫ f cos θi dωi
+    = 1`` at normal view, less elsewhere). P = 1, isotropic; ``exponent`` s ≥ 0."""
+
+    def __init__(self, exponent: float):
+        self.exponent = check_real(exponent, "exponent", 0.0)
+
+    def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
+        s = self.exponent
+        c = (wo[..., 2] * wi[..., 2] - wo[..., 0] * wi[..., 0] - wo[..., 1] * wi[..., 1])
+        return ((s + 2) / (2 * math.pi) * c.clamp(min=0) ** s)[..., None]
+
+    def _nodes(self, wo: Tensor, n_polar: int, n_az: int, l_max: int
+               ) -> tuple[Tensor, Tensor]:
+        # rings around r; e1 = (wo_z cos φo, wo_z sin φo, ρo) lies in the (r, z) plane, so
+        # wi_z = sin α cos φ' ρo + cos α wo_z > 0  ⟺  cos φ' > −cos α wo_z / (sin α ρo)
+        rho, cph, sph = _azimuth(wo)
+        wz = wo[:, 2]
+        r = torch.stack([-wo[:, 0], -wo[:, 1], wz], -1)
+        e1 = torch.stack([wz * cph, wz * sph, rho], -1)
+        e2 = torch.stack([-sph, cph, torch.zeros_like(rho)], -1)
+        # whole rings for α < π/2 − θo (t > sin θo = ρo), cut ones below: two segments
+        ta, wa = _power_lobe_segment(rho, torch.ones_like(rho), self.exponent, n_polar,
+                                      l_max)
+        tb, wb = _power_lobe_segment(torch.zeros_like(rho), rho, self.exponent, n_polar,
+                                      l_max, graded=True)
+        t, wt = torch.cat([ta, tb], 1), torch.cat([wa, wb], 1)
+        den = (1 - t * t).clamp(min=0).sqrt() * rho[:, None]
+        q = torch.where(den > 0, -t * wz[:, None] / torch.where(den > 0, den, 1), -2.0)
+        return _rings(e1, e2, r, t, wt, q, n_az)
+
+    def __repr__(self) -> str:
+        return f"Phong(exponent={self.exponent:g})"
+
+
+class BlinnPhong(BRDF):
+    """Normalised Blinn–Phong BRDF ``f = (s + 8)/(8π) · max(n·h, 0)^s``,
+    ``h = normalize(wi + wo)`` (Blinn 1977; normalisation of Akenine-Möller et al.,
+    "Real-Time Rendering"). P = 1, isotropic; ``exponent`` s ≥ 0."""
+
+    def __init__(self, exponent: float):
+        self.exponent = check_real(exponent, "exponent", 0.0)
+
+    def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
+        s = self.exponent
+        return ((s + 8) / (8 * math.pi) * _half(wi, wo)[..., 2].clamp(min=0) ** s)[..., None]
+
+    def _nodes(self, wo: Tensor, n_polar: int, n_az: int, l_max: int
+               ) -> tuple[Tensor, Tensor]:
+        c1, c2 = _half_vector_breaks(wo)
+        ca, wa = _power_lobe_segment(c1, torch.ones_like(c1), self.exponent, n_polar, l_max)
+        cb, wb = _power_lobe_segment(c2, c1, self.exponent, n_polar, l_max, graded=True)
+        return _half_vector_nodes(wo, torch.cat([ca, cb], 1), torch.cat([wa, wb], 1), n_az)
+
+    def __repr__(self) -> str:
+        return f"BlinnPhong(exponent={self.exponent:g})"
+
+
+class GGX(BRDF):
+    """Cook–Torrance microfacet BRDF with the GGX / Trowbridge–Reitz distribution, the
+    separable Smith shadowing and Schlick's Fresnel (Walter et al. 2007; Karis 2013):
+
+        f = D(h) G1(cos θi) G1(cos θo) F(wi·h) / (4 cos θi cos θo),  α = roughness²,
+        D = α² / (π ((n·h)² (α² − 1) + 1)²),  G1(c) = 2c / (c + √(α² + (1 − α²) c²)),
+        F = f0 (1 − s) + s,  s = (1 − wi·h)^5.
+
+    F is linear in ``f0``, so the BRDF returns P = 2 parts
+    ``[D G (1 − s)/(4 cos θi cos θo), D G s/(4 cos θi cos θo)]`` and the shader combines
+    them exactly with a per-pixel f0 colour: ``f = f0 · part0 + part1``
+    (:meth:`part_weights`; ``f0`` here is only the default colour). Isotropic;
+    ``roughness ∈ (0, 1]``.
+    """
+
+    parts = 2
+
+    def __init__(self, roughness: float = 0.5, f0: float = 0.04):
+        self.roughness = check_real(roughness, "roughness", 0.0, 1.0, low_open=True)
+        self.f0 = check_real(f0, "f0", 0.0, 1.0)
+
+    @property
+    def alpha(self) -> float:
+        return self.roughness ** 2
+
+    def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
+        a2 = self.alpha ** 2
+        ci, co = wi[..., 2].clamp(min=0), wo[..., 2].clamp(min=0)
+        h = _half(wi, wo)
+        nh = h[..., 2].clamp(min=0)
+        # (n·h)²(α² − 1) + 1 = |h_xy|² + α² (n·h)²: no cancellation near the peak
+        D = a2 / (math.pi * (h[..., 0] ** 2 + h[..., 1] ** 2 + a2 * nh * nh) ** 2)
+        # G1(c)/c = 2 / (c + √(α² + (1 − α²)c²)): no 0/0 at grazing angles
+        gi = ci + (a2 + (1 - a2) * ci * ci).sqrt()
+        go = co + (a2 + (1 - a2) * co * co).sqrt()
+        base = D / (gi * go)
+        s = (1 - (wi * h).sum(-1).clamp(0, 1)) ** 5
+        return torch.stack([base * (1 - s), base * s], -1)
+
+    def _nodes(self, wo: Tensor, n_polar: int, n_az: int, l_max: int
+               ) -> tuple[Tensor, Tensor]:
+        # c = cos θh from the GGX CDF ξ (tan² θh = α² ξ/(1 − ξ)), ξ = 1 − (1 − η)²:
+        # c = (1 − η)/√q, q = 1 + (α² − 1) ξ, and dc = α² q^{-3/2} dη / (2π D c) · 2π D c
+        # split at the horizon breaks c1 > c2 (η(c) = 1 − √(c²α² / (1 + c²(α² − 1))))
+        a2 = self.alpha ** 2
+        c1, c2 = _half_vector_breaks(wo)
+
+        def eta_of(c):
+            return 1 - (c * c * a2 / (1 + c * c * (a2 - 1))).sqrt()
+        e1, e2 = eta_of(c1), eta_of(c2)
+        ea, wa = _gl_segment(torch.zeros_like(e1), e1, n_polar, graded=True)
+        eb, wb = _gl_segment(e1, e2, n_polar, graded=True)
+        eta, w_eta = torch.cat([ea, eb], 1), torch.cat([wa, wb], 1)
+        xi = 1 - (1 - eta) ** 2
+        q = 1 + (a2 - 1) * xi
+        c = (1 - eta) / q.sqrt()
+        wc = w_eta * a2 * q ** -1.5
+        return _half_vector_nodes(wo, c, wc, n_az)
+
+    def part_weights(self, specular: Tensor | None = None) -> Tensor:
+        """``(*, C) → (*, C, 2)``: ``[f0, 1]`` per channel (``specular`` is the f0 colour)."""
+        check_float_tensor(specular, "specular")
+        return torch.stack([specular, torch.ones_like(specular)], -1)
+
+    def with_roughness(self, roughness: float) -> GGX:
+        return GGX(roughness, self.f0)
+
+    def __repr__(self) -> str:
+        return f"GGX(roughness={self.roughness:g}, f0={self.f0:g})"
+
+
+class CustomBRDF(BRDF):
+    """A user BRDF ``fn(wi, wo) → (*,)`` or ``(*, P)`` in the local frame (z = normal).
+
+    ``fn`` gets unit float64 (during texture builds) or caller-dtype directions, broadcast
+    to one shape; the result is zeroed below the horizon. ``isotropic=True`` promises
+    ``f(Rz wi, Rz wo) = f(wi, wo)`` for rotations about the normal (enables the reduced
+    texture). Part weights: ``P = 1`` → the colour; ``P > 1`` → the parts are the colour
+    channels (``C = P``), each scaled by its channel. Quadrature: Gauss–Legendre in
+    ``cos θi`` × midpoint in φ over the hemisphere; pass ``quadrature=`` large enough for
+    sharp lobes. A lambda cannot be pickled (``torch.save`` of a texture): use a function.
+    """
+
+    def __init__(self, fn, parts: int = 1, isotropic: bool = False):
+        if not callable(fn):
+            raise TypeError(f"fn must be callable, got {type(fn).__name__}")
+        if isinstance(parts, bool) or not isinstance(parts, numbers.Integral) or parts < 1:
+            raise ValueError(f"parts must be a positive int, got {parts!r}")
+        self.fn, self.parts, self.isotropic = fn, int(parts), bool(isotropic)
+
+    def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
+        f = self.fn(wi, wo)
+        if not isinstance(f, Tensor):
+            raise TypeError(f"the BRDF callable must return a tensor, got {type(f).__name__}")
+        batch = wi.shape[:-1]
+        if self.parts == 1 and tuple(f.shape) == tuple(batch):
+            f = f[..., None]
+        if tuple(f.shape) != (*batch, self.parts):
+            raise ValueError(f"the BRDF callable must return shape {(*batch, self.parts)} "
+                             f"(or {tuple(batch)} for parts=1), got {tuple(f.shape)}")
+        return f.to(wi.dtype)
+
+    def part_weights(self, specular: Tensor) -> Tensor:
+        check_float_tensor(specular, "specular")
+        if self.parts == 1:
+            return specular[..., None]
+        if specular.shape[-1] != self.parts:
+            raise ValueError(f"a CustomBRDF with parts={self.parts} treats parts as colour "
+                             f"channels: specular must have C = {self.parts}, got "
+                             f"{tuple(specular.shape)}")
+        return torch.diag_embed(specular)
+
+    def __repr__(self) -> str:
+        name = getattr(self.fn, "__name__", type(self.fn).__name__)
+        return f"CustomBRDF({name}, parts={self.parts}, isotropic={self.isotropic})"
+
+
+def as_brdf(brdf) -> BRDF:
+    """A :class:`BRDF` as is; a plain callable wrapped as ``CustomBRDF(fn)`` (P = 1,
+    anisotropic)."""
+    if isinstance(brdf, BRDF):
+        return brdf
+    if callable(brdf):
+        return CustomBRDF(brdf)
+    raise TypeError(f"brdf must be a BRDF or a callable f(wi, wo), got {type(brdf).__name__}")
+

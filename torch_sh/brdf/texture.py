@@ -1,0 +1,369 @@
+"""BRDF SH textures: :class:`BRDFTexture`, :func:`sample_brdf_texture`, parabolic maps.
+
+A texture holds, per outgoing direction ``wo`` (local frame, z = normal) and part ``p``,
+``b[p, k](wo) = ∫ f_p(wi, wo) max(cos θi, 0) Y_k(wi) dωi`` (Kautz, Sloan & Snyder 2002;
+conventions of :mod:`torch_sh.brdf`). Layouts:
+
+    * full: a parabolic map of the upper hemisphere (Heidrich & Seidel 1998),
+      ``(u, v) = (x, y) / (1 + z)`` in the unit disk, texel centres
+      ``u_j = (2j + 1)/R − 1`` (columns, x) and ``v_i = (2i + 1)/R − 1`` (rows, y), stored
+      ``(P, K, R, R)`` (``(P, K, n_r, R, R)`` over roughness) and read by one bilinear
+      ``grid_sample`` with ``align_corners=False``, ``padding_mode="border"``: the grid
+      coordinate is ``(u, v)`` itself. Texels outside the disk hold the value of the rim
+      direction at their azimuth; the rim is evaluated at ``cos θo = 1e-6`` (the limit from
+      above: BRDFs are 0 at ``cos θo = 0``).
+    * reduced (isotropic BRDFs): wo rotated into the xz-plane, ``wo = (sin θo, 0, cos θo)``;
+      a 1-D table over the parabolic radius ``u = tan(θo/2) = sin θo/(1 + cos θo)`` at nodes
+      ``u_j = j/(R − 1)`` (``u = 0`` is normal incidence, ``u = 1`` grazing), stored
+      ``(P, K, R)`` (``(P, K, n_r, R)``), read by one ``grid_sample`` as well.
+
+Over roughness, each sample is an explicit linear blend of the two bracketing roughness
+nodes (each read by ``grid_sample``), one-sided at the range's ends, so that
+``d/d roughness`` is the slope of the end segment there (a clamped ``grid_sample`` axis has
+a zero gradient at its end nodes).
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import torch
+from torch import Tensor, nn
+
+from .._checks import (
+    check_choice,
+    check_dirs,
+    check_float_tensor,
+    check_l_max,
+    check_real,
+    flatten_batch,
+)
+from ..rotation import rotate_about_z
+from .models import as_brdf
+from .quadrature import _azimuth, _check_quadrature, project_brdf
+
+__all__ = ["GRAZING_COS", "dir_to_parabolic", "parabolic_to_dir", "sample_brdf_texture",
+           "BRDFTexture"]
+
+#: cos θo at which the rim (grazing) texels are evaluated: the limit z → 0⁺.
+GRAZING_COS = 1e-6
+
+
+# ----------------------------------------------------------------------------- maps
+def dir_to_parabolic(d: Tensor) -> Tensor:
+    """Parabolic map of the upper hemisphere (Heidrich & Seidel 1998): ``(*, 3) → (*, 2)``.
+
+    ``(u, v) = (x, y) / (1 + z)`` for unit ``d`` with ``z ≥ 0`` (the unit disk; ``z = 0`` is
+    the rim). Directions below the horizon map to the rim point of their azimuth
+    (``(x, y)/|(x, y)|``): the denominator is ``max(1 + z, |(x, y)|)``, which equals
+    ``1 + z`` exactly when ``z ≥ 0``.
+    """
+    check_dirs(d, "d")
+    xy = d[..., :2]
+    rho = (xy * xy).sum(-1, keepdim=True)
+    rho = torch.where(rho > 0, rho, 1).sqrt()
+    den = torch.maximum(1 + d[..., 2:], rho).clamp(min=torch.finfo(d.dtype).tiny)
+    return xy / den
+
+
+def parabolic_to_dir(uv: Tensor, min_cos: float = 0.0) -> Tensor:
+    """Inverse of :func:`dir_to_parabolic`: ``(*, 2) → (*, 3)`` unit directions.
+
+    ``z = (1 − r²)/(1 + r²)``, ``(x, y) = 2 (u, v)/(1 + r²)``; points outside the disk
+    (``r > 1``) are clamped to the rim ``(u, v)/r``; ``z`` is raised to ``min_cos`` (with
+    ``(x, y)`` rescaled to keep unit length).
+    """
+    check_float_tensor(uv, "uv")
+    if uv.ndim == 0 or uv.shape[-1] != 2:
+        raise ValueError(f"uv must have shape (*, 2), got {tuple(uv.shape)}")
+    r2 = (uv * uv).sum(-1, keepdim=True)
+    uv = torch.where(r2 > 1, uv / r2.clamp(min=1).sqrt(), uv)
+    r2 = r2.clamp(max=1)
+    z = ((1 - r2) / (1 + r2)).clamp(min=min_cos)
+    xy = 2 * uv / (1 + r2)
+    n = (xy * xy).sum(-1, keepdim=True)
+    xy = xy * torch.where(n > 0, (1 - z * z) / torch.where(n > 0, n, 1), 0).sqrt()
+    return torch.cat([xy, z], -1)
+
+
+def _reduced_nodes(R: int, dtype=torch.float64) -> Tensor:
+    """``(R, 3)`` directions ``(sin θ, 0, cos θ)`` at ``u_j = tan(θ_j/2) = j/(R − 1)``."""
+    u = torch.linspace(0, 1, R, dtype=dtype)
+    uv = torch.stack([u, torch.zeros_like(u)], -1)
+    return parabolic_to_dir(uv, GRAZING_COS)
+
+
+def _full_nodes(R: int, dtype=torch.float64) -> Tensor:
+    """``(R, R, 3)`` texel-centre directions, ``[i, j]`` ↔ ``(u_j, v_i)``."""
+    c = (2 * torch.arange(R, dtype=dtype) + 1) / R - 1
+    v, u = torch.meshgrid(c, c, indexing="ij")
+    return parabolic_to_dir(torch.stack([u, v], -1), GRAZING_COS)
+
+
+# ----------------------------------------------------------------------------- sampling
+def _roughness_coord(roughness: Tensor, values: Tensor) -> Tensor:
+    """Grid coordinate (align_corners=False) of roughness between the node ``values``."""
+    n = values.shape[0]
+    lo, hi = float(values[0]), float(values[-1])
+    if roughness.numel():
+        rmin, rmax = float(roughness.detach().min()), float(roughness.detach().max())
+        if not (lo <= rmin and rmax <= hi):
+            raise ValueError(f"roughness must lie in the texture's range [{lo:g}, {hi:g}], "
+                             f"got values in [{rmin:g}, {rmax:g}]")
+    i = torch.searchsorted(values, roughness.detach().contiguous(), right=True) - 1
+    i = i.clamp(0, n - 2)
+    r0, r1 = values[i], values[i + 1]
+    pos = i.to(roughness.dtype) + (roughness - r0) / (r1 - r0)
+    return (2 * pos + 1) / n - 1
+
+
+def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
+                        roughness: Tensor | None = None,
+                        roughness_values: Tensor | None = None,
+                        rotate: bool = False) -> Tensor:
+    """Read a BRDF SH texture at outgoing directions: ``(*, 3) → (*, P, K)``.
+
+    ``table``: full ``(P, K, R, R)`` / ``(P, K, n_r, R, R)`` or reduced ``(P, K, R)`` /
+    ``(P, K, n_r, R)`` (layouts in :mod:`torch_sh.brdf.texture`); one ``grid_sample`` (bilinear,
+    trilinear over roughness; ``align_corners=False``, ``padding_mode="border"``) over
+    ``P·K`` channels. Full form: any ``wo`` of the upper hemisphere (``wo`` is normalised;
+    below the horizon → the rim). Reduced form: only ``cos θo = wo[..., 2]`` is used, so
+    the caller must have rotated ``wo`` into the xz-plane (``wo = (sin θo, 0, cos θo)``);
+    ``u = √((1 − c)/(1 + c))`` with ``1 − c`` clamped at 1e-20 (so the gradient w.r.t.
+    ``c`` is finite; it is genuinely unbounded at ``c = 1`` in the view-aligned frame,
+    where ``b_{m≠0} ∝ sin θo``); ``wo`` is not normalised there (pass unit vectors).
+    ``roughness`` ``(*,)`` is interpolated linearly between
+    ``roughness_values`` ``(n_r,)`` (increasing); outside their range → ValueError.
+    ``rotate`` (reduced form): sample at θo and rotate the coefficients by the azimuth
+    φo of ``wo`` about z (:func:`torch_sh.rotation.rotate_about_z`), so any
+    ``wo`` may be passed. Differentiable w.r.t. ``table``, ``wo`` and ``roughness``. The
+    result is a (non-contiguous) view of the channel-major ``(P, K, N)`` sampler output
+    (without ``rotate``).
+    """
+    check_float_tensor(table, "table")
+    check_dirs(wo, "wo_local")
+    has_r = roughness_values is not None
+    expect = (3 if reduced else 4) + has_r
+    if table.ndim != expect:
+        form = "reduced" if reduced else "full"
+        shape = ("(P, K" + (", n_r" if has_r else "") + (", R)" if reduced else ", R, R)"))
+        raise ValueError(f"a {form} table {'with' if has_r else 'without'} roughness must "
+                         f"have shape {shape}, got {tuple(table.shape)}")
+    if has_r != (roughness is not None):
+        raise ValueError("roughness must be given exactly when the texture has a roughness "
+                         f"axis (roughness_values={'set' if has_r else None}, "
+                         f"roughness={'set' if roughness is not None else None})")
+    flat, restore = flatten_batch(wo, 1)
+    N = flat.shape[0]
+    P, K = table.shape[:2]
+    tab = table.to(flat.dtype).reshape(1, P * K, *table.shape[2:])
+    if reduced and not has_r:
+        tab = tab[:, :, None]  # (1, P·K, 1, R): a one-row image
+    if has_r:
+        check_float_tensor(roughness, "roughness")
+        if tuple(roughness.shape) != tuple(wo.shape[:-1]):
+            raise ValueError(f"roughness must have shape {tuple(wo.shape[:-1])} (that of "
+                             f"wo_local without its last dim), got {tuple(roughness.shape)}")
+        if table.shape[2] != roughness_values.shape[0]:
+            raise ValueError(f"table has {table.shape[2]} roughness nodes, roughness_values "
+                             f"{tuple(roughness_values.shape)}")
+        g_r = _roughness_coord(roughness.reshape(-1).to(flat.dtype),
+                               roughness_values.to(flat.dtype))
+    if reduced:
+        c = flat[:, 2].clamp(0, 1)
+        u = ((1 - c).clamp(min=1e-20) / (1 + c)).sqrt()
+        R = table.shape[-1]
+        g_u = (2 * u * (R - 1) + 1) / R - 1
+        g_y = g_r if has_r else torch.zeros_like(g_u)
+        grid = torch.stack([g_u, g_y], -1).reshape(1, 1, N, 2)
+    else:
+        uv = dir_to_parabolic(nn.functional.normalize(flat, dim=-1))
+        if has_r:
+            grid = torch.cat([uv, g_r[:, None]], -1).reshape(1, 1, 1, N, 3)
+        else:
+            grid = uv.reshape(1, 1, N, 2)
+    out = nn.functional.grid_sample(tab, grid, mode="bilinear", padding_mode="border",
+                                    align_corners=False)
+    rows = out.reshape(P, K, N).permute(2, 0, 1)  # (N, P, K) view
+    if rotate and reduced:
+        _, cph, sph = _azimuth(flat)
+        rows = rotate_about_z(rows, cph, sph)
+    return restore(rows)
+
+
+# ----------------------------------------------------------------------------- module
+class BRDFTexture(nn.Module):
+    """SH coefficients of ``f(·, wo) max(cos θi, 0)`` tabulated over outgoing directions.
+
+    ``BRDFTexture(brdf, l_max, resolution=32, roughness=None, reduced=None,
+    quadrature=None, dtype=torch.float32, build=True)``.
+
+    Convention: :mod:`torch_sh.brdf` (local frame z = normal; SH of :mod:`torch_sh.basis`;
+    ``b[p, k](wo) = ∫ f_p(wi, wo) max(cos θi, 0) Y_k(wi) dωi``; outgoing radiance
+    ``Σ_p w_p Σ_k b[p, k] L_k`` with ``L`` in the local frame). Kautz, Sloan & Snyder 2002.
+
+    Args:
+        brdf: a :class:`BRDF` or a callable ``f(wi, wo)`` (wrapped as :class:`CustomBRDF`).
+        l_max: highest band stored.
+        resolution: R, texels per side of the parabolic map (full) or nodes of θo (reduced).
+        roughness: None, or an increasing sequence (≥ 2) of roughness values in (0, 1]
+            for BRDFs that have one (GGX): an extra axis, linearly interpolated by
+            :meth:`sample`. The BRDF's own roughness is then ignored.
+        reduced: the 1-D isotropic table (True), the parabolic map (False), or None: reduced
+            exactly when ``brdf.isotropic``.
+        quadrature: see :func:`project_brdf`.
+        dtype: storage dtype (built in float64).
+        build: False allocates zeros of the right shape (for :meth:`load_state_dict`).
+
+    The table is a persistent buffer ``table`` (it *is* the state: ``state_dict`` and
+    ``torch.save(texture)`` both round-trip; ``torch.load(..., weights_only=False)`` for the
+    whole object). The configuration travels in the state dict as extra state and is
+    checked on load.
+    """
+
+    def __init__(self, brdf, l_max: int, resolution: int = 32, roughness=None,
+                 reduced: bool | None = None, quadrature=None, dtype: torch.dtype = torch.float32,
+                 build: bool = True):
+        super().__init__()
+        self.brdf = as_brdf(brdf)
+        self.l_max = check_l_max(l_max)
+        if isinstance(resolution, bool) or not isinstance(resolution, numbers.Integral) \
+                or resolution < 2:
+            raise ValueError(f"resolution must be an int >= 2, got {resolution!r}")
+        self.resolution = int(resolution)
+        if reduced is None:
+            reduced = self.brdf.isotropic
+        elif reduced and not self.brdf.isotropic:
+            raise ValueError("the reduced (1-D) texture needs an isotropic BRDF, "
+                             f"got {self.brdf!r}")
+        self.reduced = bool(reduced)
+        self.quadrature = _check_quadrature(quadrature, self.l_max)
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+        values = None
+        if roughness is not None:
+            vals = [check_real(r, "roughness", 0.0, 1.0, low_open=True)
+                    for r in (roughness.tolist() if isinstance(roughness, Tensor) else roughness)]
+            if len(vals) < 2 or any(b <= a for a, b in zip(vals, vals[1:])):
+                raise ValueError(f"roughness must be a strictly increasing sequence of >= 2 "
+                                 f"values in (0, 1], got {vals}")
+            self.brdf.with_roughness(vals[0])  # raises for BRDFs without roughness
+            values = torch.tensor(vals, dtype=torch.float64)
+        self.register_buffer("roughness_values", values)
+        shape = (self.parts, (self.l_max + 1) ** 2,
+                 *(() if values is None else (len(values),)),
+                 *((self.resolution,) if self.reduced else (self.resolution,) * 2))
+        table = torch.zeros(shape, dtype=dtype)
+        if build:
+            table = self._build().to(dtype)
+        self.register_buffer("table", table)
+
+    # -- build
+    def texel_dirs(self) -> Tensor:
+        """float64 directions of the stored samples: ``(R, 3)`` (reduced) or ``(R, R, 3)``
+        (full, ``[i, j]`` ↔ ``(u_j, v_i)``)."""
+        R = self.resolution
+        return _reduced_nodes(R) if self.reduced else _full_nodes(R)
+
+    def _build(self) -> Tensor:
+        dirs = self.texel_dirs()
+        flat = dirs.reshape(-1, 3)
+        brdfs = ([self.brdf] if self.roughness_values is None else
+                 [self.brdf.with_roughness(float(r)) for r in self.roughness_values])
+        tabs = []
+        for b in brdfs:
+            coef = project_brdf(b, flat, self.l_max, self.quadrature)  # (T, P, K)
+            tabs.append(coef.permute(1, 2, 0).reshape(self.parts, -1, *dirs.shape[:-1]))
+        if self.roughness_values is None:
+            return tabs[0]
+        return torch.stack(tabs, 2)
+
+    # -- properties
+    @property
+    def parts(self) -> int:
+        return self.brdf.parts
+
+    @property
+    def num_coeffs(self) -> int:
+        return (self.l_max + 1) ** 2
+
+    # -- sampling
+    def sample(self, wo_local: Tensor, roughness: Tensor | None = None) -> Tensor:
+        """``(*, 3), (*,) → (*, P, K)``: :func:`sample_brdf_texture` on this table.
+
+        Reduced form: only ``cos θo = wo_local[..., 2]`` is read; the caller must have
+        rotated ``wo`` into the xz-plane (frames whose x axis is the tangential part of the
+        view direction). Use :meth:`sample_any` for arbitrary azimuths.
+        """
+        return sample_brdf_texture(self.table, wo_local, reduced=self.reduced,
+                                   roughness=roughness, roughness_values=self.roughness_values)
+
+    def sample_any(self, wo_local: Tensor, roughness: Tensor | None = None) -> Tensor:
+        """Like :meth:`sample` for any azimuth ``φo``: the reduced form samples at θo and
+        rotates the coefficients by ``φo`` about z (:func:`torch_sh.rotation.rotate_about_z`; where
+        ``wo ∥ n`` the vector is zonal and φo is irrelevant). The full form is :meth:`sample`."""
+        return sample_brdf_texture(self.table, wo_local, reduced=self.reduced,
+                                   roughness=roughness, roughness_values=self.roughness_values,
+                                   rotate=self.reduced)
+
+    def forward(self, wo_local: Tensor, roughness: Tensor | None = None) -> Tensor:
+        return self.sample(wo_local, roughness)
+
+    # -- orders
+    def truncate(self, l_max: int) -> BRDFTexture:
+        """A texture holding bands ``0 … l_max`` of this one (shares no memory)."""
+        l_max = check_l_max(l_max)
+        if l_max > self.l_max:
+            raise ValueError(f"texture holds l_max={self.l_max}, {l_max} requested")
+        new = BRDFTexture(self.brdf, l_max, self.resolution,
+                          None if self.roughness_values is None else self.roughness_values,
+                          self.reduced, self.quadrature, self.table.dtype, build=False)
+        new.table = self.table[:, :(l_max + 1) ** 2].clone()
+        return new.to(self.table.device)
+
+    def band_energy(self) -> Tensor:
+        """``(P, L+1, *grid)``: ``Σ_m b_lm²`` per part, band and stored direction."""
+        b2 = self.table.to(torch.float64) ** 2
+        return torch.stack([b2[:, l * l:(l + 1) ** 2].sum(1) for l in range(self.l_max + 1)], 1)
+
+    def band_limit(self, tol: float, reduce: str = "max") -> int:
+        """Smallest ``l`` such that the bands above ``l`` hold less than a fraction ``tol``
+        of the energy ``Σ_k b_k²``. ``reduce="max"``: for every part, stored direction and
+        roughness (entries with a negligible total, < 1e-12 of the part's largest, are
+        skipped); grazing directions, whose lobes the horizon cuts sharply, usually decide
+        it. ``reduce="mean"``: of the energy summed over stored directions and roughness
+        (per part, max over parts). Returns at most ``l_max``: the texture cannot certify
+        more."""
+        tol = check_real(tol, "tol", 0.0, 1.0)
+        check_choice(reduce, ("max", "mean"), "reduce")
+        e = self.band_energy().flatten(2)  # (P, L+1, T)
+        if reduce == "mean":
+            e = e.sum(2, keepdim=True)
+        total = e.sum(1)  # (P, T)
+        keep = total > 1e-12 * total.amax(1, keepdim=True)
+        tail = e.flip(1).cumsum(1).flip(1)  # tail[:, l] = Σ_{l' ≥ l}
+        for l in range(self.l_max):
+            frac = torch.where(keep, tail[:, l + 1] / torch.where(keep, total, 1), 0)
+            if float(frac.max()) < tol:
+                return l
+        return self.l_max
+
+    # -- state
+    def _config(self) -> dict:
+        return {"l_max": self.l_max, "resolution": self.resolution, "reduced": self.reduced,
+                "parts": self.parts, "brdf": repr(self.brdf)}
+
+    def get_extra_state(self) -> dict:
+        return self._config()
+
+    def set_extra_state(self, state: dict) -> None:
+        mine = self._config()
+        if state != mine:
+            raise ValueError(f"state dict is for a texture {state}, this one is {mine}")
+
+    def extra_repr(self) -> str:
+        r = None if self.roughness_values is None else [round(float(v), 4)
+                                                          for v in self.roughness_values]
+        return (f"brdf={self.brdf!r}, l_max={self.l_max}, resolution={self.resolution}, "
+                f"reduced={self.reduced}, roughness={r}, quadrature={self.quadrature}, "
+                f"table={tuple(self.table.shape)} {self.table.dtype}")

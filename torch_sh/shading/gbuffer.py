@@ -1,0 +1,144 @@
+"""G-buffers: :class:`GBuffer`, :func:`normals_from_depth` and the view directions.
+
+Convention: per-pixel tensors are channels-first ``(B, C, H, W)``; ``normal`` and ``view``
+``(B, 3, H, W)`` are in the lighting's frame (torch_sh's z-up frame unless the lighting
+was rotated), ``view`` pointing from the surface toward the eye.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+from .._checks import check_float_tensor
+
+__all__ = ["GBuffer", "normals_from_depth"]
+
+
+_THREE = ("normal", "view", "position")
+
+
+@dataclass(eq=False)
+class GBuffer:
+    """A G-buffer: per-pixel tensors ``(B, C, H, W)``, every field optional.
+
+    Fields (DESIGN.md): ``normal`` ``(B, 3, H, W)`` in the lighting's frame; ``albedo``
+    ``(B, C, H, W)`` linear diffuse reflectance; ``mask`` ``(B, 1, H, W)`` bool, False =
+    not shaded (output 0, never evaluated); ``specular``, ``roughness``, ``material``
+    ``(B, *, H, W)``; ``view`` ``(B, 3, H, W)`` from the surface toward the eye;
+    ``position`` ``(B, 3, H, W)``; ``tangent`` ``(B, 3 or 4, H, W)``. A missing field means
+    "this effect is absent" (no albedo → no diffuse term), not zeros to be computed.
+    All present fields share B, H and W.
+    """
+
+    normal: Tensor | None = None
+    albedo: Tensor | None = None
+    mask: Tensor | None = None
+    specular: Tensor | None = None
+    roughness: Tensor | None = None
+    view: Tensor | None = None
+    position: Tensor | None = None
+    tangent: Tensor | None = None
+    material: Tensor | None = None
+
+    def __post_init__(self):
+        ref = None
+        for f in fields(self):
+            t = getattr(self, f.name)
+            if t is None:
+                continue
+            if not isinstance(t, Tensor):
+                raise TypeError(f"GBuffer.{f.name} must be a torch.Tensor, got {type(t).__name__}")
+            if t.ndim != 4:
+                raise ValueError(f"GBuffer.{f.name} must have shape (B, C, H, W), "
+                                 f"got {tuple(t.shape)}")
+            if f.name == "mask":
+                if t.dtype != torch.bool or t.shape[1] != 1:
+                    raise ValueError(f"GBuffer.mask must be a bool (B, 1, H, W) tensor, "
+                                     f"got {t.dtype} {tuple(t.shape)}")
+            elif f.name == "material":
+                if t.shape[1] != 1 or t.dtype == torch.bool or t.is_complex():
+                    raise ValueError(f"GBuffer.material must be a (B, 1, H, W) tensor of "
+                                     f"integer ids, got {t.dtype} {tuple(t.shape)}")
+            else:
+                check_float_tensor(t, f"GBuffer.{f.name}")
+            if f.name in _THREE and t.shape[1] != 3:
+                raise ValueError(f"GBuffer.{f.name} must have shape (B, 3, H, W), "
+                                 f"got {tuple(t.shape)}")
+            if f.name == "tangent" and t.shape[1] not in (3, 4):
+                raise ValueError(f"GBuffer.tangent must have 3 or 4 channels, got {tuple(t.shape)}")
+            bhw = (t.shape[0], t.shape[2], t.shape[3])
+            if ref is None:
+                ref = (f.name, bhw)
+            elif bhw != ref[1]:
+                raise ValueError(f"GBuffer fields must share (B, H, W): {ref[0]} has {ref[1]}, "
+                                 f"{f.name} has {bhw}")
+        self._bhw = None if ref is None else ref[1]
+
+    @property
+    def batch(self) -> int:
+        return self._require_bhw()[0]
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(H, W)``."""
+        return self._require_bhw()[1:]
+
+    def _require_bhw(self):
+        if self._bhw is None:
+            raise ValueError("GBuffer has no fields")
+        return self._bhw
+
+    @classmethod
+    def from_depth(cls, depth: Tensor, camera_matrix: Tensor, cam_to_light: Tensor | None = None,
+                   *, normalize_points: bool = False, **fields_) -> GBuffer:
+        """A G-buffer whose ``normal`` comes from depth (:func:`normals_from_depth`)."""
+        n = normals_from_depth(depth, camera_matrix, cam_to_light,
+                               normalize_points=normalize_points)
+        return cls(normal=n, **fields_)
+
+
+def normals_from_depth(depth: Tensor, camera_matrix: Tensor, cam_to_light: Tensor | None = None,
+                       *, normalize_points: bool = False) -> Tensor:
+    """Unit normals ``(B, 3, H, W)`` from depth ``(B, 1, H, W)`` and intrinsics ``(B, 3, 3)``.
+
+    Through :func:`kornia.geometry.depth.depth_to_normals` (Sobel tangents of the
+    unprojected points). Convention: kornia's camera frame is OpenCV's (x right, y down,
+    z forward) and its normals point *away* from the camera (a fronto-parallel plane gets
+    ``(0, 0, +1)``). Shading needs the outward normal of the visible surface, so the sign is
+    flipped here (``(0, 0, −1)`` for that plane), then ``n_light = cam_to_light @ n_cam``
+    maps it to the lighting frame: ``cam_to_light`` ``(B or 1, 3, 3)`` is the rotation whose
+    columns are the camera's x (right), y (down), z (forward) axes in the lighting frame
+    (``None``: the lighting frame is the camera frame). Zero-depth pixels are not masked:
+    give the G-buffer a mask.
+    """
+    from kornia.geometry.depth import depth_to_normals
+
+    check_float_tensor(depth, "depth")
+    if depth.ndim != 4 or depth.shape[1] != 1:
+        raise ValueError(f"depth must have shape (B, 1, H, W), got {tuple(depth.shape)}")
+    if camera_matrix.shape != (depth.shape[0], 3, 3):
+        raise ValueError(f"camera_matrix must have shape ({depth.shape[0]}, 3, 3), "
+                         f"got {tuple(camera_matrix.shape)}")
+    n = -depth_to_normals(depth, camera_matrix.to(depth.dtype), normalize_points=normalize_points)
+    if cam_to_light is None:
+        return n
+    if cam_to_light.ndim != 3 or cam_to_light.shape[1:] != (3, 3) \
+            or cam_to_light.shape[0] not in (1, depth.shape[0]):
+        raise ValueError(f"cam_to_light must have shape ({depth.shape[0]} or 1, 3, 3), "
+                         f"got {tuple(cam_to_light.shape)}")
+    B, _, H, W = n.shape
+    R = cam_to_light.to(n.dtype)
+    return torch.matmul(R, n.reshape(B, 3, H * W)).reshape(B, 3, H, W)
+
+
+def _view_dirs(gbuffer: GBuffer, camera_origin) -> Tensor | None:
+    if gbuffer.view is not None:
+        return gbuffer.view
+    if gbuffer.position is None or camera_origin is None:
+        return None
+    o = torch.as_tensor(camera_origin, dtype=gbuffer.position.dtype,
+                        device=gbuffer.position.device).reshape(-1, 3, 1, 1)
+    return o - gbuffer.position

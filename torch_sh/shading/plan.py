@@ -1,0 +1,210 @@
+"""Shading plans: what :class:`~torch_sh.shading.DeferredShader` evaluates, inspectable first.
+
+:class:`ShadingPlan` (covered pixels by tiles, the diffuse term) and, for glossy pixels,
+:class:`SpecularPlan` of :class:`SpecularGroup` (pixels grouped by G-buffer element and
+material, each with the SH order chosen from the BRDF texture's band limit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .gbuffer import GBuffer, _view_dirs
+
+__all__ = ["ShadingPlan", "SpecularPlan", "SpecularGroup"]
+
+
+@dataclass(frozen=True, repr=False, eq=False)
+class ShadingPlan:
+    """What :class:`DeferredShader` will evaluate for a G-buffer (inspect before running).
+
+    The flat pixels (``H·W``) of each G-buffer element ``b`` are cut into tiles of
+    ``_TILE`` pixels. ``runs[b]`` lists the ``(start, stop)`` spans of fully covered tiles
+    (merged; shaded in place, no copies); ``index[b]`` holds the flat indices ``(N_b,)`` of
+    the covered pixels of partly covered tiles (gathered, shaded, scattered), or ``None``.
+    Pixels of empty tiles, and masked pixels of partly covered ones, are never evaluated:
+    ``pixels_shaded`` (= the number of True mask pixels) is exactly the work done per
+    paired lighting. ``terms`` lists the effects present (``("diffuse",)`` or ``()``).
+    """
+
+    batch: int
+    height: int
+    width: int
+    terms: tuple
+    runs: tuple
+    index: tuple
+    pixels_total: int
+    pixels_shaded: int
+    specular: SpecularPlan | None = None
+
+    @property
+    def dense(self) -> bool:
+        """Every pixel shaded, in place."""
+        full = ((0, self.height * self.width),)
+        return all(r == full for r in self.runs) and all(i is None for i in self.index)
+
+    def __repr__(self) -> str:
+        gathered = sum(0 if i is None else i.numel() for i in self.index)
+        text = (f"ShadingPlan(batch={self.batch}, size=({self.height}, {self.width}), "
+                f"terms={self.terms}, pixels_shaded={self.pixels_shaded}/{self.pixels_total}, "
+                f"gathered={gathered}, dense={self.dense})")
+        return text if self.specular is None else f"{text}\n  {self.specular!r}"
+
+    @property
+    def cost(self) -> dict:
+        """Estimated work: pixels per term and multiply–adds of the specular term."""
+        out = {"diffuse_pixels": self.pixels_shaded if "diffuse" in self.terms else 0}
+        if self.specular is not None:
+            out.update(self.specular.cost)
+        return out
+
+
+_TILE = 2048  # pixels per tile of the plan
+
+
+def _make_plan(normal: Tensor | None, albedo: Tensor | None, mask: Tensor | None,
+               B: int, H: int, W: int) -> ShadingPlan:
+    terms = ("diffuse",) if albedo is not None else ()
+    if terms and normal is None:
+        raise ValueError("the diffuse term needs GBuffer.normal")
+    HW = H * W
+    total = B * HW
+    if not terms:
+        return ShadingPlan(B, H, W, (), ((),) * B, (None,) * B, total, 0)
+    if mask is None or B == 0:
+        return ShadingPlan(B, H, W, terms, (((0, HW),),) * B, (None,) * B, total, total)
+    T = _TILE
+    nt = -(-HW // T)
+    flat = mask.reshape(B, HW)
+    if nt * T != HW:
+        flat = torch.cat([flat, flat.new_zeros(B, nt * T - HW)], 1)
+    tiles = flat.view(B, nt, T)
+    per_tile = tiles.sum(-1)                                          # (B, nt)
+    size = torch.full((nt,), T, device=mask.device)
+    size[-1] = HW - (nt - 1) * T
+    full, empty = per_tile == size, per_tile == 0
+    counts = per_tile.sum(1).tolist()
+    runs, index = [], []
+    for b in range(B):
+        if counts[b] == HW:
+            runs.append(((0, HW),))
+            index.append(None)
+            continue
+        spans, start = [], None
+        for t, f in enumerate(full[b].tolist() + [False]):
+            if f and start is None:
+                start = t
+            elif not f and start is not None:
+                spans.append((start * T, min(t * T, HW)))
+                start = None
+        runs.append(tuple(spans))
+        mixed = (~full[b] & ~empty[b]).nonzero().squeeze(1)
+        if mixed.numel():
+            row, col = tiles[b, mixed].nonzero().unbind(1)
+            index.append(mixed[row] * T + col)
+        else:
+            index.append(None)
+    return ShadingPlan(B, H, W, terms, tuple(runs), tuple(index), total, int(sum(counts)))
+
+
+@dataclass(frozen=True, eq=False)
+class SpecularGroup:
+    """Glossy pixels of one G-buffer element sharing a BRDF texture and an SH order."""
+
+    batch_index: int
+    material: int | None
+    l_max: int
+    index: Tensor  # flat pixel indices (N,)
+
+    def __repr__(self) -> str:
+        m = "all" if self.material is None else self.material
+        return (f"(b={self.batch_index}, material={m}, l_max={self.l_max}, "
+                f"pixels={self.index.numel()})")
+
+
+@dataclass(frozen=True, repr=False, eq=False)
+class SpecularPlan:
+    """The specular term of a :class:`ShadingPlan`: which pixels, which BRDF, which order.
+
+    ``groups`` are the glossy pixels (covered, non-zero specular weight, with a BRDF)
+    grouped by G-buffer element and material; ``orders`` maps material → SH order chosen
+    from the BRDF texture's band limit at the shader's ``tolerance`` (capped by the
+    shader's ``l_max``); ``grazing`` counts views below the surface (clamped to the
+    horizon); ``textures`` maps material → the :class:`torch_sh.brdf.BRDFTexture` used;
+    ``saturated`` lists the materials whose band limit reached the texture's own ``l_max``
+    (the lobe may need more bands than it holds: raise ``texture_l_max``).
+    """
+
+    groups: tuple
+    orders: dict
+    textures: dict
+    pixels: int
+    grazing: int
+    saturated: tuple = ()
+
+    @property
+    def cost(self) -> dict:
+        """Estimated multiply–adds: per pixel and BRDF part, two quarter-turn GEMMs
+        (``2 Σ(2l+1)²``) and three turns about z (``6K``) bring the BRDF vector into the
+        world (:func:`torch_sh.shading.sh_specular.rotate_to_world`); then ``K`` per colour
+        channel."""
+        rot = dot = 0
+        for g in self.groups:
+            K = (g.l_max + 1) ** 2
+            P = self.textures[g.material].parts
+            rot += g.index.numel() * P * (2 * sum((2 * l + 1) ** 2 for l in range(g.l_max + 1))
+                                          + 6 * K)
+            dot += g.index.numel() * P * K
+        return {"specular_pixels": self.pixels, "texture_lookups": self.pixels,
+                "rotation_madds": rot, "dot_madds_per_channel": dot}
+
+    def __repr__(self) -> str:
+        return (f"SpecularPlan(pixels={self.pixels}, orders={self.orders}, "
+                f"grazing={self.grazing}, groups={list(self.groups)}"
+                + (f", saturated={list(self.saturated)}" if self.saturated else "") + ")")
+
+
+def _make_specular_plan(gbuffer: GBuffer, textures: dict, tolerance: float,
+                        l_cap: int | None, camera_origin) -> SpecularPlan | None:
+    """Group the glossy pixels; ``textures`` maps material id (or None: every pixel) →
+    texture. Returns None when the scene has no glossy pixel (no texture, no rotation)."""
+    view = _view_dirs(gbuffer, camera_origin)
+    if not textures or gbuffer.specular is None or gbuffer.normal is None:
+        return None
+    if view is None:
+        raise ValueError("the specular term needs GBuffer.view, or GBuffer.position and the "
+                         "shader's camera_origin")
+    B, (H, W) = gbuffer.batch, gbuffer.size
+    glossy = (gbuffer.specular.detach() != 0).any(1)                         # (B, H, W)
+    if gbuffer.mask is not None:
+        glossy &= gbuffer.mask[:, 0]
+    glossy &= (gbuffer.normal.detach() != 0).any(1)
+    if None not in textures:
+        if gbuffer.material is None:
+            raise ValueError("the shader's BRDFs are given per material id: GBuffer.material "
+                             "is required")
+        mat = gbuffer.material.detach()[:, 0].round().long()
+    orders, saturated = {}, []
+    for key, tex in textures.items():
+        order = tex.band_limit(tolerance)
+        if order >= tex.l_max:
+            saturated.append(key)
+        orders[key] = order if l_cap is None else min(order, l_cap)
+    groups, count = [], 0
+    flat = glossy.reshape(B, H * W)
+    for b in range(B):
+        for key in textures:
+            sel = flat[b] if key is None else flat[b] & (mat[b].reshape(-1) == key)
+            idx = sel.nonzero().squeeze(1)
+            if idx.numel():
+                groups.append(SpecularGroup(b, key, orders[key], idx))
+                count += idx.numel()
+    if not groups:
+        return None
+    n, v = gbuffer.normal.detach(), view.detach()
+    nv = (n * v).sum(1).reshape(B, -1)  # v broadcasts over B when one view serves all
+    grazing = int(sum(((nv[g.batch_index, g.index]) < 0).sum() for g in groups))
+    return SpecularPlan(tuple(groups), orders, dict(textures), count, grazing, tuple(saturated))
