@@ -419,6 +419,35 @@ def test_gradcheck_sample():
     assert torch.autograd.gradcheck(tex.sample_any, (wo,))
 
 
+def test_reduced_first_cell_has_the_parity_of_normal_view():
+    """In [0, u_1] the reduced entries follow b_lm ∝ sin^|m| θo and even b_l0 (between the
+    nodes 0 and u_1, exact at both): closer to the projection than a linear cell, and
+    sample_any is smooth through wo = +z (gradcheck, also 1e-7 away)."""
+    R, L = 16, 6
+    u1 = 1 / (R - 1)
+    u = torch.linspace(0.1, 0.9, 5, dtype=F64) * u1
+    th = 2 * torch.atan(u)
+    wo = torch.stack([th.sin(), torch.zeros_like(th), th.cos()], -1)
+    ms = torch.tensor([abs(m) for l in range(L + 1) for m in range(-l, l + 1)])
+    for brdf in (Phong(20), GGX(0.3)):
+        tex = BRDFTexture(brdf, L, R, dtype=F64)
+        b0, b1 = tex.table[..., 0], tex.table[..., 1]
+        q = (u / u1)[:, None, None]
+        rule = torch.where(ms == 0, b0 + (b1 - b0) * q * q, b1 * q ** ms)
+        torch.testing.assert_close(tex.sample(wo), rule, rtol=0, atol=1e-14)
+        exact = project_brdf(brdf, wo, L)
+        linear = b0 * (1 - q) + b1 * q
+        assert (rule - exact).abs().max() < 0.5 * (linear - exact).abs().max()
+        # continuity at u_1 and at a node further out: unchanged linear cells
+        torch.testing.assert_close(tex.sample(tex.texel_dirs()[1:3]),
+                                   tex.table[..., 1:3].permute(2, 0, 1), rtol=0, atol=1e-13)
+    tex = BRDFTexture(Phong(8), 3, 8, dtype=F64)
+    for w in ([0.0, 0.0, 1.0], [1e-7, -2e-7, 1.0]):
+        w = torch.tensor([w], dtype=F64)
+        w = (w / w.norm()).requires_grad_()
+        assert torch.autograd.gradcheck(tex.sample_any, (w,))
+
+
 # ----------------------------------------------------------------------------- bad input
 def test_bad_input():
     with pytest.raises(ValueError, match="exponent"):

@@ -10,7 +10,13 @@ from tests.conftest import random_dirs
 from tests.oracle import sh_numpy as oracle
 from torch_sh.brdf import GGX, BRDFTexture, Lambert, Phong
 from torch_sh.scenes import random_bandlimited, sky_radiance
-from torch_sh.shading.sh_specular import local_frames, orthonormal_basis, shade_specular
+from torch_sh.shading.sh_specular import (
+    local_frames,
+    orthonormal_basis,
+    rotate_to_world,
+    shade_specular,
+    specular_coefficients,
+)
 
 F64 = torch.float64
 
@@ -190,6 +196,112 @@ def test_gradcheck_texture():
         return shade_specular(tex, tex.brdf, n, v, torch.ones(4, 3, dtype=F64), L)
 
     assert gradcheck(f, (table,))
+
+
+def _unit(*p):
+    v = torch.tensor(p, dtype=F64)
+    return v / v.norm()
+
+
+N_OFF = _unit(0.3, -0.5, 0.8)
+# a view 1e-7 off the normal (a tangential offset, then normalised)
+V_NEAR = torch.nn.functional.normalize(N_OFF + 1e-7 * _unit(0.8, 0.48, 0.0), dim=0)
+PARALLEL = {"n=v=+z": (_unit(0, 0, 1), _unit(0, 0, 1)),
+            "n=v=-z": (_unit(0, 0, -1), _unit(0, 0, -1)),
+            "n=v off the pole": (N_OFF, N_OFF),
+            "v 1e-7 from n": (N_OFF, V_NEAR),
+            "n=+z, v oblique": (_unit(0, 0, 1), _unit(0.3, 0.2, 0.9)),
+            "n=-z, v oblique": (_unit(0, 0, -1), _unit(-0.4, 0.1, -0.7))}
+
+
+@pytest.fixture(scope="module")
+def small_textures():
+    return {"phong": BRDFTexture(Phong(10.0), 4, resolution=16, dtype=F64),
+            "ggx": BRDFTexture(GGX(0.4), 3, resolution=12, roughness=[0.2, 0.5, 1.0],
+                               dtype=F64)}
+
+
+@pytest.mark.parametrize("case", list(PARALLEL))
+@pytest.mark.parametrize("name", ["phong", "ggx"])
+def test_gradcheck_normal_and_view_where_view_is_parallel_to_normal(small_textures, name, case):
+    """Reduced textures: no view-aligned tangent, the texture turned by the view's azimuth
+    inside the world rotation and exact parity (b_lm ∝ sin^|m| θo, b_l0 even) in the
+    first cell, so the result is smooth at ωo ∥ n and gradcheck's central differences
+    (which step across n for the view 1e-7 away) agree; and a second Euler chart for
+    n = ±z (the floor case), where the first one is singular."""
+    tex = small_textures[name]
+    n0, v0 = PARALLEL[case]
+    r = torch.tensor([0.5], dtype=F64) if tex.roughness_values is not None else None
+
+    def f(n, v):
+        return specular_coefficients(tex, n, v, r)[0]
+
+    n, v = n0[None].clone().requires_grad_(), v0[None].clone().requires_grad_()
+    out = f(n, v)
+    grads = torch.autograd.grad(out.sum(), (n, v))
+    assert all(torch.isfinite(g).all() for g in grads)
+    assert gradcheck(f, (n, v), atol=1e-6)
+
+
+def test_grad_view_at_exact_alignment_off_the_pole(phong_tex):
+    """At v = n off the pole the band-1 part of the lobe turns with the view: d/dv is the
+    first cell's slope, not 0 (the view-aligned frame's fallback lost it)."""
+    L = random_bandlimited(4, seed=5)[None]
+    n = N_OFF[None]
+    v = N_OFF[None].clone().requires_grad_()
+    spec = torch.ones(1, 3, dtype=F64)
+    out = shade_specular(phong_tex, phong_tex.brdf, n, v, spec, L)[0, 0, 0]
+    (g,) = torch.autograd.grad(out, v)
+    t = _unit(0.8, 0.48, 0.0)  # a tangent of N_OFF
+    t = t - (t @ N_OFF) * N_OFF
+    h = 1e-5
+    fd = (shade_specular(phong_tex, phong_tex.brdf, n, (N_OFF + h * t)[None], spec, L)
+          - shade_specular(phong_tex, phong_tex.brdf, n, (N_OFF - h * t)[None], spec, L))
+    fd = fd[0, 0, 0] / (2 * h)
+    assert abs(fd) > 1e-3
+    torch.testing.assert_close(g[0] @ t, fd, rtol=1e-6, atol=1e-9)
+
+
+def test_specular_result_is_continuous_through_normal_view(phong_tex):
+    """Views circling the normal at shrinking distances converge to the value at v = n."""
+    n = N_OFF.expand(8, 3)
+    t = _unit(0.8, 0.48, 0.0)
+    t = t - (t @ N_OFF) * N_OFF
+    t = t / t.norm()
+    b = torch.linalg.cross(N_OFF, t)
+    phi = torch.arange(8, dtype=F64) * (2 * math.pi / 8)
+    at, _ = specular_coefficients(phong_tex, N_OFF[None], N_OFF[None])
+    for eps in (1e-3, 1e-5, 1e-7):
+        v = n + eps * (phi.cos()[:, None] * t + phi.sin()[:, None] * b)
+        near, _ = specular_coefficients(phong_tex, n, v)
+        assert (near - at).abs().max() < 50 * eps * at.abs().max()
+
+
+def test_full_textures_have_finite_gradients_at_normal_view():
+    tex = BRDFTexture(Phong(10.0), 3, resolution=8, reduced=False, dtype=F64)
+    for n0, v0 in PARALLEL.values():
+        n, v = n0[None].clone().requires_grad_(), v0[None].clone().requires_grad_()
+        out, _ = specular_coefficients(tex, n, v)
+        assert all(torch.isfinite(g).all() for g in torch.autograd.grad(out.sum(), (n, v)))
+
+
+def test_rotate_to_world_matches_wigner_rotation_at_the_poles():
+    """Both Euler charts: D(Fᵀ) b equals rotation.rotate by Fᵀ, n = ±z and near included;
+    gradcheck w.r.t. the frame at n = +z."""
+    n = torch.cat([random_dirs(40, seed=11),
+                   torch.tensor([[0, 0, 1.0], [0, 0, -1.0], [1e-9, 0, 1.0], [0, 1.0, 0]],
+                                dtype=F64)])
+    F = local_frames(n, random_dirs(44, seed=12))
+    b = torch.randn(44, 2, 16, dtype=F64)
+    torch.testing.assert_close(rotate_to_world(b, F), torch_sh.rotate(b, F.transpose(1, 2)),
+                               rtol=0, atol=1e-13)
+
+    def f(F):
+        return rotate_to_world(b[:1], F)
+
+    F0 = local_frames(torch.tensor([[0, 0, 1.0]], dtype=F64),
+                      torch.tensor([[0.3, 0.4, 0.8]], dtype=F64))
+    assert gradcheck(f, (F0.clone().requires_grad_(),))
 
 
 # --------------------------------------------------------------------------- bad input

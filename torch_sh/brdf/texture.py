@@ -15,7 +15,11 @@ conventions of :mod:`torch_sh.brdf`). Layouts:
     * reduced (isotropic BRDFs): wo rotated into the xz-plane, ``wo = (sin θo, 0, cos θo)``;
       a 1-D table over the parabolic radius ``u = tan(θo/2) = sin θo/(1 + cos θo)`` at nodes
       ``u_j = j/(R − 1)`` (``u = 0`` is normal incidence, ``u = 1`` grazing), stored
-      ``(P, K, R)`` (``(P, K, n_r, R)``), read by one ``grid_sample`` as well.
+      ``(P, K, R)`` (``(P, K, n_r, R)``), read by one ``grid_sample`` as well: linear in
+      ``u`` between nodes, except in the first cell ``[0, u_1]``, where the entries follow
+      their exact behaviour at normal view (``b_{l,m} ∝ sin^{|m|} θo``, ``b_{l,0}`` even;
+      :func:`reduced_factors`), so that a sample turned by the view's azimuth is a smooth
+      function of ``wo`` through ``wo = n`` (values and gradients).
 
 Over roughness, each sample is an explicit linear blend of the two bracketing roughness
 nodes (each read by ``grid_sample``), one-sided at the range's ends, so that
@@ -25,6 +29,7 @@ a zero gradient at its end nodes).
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import torch
@@ -40,10 +45,10 @@ from .._checks import (
 )
 from ..rotation import rotate_about_z
 from .models import as_brdf
-from .quadrature import _azimuth, _check_quadrature, project_brdf
+from .quadrature import _check_quadrature, project_brdf
 
 __all__ = ["GRAZING_COS", "dir_to_parabolic", "parabolic_to_dir", "sample_brdf_texture",
-           "BRDFTexture"]
+           "reduced_factors", "BRDFTexture"]
 
 #: cos θo at which the rim (grazing) texels are evaluated: the limit z → 0⁺.
 GRAZING_COS = 1e-6
@@ -101,48 +106,36 @@ def _full_nodes(R: int, dtype=torch.float64) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- sampling
-def _roughness_coord(roughness: Tensor, values: Tensor) -> Tensor:
-    """Grid coordinate (align_corners=False) of roughness between the node ``values``."""
-    n = values.shape[0]
+def _check_roughness(roughness: Tensor, values: Tensor) -> None:
     lo, hi = float(values[0]), float(values[-1])
     if roughness.numel():
         rmin, rmax = float(roughness.detach().min()), float(roughness.detach().max())
         if not (lo <= rmin and rmax <= hi):
             raise ValueError(f"roughness must lie in the texture's range [{lo:g}, {hi:g}], "
                              f"got values in [{rmin:g}, {rmax:g}]")
+
+
+def _roughness_bracket(roughness: Tensor, values: Tensor) -> tuple[Tensor, Tensor]:
+    """Bracketing node ``i`` ``(N,)`` (long) and weight ``t`` ``(N,)`` of ``roughness``
+    between the increasing node ``values`` ``(n_r,)``: ``r = (1 − t) r_i + t r_{i+1}``
+    with ``0 ≤ i ≤ n_r − 2``, so that at the ends (``t = 0`` at ``r_0``, ``t = 1`` at
+    ``r_{n_r−1}``) the end segment is used and ``d/dr`` is its slope. ``t`` is
+    differentiable w.r.t. ``roughness``; ``i`` is not."""
     i = torch.searchsorted(values, roughness.detach().contiguous(), right=True) - 1
-    i = i.clamp(0, n - 2)
+    i = i.clamp(0, values.shape[0] - 2)
     r0, r1 = values[i], values[i + 1]
-    pos = i.to(roughness.dtype) + (roughness - r0) / (r1 - r0)
-    return (2 * pos + 1) / n - 1
+    return i, (roughness - r0) / (r1 - r0)
 
 
-def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
-                        roughness: Tensor | None = None,
-                        roughness_values: Tensor | None = None,
-                        rotate: bool = False) -> Tensor:
-    """Read a BRDF SH texture at outgoing directions: ``(*, 3) → (*, P, K)``.
+def _roughness_coord(roughness: Tensor, values: Tensor) -> Tensor:
+    """Grid coordinate (align_corners=False) of roughness between the node ``values``."""
+    i, t = _roughness_bracket(roughness, values)
+    return (2 * (i.to(roughness.dtype) + t) + 1) / values.shape[0] - 1
 
-    ``table``: full ``(P, K, R, R)`` / ``(P, K, n_r, R, R)`` or reduced ``(P, K, R)`` /
-    ``(P, K, n_r, R)`` (layouts in :mod:`torch_sh.brdf.texture`); one ``grid_sample`` (bilinear,
-    trilinear over roughness; ``align_corners=False``, ``padding_mode="border"``) over
-    ``P·K`` channels. Full form: any ``wo`` of the upper hemisphere (``wo`` is normalised;
-    below the horizon → the rim). Reduced form: only ``cos θo = wo[..., 2]`` is used, so
-    the caller must have rotated ``wo`` into the xz-plane (``wo = (sin θo, 0, cos θo)``);
-    ``u = √((1 − c)/(1 + c))`` with ``1 − c`` clamped at 1e-20 (so the gradient w.r.t.
-    ``c`` is finite; it is genuinely unbounded at ``c = 1`` in the view-aligned frame,
-    where ``b_{m≠0} ∝ sin θo``); ``wo`` is not normalised there (pass unit vectors).
-    ``roughness`` ``(*,)`` is interpolated linearly between
-    ``roughness_values`` ``(n_r,)`` (increasing); outside their range → ValueError.
-    ``rotate`` (reduced form): sample at θo and rotate the coefficients by the azimuth
-    φo of ``wo`` about z (:func:`torch_sh.rotation.rotate_about_z`), so any
-    ``wo`` may be passed. Differentiable w.r.t. ``table``, ``wo`` and ``roughness``. The
-    result is a (non-contiguous) view of the channel-major ``(P, K, N)`` sampler output
-    (without ``rotate``).
-    """
+
+def _check_table(table: Tensor, reduced: bool, has_r: bool, roughness, roughness_values,
+                 batch: tuple) -> None:
     check_float_tensor(table, "table")
-    check_dirs(wo, "wo_local")
-    has_r = roughness_values is not None
     expect = (3 if reduced else 4) + has_r
     if table.ndim != expect:
         form = "reduced" if reduced else "full"
@@ -153,42 +146,149 @@ def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
         raise ValueError("roughness must be given exactly when the texture has a roughness "
                          f"axis (roughness_values={'set' if has_r else None}, "
                          f"roughness={'set' if roughness is not None else None})")
-    flat, restore = flatten_batch(wo, 1)
-    N = flat.shape[0]
-    P, K = table.shape[:2]
-    tab = table.to(flat.dtype).reshape(1, P * K, *table.shape[2:])
-    if reduced and not has_r:
-        tab = tab[:, :, None]  # (1, P·K, 1, R): a one-row image
     if has_r:
         check_float_tensor(roughness, "roughness")
-        if tuple(roughness.shape) != tuple(wo.shape[:-1]):
-            raise ValueError(f"roughness must have shape {tuple(wo.shape[:-1])} (that of "
-                             f"wo_local without its last dim), got {tuple(roughness.shape)}")
+        if tuple(roughness.shape) != tuple(batch):
+            raise ValueError(f"roughness must have shape {tuple(batch)} (that of wo_local "
+                             f"without its last dim), got {tuple(roughness.shape)}")
         if table.shape[2] != roughness_values.shape[0]:
             raise ValueError(f"table has {table.shape[2]} roughness nodes, roughness_values "
                              f"{tuple(roughness_values.shape)}")
-        g_r = _roughness_coord(roughness.reshape(-1).to(flat.dtype),
-                               roughness_values.to(flat.dtype))
-    if reduced:
-        c = flat[:, 2].clamp(0, 1)
-        u = ((1 - c).clamp(min=1e-20) / (1 + c)).sqrt()
-        R = table.shape[-1]
-        g_u = (2 * u * (R - 1) + 1) / R - 1
-        g_y = g_r if has_r else torch.zeros_like(g_u)
-        grid = torch.stack([g_u, g_y], -1).reshape(1, 1, N, 2)
+        _check_roughness(roughness, roughness_values)
+
+
+def _read_reduced(table: Tensor, g_u: Tensor, roughness: Tensor | None,
+                  values: Tensor | None) -> Tensor:
+    """``(P, K, N)``: the reduced table linearly interpolated at the grid coordinates
+    ``g_u`` ``(N,)`` (align_corners=False) and, with a roughness axis, at ``roughness``."""
+    P, K = table.shape[:2]
+    N = g_u.shape[0]
+    tab = table.reshape(1, P * K, *table.shape[2:])
+    if values is None:
+        tab = tab[:, :, None]  # (1, P·K, 1, R): a one-row image
+        g_y = torch.zeros_like(g_u)
     else:
-        uv = dir_to_parabolic(nn.functional.normalize(flat, dim=-1))
-        if has_r:
-            grid = torch.cat([uv, g_r[:, None]], -1).reshape(1, 1, 1, N, 3)
-        else:
-            grid = uv.reshape(1, 1, N, 2)
+        g_y = _roughness_coord(roughness, values)
+    grid = torch.stack([g_u, g_y], -1).reshape(1, 1, N, 2)
     out = nn.functional.grid_sample(tab, grid, mode="bilinear", padding_mode="border",
                                     align_corners=False)
-    rows = out.reshape(P, K, N).permute(2, 0, 1)  # (N, P, K) view
-    if rotate and reduced:
-        _, cph, sph = _azimuth(flat)
-        rows = rotate_about_z(rows, cph, sph)
-    return restore(rows)
+    return out.reshape(P, K, N)
+
+
+def _node_rows(table: Tensor, rows: Tensor, j: int, roughness: Tensor | None,
+               values: Tensor | None) -> Tensor:
+    """Entries ``rows`` at the reduced node ``u_j``: ``(P, len(rows))``, or ``(P, len(rows),
+    N)`` linearly interpolated over roughness."""
+    col = table.index_select(1, rows)[..., j]  # (P, n) or (P, n, n_r)
+    if values is None:
+        return col
+    i, t = _roughness_bracket(roughness, values)
+    return col.index_select(2, i) * (1 - t) + col.index_select(2, i + 1) * t
+
+
+def reduced_factors(table: Tensor, cos_theta: Tensor, wx: Tensor, wy: Tensor,
+                    roughness: Tensor | None = None, roughness_values: Tensor | None = None
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+    """A reduced texture at ``wo = (wx, wy, cos θo)`` in factored form ``(A, cw, sw)``:
+    ``(N,), (N,), (N,) → (N, P, K), (N,), (N,)``, with the sample
+    ``b(wo) = rotate_about_z(A, cw, sw)`` (:func:`torch_sh.rotation.rotate_about_z`, which
+    uses ``(cw, sw)`` unnormalised: row ``m`` picks up ``|(cw, sw)|^{|m|}``).
+
+    ``cos θo ∈ [0, 1]``, ``wx² + wy² = 1 − cos² θo`` (above the horizon; the caller clamps).
+    ``u = ρ/(1 + cos θo)`` with ``ρ = |(wx, wy)| = sin θo`` (no square root of ``1 − c``).
+    Between the nodes ``u_1 … u_{R−1}`` the entries are linear in ``u`` (``(cw, sw)`` is
+    the unit azimuth). In the first cell ``[0, u_1]`` they follow their exact behaviour at
+    normal view, ``b_{l,m} ∝ sin^{|m|} θo`` and ``b_{l,0}`` even in ``θo`` (an isotropic
+    lobe turned by ``φ`` about z is a smooth function of ``wo``):
+    ``b_{l,m}(u) = b_{l,m}(u_1) (u/u_1)^{|m|}`` (``(cw, sw) = (wx, wy)/(u_1 (1 + c))``), and
+    ``b_{l,0}(u) = b_{l,0}(0) + (b_{l,0}(u_1) − b_{l,0}(0)) (u/u_1)²``, so that the sample
+    is a smooth function of ``(wx, wy)`` at ``wo ∥ n`` (a piecewise-linear cell would put a
+    cone there). Differentiable, with finite gradients at ``wo = n``.
+    """
+    R = table.shape[-1]
+    dt = cos_theta.dtype
+    u1 = 1.0 / (R - 1)
+    w2 = wx * wx + wy * wy
+    ok = w2 > 0
+    rho = torch.where(ok, torch.where(ok, w2, 1).sqrt(), 0)
+    edge = u1 * (1 + cos_theta)                      # ρ at u = u_1
+    first = rho < edge
+    s = torch.where(first, edge, rho)                # (1 + c) max(u, u_1) > 0
+    g_u = (2 * (s / (1 + cos_theta)) * (R - 1) + 1) / R - 1
+    tab = table.to(dt)
+    vals = None if roughness_values is None else roughness_values.to(dt)
+    r = None if roughness is None else roughness.to(dt)
+    A = _read_reduced(tab, g_u, r, vals)             # (P, K, N) at max(u, u_1)
+    L = math.isqrt(table.shape[1]) - 1
+    zonal = torch.tensor([l * (l + 1) for l in range(L + 1)], device=table.device)
+    d0 = _node_rows(tab, zonal, 0, r, vals) - _node_rows(tab, zonal, 1, r, vals)
+    if d0.ndim == 2:
+        d0 = d0[..., None]
+    lift = torch.where(first, 1 - w2 / (s * s), 0)  # 1 − (u/u_1)² in the first cell
+    A = A.index_add(1, zonal, d0 * lift)
+    return A.permute(2, 0, 1), wx / s, wy / s
+
+
+def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
+                        roughness: Tensor | None = None,
+                        roughness_values: Tensor | None = None,
+                        rotate: bool = False) -> Tensor:
+    """Read a BRDF SH texture at outgoing directions: ``(*, 3) → (*, P, K)``.
+
+    ``table``: full ``(P, K, R, R)`` / ``(P, K, n_r, R, R)`` or reduced ``(P, K, R)`` /
+    ``(P, K, n_r, R)`` (layouts in :mod:`torch_sh.brdf.texture`), read by ``grid_sample``
+    (``align_corners=False``, ``padding_mode="border"``) over ``P·K`` channels.
+
+    Full form: bilinear over the parabolic map; any ``wo`` of the upper hemisphere (``wo``
+    is normalised; below the horizon → the rim).
+
+    Reduced form (:func:`reduced_factors`: linear in ``u`` between nodes, the exact
+    parity ``b_{l,m} ∝ sin^{|m|} θo`` in the first cell): without ``rotate`` only
+    ``c = cos θo = wo[..., 2]`` is used, the caller having rotated ``wo`` into the xz-plane
+    (``wo = (sin θo, 0, cos θo)``); ``sin θo = √((1 − c)(1 + c))`` with the product clamped
+    at 1e-30, so the gradient w.r.t. ``c`` is finite (it is genuinely unbounded at
+    ``c = 1`` in that parametrisation, where ``b_{l,1} ∝ sin θo``). With ``rotate`` any
+    ``wo`` may be passed: the coefficients are turned by its azimuth φo about z
+    (:func:`torch_sh.rotation.rotate_about_z`), smoothly through ``wo ∥ n``; below the
+    horizon ``wo`` is moved to the horizon at its azimuth. ``wo`` is not normalised (pass
+    unit vectors).
+
+    ``roughness`` ``(*,)`` is interpolated linearly between ``roughness_values`` ``(n_r,)``
+    (increasing); outside their range → ValueError. Differentiable w.r.t. ``table``, ``wo``
+    and ``roughness``. The result may be a non-contiguous view.
+    """
+    check_dirs(wo, "wo_local")
+    has_r = roughness_values is not None
+    _check_table(table, reduced, has_r, roughness, roughness_values, wo.shape[:-1])
+    flat, restore = flatten_batch(wo, 1)
+    r = None if roughness is None else roughness.reshape(-1).to(flat.dtype)
+    if reduced:
+        x, y, z = flat.unbind(-1)
+        c = z.clamp(0, 1)
+        if rotate:  # below the horizon: the horizon direction at the same azimuth
+            w2 = x * x + y * y
+            ok = w2 > 0
+            rho = torch.where(ok, w2, 1).sqrt()
+            below = z < 0
+            x = torch.where(below, torch.where(ok, x / rho, 1), x)
+            y = torch.where(below, torch.where(ok, y / rho, 0), y)
+        else:
+            x = ((1 - c) * (1 + c)).clamp(min=1e-30).sqrt()
+            y = torch.zeros_like(x)
+        A, cw, sw = reduced_factors(table, c, x, y, r, roughness_values)
+        return restore(rotate_about_z(A, cw, sw))
+    P, K = table.shape[:2]
+    N = flat.shape[0]
+    tab = table.to(flat.dtype).reshape(1, P * K, *table.shape[2:])
+    uv = dir_to_parabolic(nn.functional.normalize(flat, dim=-1))
+    if has_r:
+        g_r = _roughness_coord(r, roughness_values.to(flat.dtype))
+        grid = torch.cat([uv, g_r[:, None]], -1).reshape(1, 1, 1, N, 3)
+    else:
+        grid = uv.reshape(1, 1, N, 2)
+    out = nn.functional.grid_sample(tab, grid, mode="bilinear", padding_mode="border",
+                                    align_corners=False)
+    return restore(out.reshape(P, K, N).permute(2, 0, 1))
 
 
 # ----------------------------------------------------------------------------- module
@@ -300,11 +400,28 @@ class BRDFTexture(nn.Module):
 
     def sample_any(self, wo_local: Tensor, roughness: Tensor | None = None) -> Tensor:
         """Like :meth:`sample` for any azimuth ``φo``: the reduced form samples at θo and
-        rotates the coefficients by ``φo`` about z (:func:`torch_sh.rotation.rotate_about_z`; where
-        ``wo ∥ n`` the vector is zonal and φo is irrelevant). The full form is :meth:`sample`."""
+        rotates the coefficients by ``φo`` about z (:func:`torch_sh.rotation.rotate_about_z`),
+        smoothly through ``wo ∥ n`` (where the vector is zonal). The full form is
+        :meth:`sample`."""
         return sample_brdf_texture(self.table, wo_local, reduced=self.reduced,
                                    roughness=roughness, roughness_values=self.roughness_values,
                                    rotate=self.reduced)
+
+    def sample_factors(self, cos_theta: Tensor, wx: Tensor, wy: Tensor,
+                       roughness: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Reduced form only: :func:`reduced_factors` on this table, ``(N,) ×3 → (A (N, P,
+        K), cw (N,), sw (N,))`` with :meth:`sample_any` ``= rotate_about_z(A, cw, sw)``; lets
+        a caller fold the azimuthal turn into its own rotation (the glossy shader does)."""
+        if not self.reduced:
+            raise ValueError("sample_factors needs a reduced (isotropic) texture, got the "
+                             "full parabolic form")
+        if (roughness is None) != (self.roughness_values is None):
+            raise ValueError("roughness must be given exactly when the texture has a "
+                             f"roughness axis (roughness_values="
+                             f"{'set' if self.roughness_values is not None else None})")
+        if roughness is not None:
+            _check_roughness(roughness, self.roughness_values)
+        return reduced_factors(self.table, cos_theta, wx, wy, roughness, self.roughness_values)
 
     def forward(self, wo_local: Tensor, roughness: Tensor | None = None) -> Tensor:
         return self.sample(wo_local, roughness)

@@ -11,6 +11,14 @@ serve any number of lightings.
 
 Convention: ``F`` has rows ``(t, b, n)`` (tangent, bitangent, normal): ``v_local = F v``;
 all vectors are in the lighting's frame (torch_sh's z-up frame).
+
+Differentiability: isotropic (reduced) textures need no view-aligned tangent (undefined at
+``ωo ∥ n``): the frame is the standard one of ``n`` and the texture is turned by the view's
+azimuth inside the world rotation, from the unnormalised tangential part of the view
+(:meth:`~torch_sh.brdf.BRDFTexture.sample_factors`). The Euler decomposition of the frame
+uses two charts (the second for ``|n_z| > |n_y|``), so no angle is singular at ``n = ±z``.
+Values and gradients w.r.t. normal and view are finite and right everywhere, ``view ∥
+normal`` and ``normal = ±z`` included (float64 gradchecks in ``tests/test_glossy.py``).
 """
 
 from __future__ import annotations
@@ -99,6 +107,59 @@ def _apply_blocks(x: Tensor, blocks, L: int) -> Tensor:
     return torch.cat(out, -1)
 
 
+# Two charts of the Euler decomposition F^T = Rz(α) Ry(β) Rz(γ), singular where n = ±z
+# (only α + γ is defined there, and autograd through α and γ separately gives wrong or NaN
+# derivatives). Normals with |n_z| > |n_y| use the polar chart: F^T = Q R' with the
+# constant Q = Rx(−90°), coordinates v' = Qᵀ v = (x, −z, y), in which n' is near the
+# equator; so |n_xy| ≥ 1/√2 in the chart used and every angle is well conditioned.
+def _polar(n: Tensor) -> Tensor:
+    """``(N,)`` bool: the normal uses the polar chart (``|n_z| > |n_y|``)."""
+    n = n.detach()
+    return n[:, 2].abs() > n[:, 1].abs()
+
+
+def _to_chart(v: Tensor, polar: Tensor) -> Tensor:
+    """``v`` ``(N, 3)`` in each pixel's chart: ``Qᵀ v = (x, −z, y)`` where ``polar``."""
+    return torch.where(polar[:, None], torch.stack([v[:, 0], -v[:, 2], v[:, 1]], -1), v)
+
+
+def _from_chart(x: Tensor, polar: Tensor, L: int) -> Tensor:
+    """``D(Q) x`` on the rows ``(N, P, K)`` of polar-chart pixels: chart → world."""
+    if not bool(polar.any()):
+        return x
+    _, minus = _quarter_turns(L)
+    if bool(polar.all()):
+        return _apply_blocks(x, minus, L)
+    idx = polar.nonzero().squeeze(1)
+    return x.index_copy(0, idx, _apply_blocks(x.index_select(0, idx), minus, L))
+
+
+def _euler(n: Tensor) -> tuple[Tensor, ...]:
+    """``(cos α, sin α, cos β, sin β)`` of unit normals ``n`` ``(N, 3)`` (in their chart) and
+    the standard tangent frame ``e1 = (cα cβ, sα cβ, −sβ)``, ``e2 = (−sα, cα, 0)`` (the first
+    two columns of ``Rz(α) Ry(β)``). Finite for zero normals."""
+    rho2 = n[:, 0] ** 2 + n[:, 1] ** 2
+    ok = rho2 > 0
+    rho = torch.where(ok, rho2, 1).sqrt()
+    ca = torch.where(ok, n[:, 0] / rho, 1)
+    sa = torch.where(ok, n[:, 1] / rho, 0)
+    cb, sb = n[:, 2], torch.where(ok, rho, 0)
+    e1 = torch.stack([ca * cb, sa * cb, -sb], -1)
+    e2 = torch.stack([-sa, ca, torch.zeros_like(ca)], -1)
+    return ca, sa, cb, sb, e1, e2
+
+
+def _turn(x: Tensor, ca, sa, cb, sb, cg, sg, L: int) -> Tensor:
+    """``D(Rz(α) Ry(β) Rz(γ)) x`` for ``x`` ``(N, P, K)``: ``Z(α) X₋ Z(β) X₊ Z(γ)`` with
+    ``Ry(β) = Rx(−90°) Rz(β) Rx(90°)``; ``(cg, sg)`` may be unnormalised (rotate_about_z)."""
+    plus, minus = _quarter_turns(L)
+    x = rotate_about_z(x, cg, sg)
+    x = _apply_blocks(x, plus, L)
+    x = rotate_about_z(x, cb, sb)
+    x = _apply_blocks(x, minus, L)
+    return rotate_about_z(x, ca, sa)
+
+
 def rotate_to_world(b_local: Tensor, F: Tensor) -> Tensor:
     """``D(Fᵀ) b`` for per-pixel frames ``F`` ``(N, 3, 3)`` (rows t, b, n), ``b`` ``(N, P, K)``.
 
@@ -106,28 +167,65 @@ def rotate_to_world(b_local: Tensor, F: Tensor) -> Tensor:
     ``t`` in the standard tangent frame of ``n``; ``Ry(β) = Rx(−90°) Rz(β) Rx(90°)``, so
     ``D(Fᵀ) = Z(α) X₋ Z(β) X₊ Z(γ)``: three O(K) turns about z and two GEMMs against
     constant quarter-turn blocks per band (Kautz, Sloan & Snyder 2002, §4) — no per-pixel
-    Wigner matrix. Cosines and sines come from the frame itself, so n = ±z is an ordinary
-    point (α = 0 there).
+    Wigner matrix. Cosines and sines come from the frame itself (no trigonometry). Normals
+    with ``|n_z| > |n_y|`` are decomposed in a second chart (``Fᵀ = Rx(−90°) R'``, one more
+    constant GEMM), so that no angle is singular: values and gradients w.r.t. ``F`` are
+    right everywhere, ``n = ±z`` included.
     """
-    L = int(round(b_local.shape[-1] ** 0.5)) - 1
+    L = math.isqrt(b_local.shape[-1]) - 1
     if L == 0:
         return b_local
-    t, n = F[:, 0], F[:, 2]
-    rho2 = n[:, 0] ** 2 + n[:, 1] ** 2
-    pole = rho2 == 0
-    rho = torch.where(pole, 1, rho2).sqrt()
-    ca = torch.where(pole, 1, n[:, 0] / rho)
-    sa = torch.where(pole, 0, n[:, 1] / rho)
-    cb, sb = n[:, 2], torch.where(pole, 0, rho)
-    e1 = torch.stack([ca * cb, sa * cb, -sb], -1)
-    e2 = torch.stack([-sa, ca, torch.zeros_like(ca)], -1)
+    polar = _polar(F[:, 2])
+    n, t = _to_chart(F[:, 2], polar), _to_chart(F[:, 0], polar)
+    ca, sa, cb, sb, e1, e2 = _euler(n)
     cg, sg = (t * e1).sum(-1), (t * e2).sum(-1)
-    plus, minus = _quarter_turns(L)
-    x = rotate_about_z(b_local, cg, sg)
-    x = _apply_blocks(x, plus, L)
-    x = rotate_about_z(x, cb, sb)
-    x = _apply_blocks(x, minus, L)
-    return rotate_about_z(x, ca, sa)
+    return _from_chart(_turn(b_local, ca, sa, cb, sb, cg, sg, L), polar, L)
+
+
+def _specular_in_charts(texture, normal: Tensor, view: Tensor, roughness: Tensor | None,
+                        tangent: Tensor | None, l_max: int | None
+                        ) -> tuple[Tensor, Tensor, Tensor]:
+    """BRDF vectors in each pixel's chart ``(N, P, K)``, the polar-chart mask ``(N,)`` and
+    ``cos θo`` ``(N,)``: the world vectors are ``_from_chart`` of the first."""
+    if l_max is not None and l_max > texture.l_max:
+        raise ValueError(f"texture holds l_max={texture.l_max}, {l_max} requested")
+    L = texture.l_max if l_max is None else l_max
+    K = (L + 1) ** 2
+    if not texture.reduced:
+        F = local_frames(normal, view, tangent)
+        wo = (F @ _unit(view)[..., None])[..., 0]
+        cz = wo[..., 2].clamp(min=0)  # a view below the surface is clamped to the horizon
+        wo = _unit(torch.cat([wo[..., :2], cz[..., None]], -1))
+        b_local = texture.sample(wo, roughness)[..., :K]
+        if L == 0:
+            return b_local, torch.zeros_like(cz, dtype=torch.bool), cz
+        polar = _polar(F[:, 2])
+        n, t = _to_chart(F[:, 2], polar), _to_chart(F[:, 0], polar)
+        ca, sa, cb, sb, e1, e2 = _euler(n)
+        cg, sg = (t * e1).sum(-1), (t * e2).sum(-1)
+        return _turn(b_local, ca, sa, cb, sb, cg, sg, L), polar, cz
+    # Isotropic: the frame (e1, e2, n) of the chart and the texture turned by the view's
+    # azimuth φo in it, folded into the first turn: Z(γ = φo) with (cos φo, sin φo) ∝ the
+    # tangential part of the view, unnormalised (texture.sample_factors). No view-aligned
+    # tangent: nothing is singular at ωo ∥ n, where the result is smooth.
+    check_float_tensor(normal, "normal")
+    n, v = _unit(normal), _unit(view)
+    polar = _polar(n)
+    n, v = _to_chart(n, polar), _to_chart(v, polar)
+    ca, sa, cb, sb, e1, e2 = _euler(n)
+    wx, wy, z = (v * e1).sum(-1), (v * e2).sum(-1), (v * n).sum(-1)
+    cz = z.clamp(min=0)
+    below = z < 0  # a view below the surface: the horizon direction at its azimuth
+    w2 = wx * wx + wy * wy
+    ok = w2 > 0
+    rho = torch.where(ok, w2, 1).sqrt()
+    wx = torch.where(below, torch.where(ok, wx / rho, 1), wx)
+    wy = torch.where(below, torch.where(ok, wy / rho, 0), wy)
+    A, cw, sw = texture.sample_factors(cz, wx, wy, roughness)
+    A = A[..., :K]
+    if L == 0:
+        return A, torch.zeros_like(below), cz
+    return _turn(A, ca, sa, cb, sb, cw, sw, L), polar, cz
 
 
 def specular_coefficients(texture, normal: Tensor, view: Tensor, roughness: Tensor | None = None,
@@ -139,20 +237,17 @@ def specular_coefficients(texture, normal: Tensor, view: Tensor, roughness: Tens
     A view below the surface (``n·v < 0``, e.g. from interpolated or bump-mapped normals) is
     clamped to the horizon (``cos θo = 0``): the texture's grazing entry is used instead of
     a mirrored direction. ``l_max`` truncates the texture (the planner's per-material order).
+
+    Reduced (isotropic) textures use no view-aligned tangent: the texture is turned by the
+    view's azimuth inside the world rotation (:meth:`BRDFTexture.sample_factors`), so the
+    result and its gradients w.r.t. ``normal`` and ``view`` are smooth and finite through
+    ``view ∥ normal`` and at ``normal = ±z``. Full textures use the frame of
+    :func:`local_frames` (``tangent``, else the view's tangential part, else Duff's basis);
+    their gradients are finite everywhere, and the frame jumps where ``view ∥ normal``
+    without a tangent (an anisotropic lobe's orientation is undefined there).
     """
-    if l_max is not None and l_max > texture.l_max:
-        raise ValueError(f"texture holds l_max={texture.l_max}, {l_max} requested")
-    F = local_frames(normal, view, tangent if not texture.reduced else None)
-    wo = (F @ _unit(view)[..., None])[..., 0]
-    cz = wo[..., 2].clamp(min=0)  # a view below the surface is clamped to the horizon
-    if texture.reduced:  # the view-aligned frame: wo = (sin θo, 0, cos θo)
-        wo = torch.stack([(1 - cz * cz).clamp(min=0).sqrt(), torch.zeros_like(cz), cz], -1)
-    else:
-        wo = _unit(torch.cat([wo[..., :2], cz[..., None]], -1))
-    b_local = texture.sample(wo, roughness)
-    if l_max is not None:
-        b_local = b_local[..., : (l_max + 1) ** 2]
-    return rotate_to_world(b_local, F), cz
+    b, polar, cz = _specular_in_charts(texture, normal, view, roughness, tangent, l_max)
+    return _from_chart(b, polar, math.isqrt(b.shape[-1]) - 1), cz
 
 
 def shade_specular(texture, brdf, normal: Tensor, view: Tensor, specular: Tensor,
@@ -163,12 +258,26 @@ def shade_specular(texture, brdf, normal: Tensor, view: Tensor, specular: Tensor
     ``normal``, ``view`` ``(N, 3)``; ``specular`` ``(N, C)`` colour (or F0 for GGX);
     ``lighting`` ``(B_l, C, K)`` world radiance SH; returns ``(B_l, N, C)``
     ``= Σ_p W_cp(specular) Σ_k b_world[p, k] L[c, k]`` with ``W`` from
-    ``brdf.part_weights``. One rotation per pixel serves all ``B_l`` lightings.
+    ``brdf.part_weights``. One rotation per pixel serves all ``B_l`` lightings; the polar
+    chart's constant turn is applied to the lighting once instead of to every pixel.
     """
     Bl, C, KL = lighting.shape
     L = min(texture.l_max if l_max is None else l_max, math.isqrt(KL) - 1)
-    b_world, _ = specular_coefficients(texture, normal, view, roughness, tangent, L)
-    N, P, K = b_world.shape  # only the bands both the texture and the lighting hold
-    radiance = b_world.reshape(N * P, K) @ lighting[..., :K].reshape(Bl * C, K).T  # (N·P, Bl·C)
-    radiance = radiance.reshape(N, P, Bl, C).permute(2, 0, 3, 1)                  # (Bl, N, C, P)
+    b, polar, _ = _specular_in_charts(texture, normal, view, roughness, tangent, L)
+    N, P, K = b.shape  # only the bands both the texture and the lighting hold
+    light = lighting[..., :K].reshape(Bl * C, K)
+    if L > 0 and bool(polar.any()):
+        plus, _ = _quarter_turns(L)  # L·D(Q) = (D(Q)ᵀ L)ᵀ, D(Q)ᵀ = D(Rx(+90°))
+        light_q = _apply_blocks(light, plus, L)
+        if bool(polar.all()):
+            radiance = b.reshape(N * P, K) @ light_q.T
+        else:
+            radiance = b.reshape(N * P, K) @ light.T                          # (N·P, Bl·C)
+            idx = polar.nonzero().squeeze(1)
+            rq = b.index_select(0, idx).reshape(-1, K) @ light_q.T
+            radiance = radiance.reshape(N, P, Bl * C).index_copy(
+                0, idx, rq.reshape(-1, P, Bl * C))
+    else:
+        radiance = b.reshape(N * P, K) @ light.T
+    radiance = radiance.reshape(N, P, Bl, C).permute(2, 0, 3, 1)                # (Bl, N, C, P)
     return (radiance * brdf.part_weights(specular)).sum(-1)
