@@ -303,6 +303,46 @@ def test_roughness_interpolation():
         tex.sample(d)
 
 
+@pytest.mark.parametrize("reduced", [True, False])
+def test_roughness_gradient_at_the_end_nodes(reduced):
+    """Explicit blend of the two bracketing roughness nodes: at the lowest node and at 1.0
+    d/d roughness is the end segment's slope (grid_sample's clamped border axis gave 0);
+    gradcheck there (its central step leaves the range by 1e-6, within ROUGHNESS_SLACK,
+    where the end segment is extrapolated)."""
+    vals = [0.2, 0.5, 1.0]
+    tex = BRDFTexture(GGX(0.5), 2, 6, roughness=vals, reduced=reduced, dtype=F64)
+    wo = upper(3, 21, min_z=0.2)
+    single = {r: BRDFTexture(GGX(r), 2, 6, reduced=reduced, dtype=F64).sample_any(wo)
+              for r in vals}
+    sample = tex.sample_any
+    for r0, (a, b) in ((0.2, (0.2, 0.5)), (1.0, (0.5, 1.0))):
+        r = torch.full((3,), r0, dtype=F64, requires_grad=True)
+        (g,) = torch.autograd.grad(sample(wo, r).sum(), r)
+        slope = (single[b] - single[a]).sum((1, 2)) / (b - a)
+        torch.testing.assert_close(g, slope, rtol=1e-10, atol=1e-12)
+        assert (g.abs() > 1e-3).all()
+        table = tex.table.clone().requires_grad_()
+        assert torch.autograd.gradcheck(
+            lambda t, r, w: sample_brdf_texture(t, w, reduced=reduced, roughness=r,
+                                                roughness_values=tex.roughness_values,
+                                                rotate=reduced),
+            (table, r, wo.clone().requires_grad_()))
+    with pytest.raises(ValueError, match=r"\[0.2, 1\]"):
+        sample(wo, torch.full((3,), 1.001, dtype=F64))
+
+
+def test_shader_roughness_gradcheck_at_the_end_nodes():
+    """Through the glossy path (specular_coefficients): roughness at 0.2 and at 1.0."""
+    from torch_sh.shading.sh_specular import specular_coefficients
+
+    tex = BRDFTexture(GGX(0.5), 2, 6, roughness=[0.2, 0.5, 1.0], dtype=F64)
+    n = random_dirs(2, seed=31)
+    v = torch.nn.functional.normalize(n + 0.4 * random_dirs(2, seed=32), dim=-1)
+    for r0 in (0.2, 1.0):
+        r = torch.full((2,), r0, dtype=F64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda r: specular_coefficients(tex, n, v, r)[0], (r,))
+
+
 def test_module_equals_function_and_shapes():
     tex = BRDFTexture(GGX(0.3), 3, 8, roughness=[0.2, 0.8])
     d = upper(24, 14, dtype=torch.float32).reshape(2, 3, 4, 3)

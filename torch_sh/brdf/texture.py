@@ -21,10 +21,10 @@ conventions of :mod:`torch_sh.brdf`). Layouts:
       :func:`reduced_factors`), so that a sample turned by the view's azimuth is a smooth
       function of ``wo`` through ``wo = n`` (values and gradients).
 
-Over roughness, each sample is an explicit linear blend of the two bracketing roughness
-nodes (each read by ``grid_sample``), one-sided at the range's ends, so that
-``d/d roughness`` is the slope of the end segment there (a clamped ``grid_sample`` axis has
-a zero gradient at its end nodes).
+Over roughness, each sample is an explicit linear blend of reads at the two bracketing
+roughness nodes (one ``grid_sample`` over both), the end segments at the range's ends, so
+that ``d/d roughness`` is the end segment's slope there (a ``grid_sample`` coordinate is
+clamped at the border, with a zero gradient, at its end nodes).
 """
 
 from __future__ import annotations
@@ -47,8 +47,8 @@ from ..rotation import rotate_about_z
 from .models import as_brdf
 from .quadrature import _check_quadrature, project_brdf
 
-__all__ = ["GRAZING_COS", "dir_to_parabolic", "parabolic_to_dir", "sample_brdf_texture",
-           "reduced_factors", "BRDFTexture"]
+__all__ = ["GRAZING_COS", "ROUGHNESS_SLACK", "dir_to_parabolic", "parabolic_to_dir",
+           "sample_brdf_texture", "reduced_factors", "BRDFTexture"]
 
 #: cos θo at which the rim (grazing) texels are evaluated: the limit z → 0⁺.
 GRAZING_COS = 1e-6
@@ -106,11 +106,16 @@ def _full_nodes(R: int, dtype=torch.float64) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- sampling
+#: Roughness may leave the texture's range by this much (rounding, the steps of a finite
+#: difference at an end node): the end segment is extrapolated linearly there.
+ROUGHNESS_SLACK = 1e-5
+
+
 def _check_roughness(roughness: Tensor, values: Tensor) -> None:
     lo, hi = float(values[0]), float(values[-1])
     if roughness.numel():
         rmin, rmax = float(roughness.detach().min()), float(roughness.detach().max())
-        if not (lo <= rmin and rmax <= hi):
+        if not (lo - ROUGHNESS_SLACK <= rmin and rmax <= hi + ROUGHNESS_SLACK):
             raise ValueError(f"roughness must lie in the texture's range [{lo:g}, {hi:g}], "
                              f"got values in [{rmin:g}, {rmax:g}]")
 
@@ -127,10 +132,25 @@ def _roughness_bracket(roughness: Tensor, values: Tensor) -> tuple[Tensor, Tenso
     return i, (roughness - r0) / (r1 - r0)
 
 
-def _roughness_coord(roughness: Tensor, values: Tensor) -> Tensor:
-    """Grid coordinate (align_corners=False) of roughness between the node ``values``."""
+def _blend_roughness(tab: Tensor, grid: Tensor, roughness: Tensor, values: Tensor
+                     ) -> Tensor:
+    """``grid_sample`` of ``tab`` ``(1, P·K, n_r, *S)`` (S: the 1 or 2 spatial dims of the
+    texture) at the spatial ``grid`` ``(N, len(S))`` in ``(x[, y])`` order, linearly
+    interpolated over roughness *explicitly*: the two bracketing roughness nodes are read
+    at their exact centres (a constant, detached coordinate) and blended with
+    :func:`_roughness_bracket`'s weight ``t``, so ``d/d roughness`` is the bracketing
+    segment's slope, the end segments' at the end nodes (a ``grid_sample`` coordinate is
+    clamped there by the border padding, whose gradient is 0). ``(P·K, N)``."""
+    N, n = grid.shape[0], values.shape[0]
     i, t = _roughness_bracket(roughness, values)
-    return (2 * (i.to(roughness.dtype) + t) + 1) / values.shape[0] - 1
+    j = torch.cat([i, i + 1]).to(grid.dtype)[:, None]              # (2N, 1) node indices
+    pts = torch.cat([grid.repeat(2, 1), (2 * j + 1) / n - 1], -1)  # roughness coord last
+    # reduced (1, P·K, n_r, R): (x, y) = (u, roughness); full: (x, y, z) = (u, v, roughness)
+    pts = pts.reshape(1, 1, 2 * N, 2) if tab.ndim == 4 else pts.reshape(1, 1, 1, 2 * N, 3)
+    out = nn.functional.grid_sample(tab, pts, mode="bilinear", padding_mode="border",
+                                    align_corners=False).reshape(tab.shape[1], 2 * N)
+    lo, hi = out[:, :N], out[:, N:]
+    return lo + (hi - lo) * t
 
 
 def _check_table(table: Tensor, reduced: bool, has_r: bool, roughness, roughness_values,
@@ -164,14 +184,11 @@ def _read_reduced(table: Tensor, g_u: Tensor, roughness: Tensor | None,
     P, K = table.shape[:2]
     N = g_u.shape[0]
     tab = table.reshape(1, P * K, *table.shape[2:])
-    if values is None:
-        tab = tab[:, :, None]  # (1, P·K, 1, R): a one-row image
-        g_y = torch.zeros_like(g_u)
-    else:
-        g_y = _roughness_coord(roughness, values)
-    grid = torch.stack([g_u, g_y], -1).reshape(1, 1, N, 2)
-    out = nn.functional.grid_sample(tab, grid, mode="bilinear", padding_mode="border",
-                                    align_corners=False)
+    if values is not None:
+        return _blend_roughness(tab, g_u[:, None], roughness, values).reshape(P, K, N)
+    grid = torch.stack([g_u, torch.zeros_like(g_u)], -1).reshape(1, 1, N, 2)
+    out = nn.functional.grid_sample(tab[:, :, None], grid, mode="bilinear",  # a one-row image
+                                    padding_mode="border", align_corners=False)
     return out.reshape(P, K, N)
 
 
@@ -253,9 +270,12 @@ def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
     horizon ``wo`` is moved to the horizon at its azimuth. ``wo`` is not normalised (pass
     unit vectors).
 
-    ``roughness`` ``(*,)`` is interpolated linearly between ``roughness_values`` ``(n_r,)``
-    (increasing); outside their range → ValueError. Differentiable w.r.t. ``table``, ``wo``
-    and ``roughness``. The result may be a non-contiguous view.
+    ``roughness`` ``(*,)`` is interpolated linearly between the two bracketing nodes of
+    ``roughness_values`` ``(n_r,)`` (increasing), an explicit blend of two reads, so that
+    ``d/d roughness`` is the segment's slope, the end segment's at the end nodes (and up to
+    :data:`ROUGHNESS_SLACK` beyond them, where the end segment is extrapolated); further
+    outside the range → ValueError. Differentiable w.r.t. ``table``, ``wo`` and
+    ``roughness``. The result may be a non-contiguous view.
     """
     check_dirs(wo, "wo_local")
     has_r = roughness_values is not None
@@ -282,12 +302,10 @@ def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
     tab = table.to(flat.dtype).reshape(1, P * K, *table.shape[2:])
     uv = dir_to_parabolic(nn.functional.normalize(flat, dim=-1))
     if has_r:
-        g_r = _roughness_coord(r, roughness_values.to(flat.dtype))
-        grid = torch.cat([uv, g_r[:, None]], -1).reshape(1, 1, 1, N, 3)
+        out = _blend_roughness(tab, uv, r, roughness_values.to(flat.dtype))
     else:
-        grid = uv.reshape(1, 1, N, 2)
-    out = nn.functional.grid_sample(tab, grid, mode="bilinear", padding_mode="border",
-                                    align_corners=False)
+        out = nn.functional.grid_sample(tab, uv.reshape(1, 1, N, 2), mode="bilinear",
+                                        padding_mode="border", align_corners=False)
     return restore(out.reshape(P, K, N).permute(2, 0, 1))
 
 
