@@ -148,17 +148,17 @@ def test_only_glossy_covered_pixels_are_evaluated(phong_tex):
 
 
 def test_orders_grow_with_glossiness():
-    # measured band limits at tol 0.1 (l_max 16): Phong 2 → 4, Phong 30 → 11, Phong 300 → 15
+    # band limits at energy fraction tolerance² = 0.09 (l_max 16): Phong 2 < Phong 30 < Phong 300
     textures = {k: BRDFTexture(Phong(e), 16, resolution=16) for k, e in ((1, 2.0), (2, 30.0),
                                                                           (3, 300.0))}
     s = torch_sh.scenes.sphere_scene(16, 24)
     gb = torch_sh.GBuffer(normal=s["normal"], mask=s["mask"], specular=s["specular"] + 0.1,
                           view=s["view"], material=s["material"])
-    plan = torch_sh.DeferredShader(brdf=textures, tolerance=0.1).plan(gb)
+    plan = torch_sh.DeferredShader(brdf=textures, tolerance=0.3).plan(gb)
     o = plan.specular.orders
     assert o[1] < o[2] < o[3], o
     assert plan.specular.saturated == ()
-    sharp = torch_sh.DeferredShader(brdf=textures, tolerance=1e-3).plan(gb).specular
+    sharp = torch_sh.DeferredShader(brdf=textures, tolerance=0.03).plan(gb).specular
     assert 3 in sharp.saturated and 1 not in sharp.saturated  # Phong 300 needs > 16 bands
     assert "saturated=[" in repr(sharp)
 

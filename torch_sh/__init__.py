@@ -48,6 +48,7 @@ from .rotation import (
 )
 from .shading import DeferredShader, GBuffer, ShadingPlan, normals_from_depth, shade_diffuse
 from .window import dering_lambda, window, window_factors
+from .environment import Environment
 
 __all__ = [
     # submodules
@@ -58,7 +59,7 @@ __all__ = [
     # projection and windows
     "Projector", "project_angular", "project_cubemap", "project_envmap", "project_function",
     "project_latlong", "project_samples", "render_angular", "render_cubemap", "render_latlong",
-    "window", "window_factors", "dering_lambda",
+    "window", "window_factors", "dering_lambda", "Environment",
     # rotation
     "SHRotation", "rotate", "rotate_about_z", "rotate_z", "rotate_zonal",
     "rotation_from_axis_angle", "rotation_from_euler", "rotation_from_quaternion",

@@ -2,7 +2,10 @@
 
 :class:`ShadingPlan` (covered pixels by tiles, the diffuse term) and, for glossy pixels,
 :class:`SpecularPlan` of :class:`SpecularGroup` (pixels grouped by G-buffer element and
-material, each with the SH order chosen from the BRDF texture's band limit).
+material, each with the SH order chosen from the BRDF texture's band limit) and, once a
+lighting is known, a :class:`MaterialPlan` per material: the cheapest method (SH at an
+order, split-sum, or split-sum refined by k importance samples) whose error, measured on
+probe pixels of the material against a converged reference, meets the tolerance.
 """
 
 from __future__ import annotations
@@ -14,7 +17,8 @@ from torch import Tensor
 
 from .gbuffer import GBuffer, _view_dirs
 
-__all__ = ["ShadingPlan", "SpecularPlan", "SpecularGroup"]
+__all__ = ["ShadingPlan", "SpecularPlan", "SpecularGroup", "MaterialPlan", "method_cost",
+           "mean_relative_error", "choose_method", "SH_ORDERS", "SH_ORDER_CAP", "FIS_SAMPLES"]
 
 
 @dataclass(frozen=True, repr=False, eq=False)
@@ -144,6 +148,7 @@ class SpecularPlan:
     pixels: int
     grazing: int
     saturated: tuple = ()
+    methods: dict | None = None  # material → MaterialPlan (planned against a lighting)
 
     @property
     def cost(self) -> dict:
@@ -162,9 +167,12 @@ class SpecularPlan:
                 "rotation_madds": rot, "dot_madds_per_channel": dot}
 
     def __repr__(self) -> str:
-        return (f"SpecularPlan(pixels={self.pixels}, orders={self.orders}, "
+        text = (f"SpecularPlan(pixels={self.pixels}, orders={self.orders}, "
                 f"grazing={self.grazing}, groups={list(self.groups)}"
                 + (f", saturated={list(self.saturated)}" if self.saturated else "") + ")")
+        if self.methods:
+            text += "".join(f"\n    {m!r}" for m in self.methods.values())
+        return text
 
 
 def _make_specular_plan(gbuffer: GBuffer, textures: dict, tolerance: float,
@@ -208,3 +216,97 @@ def _make_specular_plan(gbuffer: GBuffer, textures: dict, tolerance: float,
     nv = (n * v).sum(1).reshape(B, -1)  # v broadcasts over B when one view serves all
     grazing = int(sum(((nv[g.batch_index, g.index]) < 0).sum() for g in groups))
     return SpecularPlan(tuple(groups), orders, dict(textures), count, grazing, tuple(saturated))
+
+
+# ----------------------------------------------------------------------------- methods
+#: Candidate SH orders of the planner (the texture's order grows to what the tolerance
+#: needs, up to :data:`SH_ORDER_CAP`), and FIS sample counts.
+SH_ORDERS = (2, 4, 6, 8, 12, 16)
+SH_ORDER_CAP = 16
+FIS_SAMPLES = (4, 16, 64, 256)
+#: Samples of the planner's reference (FIS, converged to ~1 % on real HDR maps) and probes.
+REFERENCE_SAMPLES = 4096
+PROBES = 64
+
+
+@dataclass(frozen=True)
+class MaterialPlan:
+    """How one material's glossy pixels are shaded, and what that is predicted to cost.
+
+    ``method``: ``"sh"`` (BRDF SH texture at order ``l_max``, lighting windowed by
+    ``window``), ``"split_sum"`` or ``"fis"`` (prefiltered environment, ``samples``
+    importance samples). ``predicted_error``: mean relative error of this method on probe
+    pixels of the material against the planner's reference (None where there is no
+    reference: SH coefficients as lighting, see :func:`choose_method`).
+    ``cost``: estimated multiply–adds per pixel (:func:`method_cost`).
+    ``candidates``: every ``(name, predicted error, cost)`` the planner scored.
+    """
+
+    material: int | None
+    method: str
+    l_max: int | None = None
+    window: str | None = None
+    samples: int = 0
+    predicted_error: float | None = None
+    cost: float = 0.0
+    meets_tolerance: bool = True
+    candidates: tuple = ()
+
+    def __repr__(self) -> str:
+        m = "all" if self.material is None else self.material
+        detail = {"sh": f"l_max={self.l_max}, window={self.window}", "split_sum": "",
+                  "fis": f"samples={self.samples}"}[self.method]
+        err = "?" if self.predicted_error is None else f"{100 * self.predicted_error:.2f}%"
+        return (f"(material={m}: {self.method}{'(' + detail + ')' if detail else ''}, "
+                f"predicted error {err}, ~{self.cost:.0f} madds/pixel"
+                + ("" if self.meets_tolerance else ", TOLERANCE NOT MET") + ")")
+
+
+def method_cost(method: str, *, l_max: int = 0, samples: int = 0, parts: int = 1,
+                channels: int = 3) -> float:
+    """Estimated multiply–adds per pixel. SH: two quarter-turn GEMMs and three z-turns per
+    part (``2 Σ(2l+1)² + 6K``), ``K`` per part and channel, a texture read (``4 P K``).
+    Split-sum: a trilinear chain read (``8 C``), the DFG read and frame (~60). FIS: per
+    sample, lobe sampling and weights (~80) and a trilinear read (``8 C``)."""
+    if method == "sh":
+        K = (l_max + 1) ** 2
+        rot = 2 * sum((2 * l + 1) ** 2 for l in range(l_max + 1)) + 6 * K
+        return float(parts * (rot + K * channels + 4 * K))
+    if method == "split_sum":
+        return float(60 + 8 * channels)
+    return float(60 + samples * (80 + 8 * channels))
+
+
+def mean_relative_error(pred: Tensor, ref: Tensor) -> float:
+    """Mean over pixels of ``|Σ_c pred − Σ_c ref| / Σ_c ref`` (``(…, N, C)`` tensors; pixels
+    whose reference is below 1e-9 of the largest are skipped)."""
+    p, r = pred.detach().sum(-1).reshape(-1), ref.detach().sum(-1).reshape(-1)
+    keep = r > 1e-9 * r.abs().max().clamp_min(1e-300)
+    if not bool(keep.any()):
+        return 0.0
+    return float(((p - r).abs()[keep] / r[keep]).mean())
+
+
+def choose_method(candidates: list, tolerance: float, material) -> MaterialPlan:
+    """The cheapest candidate whose predicted error meets ``tolerance``; else the most
+    accurate (flagged ``meets_tolerance=False``). ``candidates``: ``(MaterialPlan, …)``
+    with errors and costs filled."""
+    ok = [c for c in candidates if c.predicted_error is not None
+          and c.predicted_error <= tolerance]
+    table = tuple((_name(c), c.predicted_error, c.cost) for c in candidates)
+    if ok:
+        best = min(ok, key=lambda c: (c.cost, c.predicted_error))
+        met = True
+    else:
+        scored = [c for c in candidates if c.predicted_error is not None]
+        best = min(scored or candidates, key=lambda c: (
+            c.predicted_error if c.predicted_error is not None else 0, c.cost))
+        met = best.predicted_error is None
+    return MaterialPlan(material, best.method, best.l_max, best.window, best.samples,
+                        best.predicted_error, best.cost, met, table)
+
+
+def _name(c) -> str:
+    if c.method == "sh":
+        return f"sh(l={c.l_max}{', ' + c.window if c.window else ''})"
+    return "split_sum" if c.method == "split_sum" else f"fis({c.samples})"

@@ -6,6 +6,7 @@ It plans (:mod:`torch_sh.shading.plan`), then executes the plan: the diffuse ter
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import replace
 
 import torch
@@ -15,9 +16,20 @@ from .._checks import check_choice, check_float_tensor, check_l_max
 from ..convolution import irradiance
 from .diffuse import BACKENDS, _bcast, _shade
 from .gbuffer import GBuffer, _view_dirs
-from .plan import ShadingPlan, _make_plan, _make_specular_plan
+from . import plan as _plan
+from .plan import MaterialPlan, ShadingPlan, _make_plan, _make_specular_plan
 
-__all__ = ["DeferredShader"]
+#: Roughness nodes of the SH texture of a GGX material with a per-pixel roughness map.
+TEXTURE_ROUGHNESS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
+
+__all__ = ["DeferredShader", "TEXTURE_ROUGHNESS"]
+
+
+def l_max_of_lighting(coeffs: Tensor) -> int:
+    """SH order of radiance coefficients ``(B, C, K)``."""
+    import math
+
+    return math.isqrt(coeffs.shape[-1]) - 1
 
 
 class DeferredShader(nn.Module):
@@ -42,9 +54,15 @@ class DeferredShader(nn.Module):
             other ids get no specular term). BRDFs are tabulated on first use at
             ``texture_l_max`` and ``texture_resolution``.
         l_max: cap of the SH order (diffuse: bands used; specular: per-material cap).
-        tolerance: the specular order of a material is the texture's band limit at this
-            energy fraction (:meth:`~torch_sh.brdf.BRDFTexture.band_limit`): sharper lobes
-            get higher orders.
+        tolerance: the predicted mean relative error allowed per material (default 2 %).
+            With an :class:`~torch_sh.environment.Environment` the planner picks, per
+            material, the cheapest of SH at an order (plain or Hann-windowed), split-sum,
+            and split-sum refined by k importance samples whose error on probe pixels
+            against a converged reference (FIS with 4096 samples) meets it; with SH
+            coefficients, the cheapest SH order against the coefficients' full order. Where
+            nothing meets it, ``forward`` warns once with the best predicted error.
+        texture_l_max: order of the BRDF textures built from BRDFs, the cap of the SH
+            orders the planner may pick (:data:`~torch_sh.shading.plan.SH_ORDER_CAP`).
         camera_origin: ``(3,)`` or ``(B, 3)`` eye position, for G-buffers with positions.
         diffuse_l_max: bands of the diffuse term (default ``l_max``, else every band of the
             lighting); 2 is R&H's 9-coefficient irradiance, whatever the specular order.
@@ -54,7 +72,8 @@ class DeferredShader(nn.Module):
     """
 
     def __init__(self, brdf=None, l_max: int | None = None, clamp: bool = False, window=None,
-                 backend: str = "eager", tolerance: float = 1e-3, texture_l_max: int = 8,
+                 backend: str = "eager", tolerance: float = 0.02,
+                 texture_l_max: int = _plan.SH_ORDER_CAP,
                  texture_resolution: int = 32, camera_origin=None,
                  diffuse_l_max: int | None = None):
         super().__init__()
@@ -79,6 +98,7 @@ class DeferredShader(nn.Module):
             self.window = window
         self.textures = nn.ModuleDict()
         self._brdfs = self._brdf_table(brdf)
+        self._warned: set = set()
 
     @staticmethod
     def _brdf_table(brdf) -> dict:
@@ -95,18 +115,28 @@ class DeferredShader(nn.Module):
                                 f"got {type(b).__name__}")
         return table
 
-    def texture(self, key) -> nn.Module:
-        """The BRDF texture of a material id (``None``: the single BRDF), built on first use."""
-        from ..brdf import BRDFTexture
+    def texture(self, key, roughness_axis: bool = False) -> nn.Module:
+        """The BRDF texture of a material id (``None``: the single BRDF), built on first use
+        at ``texture_l_max``; a GGX material shaded with a roughness map gets a roughness
+        axis (:data:`TEXTURE_ROUGHNESS`)."""
+        from ..brdf import GGX, BRDFTexture
 
-        name = "all" if key is None else str(key)
+        b = self._brdfs[key]
+        if isinstance(b, BRDFTexture):
+            return b
+        axis = roughness_axis and isinstance(b, GGX)
+        name = ("all" if key is None else str(key)) + ("_rough" if axis else "")
         if name not in self.textures:
-            b = self._brdfs[key]
-            self.textures[name] = b if isinstance(b, BRDFTexture) else BRDFTexture(
-                b, self.texture_l_max, resolution=self.texture_resolution)
+            self.textures[name] = BRDFTexture(
+                b, self.texture_l_max, resolution=self.texture_resolution,
+                roughness=TEXTURE_ROUGHNESS if axis else None)
         return self.textures[name]
 
-    def plan(self, gbuffer: GBuffer) -> ShadingPlan:
+    def plan(self, gbuffer: GBuffer, lighting=None) -> ShadingPlan:
+        """The :class:`ShadingPlan` of a G-buffer. With ``lighting`` (an
+        :class:`~torch_sh.environment.Environment` or SH coefficients) each glossy material
+        also gets its :class:`~torch_sh.shading.plan.MaterialPlan`: method, order or sample
+        count, predicted error and cost (``forward`` plans this way when not given one)."""
         if not isinstance(gbuffer, GBuffer):
             raise TypeError(f"gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
         B, (H, W) = gbuffer.batch, gbuffer.size
@@ -115,43 +145,169 @@ class DeferredShader(nn.Module):
                       and bool((gbuffer.specular.detach() != 0).any()))
         if not has_glossy:  # nothing glossy: no texture is built, no frame, no rotation
             return plan
-        textures = {k: self.texture(k) for k in self._brdfs}
-        spec = _make_specular_plan(gbuffer, textures, self.tolerance, self.l_max,
+        axis = gbuffer.roughness is not None
+        textures = {k: self.texture(k, axis) for k in self._brdfs}
+        spec = _make_specular_plan(gbuffer, textures, self.tolerance ** 2, self.l_max,
                                    self.camera_origin)
         if spec is None:
             return plan
+        if lighting is not None:
+            spec = replace(spec, methods=self._plan_methods(gbuffer, spec, lighting))
         return replace(plan, terms=plan.terms + ("specular",), specular=spec)
 
-    def forward(self, gbuffer: GBuffer, lighting: Tensor, plan: ShadingPlan | None = None
-                ) -> Tensor:
+    # -- the accuracy planner
+    def _plan_methods(self, gb: GBuffer, spec, lighting) -> dict:
+        from ..environment import Environment
+        from .prefiltered import shade_prefiltered, supports
+
+        env = lighting if isinstance(lighting, Environment) else None
+        view = _view_dirs(gb, self.camera_origin)
+        methods = {}
+        for key, tex in spec.textures.items():
+            groups = [g for g in spec.groups if g.material == key]
+            if not groups:
+                continue
+            n, v, sp, r = self._probes(gb, view, groups, lighting)
+            brdf = tex.brdf
+            C = sp.shape[1]
+            cap = tex.l_max if self.l_max is None else min(tex.l_max, self.l_max)
+            cands = []
+            with torch.no_grad():
+                if env is not None and supports(brdf):
+                    ref = shade_prefiltered(env, brdf, n, v, sp, r, _plan.REFERENCE_SAMPLES)[:1]
+                else:
+                    top = cap if env is not None else min(cap, l_max_of_lighting(lighting))
+                    ref = self._sh_term(tex, n, v, sp, r, lighting, top, None)[:1]
+                    if env is None and tex.band_limit(self.tolerance ** 2) > top:
+                        self._warn(("coeffs", key), f"material {key}: its lobe needs SH "
+                                   f"beyond l = {top}, which the lighting coefficients hold; "
+                                   "pass a torch_sh.Environment for the prefiltered path")
+                Lsh = l_max_of_lighting(lighting) if env is None else cap
+                for L in _plan.SH_ORDERS:
+                    if L > min(cap, Lsh):
+                        continue
+                    for w in (None, "hann"):
+                        pred = self._sh_term(tex, n, v, sp, r, lighting, L, w)[:1]
+                        cands.append(MaterialPlan(
+                            key, "sh", L, w, 0, _plan.mean_relative_error(pred, ref),
+                            _plan.method_cost("sh", l_max=L, parts=tex.parts, channels=C)))
+                if env is not None and supports(brdf):
+                    for k in (0,) + _plan.FIS_SAMPLES:
+                        pred = shade_prefiltered(env, brdf, n, v, sp, r, k)[:1]
+                        m = "split_sum" if k == 0 else "fis"
+                        cands.append(MaterialPlan(
+                            key, m, None, None, k, _plan.mean_relative_error(pred, ref),
+                            _plan.method_cost(m, samples=k, channels=C)))
+            methods[key] = _plan.choose_method(cands, self.tolerance, key)
+        return methods
+
+    def _probes(self, gb: GBuffer, view: Tensor, groups, lighting):
+        """Up to ``PROBES`` glossy pixels of a material, evenly spread over its groups:
+        normal, view, specular colour ``(N, C)``, roughness ``(N,)`` or None."""
+        per = max(1, _plan.PROBES // len(groups))
+        cols = []
+        for g in groups:
+            idx = g.index[torch.linspace(0, g.index.numel() - 1, min(per, g.index.numel()),
+                                         device=g.index.device).round().long()]
+            b = g.batch_index
+            vb = view[b if view.shape[0] > 1 else 0].reshape(3, -1)
+            sb = gb.specular[b].reshape(gb.specular.shape[1], -1)
+            rb = None if gb.roughness is None else gb.roughness[b].reshape(-1)
+            cols.append((gb.normal[b].reshape(3, -1)[:, idx].T, vb[:, idx].T, sb[:, idx].T,
+                         None if rb is None else rb[idx]))
+        n = torch.cat([c[0] for c in cols]).detach()
+        v = torch.cat([c[1] for c in cols]).detach()
+        C = lighting.channels if hasattr(lighting, "channels") else lighting.shape[1]
+        sp = torch.cat([c[2] for c in cols]).detach().expand(-1, C)
+        r = None if cols[0][3] is None else torch.cat([c[3] for c in cols]).detach()
+        return n, v, sp, r
+
+    def _sh_term(self, tex, n, v, sp, r, lighting, L: int, window) -> Tensor:
+        """The SH glossy term ``(B_l, N, C)`` at order ``L``, lighting windowed, ≥ 0."""
+        from ..environment import Environment
+        from ..window import window as apply_window
+        from .sh_specular import shade_specular
+
+        if isinstance(lighting, Environment):
+            coeffs = lighting.sh(L, window)
+        else:
+            coeffs = lighting[..., :(L + 1) ** 2]
+            if window is not None:
+                coeffs = apply_window(coeffs, window)
+        rough = None
+        if tex.roughness_values is not None:
+            if r is None:
+                raise ValueError("the BRDF texture has a roughness axis: GBuffer.roughness "
+                                 "is required")
+            lo, hi = float(tex.roughness_values[0]), float(tex.roughness_values[-1])
+            rough = r.clamp(lo, hi)
+        out = shade_specular(tex, tex.brdf, n, v, sp, coeffs.to(n.dtype), rough, None, l_max=L)
+        # truncated SH lobes ring; the planner only picks SH where its error is within the
+        # tolerance, and the clamp keeps the picture non-negative where it rings anyway
+        return out.clamp_min(0)
+
+    def _warn(self, key, message: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            warnings.warn(message, stacklevel=3)
+
+    # -- execution
+    def forward(self, gbuffer: GBuffer, lighting, plan: ShadingPlan | None = None) -> Tensor:
+        """``gbuffer`` shaded under ``lighting``: an
+        :class:`~torch_sh.environment.Environment` (every method) or radiance SH
+        ``(B or 1, C, K)`` (SH methods only) → ``(max(B, B_light), C, H, W)``."""
+        from ..environment import Environment
+
         if plan is None:
-            plan = self.plan(gbuffer)
+            plan = self.plan(gbuffer, lighting)
         elif (plan.batch, (plan.height, plan.width)) != (gbuffer.batch, gbuffer.size):
             raise ValueError(f"plan is for batch {plan.batch}, size ({plan.height}, {plan.width}); "
                              f"gbuffer has batch {gbuffer.batch}, size {gbuffer.size}")
-        check_float_tensor(lighting, "lighting")
-        if lighting.ndim != 3:
-            raise ValueError(f"lighting must have shape (B or 1, C, K), "
-                             f"got {tuple(lighting.shape)}")
+        env = lighting if isinstance(lighting, Environment) else None
+        if env is None:
+            check_float_tensor(lighting, "lighting")
+            if lighting.ndim != 3:
+                raise ValueError(f"lighting must be a torch_sh.Environment or SH coefficients "
+                                 f"(B or 1, C, K), got shape {tuple(lighting.shape)}")
         self.stats = {"diffuse_pixels": 0, "specular_pixels": 0, "texture_lookups": 0,
-                      "rotated_pixels": 0}
+                      "rotated_pixels": 0, "prefiltered_pixels": 0, "fis_samples": 0}
         if "diffuse" in plan.terms:
-            out = _shade(plan, gbuffer.normal, gbuffer.albedo, lighting, l_max=self.diffuse_l_max,
-                         clamp=self.clamp, window=self.window, backend=self.backend)
+            if env is not None:  # the R&H order; a non-negative kernel unless told otherwise
+                L = 2 if self.diffuse_l_max is None else self.diffuse_l_max
+                coeffs = env.sh(L).to(gbuffer.albedo.dtype)
+                window = "nonnegative" if self.window is None else self.window
+            else:
+                coeffs, window = lighting, self.window
+            out = _shade(plan, gbuffer.normal, gbuffer.albedo, coeffs, l_max=self.diffuse_l_max,
+                         clamp=self.clamp, window=window, backend=self.backend)
             self.stats["diffuse_pixels"] = plan.pixels_shaded
         else:
-            Bout = _bcast(plan.batch, lighting.shape[0])
-            out = lighting.new_zeros(Bout, lighting.shape[1], plan.height, plan.width)
+            Bl = env.batch if env is not None else lighting.shape[0]
+            C = env.channels if env is not None else lighting.shape[1]
+            dt = env.dtype if env is not None else lighting.dtype
+            ref = env.image if env is not None else lighting
+            out = ref.new_zeros(_bcast(plan.batch, Bl), C, plan.height, plan.width, dtype=dt)
         if plan.specular is not None:
-            out = self._add_specular(out, plan, gbuffer, lighting)
+            sp = plan.specular
+            if sp.methods is None:  # planned without a lighting: plan the methods now
+                sp = replace(sp, methods=self._plan_methods(gbuffer, sp, lighting))
+            for mp in sp.methods.values():
+                if not mp.meets_tolerance:
+                    self._warn(("tol", mp.material),
+                               f"material {'all' if mp.material is None else mp.material}: "
+                               f"tolerance {self.tolerance:g} cannot be met; best predicted "
+                               f"error {100 * mp.predicted_error:.2f}% ({mp.method})")
+            out = self._add_specular(out, plan, sp, gbuffer, lighting)
         return out
 
-    def _add_specular(self, out: Tensor, plan: ShadingPlan, gb: GBuffer, lighting: Tensor
+    def _add_specular(self, out: Tensor, plan: ShadingPlan, sp, gb: GBuffer, lighting
                       ) -> Tensor:
-        from .sh_specular import shade_specular
+        from .prefiltered import shade_prefiltered
 
         Bout, C, H, W = out.shape
-        B, Bl = plan.batch, lighting.shape[0]
+        B = plan.batch
+        Bl = lighting.batch if hasattr(lighting, "batch") and not isinstance(
+            lighting, Tensor) else lighting.shape[0]
         if gb.specular.shape[1] not in (1, C):
             raise ValueError(f"GBuffer.specular must have 1 or {C} channels (the lighting's), "
                              f"got {gb.specular.shape[1]}")
@@ -160,24 +316,31 @@ class DeferredShader(nn.Module):
         nf, vf = gb.normal.reshape(B, 3, -1), view.reshape(view.shape[0], 3, -1)
         sf = gb.specular.reshape(B, gb.specular.shape[1], -1)
         rf = None if gb.roughness is None else gb.roughness.reshape(B, -1)
-        tf = None if gb.tangent is None else gb.tangent[:, :3].reshape(B, 3, -1)
-        for g in plan.specular.groups:
+        for g in sp.groups:
             b, idx = g.batch_index, g.index
-            tex = plan.specular.textures[g.material]
-            if tex.roughness_values is not None and rf is None:
-                raise ValueError("the BRDF texture has a roughness axis: GBuffer.roughness "
-                                 "is required")
-            rough = rf[b][idx] if tex.roughness_values is not None else None
-            vb = vf[b if vf.shape[0] > 1 else 0]
-            L = lighting if B == 1 else lighting[b:b + 1] if Bl > 1 else lighting
-            contrib = shade_specular(tex, tex.brdf, nf[b][:, idx].T, vb[:, idx].T,
-                                     sf[b][:, idx].T.expand(-1, C), L, rough,
-                                     None if tf is None else tf[b][:, idx].T,
-                                     l_max=g.l_max)                     # (Bl', N, C)
-            for j, r in enumerate(range(Bout) if B == 1 else (b,)):
-                rows[r] = rows[r].index_add(1, idx, contrib[j if contrib.shape[0] > 1 else 0].T)
-            for key in ("specular_pixels", "texture_lookups", "rotated_pixels"):
-                self.stats[key] += idx.numel()
+            tex = sp.textures[g.material]
+            mp = sp.methods[g.material]
+            n, v = nf[b][:, idx].T, vf[b if vf.shape[0] > 1 else 0][:, idx].T
+            s = sf[b][:, idx].T.expand(-1, C)
+            r = None if rf is None else rf[b][idx]
+            if mp.method == "sh":
+                L = lighting if B == 1 or Bl == 1 or not isinstance(lighting, Tensor) \
+                    else lighting[b:b + 1]
+                contrib = self._sh_term(tex, n, v, s, r, L, mp.l_max, mp.window)
+                if not isinstance(lighting, Tensor) and B > 1 and Bl > 1:
+                    contrib = contrib[b:b + 1]
+                for key in ("specular_pixels", "texture_lookups", "rotated_pixels"):
+                    self.stats[key] += idx.numel()
+            else:
+                contrib = shade_prefiltered(lighting, tex.brdf, n, v, s, r, mp.samples)
+                if B > 1 and Bl > 1:
+                    contrib = contrib[b:b + 1]
+                self.stats["specular_pixels"] += idx.numel()
+                self.stats["prefiltered_pixels"] += idx.numel()
+                self.stats["fis_samples"] += idx.numel() * mp.samples
+            for j, row in enumerate(range(Bout) if B == 1 else (b,)):
+                rows[row] = rows[row].index_add(1, idx, contrib[j if contrib.shape[0] > 1 else 0].T
+                                                .to(rows[row].dtype))
         return torch.stack(rows).reshape(Bout, C, H, W)
 
     def extra_repr(self) -> str:

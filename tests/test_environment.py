@@ -1,0 +1,155 @@
+"""Environment: layouts, caching, validation, and the prefiltered chain vs brute force."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import torch_sh
+from torch_sh.environment import Environment, PrefilteredChain, latlong_coords
+from torch_sh.projection import latlong_directions, render_angular, render_cubemap
+from torch_sh.scenes import procedural_sky, random_bandlimited
+
+from .oracle import envmap_numpy as oracle
+
+
+def _sky(H=32, dtype=torch.float64):
+    return procedural_sky(H, 2 * H, dtype)
+
+
+def test_layouts_agree():
+    """One band-limited function in three layouts: same SH and same chain lookups."""
+    c = random_bandlimited(3, seed=1).double()
+    c[:, 0] += 3.0  # positive everywhere
+    ll = torch_sh.render_latlong(c, 64, 128)
+    envs = [Environment(ll), Environment(render_angular(c, 128), "angular"),
+            Environment(render_cubemap(c, 48), "cube")]
+    assert envs[2].layout == "cube" and envs[0].layout == "latlong"
+    for e in envs[1:]:
+        torch.testing.assert_close(e.sh(3), envs[0].sh(3), atol=3e-3, rtol=0)
+    d = torch.nn.functional.normalize(torch.randn(50, 3, dtype=torch.float64), dim=-1)
+    a = torch.full((50,), 0.2, dtype=torch.float64)
+    base = envs[0].chain("ggx").sample(d, a)
+    for e in envs[1:]:
+        torch.testing.assert_close(e.chain("ggx").sample(d, a), base, atol=2e-2, rtol=1e-2)
+
+
+def test_bad_input_errors():
+    with pytest.raises(ValueError, match="negative radiance"):
+        Environment(-torch.ones(3, 8, 16))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        Environment(torch.full((3, 8, 16), float("nan")))
+    with pytest.raises(ValueError, match="cannot tell the layout"):
+        Environment(torch.ones(3, 10, 10))
+    with pytest.raises(ValueError, match="layout must be one of"):
+        Environment(torch.ones(3, 8, 16), "mercator")
+    with pytest.raises(ValueError, match="W = 2H"):
+        Environment(torch.ones(3, 8, 12), "latlong")
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        Environment(torch.ones(3, 8, 16)).chain("box")
+
+
+def test_cache_is_reused_and_invalidated():
+    img = _sky()
+    env = Environment(img)
+    a, b = env.sh(4), env.sh(4)
+    assert a is b and env.chain() is env.chain()
+    img.mul_(2)  # an in-place change of the map (an optimiser step) invalidates the cache
+    torch.testing.assert_close(env.sh(4), 2 * a)
+
+
+def test_latlong_coords_and_lookup_match_oracle():
+    img = _sky()
+    d = torch.nn.functional.normalize(torch.randn(200, 3, dtype=torch.float64), dim=-1)
+    d = torch.cat([d, torch.tensor([[0.0, 0, 1], [0, 0, -1], [1, 0, 0]], dtype=torch.float64)])
+    got = Environment(img).radiance(d)[0]
+    ref = oracle.latlong_lookup(img.numpy(), d.numpy())
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-10, atol=1e-10)
+    theta, phi = latlong_coords(d)
+    assert bool((phi >= 0).all() and (phi < 2 * math.pi).all())
+
+
+@pytest.mark.parametrize("kernel", ["ggx"])
+def test_chain_levels_vs_bruteforce(kernel):
+    """Every level at its texel centres equals the exact texel sum of the (area-averaged)
+    map it is computed from; between texels, bilinear reads stay within 1 % on average."""
+    img = _sky(32)
+    chain = Environment(img).chain(kernel)
+    assert chain.num_levels >= 6 and float(chain.alphas[-1]) == 1.0
+    for j in range(1, chain.num_levels):
+        a = float(chain.alphas[j])
+        lev = chain.levels[j][0, :, :, 1:-1]
+        h = lev.shape[-2]
+        d = latlong_directions(h, 2 * h).reshape(-1, 3)
+        ref = oracle.prefilter_texel_sum(img.numpy(), d.numpy(), math.sqrt(a))
+        got = lev.reshape(3, -1).T.numpy()
+        assert np.mean(np.abs(got - ref) / ref) < 2e-3, (j, a)
+    g = torch.Generator().manual_seed(3)
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=g, dtype=torch.float64), dim=-1)
+    for a in (0.2, 0.4, 0.7):  # between ladder levels (below α_1 it blends with the map)
+        got = chain.sample(d, torch.full((300,), a, dtype=torch.float64))[0].numpy()
+        ref = oracle.prefilter_texel_sum(img.numpy(), d.numpy(), math.sqrt(a))
+        assert np.mean(np.abs(got - ref) / ref) < 0.02, a
+
+
+def test_chain_constant_map_and_batch():
+    img = torch.stack([torch.ones(3, 16, 32), 2 * torch.ones(3, 16, 32)])
+    chain = Environment(img).chain("phong")
+    d = torch.nn.functional.normalize(torch.randn(20, 3), dim=-1)
+    out = chain.sample(d, torch.rand(20))
+    torch.testing.assert_close(out[0], torch.ones(20, 3))
+    torch.testing.assert_close(out[1], 2 * torch.ones(20, 3))
+    assert chain.sample(d[:0], torch.rand(0)).shape == (2, 0, 3)
+
+
+def test_chain_gradcheck_dirs_alpha():
+    chain = Environment(_sky(16) + 0.1).chain()
+    g = torch.Generator().manual_seed(5)
+    d = torch.nn.functional.normalize(torch.randn(4, 3, generator=g, dtype=torch.float64), dim=-1)
+    d.requires_grad_(True)
+    # below the first prefiltered level and inside segments (the interpolation is piecewise
+    # linear in log α: at a node the one-sided slopes differ)
+    a = torch.tensor([0.05, 0.3, 0.7, 0.5], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda d, a: chain.sample(d / d.norm(dim=-1, keepdim=True), a), (d, a), eps=1e-6,
+        atol=1e-5)
+    # at α = 1 (the end of the range) the gradient is the end segment's one-sided slope
+    top = torch.tensor([1.0], dtype=torch.float64, requires_grad=True)
+    gr, = torch.autograd.grad(chain.sample(d[:1].detach(), top).sum(), top)
+    h = 1e-6
+    fd = (chain.sample(d[:1].detach(), top.detach()).sum()
+          - chain.sample(d[:1].detach(), top.detach() - h).sum()) / h
+    assert float(gr.abs()) > 0
+    torch.testing.assert_close(gr[0], fd, rtol=1e-4, atol=1e-8)
+    # at a pole φ is undefined (the lat-long interpolant has no derivative there): finite
+    pole = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64, requires_grad=True)
+    gp, = torch.autograd.grad(chain.sample(pole, a[1:2].detach()).sum(), pole)
+    assert bool(torch.isfinite(gp).all())
+
+
+def test_chain_gradcheck_map():
+    img = (_sky(8) + 0.1).requires_grad_(True)
+    d = torch.nn.functional.normalize(torch.randn(3, 3, dtype=torch.float64), dim=-1)
+    a = torch.tensor([0.2, 0.5, 1.0], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda m: PrefilteredChain(m[None]).sample(d, a), (img,),
+                                    eps=1e-6, atol=1e-6, fast_mode=True)
+
+
+def test_environment_is_differentiable_wrt_pixels():
+    img = (_sky(16) + 0.1).requires_grad_(True)
+    env = Environment(img)
+    loss = env.sh(2).sum() + env.chain().sample(torch.tensor([[0.0, 0.6, 0.8]],
+                                                             dtype=torch.float64),
+                                                torch.tensor([0.2], dtype=torch.float64)).sum()
+    loss.backward()
+    assert img.grad is not None and float(img.grad.abs().sum()) > 0
+    assert env._cache == {}  # nothing kept while autograd records through the map
+
+
+@pytest.mark.realdata
+def test_load_real_maps(envmaps):
+    for name, layout in [("grace_latlong.exr", None), ("campus_probe.hdr", "angular")]:
+        env = Environment.load(envmaps / name, layout)
+        assert env.layout == (layout or "latlong") and env.channels == 3
+        assert float(env.sh(0)[0, 1, 0]) > 0

@@ -1,0 +1,457 @@
+"""An environment light that holds its map: SH projections and a GGX-prefiltered chain.
+
+``Environment(image, layout=None)`` keeps the map itself, in any layout, and lazily caches
+what shaders need, once per map:
+
+* :meth:`Environment.sh` — SH coefficients at any order, windowed or not
+  (:func:`torch_sh.projection.project_envmap`, :func:`torch_sh.window.window`);
+* :meth:`Environment.chain` — a :class:`PrefilteredChain`: the map convolved with the GGX
+  lobe of Karis 2013 in its ``n = v = r`` form, at a ladder of roughnesses, read by
+  :meth:`PrefilteredChain.sample` at any direction and roughness (the split-sum and
+  filtered-importance-sampling paths of :mod:`torch_sh.shading.prefiltered`).
+
+Everything is differentiable w.r.t. the map pixels (``image.requires_grad``): the chain is
+a linear function of the map. Cached products are keyed by the map's version counter, so
+an in-place optimiser step invalidates them; while autograd records through a map that
+requires grad nothing is kept between calls (each call builds its own graph).
+
+Convention: the library's (DESIGN.md): z up; lat-long pixel ``(i, j)`` ↔
+``θ = π(i + ½)/H``, ``φ = 2π(j + ½)/W``; angular and cube layouts as in
+:mod:`torch_sh.projection`. Maps are ``(C, H, W)`` / ``(B, C, H, W)`` (cube:
+``(6, C, S, S)`` / ``(B, 6, C, S, S)``); linear radiance.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+from ._checks import check_choice, check_float_tensor, check_l_max
+from .projection import latlong_directions, latlong_solid_angles, project_envmap
+
+__all__ = ["Environment", "PrefilteredChain", "LAYOUTS", "latlong_coords", "to_latlong",
+           "ggx_prefilter_weight"]
+
+LAYOUTS = ("latlong", "angular", "cube")
+#: Half the ratio of consecutive roughness levels' α (levels at α_j = α_1 · √2^(j−1)).
+_LEVEL_STEP = math.sqrt(2.0)
+#: Texels across the half-maximum width of the sharpest level's lobe (its α).
+_RESOLVED_TEXELS = 3.0
+#: Texels across the half-maximum width of a level's lobe (the level's resolution rule).
+_TEXELS_PER_FWHM = 8.0
+#: ... and of the source each level is summed over (the weight varies little in a texel).
+_SOURCE_TEXELS_PER_FWHM = 32.0
+#: The prefilter sum runs over source rows within this many α (l-space) of the output row:
+#: GGX's D(h)/D(0) < 4e-6 beyond it (its tails are heavy).
+_TAIL_ALPHAS = 48.0
+#: Rows of the map the prefiltered levels are computed from (level 0 keeps the base's own).
+_FILTER_ROWS = 256
+_PREFILTER_ELEMENTS = 1 << 22  # kernel elements per chunk of output rows (64 MB complex)
+
+
+# ----------------------------------------------------------------------------- layouts
+def _guess_layout(image: Tensor) -> str:
+    H, W = image.shape[-2:]
+    if image.ndim == 5 or (image.ndim == 4 and image.shape[0] == 6 and H == W):
+        return "cube"
+    if W == 2 * H:
+        return "latlong"
+    raise ValueError(f"cannot tell the layout of a {H} x {W} map; pass layout= one of "
+                     f"{list(LAYOUTS)} (square maps are 'angular' probes or cube faces)")
+
+
+def latlong_coords(dirs: Tensor) -> tuple[Tensor, Tensor]:
+    """``(*, 3) → θ, φ`` ``(*)`` with ``φ ∈ [0, 2π)``; finite gradients everywhere (at the
+    poles, where φ is undefined, its gradient is 0)."""
+    x, y, z = dirs.unbind(-1)
+    rho2 = x * x + y * y
+    ok = rho2 > 1e-30
+    rho = torch.where(ok, rho2, 1).sqrt() * ok
+    theta = torch.atan2(rho, z)
+    phi = torch.atan2(torch.where(ok, y, 0), torch.where(ok, x, 1))
+    return theta, torch.remainder(phi, 2 * math.pi)
+
+
+def _pad_phi(img: Tensor) -> Tensor:
+    """One wrapped column on each side: ``(..., H, W) → (..., H, W + 2)``."""
+    return torch.cat([img[..., -1:], img, img[..., :1]], -1)
+
+
+def _sample_padded(padded: Tensor, theta: Tensor, phi: Tensor) -> Tensor:
+    """Bilinear read of φ-padded lat-long maps ``(B, C, H, W + 2)`` at ``(N,)`` angles →
+    ``(B, N, C)``; periodic in φ, clamped to the first/last row centre in θ."""
+    B, C, H, Wp = padded.shape
+    W = Wp - 2
+    gx = (phi * (W / math.pi) + 2) / Wp - 1
+    gy = theta * (2 / math.pi) - 1
+    grid = torch.stack([gx, gy], -1).to(padded.dtype).reshape(1, 1, -1, 2).expand(B, 1, -1, 2)
+    out = F.grid_sample(padded, grid, mode="bilinear", padding_mode="border",
+                        align_corners=False)
+    return out[:, :, 0].transpose(1, 2)
+
+
+def _sample_layout(image: Tensor, layout: str, dirs: Tensor) -> Tensor:
+    """Bilinear read of ``(B, C, H, W)`` (cube ``(B, 6, C, S, S)``) maps at unit dirs
+    ``(N, 3)`` → ``(B, N, C)``."""
+    if layout == "latlong":
+        theta, phi = latlong_coords(dirs)
+        return _sample_padded(_pad_phi(image), theta, phi)
+    if layout == "angular":  # u = r cos φ, v = r sin φ, r = θ/π; row ↔ −v
+        theta, _ = latlong_coords(dirs)
+        rho = dirs[:, :2].norm(dim=-1).clamp_min(1e-30)
+        r = theta / math.pi
+        grid = torch.stack([r * dirs[:, 0] / rho, -r * dirs[:, 1] / rho], -1)
+        grid = grid.to(image.dtype).reshape(1, 1, -1, 2).expand(image.shape[0], 1, -1, 2)
+        out = F.grid_sample(image, grid, mode="bilinear", padding_mode="border",
+                            align_corners=False)
+        return out[:, :, 0].transpose(1, 2)
+    # cube: face of the largest axis; face coordinates (a, b) from projection._cube_face
+    x, y, z = dirs.unbind(-1)
+    ax, ay, az = x.abs(), y.abs(), z.abs()
+    face = torch.where((ax >= ay) & (ax >= az), torch.where(x >= 0, 0, 1),
+                       torch.where(ay >= az, torch.where(y >= 0, 2, 3),
+                                   torch.where(z >= 0, 4, 5)))
+    # (a, b) such that _cube_face(f, a, b) ∝ dir: +X (1, a, −b), −X (−1, −a, −b),
+    # +Y (−a, 1, −b), −Y (a, −1, −b), +Z (b, a, 1), −Z (−b, a, −1)
+    a = torch.stack([y / ax, -y / ax, -x / ay, x / ay, y / az, y / az], -1)
+    b = torch.stack([-z / ax, -z / ax, -z / ay, -z / ay, x / az, -x / az], -1)
+    a = a.gather(-1, face[:, None])[:, 0]
+    b = b.gather(-1, face[:, None])[:, 0]
+    B, _, C, S, _ = image.shape
+    out = image.new_zeros(B, dirs.shape[0], C)
+    for f in range(6):
+        sel = (face == f).nonzero().squeeze(1)
+        if sel.numel() == 0:
+            continue
+        grid = torch.stack([a[sel], b[sel]], -1).to(image.dtype).reshape(1, 1, -1, 2)
+        vals = F.grid_sample(image[:, f], grid.expand(B, 1, -1, 2), mode="bilinear",
+                             padding_mode="border", align_corners=False)[:, :, 0]
+        out = out.index_copy(1, sel, vals.transpose(1, 2))
+    return out
+
+
+def to_latlong(image: Tensor, layout: str, H: int) -> Tensor:
+    """Resample a map of any layout onto a lat-long grid ``(B, C, H, 2H)`` (bilinear at
+    the lat-long texel centres; the identity for a lat-long map of that size)."""
+    if layout == "latlong" and image.shape[-2] == H:
+        return image
+    d = latlong_directions(H, 2 * H, dtype=image.dtype, device=image.device).reshape(-1, 3)
+    vals = _sample_layout(image, layout, d)                      # (B, N, C)
+    return vals.transpose(1, 2).reshape(image.shape[0], -1, H, 2 * H)
+
+
+# ----------------------------------------------------------------------------- prefilter
+def ggx_prefilter_weight(cos_rl: Tensor, alpha: float) -> Tensor:
+    """Karis's ``n = v = r`` prefilter weight ``D(h) max(r·l, 0)`` as a function of
+    ``cos_rl = r·l``: ``r·h = √((1 + r·l)/2)``, ``D = α²/(π ((r·h)²(α² − 1) + 1)²)``."""
+    a2 = alpha * alpha
+    c2 = (1 + cos_rl) / 2  # (r·h)²
+    return a2 / (math.pi * (c2 * (a2 - 1) + 1) ** 2) * cos_rl.clamp_min(0)
+
+
+def phong_prefilter_weight(cos_rl: Tensor, alpha: float) -> Tensor:
+    """A compact lobe of the same half-maximum width as GGX's ``α``:
+    ``max(r·l, 0)^s`` with ``s = (0.915/α)²`` (FIS footprints, Phong and Blinn–Phong)."""
+    return cos_rl.clamp_min(0) ** ((0.915 / alpha) ** 2)
+
+
+KERNELS = {"ggx": ggx_prefilter_weight, "phong": phong_prefilter_weight}
+
+
+def _area_downsample(img: Tensor, H: int) -> Tensor:
+    """Solid-angle-weighted 2×2 averaging of lat-long maps ``(B, C, H0, 2H0)`` down to
+    ``H`` rows (``H0 / H`` a power of two): exact area means of the merged texels."""
+    while img.shape[-2] > H:
+        h, w = img.shape[-2:]
+        om = latlong_solid_angles(h, w, dtype=img.dtype, device=img.device)[:, :1]  # (h, 1)
+        num = F.avg_pool2d(img * om, 2)
+        den = F.avg_pool2d(om[None, None].expand(1, 1, h, 2), (2, 2))[0, 0]  # (h/2, 1)
+        img = num / den
+    return img
+
+
+def _prefilter_level(src: Tensor, alpha: float, out_rows: int, kernel: str = "ggx") -> Tensor:
+    """GGX-prefiltered lat-long maps ``(B, C, h, 2h)`` (``h = out_rows``, dividing the
+    source's ``H``) from source maps ``(B, C, H, W)``, over every source texel t with its
+    exact solid angle: ``Σ_t L_t w(r·ω_t) Ω_t / Σ_t w(r·ω_t) Ω_t`` at the output texel
+    centres r (w: :func:`ggx_prefilter_weight`).
+
+    The weight depends on ``φ_t − φ_r`` only through ``cos``, so for each output row the
+    sum over a source row is a circular convolution along φ: real FFTs, the output columns
+    read off at their centres by a phase shift. Source rows farther than
+    ``_TAIL_ALPHAS · α`` in θ are skipped (weight < 4e-6 of the peak there).
+    Computed in the map's dtype (float64 for float64 maps, else float32).
+    """
+    B, C, H, W = src.shape
+    f = H // out_rows
+    dt, dev = (torch.float64 if src.dtype == torch.float64 else torch.float32), src.device
+    th_src = math.pi * (torch.arange(H, dtype=dt, device=dev) + 0.5) / H
+    th_out = math.pi * (torch.arange(out_rows, dtype=dt, device=dev) + 0.5) / out_rows
+    omega = latlong_solid_angles(H, W, dtype=dt, device=dev)[:, 0]              # (H,)
+    # output centre j sits at fine position f·j + s, s = (f − 1)/2: the kernel is read at
+    # Δφ = 2π(k − s)/W, and out[j] = Σ_k L[f·j + k] K[k] is a circular correlation
+    dphi = 2 * math.pi * (torch.arange(W, dtype=dt, device=dev) - (f - 1) / 2) / W
+    cos_dphi = torch.cos(dphi)
+    reach = _TAIL_ALPHAS * alpha + 2 * math.pi / H
+    spec = torch.fft.rfft(src.to(dt), dim=-1)                                  # (B, C, H, F)
+    out = torch.empty(B, C, out_rows, W // f, dtype=dt, device=dev)
+    st, ct = torch.sin(th_src), torch.cos(th_src)
+    step = max(1, _PREFILTER_ELEMENTS // (H * W))
+    for i0 in range(0, out_rows, step):
+        to = th_out[i0:i0 + step]                                               # (o,)
+        near = ((th_src[None] - to[:, None]).abs() <= reach).any(0)
+        rows = near.nonzero().squeeze(1)                                        # (h,)
+        cos_rl = (torch.sin(to)[:, None, None] * st[rows, None] * cos_dphi
+                  + torch.cos(to)[:, None, None] * ct[rows, None])              # (o, h, W)
+        kern = KERNELS[kernel](cos_rl, alpha) * omega[rows, None]
+        kf = torch.fft.rfft(kern, dim=-1).conj()                                # (o, h, F)
+        # one GEMM per frequency: (F, B·C, h) @ (F, h, o)
+        a = spec[:, :, rows].permute(3, 0, 1, 2).reshape(spec.shape[-1], B * C, -1)
+        acc = torch.bmm(a, kf.permute(2, 1, 0)).reshape(-1, B, C, kf.shape[0])
+        acc = acc.permute(1, 2, 3, 0)                                           # (B, C, o, F)
+        norm = kern.sum((1, 2))[:, None]                                        # (o, 1)
+        out[:, :, i0:i0 + step] = torch.fft.irfft(acc, n=W, dim=-1)[..., ::f] / norm
+    return out.to(src.dtype)
+
+
+def _rows_for(H: int, alpha: float, texels: float) -> int:
+    """The fewest rows, among ``H`` halved while even and > 32, that put ``texels`` texels
+    across the half-maximum width (≈ 2.57 α) of the GGX l-lobe."""
+    h = H
+    while h % 2 == 0 and h > 32 and texels * math.pi / (2.57 * (h // 2)) <= alpha:
+        h //= 2
+    return h
+
+
+class PrefilteredChain:
+    """The map prefiltered by GGX lobes at a ladder of roughnesses (Karis 2013, split-sum).
+
+    Level 0 is the lat-long map itself (``α = 0``, a mirror); level ``j ≥ 1`` holds the
+    map convolved with Karis's ``n = v = r`` GGX weight ``D(h) max(r·l, 0)`` at
+    ``α_j = α_1 √2^(j−1)`` up to ``α = 1``, on the coarsest lat-long grid (halvings of the
+    base) whose rows still put ``_TEXELS_PER_FWHM`` texels across the lobe; each level is
+    computed from the area-averaged map at its own resolution by :func:`_prefilter_level`
+    (exact texel solid angles). ``α_1`` is the sharpest lobe the base resolution resolves.
+
+    :meth:`sample` reads a level bilinearly (periodic in φ) and interpolates between
+    levels linearly in ``α`` below ``α_1`` and in ``log α`` above (one-sided at the ends,
+    so the gradient w.r.t. roughness is the end segment's slope). ``alphas`` ``(n,)``
+    float64; ``levels`` a list of ``(B, C, H_j, W_j + 2)`` φ-padded maps.
+    """
+
+    def __init__(self, latlong: Tensor, kernel: str = "ggx"):
+        check_float_tensor(latlong, "latlong")
+        self.kernel = check_choice(kernel, tuple(KERNELS), "kernel")
+        src = latlong
+        while src.shape[-2] > _FILTER_ROWS and src.shape[-2] % 2 == 0:
+            src = _area_downsample(src, src.shape[-2] // 2)
+        H = src.shape[-2]
+        alpha1 = _RESOLVED_TEXELS * math.pi / (2.57 * H)  # FWHM of the l-lobe ≈ 2.57 α
+        alphas = [0.0]
+        a = alpha1
+        while a < 1.0:
+            alphas.append(a)
+            a *= _LEVEL_STEP
+        alphas.append(1.0)
+        levels = [_pad_phi(latlong)]
+        for a in alphas[1:]:
+            levels.append(_pad_phi(_prefilter_level(
+                _area_downsample(src, _rows_for(H, a, _SOURCE_TEXELS_PER_FWHM)), a,
+                _rows_for(H, a, _TEXELS_PER_FWHM), kernel)))
+        self.alphas = torch.tensor(alphas, dtype=torch.float64)
+        self.levels = levels
+
+    @property
+    def channels(self) -> int:
+        return self.levels[0].shape[1]
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.levels)
+
+    def level_position(self, alpha: Tensor) -> Tensor:
+        """Fractional level index ``(*)`` of GGX ``α`` ``(*)``, clamped to ``[0, n − 1]``:
+        ``α/α_1`` below ``α_1``, ``1 + log_√2(α/α_1)`` up to the last ladder step, and
+        linear in ``log α`` over that (shorter) last step to ``α = 1``."""
+        a1, top = float(self.alphas[1]), float(self.alphas[-2])
+        n = self.num_levels
+        a = alpha.clamp(0, 1)
+        mid = 1 + torch.log(a.clamp_min(a1) / a1) / math.log(_LEVEL_STEP)
+        pos = torch.where(a > a1, mid, a / a1)
+        last = (n - 2) + torch.log(a.clamp_min(top) / top) / math.log(1.0 / top)
+        return torch.where(a > top, last, pos).clamp(0, n - 1)
+
+    def sample(self, dirs: Tensor, alpha: Tensor) -> Tensor:
+        """Prefiltered radiance at unit dirs ``(N, 3)`` and GGX ``α`` ``(N,)`` →
+        ``(B, N, C)``. Differentiable w.r.t. the map, ``dirs`` and ``alpha``."""
+        N = dirs.shape[0]
+        B, C = self.levels[0].shape[:2]
+        if N == 0:
+            return dirs.new_zeros(B, 0, C)
+        pos = self.level_position(alpha)
+        j0 = pos.detach().floor().long().clamp(0, self.num_levels - 2)
+        t = (pos - j0.to(pos.dtype))[None, :, None]
+        theta, phi = latlong_coords(dirs)
+        order = torch.argsort(j0)
+        counts = torch.bincount(j0, minlength=self.num_levels).tolist()
+        pieces, start = [], 0
+        for j, cnt in enumerate(counts):
+            if cnt == 0:
+                continue
+            sel = order[start:start + cnt]
+            start += cnt
+            th, ph = theta[sel], phi[sel]
+            lo = _sample_padded(self.levels[j], th, ph)
+            hi = _sample_padded(self.levels[j + 1], th, ph)
+            ts = t[:, sel]
+            pieces.append(lo + ts * (hi - lo))
+        out = torch.cat(pieces, 1)
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(N, device=order.device)
+        return out.index_select(1, inverse)
+
+
+# ----------------------------------------------------------------------------- environment
+class Environment:
+    """An environment light: the map plus lazily cached SH projections and a prefiltered
+    chain (module docstring).
+
+    Args:
+        image: ``(C, H, W)`` or ``(B, C, H, W)`` (cube: ``(6, C, S, S)`` or
+            ``(B, 6, C, S, S)``), linear radiance, finite, in the library's frame.
+        layout: ``"latlong"``, ``"angular"``, ``"cube"`` or None (guessed where the shape
+            tells: ``W = 2H`` → lat-long, a leading 6 of square faces → cube).
+        chain_height: rows of the lat-long base of the prefiltered chain (default: the
+            map's own — lat-long ``H``, angular ``S/2``, cube ``2S`` — rounded down to a
+            multiple of 8, at most 512).
+
+    Example:
+        >>> import torch, torch_sh
+        >>> env = torch_sh.Environment(torch.ones(3, 16, 32))
+        >>> env.sh(2).shape
+        torch.Size([1, 3, 9])
+        >>> round(float(env.chain().sample(torch.tensor([[0., 0., 1.]]),
+        ...                                torch.tensor([0.3]))[0, 0, 0]), 6)
+        1.0
+    """
+
+    def __init__(self, image: Tensor, layout: str | None = None, *,
+                 chain_height: int | None = None):
+        check_float_tensor(image, "image")
+        if layout is None:
+            layout = _guess_layout(image)
+        check_choice(layout, LAYOUTS, "layout")
+        lead = 4 if layout == "cube" else 3
+        if image.ndim == lead:
+            image = image[None]
+        if image.ndim != lead + 1:
+            shape = "(B, 6, C, S, S) or (6, C, S, S)" if layout == "cube" else \
+                "(B, C, H, W) or (C, H, W)"
+            raise ValueError(f"a {layout} map must have shape {shape}, got {tuple(image.shape)}")
+        H, W = image.shape[-2:]
+        if layout == "latlong" and W != 2 * H:
+            raise ValueError(f"a lat-long map must have W = 2H, got {H} x {W}")
+        if layout in ("angular", "cube") and H != W:
+            raise ValueError(f"an {layout} map must be square, got {H} x {W}")
+        if layout == "cube" and image.shape[1] != 6:
+            raise ValueError(f"a cube map must have 6 faces in dim -4, got {tuple(image.shape)}")
+        if not bool(torch.isfinite(image.detach()).all()):
+            raise ValueError("the environment map holds NaN or inf pixels")
+        if bool((image.detach() < 0).any()):
+            raise ValueError("the environment map holds negative radiance "
+                             f"(min {float(image.detach().min()):g}); radiance is >= 0")
+        self.image, self.layout = image, layout
+        native = {"latlong": H, "angular": H // 2, "cube": 2 * H}[layout]
+        h = min(512, native) if chain_height is None else int(chain_height)
+        if h < 8:
+            raise ValueError(f"chain_height must be >= 8, got {h}")
+        self.chain_height = h - h % 8
+        self._cache: dict = {}
+
+    @classmethod
+    def load(cls, path, layout: str | None = None, **kwargs) -> Environment:
+        """Read an EXR or Radiance ``.hdr`` map (:func:`torch_sh.io.load_envmap`)."""
+        from .io import load_envmap
+
+        env = load_envmap(path, layout, **kwargs)
+        return cls(env.pixels, env.layout)
+
+    # -- properties
+    @property
+    def batch(self) -> int:
+        return self.image.shape[0]
+
+    @property
+    def channels(self) -> int:
+        return self.image.shape[-3]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.image.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.image.device
+
+    def __repr__(self) -> str:
+        return (f"Environment(layout={self.layout!r}, shape={tuple(self.image.shape)}, "
+                f"dtype={self.dtype}, cached={sorted(map(str, self._cache))})")
+
+    # -- cache
+    def _cached(self, key, build):
+        live = self.image.requires_grad and torch.is_grad_enabled()
+        if live:  # a graph per call: nothing kept that a later backward would share
+            return build()
+        key = (key, self.image._version)
+        if key not in self._cache:
+            self._cache = {k: v for k, v in self._cache.items() if k[1] == key[1]}
+            self._cache[key] = build()
+        return self._cache[key]
+
+    def clear_cache(self) -> None:
+        self._cache = {}
+
+    # -- products
+    def sh(self, l_max: int, window: str | None = None) -> Tensor:
+        """Radiance SH ``(B, C, K)`` to ``l_max`` (exact texel solid angles of the layout),
+        optionally windowed (:func:`torch_sh.window.window` kinds; ``"auto"`` deringing
+        targets the radiance). Cached per ``(l_max, window)``."""
+        l_max = check_l_max(l_max)
+
+        def build():
+            c = project_envmap(self.image, self.layout, l_max)
+            if window is None:
+                return c
+            from .window import window as apply_window
+
+            if window == "auto":
+                return apply_window(c, "auto", target="radiance")
+            return apply_window(c, window)
+        return self._cached(("sh", l_max, window), build)
+
+    def latlong(self) -> Tensor:
+        """The lat-long base ``(B, C, h, 2h)`` of the chain (``h = chain_height``)."""
+        def build():
+            if self.layout == "latlong":
+                H = self.image.shape[-2]
+                if H == self.chain_height:
+                    return self.image
+                if H % self.chain_height == 0 and ((H // self.chain_height) & (
+                        H // self.chain_height - 1)) == 0:
+                    return _area_downsample(self.image, self.chain_height)
+            return to_latlong(self.image, self.layout, self.chain_height)
+        return self._cached(("latlong",), build)
+
+    def chain(self, kernel: str = "ggx") -> PrefilteredChain:
+        """The prefiltered chain (:class:`PrefilteredChain`) of a kernel (``"ggx"``:
+        Karis's split-sum lobe; ``"phong"``: a compact lobe of equal width, for filtered
+        importance sampling and Phong-type BRDFs), built once per map and kernel."""
+        check_choice(kernel, tuple(KERNELS), "kernel")
+        return self._cached(("chain", kernel), lambda: PrefilteredChain(self.latlong(), kernel))
+
+    def radiance(self, dirs: Tensor) -> Tensor:
+        """Bilinear radiance of the map at unit dirs ``(N, 3)`` → ``(B, N, C)``."""
+        return _sample_layout(self.image, self.layout, dirs.to(self.dtype))

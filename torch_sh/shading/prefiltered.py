@@ -1,0 +1,258 @@
+"""Prefiltered-environment specular shading: split-sum and filtered importance sampling.
+
+For lobes that SH cannot hold (GGX roughness ≲ 0.4, Phong/Blinn–Phong exponents ≳ 20
+under real HDR maps), the outgoing radiance ``Lo = ∫ L(l) f(l, v) cos θl dl`` is read
+from :class:`torch_sh.environment.PrefilteredChain` s (the map convolved with lobes by
+roughness: GGX's for GGX split-sum, Karis 2013; a compact ``cosˢ`` lobe of equal width for
+Phong-type split-sum and for every FIS footprint):
+
+* **split-sum** (``samples = 0``): ``Lo ≈ Σ_p W_p · DFG_p(n·v, r) · L̃(reflect(v, n), α)``
+  (Karis 2013; Filament's IBL), ``DFG_p = ∫ f_p cos θl dl`` the directional albedo of part
+  ``p`` (:func:`dfg_table`). Exact for constant lighting; wrong where the lobe is cut or
+  stretched at grazing views, and where its shape differs from GGX's ``n = v = r`` form.
+* **filtered importance sampling** (``samples = k``, Křivánek & Colbert 2008): k fixed
+  low-discrepancy samples of the actual lobe (GGX: visible normals, Heitz 2018;
+  Blinn–Phong: ``cosˢ θh``; Phong: ``cosˢ`` about the mirror direction), each read from
+  the chain at the roughness whose prefilter footprint ``4π α_f²`` equals the sample's
+  share of the lobe, ``1/(k · pdf)``. The samples' BRDF-weighted mean is normalised by
+  the exact ``DFG_p`` (a ratio estimator: exact for constant lighting, continuous in
+  every input, no noise).
+
+Blinn–Phong and Phong get their own chain, the compact ``cosˢ`` one, read through an
+equivalent roughness (the ``α`` whose lobe has the same half-maximum width:
+``α = 1.83/√s`` Blinn–Phong, ``0.915/√s`` Phong); their DFG tables and samples are their
+own. (Read through the GGX chain instead, the heavy GGX tails leak studio lights into
+dark reflections: 10× errors there.)
+
+Convention: vectors ``(N, 3)`` in the lighting's frame, ``view`` toward the eye; a view
+below the surface is clamped to the horizon (as in the SH path). Differentiable w.r.t. the
+map (through the chain), ``normal``, ``view``, ``specular`` and ``roughness``.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import torch
+from torch import Tensor
+
+from ..brdf import GGX, BlinnPhong, Phong, project_brdf
+from .sh_specular import local_frames
+
+__all__ = ["supports", "equivalent_alpha", "dfg_table", "dfg_lookup", "shade_prefiltered",
+           "DFG_ROUGHNESS"]
+
+#: Roughness nodes of the GGX DFG table (per-pixel roughness is clamped to this range).
+DFG_ROUGHNESS = (0.02, 1.0)
+_DFG_THETA_NODES = 65
+_DFG_ROUGH_NODES = 50
+_MIN_COS = 1e-4  # n·v at the horizon (views below are clamped to it)
+_POINTS_PER_CHUNK = 1 << 19  # pixel × sample lookups per chunk
+#: FIS footprint scale: the filter's solid angle is this many times the sample's share.
+FOOTPRINT_BIAS = 1.0
+
+
+def supports(brdf) -> bool:
+    """Whether the prefiltered path knows this BRDF (GGX, Blinn–Phong, Phong)."""
+    return isinstance(brdf, (GGX, BlinnPhong, Phong))
+
+
+def equivalent_alpha(brdf, roughness: Tensor | None = None) -> Tensor | float:
+    """GGX ``α`` of the chain lookup: ``roughness²`` (GGX; per pixel when given), else
+    the half-maximum match ``1.83/√s`` (Blinn–Phong) or ``0.915/√s`` (Phong), ≤ 1."""
+    if isinstance(brdf, GGX):
+        return (roughness if roughness is not None else brdf.roughness) ** 2
+    s = max(brdf.exponent, 1e-6)
+    c = 1.829 if isinstance(brdf, BlinnPhong) else 0.915
+    return min(1.0, c / math.sqrt(s))
+
+
+# ----------------------------------------------------------------------------- DFG
+@lru_cache(maxsize=32)
+def _dfg_cached(key: str, brdf) -> tuple[Tensor, Tensor | None]:
+    theta = torch.linspace(0, math.pi / 2, _DFG_THETA_NODES, dtype=torch.float64)
+    cos_o = torch.cos(theta).clamp_min(_MIN_COS)
+    wo = torch.stack([(1 - cos_o ** 2).sqrt(), torch.zeros_like(cos_o), cos_o], -1)
+    y00 = math.sqrt(4 * math.pi)  # ∫ f cos = b_00 / Y_00
+    if isinstance(brdf, GGX):
+        rs = torch.linspace(*DFG_ROUGHNESS, _DFG_ROUGH_NODES, dtype=torch.float64)
+        tab = torch.stack([project_brdf(brdf.with_roughness(float(r)), wo, 0)[..., 0] * y00
+                           for r in rs])                                      # (R, T, P)
+        return tab, rs
+    return project_brdf(brdf, wo, 0)[..., 0][None] * y00, None                # (1, T, P)
+
+
+def dfg_table(brdf) -> tuple[Tensor, Tensor | None]:
+    """Directional albedo ``∫ f_p(l, v) cos θl dl`` per part: ``(R, T, P)`` float64 over
+    roughness nodes ``(R,)`` (GGX; ``R = 1`` and None otherwise) × ``θo`` uniform on
+    ``[0, π/2]`` (T nodes; ``cos θo ≥ 1e-4``), by the lobe-aligned quadrature of
+    :func:`torch_sh.brdf.project_brdf` (band 0). Cached per BRDF."""
+    return _dfg_cached(repr(brdf), brdf)
+
+
+def _lerp_axis(tab: Tensor, x: Tensor, lo: float, hi: float, dim_size: int):
+    """Index and weight of linear interpolation on a uniform grid (one-sided at the ends,
+    so the derivative at an end is the end segment's slope)."""
+    pos = ((x - lo) / (hi - lo) * (dim_size - 1)).clamp(0, dim_size - 1)
+    i0 = pos.detach().floor().long().clamp(0, dim_size - 2)
+    return i0, pos - i0.to(pos.dtype)
+
+
+def dfg_lookup(brdf, cos_o: Tensor, roughness: Tensor | None = None) -> Tensor:
+    """``(N,)`` view cosines (and GGX roughness ``(N,)``) → DFG ``(N, P)``, bilinear in
+    ``(θo, roughness)``; differentiable in both."""
+    tab, rs = dfg_table(brdf)
+    tab = tab.to(dtype=cos_o.dtype, device=cos_o.device)
+    theta = torch.acos(cos_o.clamp(_MIN_COS, 1 - 1e-12))
+    ti, tw = _lerp_axis(tab, theta, 0.0, math.pi / 2, tab.shape[1])
+    tw = tw[:, None]
+    if rs is None:
+        row = tab[0]
+        return row[ti] * (1 - tw) + row[ti + 1] * tw
+    r = roughness if roughness is not None else torch.full_like(cos_o, brdf.roughness)
+    ri, rw = _lerp_axis(tab, r.to(cos_o.dtype), *DFG_ROUGHNESS, tab.shape[0])
+    rw = rw[:, None]
+    a = tab[ri, ti] * (1 - tw) + tab[ri, ti + 1] * tw
+    b = tab[ri + 1, ti] * (1 - tw) + tab[ri + 1, ti + 1] * tw
+    return a * (1 - rw) + b * rw
+
+
+# ----------------------------------------------------------------------------- samples
+@lru_cache(maxsize=16)
+def _hammersley(k: int) -> Tensor:
+    """``(k, 2)`` float64 points of the unit square: ``((i + ½)/k, radical inverse₂(i))``
+    (one point, k = 1, is the centre)."""
+    i = torch.arange(k, dtype=torch.int64)
+    inv = torch.zeros(k, dtype=torch.float64)
+    bit, x = 0.5, i.clone()
+    for _ in range(max(1, k.bit_length())):
+        inv += bit * (x & 1).to(torch.float64)
+        x >>= 1
+        bit /= 2
+    return torch.stack([(i.to(torch.float64) + 0.5) / k, inv if k > 1 else inv + 0.5], -1)
+
+
+def _g1(c: Tensor, a2: Tensor) -> Tensor:
+    """Separable Smith ``G1 = 2c / (c + √(α² + (1 − α²) c²))`` (0 for c ≤ 0)."""
+    c = c.clamp_min(0)
+    return 2 * c / (c + (a2 + (1 - a2) * c * c).sqrt()).clamp_min(1e-30)
+
+
+def _lobe_samples(brdf, sin_o: Tensor, cos_o: Tensor, alpha: Tensor, u: Tensor):
+    """Local-frame samples of the lobe at ``wo = (sin θo, 0, cos θo)``: directions
+    ``(N, k, 3)``, pdf ``(N, k)`` over solid angle, weights ``f_p cos/pdf`` up to a
+    per-pixel constant ``(N, k, P)``."""
+    u1, u2 = u[:, 0], u[:, 1]
+    so, co = sin_o[:, None], cos_o[:, None]
+    cph, sph = torch.cos(2 * math.pi * u2), torch.sin(2 * math.pi * u2)
+    if isinstance(brdf, GGX):  # visible normals (Heitz 2018), view in the xz-plane
+        a = alpha[:, None]
+        a2 = a * a
+        vx, vz = a * so, co
+        vn = (vx * vx + vz * vz).sqrt()
+        vx, vz = vx / vn, vz / vn                       # Vh = (vx, 0, vz); T1 = (0, 1, 0)
+        r = u1.sqrt()
+        t1, t2 = r * cph, r * sph
+        s = 0.5 * (1 + vz)
+        t2 = (1 - s) * (1 - t1 * t1).clamp_min(0).sqrt() + s * t2
+        tz = (1 - t1 * t1 - t2 * t2).clamp_min(0).sqrt()
+        nx, ny, nz = -t2 * vz + tz * vx, t1 + 0 * vx, t2 * vx + tz * vz  # t1 T1 + t2 T2 + tz Vh
+        h = torch.stack([a * nx, a * ny, nz.clamp_min(0)], -1)
+        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+        vh = (so * h[..., 0] + co * h[..., 2]).clamp_min(0)
+        wo = torch.stack([so, torch.zeros_like(so), co], -1)
+        l = 2 * vh[..., None] * h - wo
+        hz2 = h[..., 2] ** 2
+        D = a2 / (math.pi * (hz2 * (a2 - 1) + 1) ** 2)
+        pdf = _g1(co, a2) * D / (4 * co)
+        g = _g1(l[..., 2], a2)
+        sf = (1 - vh) ** 5
+        w = torch.stack([g * (1 - sf), g * sf], -1)
+        return l, pdf, w
+    e = max(brdf.exponent, 0.0)
+    ct = u1 ** (1 / (e + 1))
+    st = (1 - ct * ct).clamp_min(0).sqrt()
+    if isinstance(brdf, BlinnPhong):  # h ~ cosˢ θh about n; l = reflect(v, h)
+        h = torch.stack([st * cph, st * sph, ct], -1).expand(cos_o.shape[0], -1, -1)
+        vh = so * h[..., 0] + co * h[..., 2]
+        wo = torch.stack([so, torch.zeros_like(so), co], -1)
+        l = 2 * vh[..., None] * h - wo
+        pdf = (e + 1) / (2 * math.pi) * ct ** e / (4 * vh.clamp_min(1e-30))
+        w = (l[..., 2].clamp_min(0) * vh.clamp_min(0))[..., None]
+        return l, pdf, w
+    # Phong: l ~ cosˢ about the mirror direction m = (−sin θo, 0, cos θo)
+    e1x, e1z = co, so                                   # e1 = (cos θo, 0, sin θo), e2 = y
+    lx = st * cph * e1x - ct * so
+    ly = st * sph + 0 * so
+    lz = st * cph * e1z + ct * co
+    l = torch.stack([lx, ly, lz], -1)
+    pdf = ((e + 1) / (2 * math.pi) * ct ** e).expand_as(lx)
+    return l, pdf, l[..., 2].clamp_min(0)[..., None]
+
+
+# ----------------------------------------------------------------------------- shading
+def _reflect_inputs(normal: Tensor, view: Tensor):
+    """Unit n, the view clamped to the horizon, its local frame, ``sin θo, cos θo``."""
+    F = local_frames(normal, view)                       # rows t, b, n
+    n, t = F[:, 2], F[:, 0]
+    v = view / view.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    cos_o = (n * v).sum(-1).clamp(_MIN_COS, 1.0)
+    vt = v - (n * v).sum(-1, keepdim=True) * n
+    sin2 = (vt * vt).sum(-1)
+    ok = sin2 > 1e-24
+    # |v_t| with a finite gradient at v ∥ n; consistent with cos_o where v is above
+    sin_o = torch.where(ok, torch.where(ok, sin2, 1).sqrt(), 0) * (cos_o < 1)
+    return F, n, t, sin_o, cos_o
+
+
+def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
+                      roughness: Tensor | None = None, samples: int = 0) -> Tensor:
+    """Specular radiance of N pixels from a prefiltered chain: ``(B_e, N, C)``.
+
+    ``normal``, ``view`` ``(N, 3)``; ``specular`` ``(N, C)`` (colour, or F0 for GGX,
+    combined by ``brdf.part_weights``); ``roughness`` ``(N,)`` per-pixel GGX roughness
+    (None: the BRDF's own); ``samples`` 0 for split-sum, else k FIS samples (module
+    docstring). ``env`` is a :class:`torch_sh.environment.Environment`; its ``B_e`` maps
+    are all shaded. Chains: split-sum reads the ``"ggx"`` chain for GGX and the compact
+    ``"phong"`` chain for Phong-type lobes; FIS footprints always read the compact chain
+    (GGX's heavy-tailed kernel would leak bright lights into every sample).
+    """
+    if not supports(brdf):
+        raise TypeError(f"the prefiltered path supports GGX, BlinnPhong and Phong, got {brdf!r}")
+    N = normal.shape[0]
+    if roughness is not None and isinstance(brdf, GGX):
+        roughness = roughness.clamp(*DFG_ROUGHNESS)
+    F, n, t, sin_o, cos_o = _reflect_inputs(normal, view)
+    dfg = dfg_lookup(brdf, cos_o, roughness if isinstance(brdf, GGX) else None)   # (N, P)
+    W = brdf.part_weights(specular)                                                # (N, C, P)
+    alpha = equivalent_alpha(brdf, roughness)
+    alpha = alpha if isinstance(alpha, Tensor) else torch.full_like(cos_o, alpha)
+    alpha = alpha.to(cos_o.dtype)
+    refl = 2 * cos_o[:, None] * n - (cos_o[:, None] * n + sin_o[:, None] * t)     # mirror of v
+    split = env.chain("ggx" if isinstance(brdf, GGX) else "phong")
+    if samples == 0:
+        L = split.sample(refl, alpha)                                              # (B, N, C)
+        return (W * dfg[:, None, :]).sum(-1)[None] * L
+    k = int(samples)
+    chain = env.chain("phong")
+    u = _hammersley(k).to(dtype=cos_o.dtype, device=cos_o.device)
+    out = []
+    step = max(1, _POINTS_PER_CHUNK // k)
+    for i0 in range(0, N, step):
+        sl = slice(i0, i0 + step)
+        m = cos_o[sl].shape[0]
+        l, pdf, w = _lobe_samples(brdf, sin_o[sl], cos_o[sl], alpha[sl], u)
+        Fi = F[sl]
+        lw = l[..., 0:1] * Fi[:, None, 0] + l[..., 1:2] * Fi[:, None, 1] + l[..., 2:3] * Fi[:, None, 2]
+        lw = lw / lw.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+        a_f = (FOOTPRINT_BIAS / (4 * math.pi * k * pdf.clamp_min(1e-30))).sqrt().clamp(max=1.0)
+        L = chain.sample(lw.reshape(-1, 3), a_f.reshape(-1)).reshape(-1, m, k, chain.channels)
+        num = torch.einsum("bnkc,nkp->bncp", L, w)
+        den = w.sum(1)                                                             # (m, P)
+        ok = den > 0
+        est = torch.where(ok[None, :, None, :], num / torch.where(ok, den, 1)[None, :, None, :],
+                          split.sample(refl[sl], alpha[sl])[..., None])           # (B, m, C, P)
+        out.append((W[sl] * dfg[sl, None, :] * est).sum(-1))
+    return torch.cat(out, 1)
+
