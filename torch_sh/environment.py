@@ -49,7 +49,10 @@ _SOURCE_TEXELS_PER_FWHM = 32.0
 _TAIL_ALPHAS = 48.0
 #: Rows of the map the prefiltered levels are computed from (level 0 keeps the base's own).
 _FILTER_ROWS = 256
-_PREFILTER_ELEMENTS = 1 << 22  # kernel elements per chunk of output rows (64 MB complex)
+_PREFILTER_ELEMENTS = 1 << 22
+#: Solid-angle fraction of the sphere, brightest texels first, whose excess over the
+#: threshold is taken out of the map as point lights (:meth:`Environment.lights`).
+LIGHT_FRACTION = 0.03  # kernel elements per chunk of output rows (64 MB complex)
 
 
 # ----------------------------------------------------------------------------- layouts
@@ -445,12 +448,64 @@ class Environment:
             return to_latlong(self.image, self.layout, self.chain_height)
         return self._cached(("latlong",), build)
 
-    def chain(self, kernel: str = "ggx") -> PrefilteredChain:
+    def chain(self, kernel: str = "ggx", residual: bool = False) -> PrefilteredChain:
         """The prefiltered chain (:class:`PrefilteredChain`) of a kernel (``"ggx"``:
         Karis's split-sum lobe; ``"phong"``: a compact lobe of equal width, for filtered
-        importance sampling and Phong-type BRDFs), built once per map and kernel."""
+        importance sampling and Phong-type BRDFs), of the map or, with ``residual``, of the
+        map less its lights (:meth:`lights`); built once per map, kernel and kind."""
         check_choice(kernel, tuple(KERNELS), "kernel")
+        if residual:
+            return self._cached(("chain", kernel, "residual"), lambda: PrefilteredChain(
+                self.latlong() - self._excess(), kernel))
         return self._cached(("chain", kernel), lambda: PrefilteredChain(self.latlong(), kernel))
+
+    def _excess(self) -> Tensor:
+        """Per texel of the lat-long base, the radiance above the light threshold τ
+        ``(B, C, h, 2h)``: ``L (1 − τ/|L|)`` where the luminance ``|L| = Σ_c L_c > τ``
+        (colour kept), τ chosen per map so that texels brighter than τ cover
+        :data:`LIGHT_FRACTION` of the sphere. τ is held constant for autograd."""
+        def build():
+            base = self.latlong()
+            B, C, h, w = base.shape
+            lum = base.sum(1)                                                   # (B, h, w)
+            om = latlong_solid_angles(h, w, dtype=base.dtype, device=base.device)
+            flat, order = lum.detach().reshape(B, -1).sort(1, descending=True)
+            cum = om.reshape(-1)[order].cumsum(1)
+            k = (cum < LIGHT_FRACTION * 4 * math.pi).sum(1).clamp(max=flat.shape[1] - 1)
+            tau = flat.gather(1, k[:, None])[:, 0]                              # (B,)
+            over = lum > tau[:, None, None]
+            scale = torch.where(over, 1 - tau[:, None, None] / torch.where(over, lum, 1), 0)
+            return base * scale[:, None]
+        return self._cached(("excess",), build)
+
+    def lights(self, rows: int) -> tuple[Tensor, Tensor]:
+        """The map's bright part as point lights on a ``rows × 2 rows`` grid: the excess of
+        :meth:`_excess` summed per cell with its solid angle, placed at its energy-weighted
+        centroid. Returns directions ``(B, M, 3)`` and ``Φ = Σ E Ω`` ``(B, M, C)`` of the M
+        cells lit in any map, so that ``L = residual + Σ_m Φ_m δ(ω − ω_m)``."""
+        rows = int(rows)
+
+        def build():
+            ex = self._excess()
+            B, C, h, w = ex.shape
+            r = min(rows, h)
+            while h % r:
+                r -= 1
+            om = latlong_solid_angles(h, w, dtype=ex.dtype, device=ex.device)
+            d = latlong_directions(h, w, dtype=ex.dtype, device=ex.device)       # (h, w, 3)
+            f = h // r
+            phi = F.avg_pool2d(ex * om, f) * (f * f)                            # (B, C, r, 2r)
+            e_lum = (ex.sum(1) * om)                                            # (B, h, w)
+            cen = F.avg_pool2d(e_lum[:, None] * d.permute(2, 0, 1)[None], f)    # (B, 3, r, 2r)
+            lit = (phi.detach().sum(1) > 0).any(0).reshape(-1)                  # (r·2r,)
+            idx = lit.nonzero().squeeze(1)
+            cd = cen.reshape(B, 3, -1)[:, :, idx].transpose(1, 2)
+            centre = latlong_directions(r, 2 * r, dtype=ex.dtype, device=ex.device)
+            centre = centre.reshape(-1, 3)[idx].expand(B, -1, -1)
+            norm = cd.norm(dim=-1, keepdim=True)
+            dirs = torch.where(norm > 0, cd / norm.clamp_min(1e-300), centre)
+            return dirs, phi.reshape(B, C, -1)[:, :, idx].transpose(1, 2)
+        return self._cached(("lights", rows), build)
 
     def radiance(self, dirs: Tensor) -> Tensor:
         """Bilinear radiance of the map at unit dirs ``(N, 3)`` → ``(B, N, C)``."""

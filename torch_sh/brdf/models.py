@@ -167,6 +167,22 @@ class BlinnPhong(BRDF):
         return f"BlinnPhong(exponent={self.exponent:g})"
 
 
+def _ggx_parts(wi: Tensor, wo: Tensor, a2) -> Tensor:
+    """GGX parts ``[D G (1 − s), D G s] / (4 cos θi cos θo)`` at ``α²`` (a float or a
+    tensor broadcasting with ``wi[..., 0]``); see :class:`GGX`."""
+    ci, co = wi[..., 2].clamp(min=0), wo[..., 2].clamp(min=0)
+    h = _half(wi, wo)
+    nh = h[..., 2].clamp(min=0)
+    # (n·h)²(α² − 1) + 1 = |h_xy|² + α² (n·h)²: no cancellation near the peak
+    D = a2 / (math.pi * (h[..., 0] ** 2 + h[..., 1] ** 2 + a2 * nh * nh) ** 2)
+    # G1(c)/c = 2 / (c + √(α² + (1 − α²)c²)): no 0/0 at grazing angles
+    gi = ci + (a2 + (1 - a2) * ci * ci).sqrt()
+    go = co + (a2 + (1 - a2) * co * co).sqrt()
+    base = D / (gi * go)
+    s = (1 - (wi * h).sum(-1).clamp(0, 1)) ** 5
+    return torch.stack([base * (1 - s), base * s], -1)
+
+
 class GGX(BRDF):
     """Cook–Torrance microfacet BRDF with the GGX / Trowbridge–Reitz distribution, the
     separable Smith shadowing and Schlick's Fresnel (Walter et al. 2007; Karis 2013):
@@ -193,18 +209,14 @@ class GGX(BRDF):
         return self.roughness ** 2
 
     def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
-        a2 = self.alpha ** 2
-        ci, co = wi[..., 2].clamp(min=0), wo[..., 2].clamp(min=0)
-        h = _half(wi, wo)
-        nh = h[..., 2].clamp(min=0)
-        # (n·h)²(α² − 1) + 1 = |h_xy|² + α² (n·h)²: no cancellation near the peak
-        D = a2 / (math.pi * (h[..., 0] ** 2 + h[..., 1] ** 2 + a2 * nh * nh) ** 2)
-        # G1(c)/c = 2 / (c + √(α² + (1 − α²)c²)): no 0/0 at grazing angles
-        gi = ci + (a2 + (1 - a2) * ci * ci).sqrt()
-        go = co + (a2 + (1 - a2) * co * co).sqrt()
-        base = D / (gi * go)
-        s = (1 - (wi * h).sum(-1).clamp(0, 1)) ** 5
-        return torch.stack([base * (1 - s), base * s], -1)
+        return _ggx_parts(wi, wo, self.alpha ** 2)
+
+    def with_alpha(self, wi: Tensor, wo: Tensor, alpha: Tensor) -> Tensor:
+        """The parts ``(*, 2)`` at a per-element ``α`` ``(*)`` (a roughness map) instead of
+        the BRDF's own; 0 below the horizon, as :meth:`__call__`."""
+        wi, wo = _pair(wi, wo)
+        up = (wi[..., 2] > 0) & (wo[..., 2] > 0)
+        return torch.where(up[..., None], _ggx_parts(wi, wo, alpha ** 2), 0)
 
     def _nodes(self, wo: Tensor, n_polar: int, n_az: int, l_max: int
                ) -> tuple[Tensor, Tensor]:

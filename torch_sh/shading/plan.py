@@ -251,11 +251,13 @@ class MaterialPlan:
     cost: float = 0.0
     meets_tolerance: bool = True
     candidates: tuple = ()
+    lights: bool = False  # FIS of the residual map plus its brightest texels as point lights
 
     def __repr__(self) -> str:
         m = "all" if self.material is None else self.material
         detail = {"sh": f"l_max={self.l_max}, window={self.window}", "split_sum": "",
-                  "fis": f"samples={self.samples}"}[self.method]
+                  "fis": f"samples={self.samples}" + (", lights" if self.lights else "")
+                  }[self.method]
         err = "?" if self.predicted_error is None else f"{100 * self.predicted_error:.2f}%"
         return (f"(material={m}: {self.method}{'(' + detail + ')' if detail else ''}, "
                 f"predicted error {err}, ~{self.cost:.0f} madds/pixel"
@@ -263,18 +265,19 @@ class MaterialPlan:
 
 
 def method_cost(method: str, *, l_max: int = 0, samples: int = 0, parts: int = 1,
-                channels: int = 3) -> float:
+                channels: int = 3, lights: int = 0) -> float:
     """Estimated multiply–adds per pixel. SH: two quarter-turn GEMMs and three z-turns per
     part (``2 Σ(2l+1)² + 6K``), ``K`` per part and channel, a texture read (``4 P K``).
     Split-sum: a trilinear chain read (``8 C``), the DFG read and frame (~60). FIS: per
-    sample, lobe sampling and weights (~80) and a trilinear read (``8 C``)."""
+    sample, lobe sampling and weights (~80) and a trilinear read (``8 C``); with
+    ``lights`` point lights, per light a frame change and BRDF evaluation (~40 + P C)."""
     if method == "sh":
         K = (l_max + 1) ** 2
         rot = 2 * sum((2 * l + 1) ** 2 for l in range(l_max + 1)) + 6 * K
         return float(parts * (rot + K * channels + 4 * K))
     if method == "split_sum":
         return float(60 + 8 * channels)
-    return float(60 + samples * (80 + 8 * channels))
+    return float(60 + samples * (80 + 8 * channels) + lights * (40 + parts * channels))
 
 
 def mean_relative_error(pred: Tensor, ref: Tensor) -> float:
@@ -303,10 +306,12 @@ def choose_method(candidates: list, tolerance: float, material) -> MaterialPlan:
             c.predicted_error if c.predicted_error is not None else 0, c.cost))
         met = best.predicted_error is None
     return MaterialPlan(material, best.method, best.l_max, best.window, best.samples,
-                        best.predicted_error, best.cost, met, table)
+                        best.predicted_error, best.cost, met, table, best.lights)
 
 
 def _name(c) -> str:
     if c.method == "sh":
         return f"sh(l={c.l_max}{', ' + c.window if c.window else ''})"
-    return "split_sum" if c.method == "split_sum" else f"fis({c.samples})"
+    if c.method == "split_sum":
+        return "split_sum"
+    return f"fis({c.samples}{', lights' if c.lights else ''})"

@@ -40,7 +40,7 @@ from torch import Tensor
 from ..brdf import GGX, BlinnPhong, Phong, project_brdf
 from .sh_specular import local_frames
 
-__all__ = ["supports", "equivalent_alpha", "dfg_table", "dfg_lookup", "shade_prefiltered",
+__all__ = ["supports", "equivalent_alpha", "lights_resolve", "light_rows", "dfg_table", "dfg_lookup", "shade_prefiltered",
            "DFG_ROUGHNESS"]
 
 #: Roughness nodes of the GGX DFG table (per-pixel roughness is clamped to this range).
@@ -206,8 +206,49 @@ def _reflect_inputs(normal: Tensor, view: Tensor):
     return F, n, t, sin_o, cos_o
 
 
+def lights_resolve(alpha: Tensor) -> bool:
+    """Whether the light grid (at most 128 rows) resolves lobes as sharp as ``α`` ``(N,)``
+    (six cells across their half-maximum width): only then are lights worth separating."""
+    a = float(alpha.detach().min()) if alpha.numel() else 1.0
+    return 6 * math.pi / (2.57 * max(a, 1e-6)) <= 128
+
+
+def light_rows(brdf, alpha: Tensor) -> int:
+    """Rows of the light grid for lobes as sharp as the sharpest ``α`` ``(N,)``: six cells
+    across the lobe's half-maximum width (≈ 2.57 α), between 16 and 128 rows."""
+    a = float(alpha.detach().min()) if alpha.numel() else 1.0
+    return int(min(128, max(16, math.ceil(6 * math.pi / (2.57 * max(a, 1e-6))))))
+
+
+def _light_sum(env, brdf, F: Tensor, sin_o: Tensor, cos_o: Tensor, alpha: Tensor, rows: int
+               ) -> Tensor:
+    """``Σ_m Φ_m f_p(ω_m, v) max(n·ω_m, 0)`` over the point lights of ``env.lights(rows)``:
+    ``(B, N, C, P)``, the BRDF evaluated exactly (per-pixel α for GGX)."""
+    dirs, phi = env.lights(rows)                                        # (B, M, 3), (B, M, C)
+    B, M, C = phi.shape
+    N = F.shape[0]
+    wo = torch.stack([sin_o, torch.zeros_like(sin_o), cos_o], -1)[:, None]   # (N, 1, 3)
+    out = []
+    step = max(1, _POINTS_PER_CHUNK // max(M, 1))
+    for b in range(B):
+        d, ph = dirs[b].to(F.dtype), phi[b].to(F.dtype)
+        parts = []
+        for i0 in range(0, N, step):
+            Fi = F[i0:i0 + step]
+            wi = torch.einsum("nij,mj->nmi", Fi, d)                            # (n, M, 3)
+            if isinstance(brdf, GGX):
+                f = brdf.with_alpha(wi, wo[i0:i0 + step].expand_as(wi),
+                                    alpha[i0:i0 + step, None].expand(wi.shape[:2]))
+            else:
+                f = brdf(wi, wo[i0:i0 + step].expand_as(wi))                  # (n, M, P)
+            parts.append(torch.einsum("nmp,nm,mc->ncp", f, wi[..., 2].clamp_min(0), ph))
+        out.append(torch.cat(parts, 0) if parts else F.new_zeros(0, C, brdf.parts))
+    return torch.stack(out)
+
+
 def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
-                      roughness: Tensor | None = None, samples: int = 0) -> Tensor:
+                      roughness: Tensor | None = None, samples: int = 0,
+                      lights: bool = False) -> Tensor:
     """Specular radiance of N pixels from a prefiltered chain: ``(B_e, N, C)``.
 
     ``normal``, ``view`` ``(N, 3)``; ``specular`` ``(N, C)`` (colour, or F0 for GGX,
@@ -217,6 +258,13 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     are all shaded. Chains: split-sum reads the ``"ggx"`` chain for GGX and the compact
     ``"phong"`` chain for Phong-type lobes; FIS footprints always read the compact chain
     (GGX's heavy-tailed kernel would leak bright lights into every sample).
+
+    ``lights`` (FIS only): take the map's brightest texels out as point lights
+    (:meth:`~torch_sh.environment.Environment.lights`, on a grid six cells across the
+    lobe), sum them exactly with the BRDF, and importance-sample only the residual map,
+    whose dynamic range is then small: what makes FIS converge under studio lights and
+    suns (a lobe narrower than a light cell would alias: keep ``lights`` for lobes the
+    grid resolves, as the planner does).
     """
     if not supports(brdf):
         raise TypeError(f"the prefiltered path supports GGX, BlinnPhong and Phong, got {brdf!r}")
@@ -235,7 +283,10 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
         L = split.sample(refl, alpha)                                              # (B, N, C)
         return (W * dfg[:, None, :]).sum(-1)[None] * L
     k = int(samples)
-    chain = env.chain("phong")
+    chain = env.chain("phong", residual=lights)
+    extra = None
+    if lights:
+        extra = _light_sum(env, brdf, F, sin_o, cos_o, alpha, light_rows(brdf, alpha))
     u = _hammersley(k).to(dtype=cos_o.dtype, device=cos_o.device)
     out = []
     step = max(1, _POINTS_PER_CHUNK // k)
@@ -252,7 +303,10 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
         den = w.sum(1)                                                             # (m, P)
         ok = den > 0
         est = torch.where(ok[None, :, None, :], num / torch.where(ok, den, 1)[None, :, None, :],
-                          split.sample(refl[sl], alpha[sl])[..., None])           # (B, m, C, P)
-        out.append((W[sl] * dfg[sl, None, :] * est).sum(-1))
+                          chain.sample(refl[sl], alpha[sl])[..., None])           # (B, m, C, P)
+        term = dfg[sl, None, :] * est
+        if extra is not None:
+            term = term + extra[:, sl]
+        out.append((W[sl] * term).sum(-1))
     return torch.cat(out, 1)
 

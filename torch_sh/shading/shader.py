@@ -57,8 +57,10 @@ class DeferredShader(nn.Module):
         tolerance: the predicted mean relative error allowed per material (default 2 %).
             With an :class:`~torch_sh.environment.Environment` the planner picks, per
             material, the cheapest of SH at an order (plain or Hann-windowed), split-sum,
-            and split-sum refined by k importance samples whose error on probe pixels
-            against a converged reference (FIS with 4096 samples) meets it; with SH
+            and split-sum refined by k importance samples (of the map, or of the map less
+            its brightest texels, which are then summed as point lights) whose error on
+            probe pixels against a converged reference (FIS with 4096 samples, lights
+            apart where the light grid resolves the lobe) meets it; with SH
             coefficients, the cheapest SH order against the coefficients' full order. Where
             nothing meets it, ``forward`` warns once with the best predicted error.
         texture_l_max: order of the BRDF textures built from BRDFs, the cap of the SH
@@ -158,7 +160,8 @@ class DeferredShader(nn.Module):
     # -- the accuracy planner
     def _plan_methods(self, gb: GBuffer, spec, lighting) -> dict:
         from ..environment import Environment
-        from .prefiltered import shade_prefiltered, supports
+        from .prefiltered import (equivalent_alpha, light_rows, lights_resolve,
+                                  shade_prefiltered, supports)
 
         env = lighting if isinstance(lighting, Environment) else None
         view = _view_dirs(gb, self.camera_origin)
@@ -174,7 +177,12 @@ class DeferredShader(nn.Module):
             cands = []
             with torch.no_grad():
                 if env is not None and supports(brdf):
-                    ref = shade_prefiltered(env, brdf, n, v, sp, r, _plan.REFERENCE_SAMPLES)[:1]
+                    a = equivalent_alpha(brdf, r)
+                    a = a if isinstance(a, Tensor) else torch.full((n.shape[0],), a)
+                    sep = lights_resolve(a)  # the reference: lights apart where resolved
+                    ref = shade_prefiltered(env, brdf, n, v, sp, r, _plan.REFERENCE_SAMPLES,
+                                            lights=sep)[:1]
+                    n_lights = env.lights(light_rows(brdf, a))[0].shape[1] if sep else 0
                 else:
                     top = cap if env is not None else min(cap, l_max_of_lighting(lighting))
                     ref = self._sh_term(tex, n, v, sp, r, lighting, top, None)[:1]
@@ -192,12 +200,15 @@ class DeferredShader(nn.Module):
                             key, "sh", L, w, 0, _plan.mean_relative_error(pred, ref),
                             _plan.method_cost("sh", l_max=L, parts=tex.parts, channels=C)))
                 if env is not None and supports(brdf):
-                    for k in (0,) + _plan.FIS_SAMPLES:
-                        pred = shade_prefiltered(env, brdf, n, v, sp, r, k)[:1]
+                    runs = [(0, False)] + [(k, False) for k in _plan.FIS_SAMPLES]
+                    runs += [(k, True) for k in _plan.FIS_SAMPLES if sep]
+                    for k, li in runs:
+                        pred = shade_prefiltered(env, brdf, n, v, sp, r, k, lights=li)[:1]
                         m = "split_sum" if k == 0 else "fis"
                         cands.append(MaterialPlan(
                             key, m, None, None, k, _plan.mean_relative_error(pred, ref),
-                            _plan.method_cost(m, samples=k, channels=C)))
+                            _plan.method_cost(m, samples=k, channels=C, parts=tex.parts,
+                                              lights=n_lights if li else 0), lights=li))
             methods[key] = _plan.choose_method(cands, self.tolerance, key)
         return methods
 
@@ -332,7 +343,8 @@ class DeferredShader(nn.Module):
                 for key in ("specular_pixels", "texture_lookups", "rotated_pixels"):
                     self.stats[key] += idx.numel()
             else:
-                contrib = shade_prefiltered(lighting, tex.brdf, n, v, s, r, mp.samples)
+                contrib = shade_prefiltered(lighting, tex.brdf, n, v, s, r, mp.samples,
+                                            lights=mp.lights)
                 if B > 1 and Bl > 1:
                     contrib = contrib[b:b + 1]
                 self.stats["specular_pixels"] += idx.numel()
