@@ -67,7 +67,6 @@ def cmd_demo(args) -> int:
     from .projection import project_latlong, render_latlong
     from .scenes import procedural_sky, random_bandlimited, sphere_scene
     from .shading import DeferredShader, GBuffer
-    from .window import window
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -107,23 +106,25 @@ def cmd_demo(args) -> int:
     gb = GBuffer(normal=scene["normal"], albedo=scene["albedo"], mask=scene["mask"],
                  specular=scene["specular"], view=scene["view"],
                  material=scene["material"])
-    # plastic: a normalised Phong lobe; brushed metal: GGX with F0 = the specular colour
-    # (SH at l ≤ 12 resolve glossy lobes, not mirrors: Kautz, Sloan & Snyder 2002)
-    (shader, t_tex) = _timed(lambda: DeferredShader(
-        brdf={2: Phong(30.0), 3: GGX(0.5)}, window="nonnegative", l_max=args.l_max,
-        diffuse_l_max=2, tolerance=0.05, texture_l_max=args.l_max), repeats=1)
-    plan, t_plan = _timed(lambda: shader.plan(gb), repeats=1)
-    print(f"\n4. Deferred shading plan (BRDF SH textures tabulated in {t_plan:.0f} ms):")
+    # plastic: a normalised Phong lobe; brushed metal: GGX with F0 = the specular colour.
+    # The lighting is the map itself (an Environment): the planner picks per material SH,
+    # split-sum or importance samples of a prefiltered chain to meet the tolerance.
+    from .environment import Environment
+
+    env = Environment(sky.float())
+    shader = DeferredShader(brdf={2: Phong(30.0), 3: GGX(0.5)}, diffuse_l_max=2)
+    plan, t_plan = _timed(lambda: shader.plan(gb, env), repeats=1)
+    print(f"\n4. Deferred shading plan (BRDF textures, prefiltered chains and probes of "
+          f"every method in {t_plan:.0f} ms):")
     print("   " + str(plan).replace("\n", "\n   "))
-    print(f"   estimated work: {plan.cost}")
-    # Hann window on the lighting: the band-limited HDR sun otherwise rings in highlights
-    light = window(coeffs, "hann")[None].float()
-    img, t_shade = _timed(lambda: shader(gb, light, plan=plan))
+    img, t_shade = _timed(lambda: shader(gb, env, plan=plan))
     diffuse_only = DeferredShader(window="nonnegative")
     gb_d = GBuffer(normal=gb.normal, albedo=gb.albedo, mask=gb.mask)
-    _, t_diffuse = _timed(lambda: diffuse_only(gb_d, light[..., :9]))
+    light = coeffs[None, :, :9].float()
+    _, t_diffuse = _timed(lambda: diffuse_only(gb_d, light))
     print(f"   relight {args.width}x{args.height}: diffuse + specular {t_shade:.1f} ms, "
           f"diffuse only {t_diffuse:.1f} ms; work done: {shader.stats}")
+    print(f"   output min {float(img.min()):.3g} (never negative), max {float(img.max()):.3g}")
     write_exr(out / "relit.exr", img[0])
     write_png(out / "relit.png", img[0], exposure=_auto_exposure(img[0]))
     print(f"\nWrote {', '.join(sorted(p.name for p in out.iterdir()))} to {out}/")
@@ -240,32 +241,33 @@ def _unique_stems(paths: list[str]) -> list[str]:
 def cmd_relight(args) -> int:
     from tqdm import tqdm
 
+    from .environment import Environment
     from .io import write_exr, write_png
-    from .projection import project_envmap
     from .shading import DeferredShader
 
-    lightings = []
-    for m in args.envmap:
-        pixels, layout = _load_map(m, args.layout)
-        lightings.append(project_envmap(pixels, layout, args.l_max if args.brdf else 2).float())
-    light = torch.stack(lightings)  # (M, 3, K)
+    # each map is an Environment: SH for rough lobes and diffuse, prefiltered chains for
+    # sharp ones, as the shader's planner decides per material (built once per map)
+    lightings = [Environment(*_load_map(m, args.layout)) for m in args.envmap]
     gbuffers = [_load_gbuffer(g) for g in args.gbuffer]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     g_names, m_names = _unique_stems(args.gbuffer), _unique_stems(args.envmap)
     brdf = _parse_brdf(args.brdf)
-    shader = DeferredShader(brdf=brdf, l_max=args.l_max, diffuse_l_max=2)
+    shader = DeferredShader(brdf=brdf, l_max=args.l_max, diffuse_l_max=2,
+                            tolerance=args.tolerance)
     if brdf is not None:
         for path, gb in zip(args.gbuffer, gbuffers):
             if gb.specular is None or gb.view is None:
                 raise UserError(f"{path}: --brdf needs specular (specular.R/G/B) and view "
                                 f"(V.x/V.y/V.z) channels")
-    jobs = [(g, m) for g in range(len(gbuffers)) for m in range(0, len(lightings), args.batch)]
-    for gi, m0 in tqdm(jobs, desc="relight", disable=len(jobs) < 4 or args.quiet):
+    jobs = [(g, m) for g in range(len(gbuffers)) for m in range(len(lightings))]
+    for gi, mi in tqdm(jobs, desc="relight", disable=len(jobs) < 4 or args.quiet):
         gb = gbuffers[gi]
-        imgs = shader(gb, light[m0:m0 + args.batch])  # one G-buffer × a batch of maps
-        for k, img in enumerate(imgs):
-            name = f"{g_names[gi]}__{m_names[m0 + k]}"
+        env = lightings[mi]
+        if env.dtype != gb.normal.dtype:
+            env = lightings[mi] = Environment(env.image.to(gb.normal.dtype), env.layout)
+        for img in shader(gb, env):
+            name = f"{g_names[gi]}__{m_names[mi]}"
             write_exr(out / f"{name}.exr", img)
             write_png(out / f"{name}.png", img, exposure=_auto_exposure(img))
     if not args.quiet:
@@ -338,10 +340,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("gbuffer", nargs="+")
     p.add_argument("--envmap", nargs="+", required=True)
     p.add_argument("--layout", choices=["latlong", "angular", "cube"], default=None)
-    p.add_argument("--batch", type=int, default=8, help="maps per batch (bounds memory)")
     p.add_argument("--brdf", default=None, help="glossy term where the G-buffer has specular "
                    "and view channels: phong:EXPONENT, blinn:EXPONENT or ggx:ROUGHNESS")
-    p.add_argument("--l-max", type=int, default=8, help="SH order of the glossy term")
+    p.add_argument("--tolerance", type=float, default=0.02,
+                   help="predicted mean relative error allowed per material (default 0.02); "
+                        "the planner picks SH, split-sum or importance samples to meet it")
+    p.add_argument("--l-max", type=int, default=None,
+                   help="cap of the SH orders the planner may pick (default 16)")
     p.add_argument("--out", default="out/relight")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_relight)

@@ -463,7 +463,8 @@ class Environment:
         """Per texel of the lat-long base, the radiance above the light threshold τ
         ``(B, C, h, 2h)``: ``L (1 − τ/|L|)`` where the luminance ``|L| = Σ_c L_c > τ``
         (colour kept), τ chosen per map so that texels brighter than τ cover
-        :data:`LIGHT_FRACTION` of the sphere. τ is held constant for autograd."""
+        :data:`LIGHT_FRACTION` of the sphere (τ, the luminance of the texel at that
+        quantile, carries its gradient; which texels lie above it is piecewise constant)."""
         def build():
             base = self.latlong()
             B, C, h, w = base.shape
@@ -472,7 +473,8 @@ class Environment:
             flat, order = lum.detach().reshape(B, -1).sort(1, descending=True)
             cum = om.reshape(-1)[order].cumsum(1)
             k = (cum < LIGHT_FRACTION * 4 * math.pi).sum(1).clamp(max=flat.shape[1] - 1)
-            tau = flat.gather(1, k[:, None])[:, 0]                              # (B,)
+            # τ is the luminance of the texel at the quantile: differentiable like the rest
+            tau = lum.reshape(B, -1).gather(1, order.gather(1, k[:, None]))[:, 0]  # (B,)
             over = lum > tau[:, None, None]
             scale = torch.where(over, 1 - tau[:, None, None] / torch.where(over, lum, 1), 0)
             return base * scale[:, None]

@@ -4,8 +4,9 @@ Convention:
     * G-buffers are channels-first ``(B, C, H, W)``; normals ``(B, 3, H, W)`` are in the
       lighting's frame (torch_sh's z-up frame unless the coefficients were rotated), need
       not be unit (they are normalised), and a zero normal is background (output 0).
-    * Lighting is radiance SH ``(B_light, C, K)``, K = (l_max+1)², flat order
-      (l, m) = (0,0), (1,-1), (1,0), (1,1), (2,-2), …; linear radiance units.
+    * Lighting is a :class:`torch_sh.environment.Environment` (the map: every method) or
+      radiance SH ``(B_light, C, K)``, K = (l_max+1)², flat order (l, m) = (0,0), (1,-1),
+      (1,0), (1,1), (2,-2), … (SH methods only); linear radiance units.
     * Output is linear outgoing radiance: diffuse ``albedo/π · E(n)``, ``E`` the
       irradiance (Ramamoorthi & Hanrahan 2001), plus the glossy term where planned.
     * **Batch broadcasting**: the batch dims of lighting (``B_light``) and G-buffer
@@ -23,7 +24,9 @@ Modules:
     * :mod:`~torch_sh.shading.sh_specular`: the glossy SH path (per-pixel frames,
       :func:`shade_specular`; Kautz, Sloan & Snyder 2002), also importable as
       :mod:`torch_sh.glossy`;
-    * :mod:`~torch_sh.shading.shader`: :class:`DeferredShader`.
+    * :mod:`~torch_sh.shading.prefiltered`: the prefiltered-environment glossy path
+      (split-sum, filtered importance sampling, point lights) for lobes SH cannot hold;
+    * :mod:`~torch_sh.shading.shader`: :class:`DeferredShader` and its accuracy planner.
 """
 
 from .diffuse import BACKENDS, shade_diffuse

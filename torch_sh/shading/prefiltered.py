@@ -40,13 +40,15 @@ from torch import Tensor
 from ..brdf import GGX, BlinnPhong, Phong, project_brdf
 from .sh_specular import local_frames
 
-__all__ = ["supports", "equivalent_alpha", "lights_resolve", "light_rows", "dfg_table", "dfg_lookup", "shade_prefiltered",
+__all__ = ["supports", "equivalent_alpha", "lights_resolve", "light_rows", "dfg_table",
+           "dfg_lookup", "shade_prefiltered",
            "DFG_ROUGHNESS"]
 
 #: Roughness nodes of the GGX DFG table (per-pixel roughness is clamped to this range).
 DFG_ROUGHNESS = (0.02, 1.0)
-_DFG_THETA_NODES = 65
-_DFG_ROUGH_NODES = 50
+_DFG_THETA_NODES = 49
+_DFG_ROUGH_NODES = 34
+_DFG_QUADRATURE = (20, 16)  # band 0 only: far fewer nodes than a texture needs
 _MIN_COS = 1e-4  # n·v at the horizon (views below are clamped to it)
 _POINTS_PER_CHUNK = 1 << 19  # pixel × sample lookups per chunk
 #: FIS footprint scale: the filter's solid angle is this many times the sample's share.
@@ -69,18 +71,20 @@ def equivalent_alpha(brdf, roughness: Tensor | None = None) -> Tensor | float:
 
 
 # ----------------------------------------------------------------------------- DFG
-@lru_cache(maxsize=32)
-def _dfg_cached(key: str, brdf) -> tuple[Tensor, Tensor | None]:
+_DFG_CACHE: dict = {}
+
+
+def _dfg_build(brdf) -> tuple[Tensor, Tensor | None]:
     theta = torch.linspace(0, math.pi / 2, _DFG_THETA_NODES, dtype=torch.float64)
     cos_o = torch.cos(theta).clamp_min(_MIN_COS)
     wo = torch.stack([(1 - cos_o ** 2).sqrt(), torch.zeros_like(cos_o), cos_o], -1)
     y00 = math.sqrt(4 * math.pi)  # ∫ f cos = b_00 / Y_00
     if isinstance(brdf, GGX):
         rs = torch.linspace(*DFG_ROUGHNESS, _DFG_ROUGH_NODES, dtype=torch.float64)
-        tab = torch.stack([project_brdf(brdf.with_roughness(float(r)), wo, 0)[..., 0] * y00
-                           for r in rs])                                      # (R, T, P)
+        tab = torch.stack([project_brdf(brdf.with_roughness(float(r)), wo, 0,
+                                        _DFG_QUADRATURE)[..., 0] * y00 for r in rs])  # (R, T, P)
         return tab, rs
-    return project_brdf(brdf, wo, 0)[..., 0][None] * y00, None                # (1, T, P)
+    return project_brdf(brdf, wo, 0, _DFG_QUADRATURE)[..., 0][None] * y00, None  # (1, T, P)
 
 
 def dfg_table(brdf) -> tuple[Tensor, Tensor | None]:
@@ -88,7 +92,12 @@ def dfg_table(brdf) -> tuple[Tensor, Tensor | None]:
     roughness nodes ``(R,)`` (GGX; ``R = 1`` and None otherwise) × ``θo`` uniform on
     ``[0, π/2]`` (T nodes; ``cos θo ≥ 1e-4``), by the lobe-aligned quadrature of
     :func:`torch_sh.brdf.project_brdf` (band 0). Cached per BRDF."""
-    return _dfg_cached(repr(brdf), brdf)
+    key = "GGX" if isinstance(brdf, GGX) else repr(brdf)  # GGX: every roughness, any f0
+    if key not in _DFG_CACHE:
+        if len(_DFG_CACHE) >= 32:
+            _DFG_CACHE.pop(next(iter(_DFG_CACHE)))
+        _DFG_CACHE[key] = _dfg_build(GGX(1.0) if isinstance(brdf, GGX) else brdf)
+    return _DFG_CACHE[key]
 
 
 def _lerp_axis(tab: Tensor, x: Tensor, lo: float, hi: float, dim_size: int):
@@ -295,7 +304,7 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
         m = cos_o[sl].shape[0]
         l, pdf, w = _lobe_samples(brdf, sin_o[sl], cos_o[sl], alpha[sl], u)
         Fi = F[sl]
-        lw = l[..., 0:1] * Fi[:, None, 0] + l[..., 1:2] * Fi[:, None, 1] + l[..., 2:3] * Fi[:, None, 2]
+        lw = torch.einsum("nki,nij->nkj", l, Fi)            # local → world: Fᵀ l
         lw = lw / lw.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         a_f = (FOOTPRINT_BIAS / (4 * math.pi * k * pdf.clamp_min(1e-30))).sqrt().clamp(max=1.0)
         L = chain.sample(lw.reshape(-1, 3), a_f.reshape(-1)).reshape(-1, m, k, chain.channels)

@@ -14,9 +14,9 @@ from torch import Tensor, nn
 
 from .._checks import check_choice, check_float_tensor, check_l_max
 from ..convolution import irradiance
+from . import plan as _plan
 from .diffuse import BACKENDS, _bcast, _shade
 from .gbuffer import GBuffer, _view_dirs
-from . import plan as _plan
 from .plan import MaterialPlan, ShadingPlan, _make_plan, _make_specular_plan
 
 #: Roughness nodes of the SH texture of a GGX material with a per-pixel roughness map.
@@ -43,10 +43,29 @@ class DeferredShader(nn.Module):
         * diffuse — where ``albedo`` is given: :func:`shade_diffuse` with the same
           ``l_max``, ``clamp``, ``window`` and ``backend``;
         * specular — where ``brdf`` is given and the G-buffer has ``specular`` (non-zero),
-          ``normal`` and ``view`` (or ``position`` + ``camera_origin``): the BRDF SH texture
-          path of :mod:`torch_sh.shading.sh_specular` (Kautz, Sloan & Snyder 2002).
+          ``normal`` and ``view`` (or ``position`` + ``camera_origin``), per material the
+          method the planner picks: the BRDF SH texture path of
+          :mod:`torch_sh.shading.sh_specular` (Kautz, Sloan & Snyder 2002), or the
+          prefiltered environment of :mod:`torch_sh.shading.prefiltered` (split-sum,
+          Karis 2013; filtered importance sampling, Křivánek & Colbert 2008).
           ``specular`` is the colour multiplying the lobe (Phong, Blinn–Phong) or F0
-          (GGX); per-pixel ``roughness`` is read when the texture has a roughness axis.
+          (GGX); per-pixel ``roughness`` drives GGX (its texture gets a roughness axis).
+
+    Never negative at defaults for non-negative light: the diffuse term of an
+    Environment uses R&H's order 2 with a non-negative kernel (``window="nonnegative"``),
+    prefiltered terms are non-negative by construction, and the SH glossy term is clamped
+    at 0 (the planner only picks SH where its measured error is within the tolerance).
+
+    Example:
+        >>> import torch, torch_sh
+        >>> from torch_sh.brdf import GGX
+        >>> s = torch_sh.scenes.sphere_scene(12, 16)
+        >>> g = torch_sh.GBuffer(normal=s["normal"], mask=s["mask"], view=s["view"],
+        ...                      specular=s["specular"])
+        >>> env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32))
+        >>> img = torch_sh.DeferredShader(brdf=GGX(0.5, 1.0), tolerance=0.2)(g, env)
+        >>> tuple(img.shape), bool(img.min() >= 0)
+        ((1, 3, 12, 16), True)
 
     Args:
         brdf: ``None`` (diffuse only); a BRDF or :class:`~torch_sh.brdf.BRDFTexture` for
@@ -160,8 +179,13 @@ class DeferredShader(nn.Module):
     # -- the accuracy planner
     def _plan_methods(self, gb: GBuffer, spec, lighting) -> dict:
         from ..environment import Environment
-        from .prefiltered import (equivalent_alpha, light_rows, lights_resolve,
-                                  shade_prefiltered, supports)
+        from .prefiltered import (
+            equivalent_alpha,
+            light_rows,
+            lights_resolve,
+            shade_prefiltered,
+            supports,
+        )
 
         env = lighting if isinstance(lighting, Environment) else None
         view = _view_dirs(gb, self.camera_origin)

@@ -1,0 +1,246 @@
+"""The prefiltered specular path, the accuracy planner, and pictures that stay right.
+
+References are the independent NumPy oracle (tests/oracle/envmap_numpy.py): exact
+integration of the bilinear environment × BRDF × cos, the DFG by adaptive quadrature.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+import torch_sh
+from torch_sh.brdf import GGX, BlinnPhong, Phong
+from torch_sh.shading.plan import mean_relative_error
+from torch_sh.shading.prefiltered import dfg_lookup, shade_prefiltered
+
+from .oracle import envmap_numpy as oracle
+from .oracle import sh_numpy as np_brdf
+
+F64 = torch.float64
+BRDFS = ([("ggx", r) for r in (0.05, 0.1, 0.2, 0.3, 0.5, 1.0)]
+         + [("blinn", s) for s in (2, 20, 200, 2000)] + [("phong", s) for s in (2, 20, 200, 2000)])
+
+
+def _pair(kind, p):
+    if kind == "ggx":
+        return GGX(p, 1.0), np_brdf.ggx(p, 1.0)
+    if kind == "blinn":
+        return BlinnPhong(p), np_brdf.blinn_phong(p)
+    return Phong(p), np_brdf.phong(p)
+
+
+def _sky(H=32):
+    return torch_sh.scenes.procedural_sky(H, 2 * H, F64)
+
+
+def _sphere_gbuffer(n=16, view=(1.0, 0.0, 0.0)):
+    """The oracle's head-on sphere as a G-buffer ``(1, C, n, n)`` (specular 1 = F0 1)."""
+    nrm, v = oracle.sphere_scene_headon(n, view)
+    c = (np.arange(n) + 0.5) * (2.0 / n) - 1.0
+    inside = (c[None, :] ** 2 + c[::-1, None] ** 2) < 1.0
+    normal = torch.zeros(1, 3, n, n, dtype=F64)
+    normal[0, :, torch.from_numpy(inside)] = torch.from_numpy(nrm).T
+    mask = torch.from_numpy(inside)[None, None]
+    gb = torch_sh.GBuffer(normal=normal, mask=mask, specular=mask.to(F64).expand(1, 3, n, n),
+                          view=torch.tensor(view, dtype=F64).reshape(1, 3, 1, 1).expand(1, 3, n, n))
+    return gb, nrm, v, mask[0, 0]
+
+
+# ----------------------------------------------------------------------------- DFG
+@pytest.mark.parametrize("kind,p", [("ggx", 0.1), ("ggx", 0.5), ("blinn", 200), ("phong", 20)])
+def test_dfg_matches_numerical_integration(kind, p):
+    brdf, _ = _pair(kind, p)
+    cos_o = torch.tensor([1.0, 0.8, 0.5, 0.2, 0.05], dtype=F64)
+    got = dfg_lookup(brdf, cos_o).numpy()
+    if kind == "ggx":
+        ref = oracle.ggx_dfg(p, cos_o.numpy())
+    else:
+        ref = oracle.directional_albedo(_pair(kind, p)[1], cos_o.numpy())[:, None]
+    np.testing.assert_allclose(got, ref, rtol=2e-2, atol=2e-4)
+
+
+# ----------------------------------------------------------------------------- exactness
+@pytest.mark.parametrize("samples,lights", [(0, False), (1, False), (16, False), (16, True)])
+@pytest.mark.parametrize("kind,p", [("ggx", 0.3), ("blinn", 20), ("phong", 200)])
+def test_constant_map_gives_the_directional_albedo(samples, lights, kind, p):
+    brdf, _ = _pair(kind, p)
+    env = torch_sh.Environment(torch.full((3, 16, 32), 2.0, dtype=F64))
+    g = torch.Generator().manual_seed(0)
+    n = torch.nn.functional.normalize(torch.randn(40, 3, generator=g, dtype=F64), dim=-1)
+    v = torch.nn.functional.normalize(n + 0.7 * torch.randn(40, 3, generator=g, dtype=F64), dim=-1)
+    v = torch.where(((n * v).sum(-1, keepdim=True) > 0.05), v, n)
+    out = shade_prefiltered(env, brdf, n, v, torch.ones(40, 3, dtype=F64), None, samples,
+                            lights=lights)[0]
+    albedo = dfg_lookup(brdf, (n * v).sum(-1)).sum(-1)
+    torch.testing.assert_close(out, 2 * albedo[:, None].expand(-1, 3), rtol=1e-6, atol=1e-8)
+
+
+# ----------------------------------------------------------------------------- gradients
+@pytest.mark.parametrize("samples,lights", [(0, False), (8, False), (8, True)])
+def test_gradcheck_normal_view_specular_roughness(samples, lights):
+    env = torch_sh.Environment(_sky(16) + 0.05)
+    g = torch.Generator().manual_seed(1)
+    n = torch.nn.functional.normalize(torch.randn(3, 3, generator=g, dtype=F64), dim=-1)
+    # a generic pair, n = v at the pole (a top-down camera on a floor), n = v off the pole
+    n = torch.cat([n[:1], torch.tensor([[0.0, 0.0, 1.0], [0.3, -0.5, 0.8]], dtype=F64)])
+    n = torch.nn.functional.normalize(n, dim=-1)
+    v = torch.cat([torch.nn.functional.normalize(n[:1] + torch.tensor([[0.3, 0.2, 0.1]],
+                                                                     dtype=F64), dim=-1), n[1:]])
+    n, v = n.clone().requires_grad_(True), v.clone().requires_grad_(True)
+    s = torch.rand(3, 3, generator=g, dtype=F64).requires_grad_(True)
+    r = torch.tensor([0.35, 0.5, 0.7], dtype=F64, requires_grad=True)
+
+    def f(n, v, s, r):
+        return shade_prefiltered(env, GGX(0.5, 0.04), n, v, s, r, samples, lights=lights)
+    out = f(n, v, s, r)
+    grads = torch.autograd.grad(out.sum(), (n, v, s, r))
+    assert all(bool(torch.isfinite(t).all()) for t in grads)
+    # generic pixel: full gradcheck; n = v rows: finite (a fixed sample pattern turns with the
+    # frame there, a measure-zero seam of the FIS estimate)
+    assert torch.autograd.gradcheck(lambda a, b, c, d: f(a, b, c, d)[:, :1], (n, v, s, r),
+                                    eps=1e-6, atol=1e-5)
+
+
+def test_split_sum_is_smooth_through_n_parallel_v():
+    """Split-sum reads the mirror direction and n·v only: n = v is an ordinary point."""
+    env = torch_sh.Environment(_sky(16) + 0.05)
+    n = torch.tensor([[0.0, 0.0, 1.0], [0.3, -0.5, 0.8]], dtype=F64)
+    n = torch.nn.functional.normalize(n, dim=-1)
+    v = n.clone().requires_grad_(True)
+    r = torch.tensor([0.4, 0.4], dtype=F64)
+    assert torch.autograd.gradcheck(
+        lambda v: shade_prefiltered(env, GGX(0.4, 1.0), n, v, torch.ones(2, 3, dtype=F64), r, 0),
+        (v,), eps=1e-6, atol=1e-5)
+
+
+def test_gradient_wrt_map_pixels():
+    img = (_sky(8) + 0.05).requires_grad_(True)
+    n = torch.nn.functional.normalize(torch.randn(3, 3, dtype=F64), dim=-1)
+    v = torch.nn.functional.normalize(n + 0.3, dim=-1)
+
+    def f(m, lights):
+        return shade_prefiltered(torch_sh.Environment(m), GGX(0.5, 1.0), n, v,
+                                 torch.ones(3, 3, dtype=F64), None, 4, lights=lights)
+    assert torch.autograd.gradcheck(lambda m: f(m, False), (img,), eps=1e-6, atol=1e-6,
+                                    fast_mode=True)
+    # with lights the texels at the threshold τ are kinks (they enter or leave the light
+    # set; the sky's rows tie there): compare with central differences away from it
+    g, = torch.autograd.grad(f(img, True)[0, :, 0].sum(), img)
+    lum = img.detach().sum(0)
+    ex = torch_sh.Environment(img.detach())._excess().sum(1)[0]
+    thr = float(lum[ex == 0].max())  # τ: the brightest texel left in the residual
+    rng = torch.Generator().manual_seed(2)
+    for _ in range(12):
+        c, i, j = (int(torch.randint(n_, (1,), generator=rng)) for n_ in (3, 8, 16))
+        if abs(float(lum[i, j]) - thr) < 1e-3 * thr:
+            continue
+        e = torch.zeros_like(img)
+        e[c, i, j] = 1e-6
+        fd = (f(img.detach() + e, True)[0, :, 0].sum()
+              - f(img.detach() - e, True)[0, :, 0].sum()) / 2e-6
+        assert abs(float(g[c, i, j]) - float(fd)) < 1e-5, (c, i, j, float(g[c, i, j]), float(fd))
+
+
+# ----------------------------------------------------------------------------- the planner
+def test_diffuse_only_scene_builds_nothing_glossy():
+    s = torch_sh.scenes.sphere_scene(24, 40, F64)
+    gb = torch_sh.GBuffer(normal=s["normal"], albedo=s["albedo"], mask=s["mask"])
+    env = torch_sh.Environment(_sky())
+    shader = torch_sh.DeferredShader(brdf=GGX(0.3, 1.0))
+    plan = shader.plan(gb, env)
+    assert plan.specular is None and len(shader.textures) == 0
+    img = shader(gb, env)
+    assert not any(k[0] == "chain" for k in env._cache)  # no prefiltered chain built
+    assert float(img.min()) >= 0
+
+
+def test_rough_goes_to_sh_and_sharp_to_prefiltered():
+    gb, *_ = _sphere_gbuffer(12)
+    env = torch_sh.Environment(_sky(32))
+    rough = torch_sh.DeferredShader(brdf=Phong(2), tolerance=0.05).plan(gb, env)
+    sharp = torch_sh.DeferredShader(brdf=GGX(0.1, 1.0), tolerance=0.05).plan(gb, env)
+    assert rough.specular.methods[None].method == "sh"
+    assert sharp.specular.methods[None].method in ("split_sum", "fis")
+    assert "predicted error" in repr(sharp)
+
+
+def test_tightening_the_tolerance_never_increases_the_predicted_error():
+    gb, *_ = _sphere_gbuffer(12)
+    env = torch_sh.Environment(_sky(32))
+    errors, costs = [], []
+    for tol in (0.3, 0.1, 0.03, 0.01):
+        mp = torch_sh.DeferredShader(brdf=GGX(0.4, 1.0), tolerance=tol).plan(gb, env)
+        mp = mp.specular.methods[None]
+        errors.append(mp.predicted_error)
+        costs.append(mp.cost)
+    assert all(b <= a for a, b in zip(errors, errors[1:])), errors
+    assert all(b >= a for a, b in zip(costs, costs[1:])), costs
+
+
+def test_warns_once_when_the_tolerance_is_unreachable():
+    gb, *_ = _sphere_gbuffer(8)
+    env = torch_sh.Environment(_sky(32))
+    shader = torch_sh.DeferredShader(brdf=GGX(0.3, 1.0), tolerance=1e-5)
+    with pytest.warns(UserWarning, match="cannot be met; best predicted error"):
+        shader(gb, env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        shader(gb, env)  # once per shader and material
+
+
+def test_sh_coefficients_warn_when_a_material_needs_more():
+    gb, *_ = _sphere_gbuffer(8)
+    coeffs = torch_sh.project_latlong(_sky(32), 4)[None]
+    shader = torch_sh.DeferredShader(brdf=GGX(0.2, 1.0))
+    with pytest.warns(UserWarning, match="pass a torch_sh.Environment"):
+        out = shader(gb, coeffs)
+    assert float(out.min()) >= 0
+    assert shader.plan(gb, coeffs).specular.methods[None].method == "sh"
+
+
+# ----------------------------------------------------------------------------- pictures
+def _cell(env_img, kind, p, n=16):
+    """Default-settings shading of the head-on sphere vs the exact oracle."""
+    brdf, ob = _pair(kind, p)
+    gb, nrm, v, inside = _sphere_gbuffer(n)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        img = torch_sh.DeferredShader(brdf=brdf)(gb, torch_sh.Environment(env_img))
+    got = img[0][:, inside].T[None]
+    ref = torch.from_numpy(oracle.shade_exact(env_img.numpy(), nrm, v, ob))[None]
+    return mean_relative_error(got, ref), float(img.min()), [str(w.message) for w in caught]
+
+
+@pytest.mark.parametrize("kind,p", [("ggx", 0.1), ("ggx", 0.3), ("phong", 20), ("blinn", 200)])
+def test_procedural_sky_cells(kind, p):
+    """A sun 2·10⁴ × the sky: non-negative, within 5 % of the exact integral (or warned)."""
+    err, lo, warned = _cell(_sky(32), kind, p)
+    assert lo >= 0
+    assert err <= 0.05 or any("cannot be met" in w for w in warned), (kind, p, err)
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("name", ["grace_latlong.exr", "venice_sunset_1k.hdr",
+                                  "studio_small_03_1k.hdr", "grace_probe.hdr", "rnl_probe.hdr",
+                                  "campus_probe.hdr"])
+def test_real_maps_every_brdf(envmaps, name):
+    """Every BRDF of the issue's table on every real map at default settings: no negative
+    pixel, and the mean relative error vs exact integration ≤ 5 %, or a warning that says
+    the tolerance cannot be met (never a wrong picture in silence)."""
+    layout = "angular" if "probe" in name else None
+    env = torch_sh.io.load_envmap(envmaps / name, layout)
+    img = env.pixels.double()
+    if layout == "angular":
+        img = torch_sh.environment.to_latlong(img[None], "angular", 64)[0]
+    else:
+        img = torch.nn.functional.adaptive_avg_pool2d(img[None], (64, 128))[0]
+    img = img / img.mean()
+    failures = []
+    for kind, p in BRDFS:
+        err, lo, warned = _cell(img, kind, p, n=12)
+        assert lo >= 0, (name, kind, p)
+        if err > 0.05 and not any("cannot be met" in w for w in warned):
+            failures.append((kind, p, round(err, 4)))
+    assert not failures, failures
