@@ -19,10 +19,10 @@ cells) ``L`` is an exact bilinear polynomial in ``(θ, φ)``; every quadrature b
 Contents
 --------
 * :func:`latlong_lookup` - ``L`` at directions.
-* :func:`shade_exact` - ``Lo = ∫ L(ωi) f(ωi, ωo) max(n·ωi, 0) dωi`` per pixel (see its doc for
-  the quadrature: a hierarchy of cubic interpolants of the cosine-weighted BRDF on sub-grids of
-  the texel grid, integrated exactly against ``L``, plus adaptive texel-aligned cubature with
-  an exact horizon cut wherever that interpolant is not accurate).
+* :func:`shade_exact` - ``Lo = ∫ L(ωi) f(ωi, ωo) max(n·ωi, 0) dωi`` per pixel: a hierarchy of
+  cubic interpolants of the cosine-weighted BRDF on sub-grids of the texel grid, integrated
+  exactly against ``L``, plus adaptive texel-aligned cubature (exact horizon cut) wherever
+  that interpolant is not accurate - notes above :func:`_lagrange`.
 * :func:`prefilter_texel_sum` - Karis' GGX prefiltered map (n = v = r) as an exact texel sum.
 * :func:`directional_albedo`, :func:`ggx_dfg` - ``∫ f cos θi dωi`` by a polar rule around the
   mirror direction, graded toward it, with the horizon cut analytically on every ring.
@@ -761,14 +761,14 @@ class _Shader:
 
     def ensure(self, li, b, flat):
         """Evaluate ``K*`` of (sparse) level ``li`` at the nodes ``(b, flat)`` not yet known."""
-        lv, Kst = self.mp.levels[li], self.Kst[li]
-        nn = Kst.shape[1]
-        key = np.unique(np.asarray(b, np.int64).reshape(-1) * nn + np.asarray(flat).reshape(-1))
-        bb, ff = key // nn, key % nn
-        todo = np.isnan(Kst[bb, ff, 0])
-        if todo.any():
-            bb, ff = bb[todo], ff[todo]
+        lv, Kst, done = self.mp.levels[li], self.Kst[li], self.Kdone[li]
+        need = np.zeros(done.shape, bool)
+        need[np.asarray(b).reshape(-1), np.asarray(flat).reshape(-1)] = True
+        need &= ~done
+        bb, ff = np.nonzero(need)
+        if bb.size:
             Kst[bb, ff] = self.Kstar(lv, bb, lv.node_dir[ff])
+            done[bb, ff] = True
 
     def classify(self, b, lv, P, Q):
         """``above``, ``below`` (the rest crosses the horizon) for level cells ``(P, Q)``."""
@@ -794,7 +794,8 @@ class _Shader:
         co = self.WO[:, 2]
         r = 2.0 * co[:, None] * N - V
         self.rvec = r / np.linalg.norm(r, axis=1, keepdims=True)
-        self.Kst = [None] + [np.full((B, lv.Hk * lv.Wk, self.Cb), np.nan) for lv in mp.levels[1:]]
+        self.Kst = [None] + [np.zeros((B, lv.Hk * lv.Wk, self.Cb)) for lv in mp.levels[1:]]
+        self.Kdone = [None] + [np.zeros((B, lv.Hk * lv.Wk), bool) for lv in mp.levels[1:]]
         self.rmin = self.probe()
         self.sig_h = self.probe_h()
         self.Lo = np.zeros((B, self.Cout), _F)
@@ -886,6 +887,10 @@ class _Shader:
         ext = self.ext_h[b]
         cand = sig < 0.25
         out = np.zeros(b.size, bool)
+        if not cand.any():
+            return out
+        cr = (cen[cand] * self.rvec[b[cand]]).sum(1)
+        cand[cand] = cr > np.cos(np.minimum(2.0 * ext[cand] + rad[cand], _PI))
         if not cand.any():
             return out
         b, cen, rad, sig, ext = b[cand], cen[cand], rad[cand], sig[cand], ext[cand]
@@ -1279,18 +1284,33 @@ def _contract(w, V):
 
 def shade_exact(env, normals, views, brdf, rel_tol=1e-3, batch: int = 16,
                 _all_direct: bool = False, _stats: dict | None = None) -> np.ndarray:
-    """Outgoing radiance ``Lo = ∫ L(ωi) f(ωi, ωo) max(n·ωi, 0) dωi`` -> ``(N, C)``.
+    """Outgoing radiance ``Lo = ∫_{S²} L(ωi) f(ωi, ωo) max(n·ωi, 0) dωi`` -> ``(N, C)``.
 
-    ``env (C, H, W)`` lat-long map (``L`` its bilinear interpolant, see the module doc);
-    ``normals``, ``views (N, 3)`` (normalised here; ``view`` points from the surface toward the
-    eye); ``brdf(wi (M, 3), wo (M, 3)) -> (M,)`` or ``(M, C)`` evaluated in a local frame with
-    ``z = n`` (isotropic BRDFs: the tangent is arbitrary).
+    ``env (C, H, W)`` lat-long map (``L`` is its bilinear interpolant, see the module doc;
+    ``W`` even, ``H >= 4``); ``normals``, ``views (N, 3)`` (normalised here; ``view`` points
+    from the surface toward the eye); ``brdf(wi (M, 3), wo (M, 3)) -> (M,)`` or ``(M, C)``
+    evaluated in a local frame with ``z = n`` (isotropic BRDFs: the tangent is arbitrary),
+    e.g. :func:`sh_numpy.lambert`, ``phong``, ``blinn_phong``, ``ggx``.  The result has
+    ``max(C_map, C_brdf)`` channels.
 
-    ``rel_tol`` is the target relative accuracy per pixel and channel (of ``|Lo|``); the
-    quadrature is refined where its error estimates exceed shares of it (``1e-3``: measured
-    errors are a few 1e-5 - see the tests).  Method: notes above :func:`_lagrange`.
-    ``_all_direct=True`` integrates every texel cell by the adaptive direct cubature (slow;
-    an independent check of the interpolation path).
+    ``rel_tol`` is the target relative accuracy per pixel and channel; the quadrature is
+    refined where its error estimates exceed shares of it.  Measured at the default 1e-3
+    (64 × 128 and 128 × 256 maps with a 10³× sun, GGX roughness 0.05 - 1, Phong /
+    Blinn-Phong up to 2000, Lambert, ``n·v`` from 1 down to 0.01, mirror directions at the
+    poles): relative errors <= 5.5e-4 (typically 1e-6 - 1e-4; the worst are sharp GGX at
+    grazing views) against ``rel_tol=2e-5`` with ``_all_direct=True``, against an
+    independent local-frame integration of a map with a closed-form interpolant, and
+    against ``directional_albedo`` for constant maps.  Method: notes above :func:`_lagrange`.
+
+    Cost (2-core machine, the 489 pixels of ``sphere_scene_headon(25)``, either map size):
+    about 2.5 - 3.5 s per call for Lambert / GGX 1, 4 - 7.5 s for GGX 0.05 - 0.3 and Phong /
+    Blinn-Phong 100 - 2000 (4k - 11k BRDF evaluations per pixel); linear in the number of
+    pixels, grazing pixels cost the most.  The map's moments are cached (6 maps) and so is a
+    rough albedo table per BRDF callable (weakly): reuse BRDF objects across maps.
+
+    ``_all_direct=True`` integrates every texel cell by the adaptive direct cubature (slow:
+    an independent check of the interpolation path); ``_stats`` (a dict) receives
+    ``n_eval``, the number of BRDF evaluations.
     """
     mp = _map_data(env)
     n = _unit(normals).reshape(-1, 3)
