@@ -159,7 +159,9 @@ def test_diffuse_only_scene_builds_nothing_glossy():
 def test_rough_goes_to_sh_and_sharp_to_prefiltered():
     gb, *_ = _sphere_gbuffer(12)
     env = torch_sh.Environment(_sky(32))
-    rough = torch_sh.DeferredShader(brdf=Phong(2), tolerance=0.05).plan(gb, env)
+    # a rough lobe under a soft sky: a few SH bands are the cheapest way to 5 %
+    soft = torch_sh.Environment(torch_sh.scenes.procedural_sky(32, 64, F64, sun_intensity=3.0))
+    rough = torch_sh.DeferredShader(brdf=Phong(2), tolerance=0.05).plan(gb, soft)
     sharp = torch_sh.DeferredShader(brdf=GGX(0.1, 1.0), tolerance=0.05).plan(gb, env)
     assert rough.specular.methods[None].method == "sh"
     assert sharp.specular.methods[None].method in ("split_sum", "fis")
