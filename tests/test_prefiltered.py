@@ -223,26 +223,43 @@ def test_procedural_sky_cells(kind, p):
     assert err <= 0.05 or any("cannot be met" in w for w in warned), (kind, p, err)
 
 
+_REAL = ["grace_latlong.exr", "venice_sunset_1k.hdr", "studio_small_03_1k.hdr",
+         "grace_probe.hdr", "rnl_probe.hdr", "campus_probe.hdr"]
+_MAPS: dict = {}
+
+
+def _real_map(folder, name):
+    """A real map as a 64×128 lat-long, mean 1 (the oracle and the shader see the same)."""
+    if name not in _MAPS:
+        layout = "angular" if "probe" in name else None
+        img = torch_sh.io.load_envmap(folder / name, layout).pixels.double()
+        if layout == "angular":
+            img = torch_sh.environment.to_latlong(img[None], "angular", 64)[0]
+        else:
+            img = torch.nn.functional.adaptive_avg_pool2d(img[None], (64, 128))[0]
+        _MAPS[name] = img / img.mean()
+    return _MAPS[name]
+
+
 @pytest.mark.realdata
-@pytest.mark.parametrize("name", ["grace_latlong.exr", "venice_sunset_1k.hdr",
-                                  "studio_small_03_1k.hdr", "grace_probe.hdr", "rnl_probe.hdr",
-                                  "campus_probe.hdr"])
-def test_real_maps_every_brdf(envmaps, name):
-    """Every BRDF of the issue's table on every real map at default settings: no negative
-    pixel, and the mean relative error vs exact integration ≤ 5 %, or a warning that says
-    the tolerance cannot be met (never a wrong picture in silence)."""
-    layout = "angular" if "probe" in name else None
-    env = torch_sh.io.load_envmap(envmaps / name, layout)
-    img = env.pixels.double()
-    if layout == "angular":
-        img = torch_sh.environment.to_latlong(img[None], "angular", 64)[0]
-    else:
-        img = torch.nn.functional.adaptive_avg_pool2d(img[None], (64, 128))[0]
-    img = img / img.mean()
+@pytest.mark.parametrize("kind,p", BRDFS)
+def test_real_maps_every_brdf(envmaps, kind, p):
+    """Each BRDF of the issue's table on all six real maps at default settings: no
+    negative pixel, and the mean relative error vs exact integration ≤ 5 %, or a warning
+    that the tolerance cannot be met (never a wrong picture in silence)."""
+    brdf, ob = _pair(kind, p)
+    gb, nrm, v, inside = _sphere_gbuffer(12)
+    shader = torch_sh.DeferredShader(brdf=brdf)  # one texture for all maps
     failures = []
-    for kind, p in BRDFS:
-        err, lo, warned = _cell(img, kind, p, n=12)
-        assert lo >= 0, (name, kind, p)
-        if err > 0.05 and not any("cannot be met" in w for w in warned):
-            failures.append((kind, p, round(err, 4)))
+    for name in _REAL:
+        img = _real_map(envmaps, name)
+        shader._warned.clear()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = shader(gb, torch_sh.Environment(img))
+        assert float(out.min()) >= 0, name
+        ref = torch.from_numpy(oracle.shade_exact(img.numpy(), nrm, v, ob))[None]
+        err = mean_relative_error(out[0][:, inside].T[None], ref)
+        if err > 0.05 and not any("cannot be met" in str(w.message) for w in caught):
+            failures.append((name, round(err, 4)))
     assert not failures, failures

@@ -215,18 +215,25 @@ def _reflect_inputs(normal: Tensor, view: Tensor):
     return F, n, t, sin_o, cos_o
 
 
+#: Light-grid limits: cells across a lobe's half-maximum width (≈ 2.57 α) wanted, the
+#: fewest that still resolve it, and the finest grid (rows; never finer than the map).
+_LIGHT_CELLS, _LIGHT_CELLS_MIN, _LIGHT_ROWS_MAX = 6.0, 2.0, 256
+
+
 def lights_resolve(alpha: Tensor) -> bool:
-    """Whether the light grid (at most 128 rows) resolves lobes as sharp as ``α`` ``(N,)``
-    (six cells across their half-maximum width): only then are lights worth separating."""
+    """Whether the light grid (at most 256 rows) puts two cells across lobes as sharp as
+    ``α`` ``(N,)``: only then are lights worth separating (a sharper lobe would alias)."""
     a = float(alpha.detach().min()) if alpha.numel() else 1.0
-    return 6 * math.pi / (2.57 * max(a, 1e-6)) <= 128
+    return _LIGHT_CELLS_MIN * math.pi / (2.57 * max(a, 1e-6)) <= _LIGHT_ROWS_MAX
 
 
 def light_rows(brdf, alpha: Tensor) -> int:
     """Rows of the light grid for lobes as sharp as the sharpest ``α`` ``(N,)``: six cells
-    across the lobe's half-maximum width (≈ 2.57 α), between 16 and 128 rows."""
+    across the lobe's half-maximum width, between 16 and 256 rows (and at most the map's:
+    :meth:`~torch_sh.environment.Environment.lights` caps it)."""
     a = float(alpha.detach().min()) if alpha.numel() else 1.0
-    return int(min(128, max(16, math.ceil(6 * math.pi / (2.57 * max(a, 1e-6))))))
+    rows = math.ceil(_LIGHT_CELLS * math.pi / (2.57 * max(a, 1e-6)))
+    return int(min(_LIGHT_ROWS_MAX, max(16, rows)))
 
 
 def _light_sum(env, brdf, F: Tensor, sin_o: Tensor, cos_o: Tensor, alpha: Tensor, rows: int
