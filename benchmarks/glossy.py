@@ -139,16 +139,6 @@ def headon_gbuffer(n: int):
 
 
 # ----------------------------------------------------------------------------- reference
-def _reference_source_hash() -> str:
-    h = hashlib.sha1()
-    for f in ("tests/oracle/envmap_numpy.py", "tests/oracle/sh_numpy.py",
-              "tests/oracle/brdf_numpy.py"):
-        p = ROOT / f
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()[:12]
-
-
 def _reference_job(env: np.ndarray, nrm: np.ndarray, v: np.ndarray, kind: str, p: float):
     brdf = oracle_brdf(kind, p)
     if hasattr(oracle_env, "shade_exact"):
@@ -159,22 +149,38 @@ def _reference_job(env: np.ndarray, nrm: np.ndarray, v: np.ndarray, kind: str, p
     return oracle.shade_bruteforce(d, env.reshape(env.shape[0], -1).T, sa, nrm, v, brdf)
 
 
-def references(jobs: list, workers: int) -> dict:
-    """Exact shading per (map, cell): cached on disk (keyed by the map, BRDF, pixels and
-    the oracle's source), missing ones computed in ``workers`` processes before any timing."""
+def references(jobs: list, workers: int) -> tuple[dict, str]:
+    """Exact shading per (map, cell), cached on disk (keyed by the map, BRDF and pixels);
+    missing ones are computed in ``workers`` processes before any timing. The oracle is
+    still being worked on, so each run re-checks cached entries: two of them on 16 pixels
+    against the oracle as it is now (all are recomputed if they disagree by > 1e-3).
+    Returns the references and a line saying what was checked."""
     CACHE.mkdir(parents=True, exist_ok=True)
-    src = _reference_source_hash()
-    out, todo = {}, []
+    out, todo, cached = {}, [], []
     for key, env, nrm, v, kind, p in jobs:
         h = hashlib.sha1(env.tobytes() + nrm.tobytes() + v.tobytes()
-                         + f"{kind}{p!r}{src}".encode()).hexdigest()[:20]
+                         + f"{kind}{p!r}".encode()).hexdigest()[:20]
         path = CACHE / f"{h}.npy"
         if path.is_file():
             out[key] = np.load(path)
+            cached.append((key, path, (env, nrm, v, kind, p)))
         else:
             todo.append((key, path, (env, nrm, v, kind, p)))
+    note = f"references: {len(todo)} computed"
+    if cached:
+        dev = 0.0
+        for key, _path, (env, nrm, v, kind, p) in (cached[0], cached[-1]):
+            sel = np.linspace(0, nrm.shape[0] - 1, 16).round().astype(int)
+            now = _reference_job(env, nrm[sel], v[sel], kind, p)
+            dev = max(dev, float(np.max(np.abs(now - out[key][sel])
+                                        / np.abs(out[key][sel]).clip(1e-12))))
+        note += (f", {len(cached)} from the cache (spot check against the oracle now: "
+                 f"max relative deviation {dev:.2g} on 2 × 16 pixels)")
+        if dev > 1e-3:
+            note += " — too large: all recomputed"
+            todo += cached
     if not todo:
-        return out
+        return out, note
     t0 = time.perf_counter()
     print(f"computing {len(todo)} references ({workers} processes) ...", file=sys.stderr)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -191,8 +197,7 @@ def references(jobs: list, workers: int) -> dict:
         for key, path, args in todo:
             out[key] = _reference_job(*args)
             np.save(path, out[key])
-    print(f"references: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    return out
+    return out, note + f" in {time.perf_counter() - t0:.0f} s"
 
 
 # ----------------------------------------------------------------------------- methods
@@ -344,7 +349,8 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
     # references first (processes), then every timing on a quiet machine
     jobs = [((mname, kind, p), img.numpy(), nrm, v, kind, p)
             for mname, img in maps for kind, p in cells]
-    refs = references(jobs, workers)
+    refs, note = references(jobs, workers)
+    emit(note + ".\n")
 
     # per-map setup: chains and projections, each on a fresh Environment
     envs, rows = {}, []
@@ -553,6 +559,9 @@ FAMILIES = {"sh": ("SH, l = 2…16", "C0", "o-"),
             "mc": ("MC at FIS-64 time", "C2", "X")}
 
 
+Y_TOP = 5.0  # the plot's error axis ends at 500 %
+
+
 def plot(results: dict, map_names: list, cells: list, path: str):
     import matplotlib
 
@@ -593,7 +602,7 @@ def plot(results: dict, map_names: list, cells: list, path: str):
             ax.plot(t[order], gm[order], style, color=color, ms=3.5, lw=1.2, label=label)
             if len(map_names) > 1:
                 ax.fill_between(t[order], e.min(0)[order], e.max(0)[order], color=color,
-                                alpha=0.15, lw=0)
+                                alpha=0.1, lw=0)
             if f != "sh_hann":
                 for nm, x, y in zip(sel, t, gm):
                     tag = nm.split("=")[-1].split(" ")[0] if "=" in nm else "ss"
@@ -606,6 +615,8 @@ def plot(results: dict, map_names: list, cells: list, path: str):
         ax.axhline(TOLERANCE, color="0.4", lw=0.8, ls=":")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        lo = min(max(m[2], 1e-5) for pm in per_map for m in pm["methods"])
+        ax.set_ylim(max(lo * 0.5, 1e-5), Y_TOP)  # errors above Y_TOP: off the top
         ax.set_title(cell_name(kind, p), fontsize=9)
         ax.tick_params(labelsize=7)
         ax.grid(True, which="major", lw=0.3, alpha=0.5)
@@ -630,6 +641,7 @@ def plot(results: dict, map_names: list, cells: list, path: str):
             + ("line: geometric mean over the maps,\n  band: min–max over the maps\n"
                if len(map_names) > 1 else "")
             + f"dotted: tolerance {TOLERANCE:.0%}; labels: l or k (ss = split-sum)\n"
+            + f"errors above {Y_TOP:.0%} run off the top\n"
             + "maps:" + maps_txt)
     if free:
         ax = axes[free[0][0]][free[0][1]]
@@ -688,7 +700,7 @@ def main():
         print(text, flush=True)
         lines.append(text)
 
-    t0 = time.perf_counter()
+    t0, load0 = time.perf_counter(), os.getloadavg()
     emit("# Glossy shading benchmark (`benchmarks/glossy.py"
          + (" --quick" if args.quick else "") + "`)\n")
     emit(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), "
@@ -698,7 +710,8 @@ def main():
     with open(saved, "wb") as fh:  # for --replot
         pickle.dump((results, map_names, cells), fh)
     split_table(args.quick, emit)
-    emit(f"\ntotal run time {time.perf_counter() - t0:.0f} s")
+    emit(f"\ntotal run time {time.perf_counter() - t0:.0f} s; load average at the start "
+         f"{load0[0]:.1f}, at the end {os.getloadavg()[0]:.1f} (other jobs share the CPUs)")
     if args.results:
         Path(args.results).parent.mkdir(parents=True, exist_ok=True)
         Path(args.results).write_text("\n".join(lines) + "\n")
