@@ -23,6 +23,7 @@ Convention: the library's (DESIGN.md): z up; lat-long pixel ``(i, j)`` ↔
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -211,10 +212,14 @@ def _prefilter_level(src: Tensor, alpha: float, out_rows: int, kernel: str = "gg
                   + torch.cos(to)[:, None, None] * ct[rows, None])              # (o, h, W)
         kern = KERNELS[kernel](cos_rl, alpha) * omega[rows, None]
         kf = torch.fft.rfft(kern, dim=-1).conj()                                # (o, h, F)
-        # one GEMM per frequency: (F, B·C, h) @ (F, h, o)
+        # one GEMM per frequency, (F, B·C, h) @ (F, h, o), in real arithmetic (complex
+        # bmm has no fast CPU kernel: ~100× slower here)
         a = spec[:, :, rows].permute(3, 0, 1, 2).reshape(spec.shape[-1], B * C, -1)
-        acc = torch.bmm(a, kf.permute(2, 1, 0)).reshape(-1, B, C, kf.shape[0])
-        acc = acc.permute(1, 2, 3, 0)                                           # (B, C, o, F)
+        k = kf.permute(2, 1, 0)
+        ar, ai, kr, ki = a.real, a.imag, k.real.contiguous(), k.imag.contiguous()
+        acc = torch.complex(torch.bmm(ar, kr) - torch.bmm(ai, ki),
+                            torch.bmm(ar, ki) + torch.bmm(ai, kr))
+        acc = acc.reshape(-1, B, C, kf.shape[0]).permute(1, 2, 3, 0)            # (B, C, o, F)
         norm = kern.sum((1, 2))[:, None]                                        # (o, 1)
         out[:, :, i0:i0 + step] = torch.fft.irfft(acc, n=W, dim=-1)[..., ::f] / norm
     return out.to(src.dtype)
@@ -227,6 +232,19 @@ def _rows_for(H: int, alpha: float, texels: float) -> int:
     while h % 2 == 0 and h > 32 and texels * math.pi / (2.57 * (h // 2)) <= alpha:
         h //= 2
     return h
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """Run a block of many small GEMMs and FFTs on one intra-op thread: with other
+    processes on the cores, OpenMP's waiting threads made the chain build 100–200× slower
+    here (0.55 s vs 95 s for a 64-row map at load 4 on 2 cores); on one thread it is not."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 class PrefilteredChain:
@@ -260,10 +278,11 @@ class PrefilteredChain:
             a *= _LEVEL_STEP
         alphas.append(1.0)
         levels = [_pad_phi(latlong)]
-        for a in alphas[1:]:
-            levels.append(_pad_phi(_prefilter_level(
-                _area_downsample(src, _rows_for(H, a, _SOURCE_TEXELS_PER_FWHM)), a,
-                _rows_for(H, a, _TEXELS_PER_FWHM), kernel)))
+        with _one_thread():
+            for a in alphas[1:]:
+                levels.append(_pad_phi(_prefilter_level(
+                    _area_downsample(src, _rows_for(H, a, _SOURCE_TEXELS_PER_FWHM)), a,
+                    _rows_for(H, a, _TEXELS_PER_FWHM), kernel)))
         self.alphas = torch.tensor(alphas, dtype=torch.float64)
         self.levels = levels
 
