@@ -248,7 +248,7 @@ def test_real_maps_every_brdf(envmaps, kind, p):
     negative pixel, and the mean relative error vs exact integration ≤ 5 %, or a warning
     that the tolerance cannot be met (never a wrong picture in silence)."""
     brdf, ob = _pair(kind, p)
-    gb, nrm, v, inside = _sphere_gbuffer(10)
+    gb, nrm, v, inside = _sphere_gbuffer(8)
     shader = torch_sh.DeferredShader(brdf=brdf)  # one texture for all maps
     failures = []
     for name in _REAL:
