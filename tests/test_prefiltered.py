@@ -77,6 +77,17 @@ def test_constant_map_gives_the_directional_albedo(samples, lights, kind, p):
     torch.testing.assert_close(out, 2 * albedo[:, None].expand(-1, 3), rtol=1e-6, atol=1e-8)
 
 
+def test_view_below_the_surface_is_clamped_to_the_horizon():
+    env = torch_sh.Environment(_sky(16) + 0.05)
+    n = torch.tensor([[0.0, 0.0, 1.0]], dtype=F64).expand(2, 3)
+    v = torch.tensor([[1.0, 0.0, -0.3], [1.0, 0.0, -1e-3]], dtype=F64)  # both below
+    for k, lights in ((0, False), (16, False), (16, True)):
+        out = shade_prefiltered(env, GGX(0.3, 1.0), n, v, torch.ones(2, 3, dtype=F64), None,
+                                k, lights=lights)
+        assert bool(torch.isfinite(out).all()) and float(out.min()) >= 0
+        torch.testing.assert_close(out[:, 0], out[:, 1])  # both read the horizon view
+
+
 # ----------------------------------------------------------------------------- gradients
 @pytest.mark.parametrize("samples,lights", [(0, False), (8, False), (8, True)])
 def test_gradcheck_normal_view_specular_roughness(samples, lights):

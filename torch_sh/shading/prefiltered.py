@@ -206,12 +206,14 @@ def _reflect_inputs(normal: Tensor, view: Tensor):
     F = local_frames(normal, view)                       # rows t, b, n
     n, t = F[:, 2], F[:, 0]
     v = view / view.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    cos_o = (n * v).sum(-1).clamp(_MIN_COS, 1.0)
-    vt = v - (n * v).sum(-1, keepdim=True) * n
+    nv = (n * v).sum(-1)
+    cos_o = nv.clamp(_MIN_COS, 1.0)
+    vt = v - nv[:, None] * n
     sin2 = (vt * vt).sum(-1)
     ok = sin2 > 1e-24
-    # |v_t| with a finite gradient at v ∥ n; consistent with cos_o where v is above
+    # |v_t| with a finite gradient at v ∥ n; a view below the horizon is clamped to it
     sin_o = torch.where(ok, torch.where(ok, sin2, 1).sqrt(), 0) * (cos_o < 1)
+    sin_o = torch.where(nv < _MIN_COS, math.sqrt(1 - _MIN_COS ** 2), sin_o)
     return F, n, t, sin_o, cos_o
 
 
