@@ -23,6 +23,7 @@ from .convolution import (
     vmf_lobe,
     zonal_convolve,
 )
+from .environment import Environment
 from .projection import (
     Projector,
     project_angular,
@@ -48,7 +49,6 @@ from .rotation import (
 )
 from .shading import DeferredShader, GBuffer, ShadingPlan, normals_from_depth, shade_diffuse
 from .window import dering_lambda, window, window_factors
-from .environment import Environment
 
 __all__ = [
     # submodules
