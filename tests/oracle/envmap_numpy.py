@@ -843,6 +843,17 @@ class _Shader:
         first = np.where(bad.any(-1), psi[np.argmax(bad, -1)], np.inf).min(1)
         return np.where(K0[:, 0] > 0, first, np.inf)
 
+    def _reflect_half(self, hl):
+        """Every pixel's view reflected about the half vectors ``hl (nh, 3)`` (local
+        frame): ``wo``, ``wi = 2 (wo·h) h − wo`` ``(B·nh, 3)``, ``wo·h`` ``(B·nh,)`` and
+        where both lie above the horizon with ``wo·h > 0``."""
+        nh = hl.shape[0]
+        wo = np.repeat(self.WO, nh, axis=0)
+        h = np.tile(hl, (self.N.shape[0], 1))
+        oh = (h * wo).sum(1)
+        wi = 2.0 * oh[:, None] * h - wo
+        return wo, wi, oh, (oh > 0) & (wi[:, 2] > 0)
+
     def probe_h(self, n_az=8):
         """Per pixel: the lobe radius in the half-vector domain - the largest, over ``n_az``
         azimuths, of the angle from the normal at which ``f(ωi(h))`` (zero below the horizon)
@@ -856,11 +867,7 @@ class _Shader:
             np.cos(gam)[:, None] * sb, np.sin(gam)[:, None] * sb,
             np.cos(beta)[None, :]), -1).reshape(-1, 3)])
         nh = hl.shape[0]
-        wo = np.repeat(self.WO, nh, axis=0)
-        h = np.tile(hl, (B, 1))
-        oh = (h * wo).sum(1)
-        wi = 2.0 * oh[:, None] * h - wo
-        ok = (oh > 0) & (wi[:, 2] > 0)
+        wo, wi, _, ok = self._reflect_half(hl)
         Kv = np.zeros(B * nh)
         if ok.any():
             f = np.asarray(self.brdf(wi[ok], wo[ok]), _F).reshape(int(ok.sum()), -1).max(1)
@@ -1000,11 +1007,7 @@ class _Shader:
         hl = np.stack(np.broadcast_arrays(sb[:, None] * np.cos(gam), sb[:, None] * np.sin(gam),
                                           np.cos(beta)[:, None]), -1).reshape(-1, 3)
         nh = hl.shape[0]
-        wo = np.repeat(self.WO, nh, axis=0)
-        h = np.tile(hl, (B, 1))
-        oh = (h * wo).sum(1)
-        wi = 2.0 * oh[:, None] * h - wo
-        ok = (oh > 0) & (wi[:, 2] > 0)
+        wo, wi, oh, ok = self._reflect_half(hl)
         f = np.zeros((B * nh, self.Cb))
         if ok.any():
             f[ok] = np.asarray(self.brdf(wi[ok], wo[ok]), _F).reshape(-1, self.Cb)
