@@ -396,7 +396,8 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
         cell_t = {key: v[0] for key, v in measure_side_by_side(check, repeats).items()}
         for kind, p in cells:
             b = make_brdf(kind, p)
-            if not lights_resolve(torch.tensor([float(equivalent_alpha(b))])):
+            if not lights_resolve(torch.tensor([float(equivalent_alpha(b))]),
+                                  env0.latlong().shape[-2]):
                 continue
             lt = measure_side_by_side(
                 {k: (lambda k=k: shade_prefiltered(env0, b, ln, lv, ls, samples=k, lights=True))
@@ -425,9 +426,9 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
         for kind, p in cells:
             brdf, tex, f = make_brdf(kind, p), textures[kind, p], fam[kind]
             alpha_t = torch.tensor([float(equivalent_alpha(brdf))])
-            sep = lights_resolve(alpha_t)
             for mname, _img in maps:
                 env = envs[mname]
+                sep = lights_resolve(alpha_t, env.latlong().shape[-2])
                 ref = torch.from_numpy(refs[mname, kind, p])
                 meth = []  # (name, family, error, ms / frame, note)
                 for w in (None, "hann"):

@@ -154,6 +154,21 @@ def test_gradient_wrt_map_pixels():
         assert abs(float(g[c, i, j]) - float(fd)) < 1e-5, (c, i, j, float(g[c, i, j]), float(fd))
 
 
+def test_lights_are_not_separated_for_lobes_narrower_than_the_maps_texels():
+    """A point light stands for a whole grid cell: a lobe narrower than the cell sees all of
+    it or none, so FIS + lights converges to a wrong value (CI once saw 138 % at one pixel
+    of a 64-row map with GGX 0.1). The planner must then sample the map as it is."""
+    from torch_sh.shading.prefiltered import lights_resolve
+    a = torch.tensor([0.01])  # GGX roughness 0.1: half-maximum width ≈ 0.026 rad
+    assert lights_resolve(a, 256) and not lights_resolve(a, 64)
+    assert lights_resolve(torch.tensor([0.05]), 64)
+    gb, nrm, v, inside = _sphere_gbuffer(8)
+    sky = _sky(64)
+    mp = torch_sh.DeferredShader(brdf=GGX(0.1, 1.0)).plan(gb, torch_sh.Environment(sky))
+    mp = mp.specular.methods[None]
+    assert not mp.lights and not any("lights" in c[0] for c in mp.candidates)
+
+
 # ----------------------------------------------------------------------------- the planner
 def test_diffuse_only_scene_builds_nothing_glossy():
     s = torch_sh.scenes.sphere_scene(24, 40, F64)

@@ -222,11 +222,14 @@ def _reflect_inputs(normal: Tensor, view: Tensor):
 _LIGHT_CELLS, _LIGHT_CELLS_MIN, _LIGHT_ROWS_MAX = 6.0, 2.0, 256
 
 
-def lights_resolve(alpha: Tensor) -> bool:
-    """Whether the light grid (at most 256 rows) puts two cells across lobes as sharp as
-    ``α`` ``(N,)``: only then are lights worth separating (a sharper lobe would alias)."""
+def lights_resolve(alpha: Tensor, map_rows: int = _LIGHT_ROWS_MAX) -> bool:
+    """Whether the light grid (at most 256 rows, and never finer than the map's
+    ``map_rows``) puts two cells across lobes as sharp as ``α`` ``(N,)``: only then are
+    lights worth separating (a sharper lobe would alias: a point light stands for a whole
+    cell, and a lobe narrower than the cell sees all of it or none)."""
     a = float(alpha.detach().min()) if alpha.numel() else 1.0
-    return _LIGHT_CELLS_MIN * math.pi / (2.57 * max(a, 1e-6)) <= _LIGHT_ROWS_MAX
+    rows = min(_LIGHT_ROWS_MAX, int(map_rows))
+    return _LIGHT_CELLS_MIN * math.pi / (2.57 * max(a, 1e-6)) <= rows
 
 
 def light_rows(brdf, alpha: Tensor) -> int:

@@ -203,7 +203,7 @@ class DeferredShader(nn.Module):
                 if env is not None and supports(brdf):
                     a = equivalent_alpha(brdf, r)
                     a = a if isinstance(a, Tensor) else torch.full((n.shape[0],), a)
-                    sep = lights_resolve(a)  # the reference: lights apart where resolved
+                    sep = lights_resolve(a, env.latlong().shape[-2])  # lights apart where resolved
                     ref = shade_prefiltered(env, brdf, n, v, sp, r, _plan.REFERENCE_SAMPLES,
                                             lights=sep)[:1]
                     n_lights = env.lights(light_rows(brdf, a))[0].shape[1] if sep else 0
