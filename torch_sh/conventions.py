@@ -11,6 +11,10 @@ torch_sh: real, orthonormal, no Condon–Shortley (CS) phase, polar axis +z (see
   m-order, but its polar axis is its ``y``: e3nn's ``(x, y, z)`` is torch_sh's ``(y, z, x)``,
   and its normalisations are ``"integral"`` (ours), ``"component"`` (``√(4π)·ours``,
   Σ_m Y² = 2l+1) and ``"norm"`` (``√(4π/(2l+1))·ours``, Σ_m Y² = 1).
+* **3D Gaussian splatting** (graphdeco's reference rasteriser and gsplat): the same real SH,
+  flat order and ``+z`` axis, *with* the CS phase (its constants read ``−C1·y·sh[1] + C1·z·sh[2]
+  − C1·x·sh[3]``, ``+C2·xy·sh[4] − C2·yz·sh[5] …``), plus ``0.5`` added to the colour; see
+  :func:`from_3dgs`.
 """
 
 from __future__ import annotations
@@ -20,11 +24,12 @@ import math
 import torch
 from torch import Tensor
 
-from ._checks import check_choice, check_coeffs, check_dirs
+from ._checks import check_choice, check_coeffs, check_dirs, check_float_tensor, l_max_of
 
 __all__ = ["condon_shortley_sign", "to_condon_shortley", "from_condon_shortley",
            "E3NN_FROM_TORCH_SH", "dirs_to_e3nn", "dirs_from_e3nn", "rotation_to_e3nn",
-           "rotation_from_e3nn", "to_e3nn", "from_e3nn"]
+           "rotation_from_e3nn", "to_e3nn", "from_e3nn", "GS_SH_C0", "GS_DC_OFFSET",
+           "from_3dgs", "to_3dgs", "from_gsplat", "to_gsplat", "gs_degree"]
 
 _E3NN_NORMALIZATIONS = ("integral", "component", "norm")
 
@@ -106,3 +111,107 @@ def from_e3nn(coeffs: Tensor, normalization: str = "integral") -> Tensor:
     """Inverse of :func:`to_e3nn`."""
     L = check_coeffs(coeffs)
     return coeffs * _e3nn_scale(L, normalization, coeffs.dtype, coeffs.device)
+
+
+# ----------------------------------------------------------------------------- 3D Gaussian splats
+#: The rasteriser's DC constant ``SH_C0`` (= ``Y_00 = 1/(2√π)`` to double precision).
+GS_SH_C0 = 0.28209479177387814
+#: What the rasteriser (graphdeco and gsplat) adds to the SH colour before clamping at 0.
+GS_DC_OFFSET = 0.5
+
+
+def gs_degree(num_rest: int, name: str = "features_rest") -> int:
+    """SH degree ``d`` of ``num_rest = 3·((d+1)² − 1)`` PLY ``f_rest_*`` columns (0, 9, 24, 45,
+    72, …), or a ValueError."""
+    K = num_rest // 3 + 1
+    d = int(round(K ** 0.5)) - 1
+    if num_rest < 0 or num_rest % 3 or (d + 1) ** 2 != K:
+        raise ValueError(f"{name} must hold 3·((d+1)² − 1) coefficients (0, 9, 24, 45, 72, … "
+                         f"for degree d = 0, 1, 2, 3, 4), got {num_rest}")
+    return d
+
+
+def _gs_sign_offset(K: int, dtype, device) -> tuple[Tensor, float]:
+    return condon_shortley_sign(l_max_of(K), dtype, device), GS_DC_OFFSET / GS_SH_C0
+
+
+def from_gsplat(sh: Tensor) -> Tensor:
+    """gsplat SH ``(*, K, 3)`` (k-major, RGB last; ``cat([sh0, shN], -2)``) → torch_sh
+    coefficients ``(*, 3, K)`` of the colour the rasteriser computes.
+
+    Convention: gsplat (and graphdeco's rasteriser) evaluates
+    ``colour(d) = Σ_k (−1)^m Y_k(d) · sh[k] + 0.5`` at the unit direction ``d`` from the camera
+    centre to the Gaussian's mean, in the world frame, then clamps at 0. The result ``c``
+    satisfies ``sh_eval(c, d) = colour(d)`` **before the clamp**, at every direction: the
+    Condon–Shortley sign ``(−1)^m`` is applied to every coefficient and the ``+0.5`` is folded
+    into the DC term, ``c_00 = sh[0] + 0.5 / SH_C0``. Inverse: :func:`to_gsplat`.
+    Differentiable; degrees 0–4 and above alike.
+    """
+    check_float_tensor(sh, "sh")
+    if sh.ndim < 2 or sh.shape[-1] != 3:
+        raise ValueError(f"sh must have shape (*, K, 3) (RGB last), got {tuple(sh.shape)}")
+    sign, off = _gs_sign_offset(sh.shape[-2], sh.dtype, sh.device)
+    c = sh.transpose(-1, -2) * sign
+    return torch.cat([c[..., :1] + off, c[..., 1:]], -1)
+
+
+def to_gsplat(coeffs: Tensor) -> Tensor:
+    """Inverse of :func:`from_gsplat`: ``(*, 3, K) → (*, K, 3)`` (``sh[0] = c_00 − 0.5/SH_C0``)."""
+    check_coeffs(coeffs)
+    if coeffs.ndim < 2 or coeffs.shape[-2] != 3:
+        raise ValueError(f"coeffs must have shape (*, 3, K), got {tuple(coeffs.shape)}")
+    sign, off = _gs_sign_offset(coeffs.shape[-1], coeffs.dtype, coeffs.device)
+    sh = torch.cat([coeffs[..., :1] - off, coeffs[..., 1:]], -1) * sign
+    return sh.transpose(-1, -2)
+
+
+def from_3dgs(features_dc: Tensor, features_rest: Tensor, channels_last: bool = False) -> Tensor:
+    """3DGS SH features → torch_sh coefficients ``(*, 3, K)`` of the rendered colour.
+
+    Layouts:
+        * ``channels_last=False`` (the PLY file): ``features_dc`` ``(*, 3)`` = ``f_dc_0..2`` and
+          ``features_rest`` ``(*, 3·(K−1))`` = ``f_rest_0…``, channel-major: the ``K−1``
+          higher coefficients of R, then those of G, then B.
+        * ``channels_last=True`` (graphdeco's ``GaussianModel._features_dc`` ``(*, 1, 3)`` and
+          ``_features_rest`` ``(*, K−1, 3)``; gsplat's ``sh0``/``shN``): k-major, RGB last.
+
+    Convention: as :func:`from_gsplat` (the same rasteriser formula): the CS sign ``(−1)^m``
+    per coefficient and ``c_00 = f_dc + 0.5/SH_C0``, so ``sh_eval(c, d)`` equals the
+    rasteriser's colour before its clamp at 0, for every unit ``d`` in the scene's world frame.
+    Inverse: :func:`to_3dgs`. Differentiable.
+    """
+    check_float_tensor(features_dc, "features_dc")
+    check_float_tensor(features_rest, "features_rest")
+    if channels_last:
+        if features_dc.ndim < 2 or features_dc.shape[-2:] != (1, 3):
+            raise ValueError(f"features_dc must have shape (*, 1, 3) with channels_last, got "
+                             f"{tuple(features_dc.shape)}")
+        if features_rest.ndim < 2 or features_rest.shape[-1] != 3:
+            raise ValueError(f"features_rest must have shape (*, K-1, 3) with channels_last, got "
+                             f"{tuple(features_rest.shape)}")
+        gs_degree(3 * features_rest.shape[-2])
+        if features_rest.shape[:-2] != features_dc.shape[:-2]:
+            raise ValueError(f"features_dc {tuple(features_dc.shape)} and features_rest "
+                             f"{tuple(features_rest.shape)} must share their batch shape")
+        return from_gsplat(torch.cat([features_dc, features_rest], -2))
+    if features_dc.ndim < 1 or features_dc.shape[-1] != 3:
+        raise ValueError(f"features_dc must have shape (*, 3) (f_dc_0..2), got "
+                         f"{tuple(features_dc.shape)}")
+    if features_rest.ndim < 1:
+        raise ValueError("features_rest must have shape (*, 3·(K−1)), got a scalar")
+    n = gs_degree(features_rest.shape[-1])
+    if features_rest.shape[:-1] != features_dc.shape[:-1]:
+        raise ValueError(f"features_dc {tuple(features_dc.shape)} and features_rest "
+                         f"{tuple(features_rest.shape)} must share their batch shape")
+    rest = features_rest.unflatten(-1, (3, (n + 1) ** 2 - 1))
+    return from_gsplat(torch.cat([features_dc[..., None], rest], -1).transpose(-1, -2))
+
+
+def to_3dgs(coeffs: Tensor, channels_last: bool = False) -> tuple[Tensor, Tensor]:
+    """Inverse of :func:`from_3dgs`: ``(*, 3, K)`` → ``(features_dc, features_rest)``, shaped
+    ``(*, 3)`` and ``(*, 3·(K−1))`` (PLY order), or ``(*, 1, 3)`` and ``(*, K−1, 3)`` with
+    ``channels_last``."""
+    sh = to_gsplat(coeffs)                                   # (*, K, 3)
+    if channels_last:
+        return sh[..., :1, :], sh[..., 1:, :]
+    return sh[..., 0, :], sh[..., 1:, :].transpose(-1, -2).flatten(-2)
