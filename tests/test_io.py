@@ -6,6 +6,10 @@ tests, which skip where ../shared/data/envmaps (or $TORCH_SH_ENVMAPS) is absent.
 
 import math
 import os
+import stat
+import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -191,8 +195,10 @@ def test_read_hdr_errors(tmp_path):
     _write_flat_hdr(tmp_path / "flip.hdr", [[(1, 1, 1, 128)]], orientation="+Y {h} +X {w}")
     with pytest.raises(ValueError, match="unsupported Radiance orientation"):
         tio.read_hdr(tmp_path / "flip.hdr")
-    (tmp_path / "empty.hdr").write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 4 +X 4\n")
-    with pytest.raises(ValueError, match=r"empty\.hdr: OpenCV could not decode"):
+    head = b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 4 +X 4\n"
+    (tmp_path / "empty.hdr").write_bytes(head)
+    with pytest.raises(ValueError, match=r"empty\.hdr: the header claims a 4 x 4 image .*holds"
+                                         rf" 0 bytes of pixel data \({len(head)} bytes in all\)"):
         tio.read_hdr(tmp_path / "empty.hdr")
 
 
@@ -246,6 +252,210 @@ def test_load_envmap_errors(tmp_path):
         tio.load_envmap(tmp_path / "sq.exr", "angular", convention="openexr")
     with pytest.raises(ValueError, match=r"convention must be one of \['library', 'openexr'"):
         tio.load_envmap(tmp_path / "lat.exr", convention="opengl")
+
+
+# ------------------------------------------------------------- windows, sizes, paths
+def _write_windowed_exr(path, data, data_window, display_window):
+    """Planes R, G, B (data (3, h, w)) with the given windows ((x0, y0), (x1, y1))."""
+    _write_raw_exr(path, {c: np.ascontiguousarray(data[k]) for k, c in enumerate("RGB")},
+                   {"type": OpenEXR.scanlineimage, "dataWindow": data_window,
+                    "displayWindow": display_window})
+
+
+def test_exr_data_window_inside_display_window_is_zero_filled(tmp_path):
+    data = _image(3, 16, 32).numpy()
+    path = tmp_path / "dw.exr"
+    _write_windowed_exr(path, data, ((10, 5), (41, 20)), ((0, 0), (63, 31)))
+    img = tio.read_exr(path)
+    assert img.pixels.shape == (3, 32, 64)
+    expected = torch.zeros(3, 32, 64)
+    expected[:, 5:21, 10:42] = torch.from_numpy(data)
+    assert torch.equal(img.pixels, expected)
+    env, layout = tio.load_envmap(path)
+    assert layout == "latlong" and torch.equal(env, expected)
+    tio.write_exr(tmp_path / "back.exr", img.pixels, img.channels, header=img.header)
+    back = tio.read_exr(tmp_path / "back.exr")  # written over the display window
+    assert torch.equal(back.pixels, expected)
+    assert [w.tolist() for w in back.header["dataWindow"]] == [[0, 0], [63, 31]]
+
+
+def test_exr_overscan_is_cropped_and_offset_windows_are_both(tmp_path):
+    data = _image(3, 20, 40).numpy()
+    path = tmp_path / "over.exr"
+    _write_windowed_exr(path, data, ((-4, -2), (35, 17)), ((0, 0), (31, 15)))
+    env, layout = tio.load_envmap(path)
+    assert layout == "latlong" and torch.equal(env, torch.from_numpy(data[:, 2:18, 4:36]))
+    # a data window sticking out of one corner of a display window with its own origin
+    _write_windowed_exr(path, data, ((100, 50), (139, 69)), ((110, 40), (141, 55)))
+    img = tio.read_exr(path).pixels
+    expected = torch.zeros(3, 16, 32)
+    expected[:, 10:, :30] = torch.from_numpy(data[:, :6, 10:])
+    assert torch.equal(img, expected)
+
+
+def _patched_exr(tmp_path, name, data_window, h=16, w=32):
+    """A small ZIP EXR whose header then claims another dataWindow (bytes patched)."""
+    path = tmp_path / name
+    tio.write_exr(path, _image(3, h, w))
+    b = bytearray(path.read_bytes())
+    key = b"dataWindow\x00box2i\x00" + struct.pack("<i", 16)
+    i = b.index(key) + len(key)
+    b[i:i + 16] = struct.pack("<4i", *data_window)
+    path.write_bytes(bytes(b))
+    return path
+
+
+@pytest.fixture
+def no_full_exr_read(monkeypatch):
+    """Fail if OpenEXR is asked for pixels (not just the header): nothing is allocated."""
+    real = OpenEXR.File
+
+    def header_only(*args, **kwargs):
+        if isinstance(args[0], str) and not kwargs.get("header_only"):  # (path, ...): a read
+            raise AssertionError("pixels were read before the size was checked")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(OpenEXR, "File", header_only)
+
+
+@pytest.mark.parametrize("window, match", [
+    ((0, 0, 40000, 20000), r"40001 x 20001 data window .*at least \d+ bytes.*holds only \d+"),
+    ((0, 0, 3999999, 15), r"4000000 x 16 data window .*at least \d+ bytes.*holds only \d+"),
+])
+def test_exr_huge_claimed_size_is_refused_before_reading(tmp_path, no_full_exr_read, window,
+                                                         match):
+    path = _patched_exr(tmp_path, "huge.exr", window)
+    with pytest.raises(ValueError, match=r"huge\.exr: .*" + match):
+        tio.read_exr(path)
+    with pytest.raises(ValueError, match=match):
+        tio.load_envmap(path)
+
+
+def test_exr_huge_display_window_hits_max_pixels(tmp_path, no_full_exr_read):
+    path = tmp_path / "disp.exr"
+    data = _image(3, 4, 8).numpy()
+    _write_windowed_exr(path, data, ((0, 0), (7, 3)), ((0, 0), (39999, 19999)))
+    with pytest.raises(ValueError, match=r"disp\.exr: .*40000 x 20000 display window "
+                                         r"\(800000000 pixels\).*max_pixels=268435456"):
+        tio.read_exr(path)
+
+
+def test_max_pixels_is_a_way_out(tmp_path):
+    tio.write_exr(tmp_path / "a.exr", _image(3, 16, 32))
+    cv2.imwrite(str(tmp_path / "a.hdr"), np.ones((16, 32, 3), np.float32))
+    for name in ("a.exr", "a.hdr"):
+        with pytest.raises(ValueError, match=r"32 x 16 .*\(512 pixels\).*max_pixels=500"):
+            tio.load_envmap(tmp_path / name, max_pixels=500)
+        assert tio.load_envmap(tmp_path / name, max_pixels=None).pixels.shape == (3, 16, 32)
+        assert tio.load_envmap(tmp_path / name, max_pixels=512).pixels.shape == (3, 16, 32)
+    with pytest.raises(ValueError, match="max_pixels must be a positive int or None, got 0"):
+        tio.read_exr(tmp_path / "a.exr", max_pixels=0)
+    with pytest.raises(TypeError, match="max_pixels must be a positive int or None, got float"):
+        tio.read_hdr(tmp_path / "a.hdr", max_pixels=1e6)
+
+
+def test_exr_tiled_file_with_windows(tmp_path):
+    data = _image(3, 20, 40).numpy()
+    tiles = OpenEXR.TileDescription()
+    tiles.xSize, tiles.ySize = 16, 8
+    _write_raw_exr(tmp_path / "t.exr", {c: np.ascontiguousarray(data[k])
+                                        for k, c in enumerate("RGB")},
+                   {"type": OpenEXR.tiledimage, "tiles": tiles,
+                    "dataWindow": ((0, 0), (39, 19)), "displayWindow": ((0, 2), (31, 17))})
+    env, layout = tio.load_envmap(tmp_path / "t.exr")
+    assert layout == "latlong" and torch.equal(env, torch.from_numpy(data[:, 2:18, :32]))
+
+
+def _rle_hdr(path, h=16, w=32, seed=1):
+    rgb = _image(3, h, w, seed=seed).numpy() + 1e-3
+    ok, buf = cv2.imencode(".hdr", np.ascontiguousarray(rgb.transpose(1, 2, 0)[..., ::-1]))
+    assert ok
+    Path(path).write_bytes(buf.tobytes())
+    return buf.tobytes()
+
+
+def _with_resolution(data: bytes, old: str, new: str) -> bytes:
+    assert data.count(old.encode()) == 1
+    return data.replace(old.encode(), new.encode())
+
+
+def test_read_hdr_header_claiming_one_row_less_is_refused(tmp_path):
+    data = _rle_hdr(tmp_path / "ok.hdr")
+    assert data[data.index(b"-Y 16 +X 32\n") + 12] == 2  # RLE scanlines follow
+    (tmp_path / "short.hdr").write_bytes(_with_resolution(data, "-Y 16 +X 32", "-Y 15 +X 32"))
+    with pytest.raises(ValueError, match=r"short\.hdr: the header claims 15 rows \('-Y 15 \+X 32'\)"
+                                         r" but \d+ bytes follow them.*holds 16 rows"):
+        tio.read_hdr(tmp_path / "short.hdr")
+    (tmp_path / "long.hdr").write_bytes(_with_resolution(data, "-Y 16 +X 32", "-Y 17 +X 32"))
+    with pytest.raises(ValueError, match=r"long\.hdr: the header claims 17 rows .* but the "
+                                         r"file holds only 16 complete RLE scanlines"):
+        tio.read_hdr(tmp_path / "long.hdr")
+    rows = [[(128, 64, 0, 129)] * 4] * 3
+    _write_flat_hdr(tmp_path / "flat.hdr", rows, orientation="-Y 2 +X {w}")
+    with pytest.raises(ValueError, match=r"flat\.hdr: the header claims 4 x 2 pixels "
+                                         r"\('-Y 2 \+X 4'\), 32 bytes of flat RGBE data, but "
+                                         r"the file holds 48 bytes \(3 rows\)"):
+        tio.read_hdr(tmp_path / "flat.hdr")
+    assert tio.read_hdr(tmp_path / "ok.hdr").pixels.shape == (3, 16, 32)
+
+
+def test_read_hdr_huge_claimed_size_is_refused_before_decoding(tmp_path, monkeypatch):
+    data = _rle_hdr(tmp_path / "ok.hdr", 64, 128)
+    (tmp_path / "huge.hdr").write_bytes(_with_resolution(data, "-Y 64 +X 128",
+                                                         "-Y 30000 +X 30000"))
+
+    def no_decode(*args):
+        raise AssertionError("OpenCV was asked to decode before the size was checked")
+
+    monkeypatch.setattr(cv2, "imdecode", no_decode)
+    size = (tmp_path / "huge.hdr").stat().st_size
+    with pytest.raises(ValueError, match=rf"huge\.hdr: the header claims a 30000 x 30000 image"
+                                         rf" .*at least \d+ bytes of pixel data.*\({size} bytes"):
+        tio.load_envmap(tmp_path / "huge.hdr")
+
+
+def test_write_png_needs_a_png_path(tmp_path):
+    img = torch.ones(3, 2, 4)
+    for name in ("noext", "pic.jpg"):
+        with pytest.raises(ValueError, match=rf"{name}: expected a \.png path"):
+            tio.write_png(tmp_path / name, img)
+    assert os.listdir(tmp_path) == []
+    tio.write_png(tmp_path / "ok.PNG", img)
+    assert (tmp_path / "ok.PNG").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_symlink_loop_and_broken_link_are_named(tmp_path):
+    os.symlink(tmp_path / "b.exr", tmp_path / "a.exr")
+    os.symlink(tmp_path / "a.exr", tmp_path / "b.exr")
+    os.symlink(tmp_path / "gone.exr", tmp_path / "dangling.exr")
+    for fn in (tio.read_exr, tio.read_hdr, tio.load_envmap):
+        with pytest.raises(ValueError, match=r"a\.exr: symlink loop"):
+            fn(tmp_path / "a.exr")
+        with pytest.raises(FileNotFoundError, match=r"dangling\.exr: broken symbolic link"):
+            fn(tmp_path / "dangling.exr")
+
+
+def test_write_exr_sets_the_mode_without_touching_the_umask(tmp_path, monkeypatch):
+    old = os.umask(0o027)
+    try:
+        def no_umask(mask):  # os.umask changes process-wide state: racy across threads
+            raise AssertionError(f"write_exr called os.umask({mask:#o})")
+
+        monkeypatch.setattr(os, "umask", no_umask)
+        tio.write_exr(tmp_path / "m.exr", torch.ones(3, 2, 4))
+        monkeypatch.undo()
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(tmp_path / "m.exr").st_mode) == 0o640
+    assert os.listdir(tmp_path) == ["m.exr"]
+
+
+def test_import_does_not_load_opencv_or_openexr():
+    code = ("import sys, torch_sh, torch_sh.io; "
+            "print(sorted({'cv2', 'OpenEXR'} & set(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "[]"
 
 
 # ---------------------------------------------------------------------------- frames

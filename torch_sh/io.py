@@ -13,18 +13,16 @@ Convention (library frame, DESIGN.md)
 
 from __future__ import annotations
 
+import errno
+import math
 import os
-import tempfile
+import secrets
+import stat
 from fractions import Fraction
 from pathlib import Path
 from typing import NamedTuple
 
-# OpenCV, not imageio, reads Radiance files: imageio's HDR reader goes through FreeImage,
-# a binary it downloads at run time, which is impossible offline and no pip dependency.
-# OpenCV's RGBE decoder handles the RLE scanlines correctly and ships in a wheel.
-import cv2
 import numpy as np
-import OpenEXR
 import torch
 from torch import Tensor
 
@@ -33,13 +31,31 @@ from ._checks import check_float_tensor
 
 __all__ = ["Image", "EnvMap", "LAYOUTS", "LATLONG_CONVENTIONS", "FRAMES", "read_exr",
            "write_exr", "read_hdr", "load_envmap", "frame_change", "latlong_to_library",
-           "cube_to_library", "tonemap", "write_png"]
+           "cube_to_library", "tonemap", "write_png", "MAX_PIXELS"]
 
 LAYOUTS = ("latlong", "angular", "cube")
 _EXR_ENVMAP = {0: "latlong", 1: "cube"}  # OpenEXR's Envmap enum (ImfEnvmap.h)
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
 _HALF_MAX = 65504.0
 _COLOUR = ("R", "G", "B", "A")
+#: Default cap on the pixels a reader allocates (16384 x 16384; 3.2 GB as RGB float32).
+MAX_PIXELS = 2**28
+
+
+def _cv2():
+    """OpenCV, imported on first use (``import torch_sh`` stays light). OpenCV, not
+    imageio, reads Radiance files: imageio's HDR reader goes through FreeImage, a binary
+    it downloads at run time; OpenCV's RGBE decoder ships in a wheel."""
+    import cv2
+
+    return cv2
+
+
+def _exr():
+    """The OpenEXR bindings, imported on first use."""
+    import OpenEXR
+
+    return OpenEXR
 
 
 class Image(NamedTuple):
@@ -61,11 +77,38 @@ class EnvMap(NamedTuple):
 
 def _existing_file(path) -> Path:
     p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: no such file")
-    if not p.is_file():
+    try:
+        mode = p.stat().st_mode
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise ValueError(f"{p}: symlink loop (too many levels of symbolic links)") from None
+        if e.errno not in (errno.ENOENT, errno.ENOTDIR):
+            raise
+        if p.is_symlink():
+            raise FileNotFoundError(f"{p}: broken symbolic link (to {os.readlink(p)!r}, "
+                                    "which does not exist)") from None
+        raise FileNotFoundError(f"{p}: no such file") from None
+    if not stat.S_ISREG(mode):
         raise ValueError(f"{p}: not a regular file")
     return p
+
+
+def _check_pixels(p: Path, what: str, w: int, h: int, max_pixels) -> None:
+    """Refuse to allocate a ``w x h`` image (``what``: its description) over ``max_pixels``."""
+    if max_pixels is not None and w * h > max_pixels:
+        raise ValueError(f"{p}: the header claims a {w} x {h} {what} ({w * h} pixels) in a "
+                         f"{p.stat().st_size}-byte file, more than max_pixels={max_pixels}; "
+                         "pass a larger max_pixels (or None) to read it anyway")
+
+
+def _check_max_pixels(max_pixels) -> None:
+    if max_pixels is None:
+        return
+    if isinstance(max_pixels, bool) or not isinstance(max_pixels, int):
+        raise TypeError(f"max_pixels must be a positive int or None, got "
+                        f"{type(max_pixels).__name__} {max_pixels!r}")
+    if max_pixels <= 0:
+        raise ValueError(f"max_pixels must be a positive int or None, got {max_pixels}")
 
 
 def _check_finite(pixels: Tensor, path: Path, allow_nonfinite: bool) -> Tensor:
@@ -81,34 +124,100 @@ def _check_finite(pixels: Tensor, path: Path, allow_nonfinite: bool) -> Tensor:
 
 
 # ---------------------------------------------------------------------------- OpenEXR
-def read_exr(path, *, allow_nonfinite: bool = False) -> Image:
+# Scanlines per chunk (ImfCompression.h); the others (DWAB, HTJ2K, ...) hold at most 256.
+_EXR_LINES = {"NO": 1, "RLE": 1, "ZIPS": 1, "ZIP": 16, "PXR24": 16, "PIZ": 32, "B44": 32,
+              "B44A": 32, "DWAA": 32}
+# Largest ratio of pixel bytes to compressed bytes: RLE stores up to 128 equal bytes in 2,
+# deflate (ZIP, ZIPS) up to 258 bytes in 2 bits (1032:1). Unlisted: no bound but the cap.
+_EXR_RATIO = {"NO": 1, "RLE": 64, "ZIPS": 1032, "ZIP": 1032}
+
+
+def _window(box) -> tuple[int, int, int, int]:
+    """An EXR box ``((x0, y0), (x1, y1))`` as ``(x0, y0, width, height)``."""
+    (x0, y0), (x1, y1) = box
+    return int(x0), int(y0), int(x1) - int(x0) + 1, int(y1) - int(y0) + 1
+
+
+def _exr_header(p: Path, max_pixels) -> tuple[dict, list]:
+    """Header and channel list of part 0, after checking the windows against the file."""
+    try:
+        with _exr().File(str(p), header_only=True) as f:
+            header = dict(f.header())
+    except Exception as e:  # the bindings raise RuntimeError for any unreadable file
+        raise ValueError(f"{p}: not a readable OpenEXR file ({e})") from e
+    channels = header.pop("channels")
+    _, _, w, h = _window(header["dataWindow"])
+    _, _, dw, dh = _window(header.get("displayWindow", header["dataWindow"]))
+    if min(w, h, dw, dh) <= 0:
+        raise ValueError(f"{p}: empty or inverted window (dataWindow {w} x {h}, "
+                         f"displayWindow {dw} x {dh})")
+    # Lower bound on the file: an offset (8 bytes) and a chunk header (>= 8) per chunk, and
+    # the pixel bytes (HALF, the smallest sample) over the compressor's largest ratio.
+    comp = getattr(header.get("compression"), "name", "").removesuffix("_COMPRESSION")
+    tiles = header.get("tiles")
+    if tiles is not None and header.get("type") == _exr().tiledimage:
+        chunks = math.ceil(w / max(tiles.xSize, 1)) * math.ceil(h / max(tiles.ySize, 1))
+    else:
+        chunks = math.ceil(h / _EXR_LINES.get(comp, 256))
+    raw = sum((w // c.xSampling) * (h // c.ySampling) * 2 for c in channels)
+    need = 16 * chunks + (raw // _EXR_RATIO[comp] if comp in _EXR_RATIO else 0)
+    size = p.stat().st_size
+    if size < need:
+        raise ValueError(f"{p}: the header claims a {w} x {h} data window ({w * h} pixels, "
+                         f"{len(channels)} channels, {comp or '?'} compression), which needs "
+                         f"at least {need} bytes, but the file holds only {size}")
+    _check_pixels(p, "data window", w, h, max_pixels)
+    _check_pixels(p, "display window", dw, dh, max_pixels)
+    return header, channels
+
+
+def read_exr(path, *, allow_nonfinite: bool = False, max_pixels: int | None = MAX_PIXELS
+             ) -> Image:
     """Read the first part of an OpenEXR file.
 
-    Returns ``Image(pixels (C, H, W) float32, channels, header)``. HALF, FLOAT and UINT
-    channels all become float32. Channel order: ``R, G, B, A`` (those present) first,
-    whatever the order in the file (files usually store ``B, G, R``), then the other
-    channels in file order, under their own names. ``header`` is the file's attribute
-    dict without ``"channels"`` (e.g. ``header.get("envmap")``, ``"dataWindow"``).
+    Returns ``Image(pixels (C, H, W) float32, channels, header)`` over the file's
+    ``displayWindow`` (H x W): pixels of the display window outside the ``dataWindow``
+    are 0 (every channel, alpha included) and data outside it (overscan) is cropped.
+    HALF, FLOAT and UINT channels all become float32. Channel order: ``R, G, B, A``
+    (those present) first, whatever the order in the file (files usually store
+    ``B, G, R``), then the other channels in file order, under their own names.
+    ``header`` is the file's attribute dict without ``"channels"`` (e.g.
+    ``header.get("envmap")``; ``"dataWindow"``, ``"displayWindow"`` as in the file).
+
+    The header's sizes are checked before any pixel is read: against the file size (a
+    lower bound on the bytes its chunks and compression need) and against
+    ``max_pixels`` (default :data:`MAX_PIXELS`; None for no cap).
 
     Raises FileNotFoundError for a missing file, ValueError for a file that is not a
-    readable OpenEXR image, has subsampled channels, or holds NaN/inf values (unless
+    readable OpenEXR image, claims more pixels than the file can hold (or than
+    ``max_pixels``), has subsampled channels, or holds NaN/inf values (unless
     ``allow_nonfinite``).
     """
     p = _existing_file(path)
+    _check_max_pixels(max_pixels)
+    header, _ = _exr_header(p, max_pixels)
     try:
-        with OpenEXR.File(str(p), separate_channels=True) as f:
-            header = {k: v for k, v in f.header().items() if k != "channels"}
+        with _exr().File(str(p), separate_channels=True) as f:
             planes = {name: ch.pixels for name, ch in f.channels().items()}
-    except Exception as e:  # the bindings raise RuntimeError for any unreadable file
+    except Exception as e:
         raise ValueError(f"{p}: not a readable OpenEXR file ({e})") from e
-    (x0, y0), (x1, y1) = header["dataWindow"]
-    shape = (int(y1 - y0 + 1), int(x1 - x0 + 1))
+    x0, y0, w, h = _window(header["dataWindow"])
+    vx0, vy0, vw, vh = _window(header.get("displayWindow", header["dataWindow"]))
     names = [c for c in _COLOUR if c in planes] + [c for c in planes if c not in _COLOUR]
     for name in names:
-        if planes[name].shape != shape:
+        if planes[name].shape != (h, w):
             raise ValueError(f"{p}: channel {name!r} has shape {planes[name].shape}, not the "
-                             f"data window's {shape} (subsampled channels are unsupported)")
-    pixels = torch.from_numpy(np.stack([planes[c].astype(np.float32) for c in names]))
+                             f"data window's {(h, w)} (subsampled channels are unsupported)")
+    data = np.stack([planes[c].astype(np.float32, copy=False) for c in names])
+    if (x0, y0, w, h) != (vx0, vy0, vw, vh):  # place the data window in the display window
+        out = np.zeros((len(names), vh, vw), np.float32)
+        ax, ay = max(x0, vx0), max(y0, vy0)
+        bx, by = min(x0 + w, vx0 + vw), min(y0 + h, vy0 + vh)
+        if ax < bx and ay < by:
+            out[:, ay - vy0:by - vy0, ax - vx0:bx - vx0] = data[:, ay - y0:by - y0,
+                                                               ax - x0:bx - x0]
+        data = out
+    pixels = torch.from_numpy(data)
     return Image(_check_finite(pixels, p, allow_nonfinite), names, header)
 
 
@@ -142,10 +251,14 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
             (the shape must be W == 2H, resp. H == 6W).
         header: extra attributes, e.g. ``{"comment": "..."}``, or a header returned by
             :func:`read_exr` for an image of the same size; ZIP compression unless
-            ``"compression"`` is given.
+            ``"compression"`` is given. The data and display windows are both the
+            image's extent, at the header's ``displayWindow`` origin when that window has
+            the image's size, else at (0, 0).
 
     The write is atomic: the file goes to a temporary name in the same folder and is
-    renamed over ``path`` only once complete, so a failure leaves no partial file.
+    renamed over ``path`` only once complete, so a failure leaves no partial file. The
+    file's mode is ``0o666`` less the process umask, applied by the kernel when the
+    temporary file is created (the umask is never changed, so threads are safe).
     """
     check_float_tensor(image, "image")
     if image.ndim == 2:
@@ -161,9 +274,14 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
     if len(set(names)) != c or not all(isinstance(n, str) and n for n in names):
         raise ValueError(f"channel_names must be unique non-empty strings, got {names}")
     _choice(pixel_type, ("float", "half"), "pixel_type")
+    OpenEXR = _exr()
     attrs = {"compression": OpenEXR.ZIP_COMPRESSION, **(header or {}),
              "type": OpenEXR.scanlineimage}
     attrs.pop("tiles", None)  # from a tiled file's header: this writer makes scanlines
+    x0, y0, dw, dh = _window(attrs.get("displayWindow", ((0, 0), (w - 1, h - 1))))
+    if (dw, dh) != (w, h):
+        x0 = y0 = 0
+    attrs["dataWindow"] = attrs["displayWindow"] = ((x0, y0), (x0 + w - 1, y0 + h - 1))
     if envmap is not None:
         _choice(envmap, ("latlong", "cube"), "envmap")
         _check_envmap_shape(envmap, h, w, f"write_exr({str(path)!r})")
@@ -178,12 +296,8 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
     channels = {n: np.ascontiguousarray(data[k]) for k, n in enumerate(names)}
 
     p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    os.close(fd)
+    tmp = _new_temp_file(p)
     try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; give it a normal mode
         OpenEXR.File(attrs, channels).write(tmp)
         os.replace(tmp, p)
     except BaseException:
@@ -192,26 +306,109 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
         raise
 
 
+def _new_temp_file(p: Path) -> str:
+    """Create an empty, new ``.{name}.{random}.tmp`` next to ``p`` with mode ``0o666``
+    (the kernel applies the umask, as for any new file) and return its name."""
+    for _ in range(100):
+        tmp = str(p.parent / f".{p.name}.{secrets.token_hex(6)}.tmp")
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{p}: could not create a new temporary file next to it")
+
+
 # ---------------------------------------------------------------------------- Radiance
-def _radiance_header(p: Path) -> dict:
-    """``KEY=VALUE`` lines of a Radiance header plus ``"resolution"`` (``-Y H +X W``)."""
-    with open(p, "rb") as f:
-        if not f.read(2) == b"#?":
-            raise ValueError(f"{p}: not a Radiance .hdr file (no '#?' signature)")
-        f.readline()
-        header = {}
-        for _ in range(256):  # a bounded header: no file of this kind has more lines
-            line = f.readline().strip().decode("latin-1")
-            if not line:
-                break
-            key, sep, value = line.partition("=")
-            if sep:
-                header[key.strip()] = value.strip()
-        header["resolution"] = f.readline().strip().decode("latin-1")
-    return header
+def _radiance_header(p: Path, data: bytes) -> tuple[dict, int]:
+    """``KEY=VALUE`` lines of a Radiance header plus ``"resolution"`` (``-Y H +X W``),
+    and the offset of the pixel data in ``data`` (the file's bytes)."""
+    if not data.startswith(b"#?"):
+        raise ValueError(f"{p}: not a Radiance .hdr file (no '#?' signature)")
+    pos, header = 0, {}
+
+    def line() -> str:
+        nonlocal pos
+        end = data.find(b"\n", pos)
+        end = len(data) if end < 0 else end
+        text, pos = data[pos:end].strip().decode("latin-1"), end + 1
+        return text
+
+    line()  # the '#?RADIANCE' signature line
+    for _ in range(256):  # a bounded header: no file of this kind has more lines
+        text = line()
+        if not text:
+            break
+        key, sep, value = text.partition("=")
+        if sep:
+            header[key.strip()] = value.strip()
+    header["resolution"] = line()
+    return header, min(pos, len(data))
 
 
-def read_hdr(path, *, allow_nonfinite: bool = False) -> Image:
+def _rle_scanlines(buf: bytes, pos: int, w: int, rows: int) -> tuple[int, int]:
+    """Walk up to ``rows`` new-style RLE scanlines of width ``w`` from ``buf[pos:]``
+    (a ``2, 2, W >> 8, W & 255`` marker, then 4 channels of runs ``128 + n, byte`` and
+    literals ``n, n bytes``, as Radiance and OpenCV read them). Returns the number of
+    complete, valid scanlines and the offset just after the last of them."""
+    n = len(buf)
+    for r in range(rows):
+        if pos + 4 > n or buf[pos] != 2 or buf[pos + 1] != 2 or (
+                buf[pos + 2] << 8 | buf[pos + 3]) != w:
+            return r, pos
+        q = pos + 4
+        for _ in range(4):
+            left = w
+            while left > 0:
+                if q >= n:
+                    return r, pos
+                c = buf[q]
+                if c > 128:
+                    c, q = c - 128, q + 2
+                else:
+                    q += 1 + c
+                if c == 0 or c > left:
+                    return r, pos
+                left -= c
+        if q > n:
+            return r, pos
+        pos = q
+    return rows, pos
+
+
+def _check_rgbe_data(p: Path, data: bytes, start: int, h: int, w: int, res: str) -> None:
+    """Check that the pixel data ``data[start:]`` holds exactly the ``h x w`` pixels the
+    header claims, before any decoding: flat RGBE (4 bytes a pixel) is checked by size;
+    RLE scanlines (widths 8 … 32767 whose first scanline starts ``2, 2``) are walked."""
+    have = len(data) - start
+    rle = 8 <= w <= 0x7FFF and have >= 4 and data[start] == 2 == data[start + 1] and not (
+        data[start + 2] & 0x80)
+    # fewest bytes the claimed image can take: RLE runs of 127 (2 bytes each), else flat
+    need = h * (4 + 8 * math.ceil(w / 127)) if 8 <= w <= 0x7FFF else h * w * 4
+    if have < need:
+        raise ValueError(f"{p}: the header claims a {w} x {h} image ('{res}'), which needs "
+                         f"at least {need} bytes of pixel data, but the file holds {have} "
+                         f"bytes of pixel data ({len(data)} bytes in all)")
+    if not rle:
+        if have != 4 * w * h:
+            raise ValueError(f"{p}: the header claims {w} x {h} pixels ('{res}'), "
+                             f"{4 * w * h} bytes of flat RGBE data, but the file holds "
+                             f"{have} bytes ({have / (4 * w):g} rows)")
+        return
+    rows, end = _rle_scanlines(data, start, w, h)
+    if rows < h:
+        raise ValueError(f"{p}: the header claims {h} rows ('{res}') but the file holds only "
+                         f"{rows} complete RLE scanlines (truncated or corrupt at byte {end})")
+    if end < len(data):
+        more, end2 = _rle_scanlines(data, end, w, (len(data) - end) // 4)
+        whole = f"; they are {more} more scanline(s): the file holds {h + more} rows" \
+            if more and end2 == len(data) else ""
+        raise ValueError(f"{p}: the header claims {h} rows ('{res}') but {len(data) - end} "
+                         f"bytes follow them{whole}")
+
+
+def read_hdr(path, *, allow_nonfinite: bool = False, max_pixels: int | None = MAX_PIXELS
+             ) -> Image:
     """Read a Radiance RGBE ``.hdr`` file (flat or RLE) with OpenCV.
 
     Returns ``Image(pixels (3, H, W) float32, ["R", "G", "B"], header)``; rows from the
@@ -224,15 +421,33 @@ def read_hdr(path, *, allow_nonfinite: bool = False) -> Image:
     centre of its quantisation bin, as in Radiance's own ``colr_color``. OpenCV returns
     ``mantissa·2^(e − 136)`` (and BGR order); the half step is added back from the
     exponent, recovered exactly from the largest channel (its mantissa is in [128, 255]).
+
+    Before decoding, the pixel data is checked against the header's size: it must hold
+    exactly H rows of W pixels (flat data by its size, RLE scanlines by walking them),
+    and ``W·H`` must not exceed ``max_pixels`` (default :data:`MAX_PIXELS`; None: no cap).
+    A mismatch is a ValueError giving the claimed size and what the file holds.
     """
     p = _existing_file(path)
-    header = _radiance_header(p)
+    _check_max_pixels(max_pixels)
+    data = p.read_bytes()
+    header, start = _radiance_header(p, data)
     res = header["resolution"].split()
     if len(res) != 4 or res[0] != "-Y" or res[2] != "+X":
         raise ValueError(f"{p}: unsupported Radiance orientation {header['resolution']!r} "
                          "(only '-Y H +X W' is read)")
-    bgr = cv2.imdecode(np.fromfile(p, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if bgr is None or bgr.dtype != np.float32 or bgr.ndim != 3 or bgr.shape[2] != 3:
+    if not (res[1].isdigit() and res[3].isdigit() and int(res[1]) > 0 and int(res[3]) > 0):
+        raise ValueError(f"{p}: bad Radiance resolution line {header['resolution']!r} "
+                         "(expected '-Y H +X W' with H, W > 0)")
+    h, w = int(res[1]), int(res[3])
+    _check_rgbe_data(p, data, start, h, w, header["resolution"])
+    _check_pixels(p, "image", w, h, max_pixels)
+    cv2 = _cv2()
+    try:
+        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:
+        raise ValueError(f"{p}: OpenCV could not decode it as a Radiance RGBE image "
+                         f"({str(e).strip()})") from e
+    if bgr is None or bgr.dtype != np.float32 or bgr.shape != (h, w, 3):
         raise ValueError(f"{p}: OpenCV could not decode it as a Radiance RGBE image")
     rgb = bgr[..., ::-1]
     peak = rgb.max(axis=-1, keepdims=True)
@@ -244,7 +459,7 @@ def read_hdr(path, *, allow_nonfinite: bool = False) -> Image:
 
 # ---------------------------------------------------------------------------- env maps
 def load_envmap(path, layout: str | None = None, *, convention: str | None = None,
-                allow_nonfinite: bool = False) -> EnvMap:
+                allow_nonfinite: bool = False, max_pixels: int | None = MAX_PIXELS) -> EnvMap:
     """Load an RGB environment map from an OpenEXR or Radiance file (told by content).
 
     Layout: the EXR ``envmap`` attribute when present (``ENVMAP_LATLONG`` = 0 →
@@ -267,9 +482,13 @@ def load_envmap(path, layout: str | None = None, *, convention: str | None = Non
           orientation and y-up frame, ImfEnvmap.h); with ``convention="openexr"`` it is
           resampled into the library's cube layout by :func:`cube_to_library`.
 
+    EXR files are read over their display window (:func:`read_exr`); ``max_pixels``
+    caps the pixels allocated (see :func:`read_exr`, :func:`read_hdr`).
+
     Raises FileNotFoundError (missing file) or ValueError naming the file: not an
-    OpenEXR/Radiance image, no R, G, B channels, unknown layout, wrong aspect for the
-    layout, NaN/inf pixels (unless ``allow_nonfinite``).
+    OpenEXR/Radiance image, a header claiming more pixels than the file holds (or than
+    ``max_pixels``), no R, G, B channels, unknown layout, wrong aspect for the layout,
+    NaN/inf pixels (unless ``allow_nonfinite``).
     """
     p = _existing_file(path)
     if layout is not None:
@@ -279,9 +498,9 @@ def load_envmap(path, layout: str | None = None, *, convention: str | None = Non
     with open(p, "rb") as f:
         magic = f.read(4)
     if magic == _EXR_MAGIC:
-        img = read_exr(p, allow_nonfinite=allow_nonfinite)
+        img = read_exr(p, allow_nonfinite=allow_nonfinite, max_pixels=max_pixels)
     elif magic[:2] == b"#?":
-        img = read_hdr(p, allow_nonfinite=allow_nonfinite)
+        img = read_hdr(p, allow_nonfinite=allow_nonfinite, max_pixels=max_pixels)
     else:
         raise ValueError(f"{p}: not an OpenEXR or Radiance .hdr image (magic bytes {magic!r})")
     if not all(c in img.channels for c in "RGB"):
@@ -470,13 +689,22 @@ def tonemap(image: Tensor, exposure: float = 1.0, method: str = "reinhard") -> T
 
 
 def write_png(path, image: Tensor, exposure: float = 1.0, method: str = "reinhard") -> None:
-    """Tonemap a linear ``(3, H, W)`` or ``(1, H, W)`` image and write an 8-bit sRGB PNG."""
+    """Tonemap a linear ``(3, H, W)`` or ``(1, H, W)`` image and write an 8-bit sRGB PNG
+    to ``path``, which must end in ``.png`` (any case)."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"{path}: expected a .png path, got "
+                         f"{repr(path.suffix) if path.suffix else 'no extension'}")
     check_float_tensor(image, "image")
     if image.ndim != 3 or image.shape[0] not in (1, 3):
         raise ValueError(f"image must have shape (3, H, W) or (1, H, W), got {tuple(image.shape)}")
     x = tonemap(image.detach().float().cpu(), exposure, method)
     arr = (x * 255 + 0.5).clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
     arr = arr[..., ::-1] if arr.shape[-1] == 3 else arr[..., 0]  # OpenCV writes BGR
-    path = Path(path)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(arr)):
+    cv2 = _cv2()
+    try:
+        ok = cv2.imwrite(str(path), np.ascontiguousarray(arr))
+    except cv2.error as e:
+        raise ValueError(f"{path}: could not write PNG ({str(e).strip()})") from e
+    if not ok:
         raise ValueError(f"{path}: could not write PNG")
