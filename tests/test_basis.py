@@ -8,7 +8,7 @@ from torch.autograd import gradcheck, gradgradcheck
 from tests.conftest import TOL, random_dirs
 from tests.oracle import sh_numpy as oracle
 from torch_sh import SphericalHarmonics, index_lm, lm_index, num_coeffs, sh_basis, sh_eval
-from torch_sh.basis import _solid_fast, _solid_reference
+from torch_sh.basis import _solid_fast, _solid_reference, normalize_dirs
 
 
 def band_scale(l):
@@ -276,3 +276,75 @@ def test_normalized_backward_equals_autograd_of_reference():
     (fast,) = torch.autograd.grad(sh_basis(d, 6), d, g)
     (ref,) = torch.autograd.grad(_solid_reference(normalize_dirs(d), 6), d, g)
     torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-10)
+
+
+# --------------------------------------------------------------------------- issue 11
+@pytest.mark.parametrize("dtype,scale,k", [(torch.float32, 1e-39, 130), (torch.float32, 1e-44, 146),
+                                           (torch.float64, 1e-310, 1030),
+                                           (torch.float64, 1e-320, 1062)])
+def test_subnormal_directions_values_and_gradients(dtype, scale, k):
+    """Subnormal vectors are ordinary directions: values and gradients (fast backward and
+    the double-backward path) match float64 at the exactly rescaled point ``d · 2^k``."""
+    d = torch.cat([torch.eye(3, dtype=torch.float64), random_dirs(5, seed=16)]).to(dtype) * scale
+    assert (d[d != 0].abs() < torch.finfo(dtype).tiny).all() and (d.abs().amax(1) > 0).all()
+    ref_d = d.double() * 2.0 ** (k // 2) * 2.0 ** (k - k // 2)
+    L = 3
+    # gradients ~ |g|/|d|: keep them below the dtype's max
+    g = torch.randn(d.shape[0], (L + 1) ** 2, dtype=torch.float64,
+                    generator=torch.Generator().manual_seed(0))
+    g = g * (1e-3 * scale / torch.finfo(dtype).tiny)
+    x = ref_d.clone().requires_grad_()
+    (ref_grad,) = torch.autograd.grad(sh_basis(x, L), x, g)
+    ref_grad = ref_grad * 2.0 ** (k // 2) * 2.0 ** (k - k // 2)  # chain rule of d · 2^k
+    tol = TOL[dtype] * 10
+    torch.testing.assert_close(normalize_dirs(d).double(), normalize_dirs(ref_d), rtol=0, atol=tol)
+    x = d.clone().requires_grad_()
+    Y = sh_basis(x, L)
+    torch.testing.assert_close(Y.double(), sh_basis(ref_d, L), rtol=0, atol=tol)
+    assert torch.equal(Y[:3].detach(), sh_basis(torch.eye(3, dtype=dtype), L))  # axes: exact
+    for create_graph in (False, True):
+        (grad,) = torch.autograd.grad(sh_basis(x, L), x, g.to(dtype), create_graph=create_graph)
+        assert torch.isfinite(grad).all()
+        torch.testing.assert_close(grad.double(), ref_grad, rtol=tol,
+                                   atol=tol * float(ref_grad.abs().max()))
+
+
+def test_scratch_is_sized_by_the_directions_given():
+    """One direction at l_max 600 (float64, K = 361201) allocates O(K), not a (K, 256)
+    scratch (740 MB before): the peak RSS of a fresh process grows by < 150 MB."""
+    import subprocess
+    import sys
+
+    code = ("import resource, torch\n"
+            "from torch_sh import sh_basis\n"
+            "torch.set_num_threads(1)\n"
+            "sh_basis(torch.tensor([[0.3, 0.4, 0.866]], dtype=torch.float64), 8)\n"
+            "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+            "d = torch.tensor([[0.3, 0.4, 0.866]], dtype=torch.float64, requires_grad=True)\n"
+            "Y = sh_basis(d, 600)\n"
+            "Y.sum().backward()\n"
+            "assert bool(Y.isfinite().all()) and bool(d.grad.isfinite().all())\n"
+            "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert float(res.stdout) < 150, f"peak RSS grew by {float(res.stdout):.0f} MB"
+
+
+def test_memory_budget_is_checked_before_allocating(monkeypatch):
+    import torch_sh.basis as basis
+
+    monkeypatch.setattr(basis, "MEMORY_BUDGET", 1 << 20)  # 1 MiB
+    d = random_dirs(1000, seed=17)
+    with pytest.raises(MemoryError, match=r"l_max=8 for 1000 directions .* GiB.*"
+                                          r"pass at most \d+ directions per call"):
+        sh_basis(d, 8)
+    n = int(str(pytest.raises(MemoryError, sh_basis, d, 8).value).split("at most ")[1].split()[0])
+    assert 0 < n < 1000
+    sh_basis(d[:n], 8)                                             # the advice works
+    with pytest.raises(MemoryError):
+        sh_basis(d[:n + 1], 8)
+    with pytest.raises(MemoryError, match="lower l_max"):
+        sh_basis(d[:1], 400)                                       # K alone is over
+    with torch.no_grad():  # a given out= is not counted: only the scratch
+        sh_basis(d, 8, out=torch.empty(1000, 81, dtype=torch.float64))

@@ -40,9 +40,14 @@ __all__ = ["num_coeffs", "lm_index", "index_lm", "normalize_dirs", "sh_basis", "
            "SphericalHarmonics"]
 
 Y00 = 0.5 / math.sqrt(math.pi)
-# Scratch budget of the chunked forward: a (K, n) block of this many elements (~8 MB in
-# float32) stays cache-friendly and bounds temporary memory for any N.
+# Scratch of the chunked kernels: a (K, n) block of this many elements (~8 MB in float32)
+# stays cache-friendly; n is at least _MIN_CHUNK directions (rows of a high band are
+# long anyway) and never more than the call has.
 _CHUNK_ELEMENTS = 1 << 21
+_MIN_CHUNK = 64
+#: Bytes one :func:`sh_basis` call may allocate (result, scratch and, with autograd, the
+#: backward's scratch), checked before anything is allocated: above it, MemoryError.
+MEMORY_BUDGET = 8 << 30
 
 
 # ----------------------------------------------------------------------------- indexing
@@ -100,19 +105,32 @@ def _tables_as(l_max: int, dtype: torch.dtype, device: torch.device):
 
 
 # ----------------------------------------------------------------------------- kernels
+def _pow2_factors(big: Tensor) -> tuple[Tensor, Tensor]:
+    """Two powers of two whose product is ``2^-e``, ``e`` the exponent of ``big``
+    (``big = f·2^e``, ``f ∈ [½, 1)``; 1 where ``big`` is 0). Each factor is finite in
+    ``big``'s dtype (``2^-e`` itself is not for subnormal ``big``: 2^149 in float32), so
+    ``v · s1 · s2`` is exact and brings the largest component of ``v`` to ``[½, 1)``."""
+    e = torch.frexp(big).exponent
+    half = torch.div(e, 2, rounding_mode="floor")
+    one = torch.ones_like(big)
+    return torch.ldexp(one, -half), torch.ldexp(one, half - e)
+
+
 def normalize_dirs(dirs: Tensor) -> Tensor:
     """Unit vectors ``dirs / |dirs|``, robust to scale: ``(*, 3) → (*, 3)``.
 
-    The vector is first scaled by the power of two nearest its largest component (exact),
-    so inputs of size 1e-30 or 1e30 neither underflow nor overflow in float32, and then
+    The vector is first scaled by the power of two nearest its largest component (exact,
+    as two finite factors), so inputs of any finite size — 1e-30, 1e30, subnormal
+    (1e-39 in float32, 1e-310 in float64) — neither underflow nor overflow, and then
     divided by its correctly rounded length (≈ 1 ulp; ``rsqrt`` would cost a few). A zero
     vector maps to the zero vector with zero gradient; a row with NaN or ±inf gives a NaN
     row (that row only).
     """
     big = dirs.detach().abs().amax(-1, keepdim=True)
-    # dirs · 2^-e by a float factor: exact, and differentiable (ldexp's own backward
+    # dirs · 2^-e by float factors: exact, and differentiable (ldexp's own backward
     # rounds 2^-e to 0 for integer exponents in torch 2.13)
-    u = dirs * torch.ldexp(torch.ones_like(big), -torch.frexp(big).exponent)
+    s1, s2 = _pow2_factors(big)
+    u = dirs * s1 * s2
     n2 = (u * u).sum(-1, keepdim=True)
     n2 = n2 + (n2 - n2)  # an infinite component makes the whole row NaN
     zero = n2 == 0  # NaN compares unequal, so NaN rows stay NaN
@@ -161,22 +179,22 @@ def _phase_rows(x: Tensor, y: Tensor, L: int, phase: Tensor) -> Tensor:
 
 def _unit_rows(v: Tensor, normalize: bool):
     """Chunk ``(n, 3)`` → contiguous rows ``x, y, z`` (unit if ``normalize``) and ``r²``,
-    plus ``1/|v|`` (0 for a zero vector) for the backward pass.
+    plus the factors ``(f1, f2)`` with ``1/|v| = f1 · f2`` (0 for a zero vector), each
+    finite, for the backward pass (``1/|v|`` itself overflows for subnormal ``v``).
 
     Scale-robust and ≈ 1 ulp, as :func:`normalize_dirs`.
     """
     x, y, z = (c.contiguous() for c in v.unbind(1))  # ~5× faster than v.T.contiguous()
     if not normalize:
         return x, y, z, x * x + y * y + z * z, None
-    e = -torch.frexp(torch.maximum(torch.maximum(x.abs(), y.abs()), z.abs())).exponent
-    scale = torch.ldexp(torch.ones_like(x), e)  # 2^e: one ldexp, then exact products
-    x, y, z = x * scale, y * scale, z * scale
+    s1, s2 = _pow2_factors(torch.maximum(torch.maximum(x.abs(), y.abs()), z.abs()))
+    x, y, z = x * s1 * s2, y * s1 * s2, z * s1 * s2
     n2 = x * x + y * y + z * z
     n2 = n2 + (n2 - n2)  # an infinite component makes the whole row NaN
     zero = n2 == 0  # NaN compares unequal, so NaN rows stay NaN
     length = torch.where(zero, 1, n2).sqrt()
     x, y, z = x / length, y / length, z / length
-    inv_norm = torch.where(zero, 0, scale / length)  # 1/|v|
+    inv_norm = (torch.where(zero, 0, s1), s2 / length)  # 1/|v| = s1 · s2 / |v·s1·s2|
     return x, y, z, torch.where(zero, 0, 1).to(n2.dtype), inv_norm
 
 
@@ -208,8 +226,33 @@ def _legendre_rows(z: Tensor, r2: Tensor, L: int, buf: Tensor, phase: Tensor | N
 
 
 def _chunks(N: int, K: int):
-    chunk = max(256, min(N, _CHUNK_ELEMENTS // K))
+    chunk = min(N, max(_MIN_CHUNK, _CHUNK_ELEMENTS // K))
     return chunk, [(i0, min(chunk, N - i0)) for i0 in range(0, N, chunk)]
+
+
+def _check_memory(N: int, l_max: int, dtype: torch.dtype, result: bool, backward: bool) -> None:
+    """MemoryError, before any allocation, if the call would need more than
+    :data:`MEMORY_BUDGET` bytes: the ``(N, K)`` result (unless given), the ``(K, n)``
+    scratch and phase rows of a chunk, and with ``backward`` the backward's two blocks."""
+    K = (l_max + 1) ** 2
+    item = torch.empty((), dtype=dtype).element_size()
+
+    def need(n: int) -> int:
+        scratch = (K + 2 * l_max + 1) * (_chunks(n, K)[0] if n else 0)
+        return item * (n * K * result + scratch + backward * (2 * scratch))
+
+    total = need(N)
+    if total > MEMORY_BUDGET:
+        lo, hi = 0, N  # the most directions per call within the budget (need grows with n)
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            lo, hi = (mid, hi) if need(mid) <= MEMORY_BUDGET else (lo, mid - 1)
+        way = f"pass at most {lo} directions per call" if lo else "lower l_max"
+        raise MemoryError(
+            f"sh_basis at l_max={l_max} for {N} directions ({dtype}) needs about "
+            f"{total / 2**30:.2f} GiB (result and scratch), more than "
+            f"torch_sh.basis.MEMORY_BUDGET = {MEMORY_BUDGET / 2**30:.2f} GiB: {way}, "
+            "or raise the budget")
 
 
 @torch.no_grad()
@@ -309,7 +352,8 @@ def _solid_backward_fast(xyz: Tensor, l_max: int, grad_out: Tensor, normalize: b
         gx, gy, gz = t2x - x * t1, t2y - y * t1, t3
         if normalize:
             radial = gx * x + gy * y + gz * z
-            gx, gy, gz = ((g - radial * c) * inv_norm for g, c in ((gx, x), (gy, y), (gz, z)))
+            f1, f2 = inv_norm  # one factor at a time: 0 stays 0, a genuine overflow is ±inf
+            gx, gy, gz = ((g - radial * c) * f1 * f2 for g, c in ((gx, x), (gy, y), (gz, z)))
         grad[i0:i0 + n] = torch.stack([gx, gy, gz], 1)
     return grad
 
@@ -372,8 +416,11 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
         if torch.is_grad_enabled() and flat.requires_grad:
             raise RuntimeError("sh_basis(out=...) does not support autograd; "
                                "call it under torch.no_grad() or without out=")
+        _check_memory(flat.shape[0], l_max, dirs.dtype, False, False)
         _solid_fast(flat, l_max, out.view(-1, K), normalize)
         return out
+    _check_memory(flat.shape[0], l_max, dirs.dtype, True,
+                  torch.is_grad_enabled() and flat.requires_grad)
     return restore(_SolidHarmonics.apply(flat, l_max, normalize))
 
 
