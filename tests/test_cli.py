@@ -1,12 +1,23 @@
-"""Smoke tests of every torch-sh subcommand on tiny inputs, and its error paths."""
+"""The torch-sh command line on tiny inputs: every subcommand, its outputs and error paths.
 
+Error contract: a user mistake ends with exit code 2 and one line on stderr, and a failed
+run leaves the folder tree exactly as it found it.
+"""
+
+import io
 import json
+import math
+import os
+import pickle
+import sys
 
+import cv2
 import pytest
 import torch
 
+from torch_sh import cli
 from torch_sh.cli import main
-from torch_sh.io import write_exr
+from torch_sh.io import read_exr, write_exr
 from torch_sh.scenes import procedural_sky, sphere_scene
 
 
@@ -17,12 +28,65 @@ def sky_exr(tmp_path):
     return p
 
 
+def _sunny(H):
+    """A lat-long sky whose sun rings: its truncated SH go negative."""
+    return procedural_sky(H, 2 * H, sun_intensity=3e3, sun_sharpness=60.0)
+
+
+def _probe(S):
+    """A square (angular-probe) map without an envmap attribute: smooth, positive."""
+    t = torch.linspace(0, math.pi, S)
+    return 1 + 0.5 * torch.stack([torch.sin(t)[:, None] * torch.cos(t)[None, :],
+                                  torch.cos(t)[:, None] ** 2 + 0 * t, torch.sin(t)[None, :]
+                                  + 0 * t[:, None]])
+
+
+def _gbuffer_pt(path, batch=1, scale=None):
+    """A tiny sphere G-buffer ``(batch, C, 12, 20)`` saved as .pt; item b's albedo is
+    multiplied by ``scale[b]``."""
+    s = sphere_scene(12, 20)
+    albedo = s["albedo"].repeat(batch, 1, 1, 1)
+    if scale is not None:
+        albedo = albedo * torch.tensor(scale)[:, None, None, None]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"normal": s["normal"].repeat(batch, 1, 1, 1), "albedo": albedo}, path)
+    return path
+
+
+def _run(argv, capsys):
+    """(exit code, stdout, stderr) of main(argv), argparse's exits included."""
+    capsys.readouterr()
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _tree(root):
+    """Every file and folder under root, with file sizes: a snapshot to compare."""
+    return {(str(p.relative_to(root)), p.stat().st_size if p.is_file() else -1)
+            for p in root.rglob("*")}
+
+
+def _one_line_error(code, err, *needles):
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+# ----------------------------------------------------------------------------- happy paths
 def test_demo(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--width", "48", "--height", "32",
-                 "--env-height", "32", "--l-max", "4"]) == 0
-    out = capsys.readouterr().out
+    code, out, _ = _run(["demo", "--out", tmp_path, "--width", "48", "--height", "32",
+                         "--env-height", "32", "--l-max", "4"], capsys)
+    assert code == 0
     assert "ShadingPlan" in out and "Y00" in out
-    for name in ("sky.exr", "sky.png", "irradiance.exr", "relit.exr", "relit.png"):
+    for name in ("sky.exr", "sky.png", "irradiance.exr", "irradiance.png", "relit.exr",
+                 "relit.png"):
         assert (tmp_path / name).is_file()
 
 
@@ -37,7 +101,7 @@ def test_project(sky_exr, tmp_path):
 
 def test_irradiance(sky_exr, tmp_path):
     assert main(["irradiance", str(sky_exr), "--height", "8", "--out", str(tmp_path / "e")]) == 0
-    assert (tmp_path / "e.irradiance.exr").is_file()
+    assert read_exr(tmp_path / "e.irradiance.exr").pixels.shape == (3, 8, 16)
 
 
 def test_relight_pt_and_exr(sky_exr, tmp_path):
@@ -49,29 +113,8 @@ def test_relight_pt_and_exr(sky_exr, tmp_path):
     assert main(["relight", str(tmp_path / "g.pt"), str(tmp_path / "g.exr"), "--envmap",
                  str(sky_exr), str(sky_exr), "--out", str(tmp_path / "o"), "--quiet"]) == 0
     # the same stems twice: outputs get distinct names, none is overwritten
-    assert len(list((tmp_path / "o").glob("*.exr"))) == 4
-
-
-@pytest.mark.parametrize("argv, needle", [
-    (["project", "missing.exr"], "missing.exr"),
-    (["irradiance", "{sky}", "--layout", "angular"], "angular"),
-    (["relight", "{bad}", "--envmap", "{sky}"], "N.x"),
-])
-def test_errors_are_one_line(argv, needle, sky_exr, tmp_path, capsys):
-    bad = tmp_path / "bad.exr"
-    write_exr(bad, torch.ones(3, 4, 4))
-    argv = [a.format(sky=sky_exr, bad=bad) for a in argv]
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err
-
-
-def test_help_on_every_subcommand(capsys):
-    for sub in ("demo", "project", "irradiance", "relight", "bench"):
-        with pytest.raises(SystemExit) as e:
-            main([sub, "--help"])
-        assert e.value.code == 0
-    assert "usage" in capsys.readouterr().out
+    exrs = sorted(str(p.relative_to(tmp_path / "o")) for p in (tmp_path / "o").rglob("*.exr"))
+    assert exrs == ["sky-1/g-1.exr", "sky-1/g-2.exr", "sky-2/g-1.exr", "sky-2/g-2.exr"]
 
 
 def test_relight_glossy_exr(sky_exr, tmp_path, capsys):
@@ -85,21 +128,9 @@ def test_relight_glossy_exr(sky_exr, tmp_path, capsys):
                  "phong:20", "--l-max", "4", "--out", str(out), "--quiet"]) == 0
     assert main(["relight", str(tmp_path / "g.exr"), "--envmap", str(sky_exr), "--out",
                  str(tmp_path / "d"), "--quiet"]) == 0
-    from torch_sh.io import read_exr
-
-    glossy = read_exr(out / "g__sky.exr").pixels
-    diffuse = read_exr(tmp_path / "d" / "g__sky.exr").pixels
+    glossy = read_exr(out / "sky" / "g.exr").pixels
+    diffuse = read_exr(tmp_path / "d" / "sky" / "g.exr").pixels
     assert (glossy - diffuse).abs().max() > 0 and (glossy >= diffuse - 1e-6).all()
-    # a BRDF without specular/view channels, or a malformed --brdf: one line, exit 2
-    write_exr(tmp_path / "n.exr", torch.cat([s["normal"][0], s["albedo"][0]]),
-              names[:6])
-    capsys.readouterr()
-    assert main(["relight", str(tmp_path / "n.exr"), "--envmap", str(sky_exr), "--brdf",
-                 "ggx:0.5", "--out", str(out)]) == 2
-    assert "V.x" in capsys.readouterr().err
-    assert main(["relight", str(tmp_path / "g.exr"), "--envmap", str(sky_exr), "--brdf",
-                 "mirror", "--out", str(out)]) == 2
-    assert "phong:VALUE" in capsys.readouterr().err
 
 
 def test_bench_runs_scripts_and_writes_the_report(tmp_path, capsys):
@@ -108,10 +139,367 @@ def test_bench_runs_scripts_and_writes_the_report(tmp_path, capsys):
     (d / "fast.py").write_text("import sys\nprint('| l_max | ms |')\n"
                                "print('--quick' in sys.argv)\n")
     (d / "_helper.py").write_text("raise SystemExit('helpers are not benchmarks')\n")
-    assert main(["bench", "--dir", str(d), "--quick", "--out", str(tmp_path / "r")]) == 0
+    code, out, _ = _run(["bench", "--dir", d, "--quick", "--out", tmp_path / "r"], capsys)
+    assert code == 0
     report = (tmp_path / "r" / "REPORT.md").read_text()
     assert "## fast" in report and "| l_max | ms |" in report and "True" in report
+    assert "1 script(s)" in out.splitlines()[-1] and "per script" in out.splitlines()[-1]
     (d / "broken.py").write_text("raise SystemExit(3)\n")
-    assert main(["bench", "--dir", str(d), "--out", str(tmp_path / "r")]) == 2
-    assert "broken.py" in capsys.readouterr().err
-    assert main(["bench", "--dir", str(d), "--only", "nothing"]) == 2
+    code, _, err = _run(["bench", "--dir", d, "--out", tmp_path / "r", "--overwrite"], capsys)
+    _one_line_error(code, err, "broken.py")
+    code, _, err = _run(["bench", "--dir", d, "--only", "nothing", "--out", tmp_path / "q"],
+                        capsys)
+    _one_line_error(code, err, "nothing")
+    assert not (tmp_path / "q").exists()
+
+
+# ----------------------------------------------------------------------------- 11.12 names
+@pytest.mark.parametrize("gbuffers, maps", [
+    (["d1/a.pt", "d2/a.pt", "a_1.pt"], ["m.exr"]),
+    (["x__y.pt", "x.pt"], ["z.exr", "y__z.exr"]),
+    (["A.pt", "a.pt"], ["s.exr", "S.exr"]),  # case-insensitive file systems
+])
+def test_relight_every_render_gets_its_own_file(gbuffers, maps, tmp_path, capsys):
+    for i, g in enumerate(gbuffers):
+        _gbuffer_pt(tmp_path / g, scale=[1.0 / (i + 1)])
+    for m in maps:
+        write_exr(tmp_path / m, procedural_sky(8, 16), envmap="latlong")
+    out = tmp_path / "o"
+    code, _, err = _run(["relight", *[tmp_path / g for g in gbuffers], "--envmap",
+                         *[tmp_path / m for m in maps], "--out", out], capsys)
+    assert code == 0, err
+    exrs = sorted(out.rglob("*.exr"))
+    assert len(exrs) == len(gbuffers) * len(maps)
+    assert len({str(p).casefold() for p in exrs}) == len(exrs)
+    assert len(list(out.rglob("*.png"))) == len(exrs)
+    # G-buffer i has albedo / (i + 1): each file holds its own render
+    means = sorted(float(read_exr(p).pixels.mean()) for p in exrs)
+    assert len({round(m, 6) for m in means}) == len(gbuffers)
+
+
+def test_plan_outputs_refuses_two_outputs_on_one_file(tmp_path):
+    with pytest.raises(cli.UserError, match="both"):
+        cli._plan_outputs([tmp_path / "a.exr", tmp_path / "b.exr", tmp_path / "A.exr"], False)
+    assert not any(tmp_path.iterdir())
+
+
+# ----------------------------------------------------------------------------- 11.13 ints
+@pytest.mark.parametrize("argv, option", [
+    (["demo", "--width", "0"], "--width"),
+    (["demo", "--height", "-3"], "--height"),
+    (["demo", "--env-height", "4"], "--env-height"),
+    (["demo", "--l-max", "1"], "--l-max"),
+    (["project", "{sky}", "--l-max", "-1"], "--l-max"),
+    (["project", "{sky}", "--l-max", "two"], "--l-max"),
+    (["irradiance", "{sky}", "--height", "0"], "--height"),
+    (["relight", "{g}", "--envmap", "{sky}", "--l-max", "-1"], "--l-max"),
+    (["relight", "{g}", "--envmap", "{sky}", "--tolerance", "0"], "--tolerance"),
+])
+def test_numeric_options_are_usage_errors(argv, option, sky_exr, tmp_path, capsys,
+                                          monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    g = _gbuffer_pt(tmp_path / "g.pt")
+    before = _tree(tmp_path)
+    code, _, err = _run([a.format(sky=sky_exr, g=g) for a in argv], capsys)
+    _one_line_error(code, err, option)
+    assert _tree(tmp_path) == before
+
+
+# ----------------------------------------------------------------------------- 11.14 l_max
+@pytest.mark.parametrize("argv", [
+    ["project", "{sky}", "--l-max", "1000", "--out", "{tmp}/p"],
+    ["demo", "--l-max", "1000", "--env-height", "32", "--width", "8", "--height", "8",
+     "--out", "{tmp}/demo"],
+])
+def test_l_max_the_map_cannot_hold_is_refused_up_front(argv, sky_exr, tmp_path, capsys):
+    before = _tree(tmp_path)
+    code, _, err = _run([a.format(sky=sky_exr, tmp=tmp_path) for a in argv], capsys)
+    _one_line_error(code, err, "--l-max 1000", "resolves l <")
+    assert _tree(tmp_path) == before
+
+
+def test_l_max_over_the_memory_budget_is_refused_with_the_estimate(sky_exr, tmp_path,
+                                                                    capsys, monkeypatch):
+    monkeypatch.setattr(cli, "_available_memory", lambda: 10_000)
+    before = _tree(tmp_path)
+    code, _, err = _run(["project", sky_exr, "--l-max", "4", "--out", tmp_path / "p"], capsys)
+    line = _one_line_error(code, err, "memory", "smaller --l-max")
+    assert "KiB" in line or "MiB" in line
+    code, _, err = _run(["demo", "--l-max", "4", "--env-height", "32", "--out",
+                         tmp_path / "d"], capsys)
+    _one_line_error(code, err, "memory")
+    assert _tree(tmp_path) == before
+
+
+def test_l_max_above_the_map_resolution_gets_a_note(sky_exr, tmp_path, capsys):
+    code, _, err = _run(["project", sky_exr, "--l-max", "8", "--out", tmp_path / "p"], capsys)
+    assert code == 0 and "resolves about l < 8" in err
+
+
+# ----------------------------------------------------------------------------- 11.18 errors
+def test_relight_batched_pt_gbuffer_writes_one_render_per_item(sky_exr, tmp_path, capsys):
+    g = _gbuffer_pt(tmp_path / "g.pt", batch=2, scale=[1.0, 0.5])
+    code, _, err = _run(["relight", g, "--envmap", sky_exr, "--out", tmp_path / "o"], capsys)
+    assert code == 0, err
+    a = read_exr(tmp_path / "o" / "sky" / "g_b0.exr").pixels
+    b = read_exr(tmp_path / "o" / "sky" / "g_b1.exr").pixels
+    assert torch.allclose(b, 0.5 * a, rtol=1e-5, atol=1e-7) and a.max() > 0
+
+
+def _setup_failure(kind, tmp_path, sky_exr):
+    """argv of a run that must fail, and a word its message must hold."""
+    g = _gbuffer_pt(tmp_path / "g.pt")
+    if kind == "out_is_a_file":
+        (tmp_path / "taken").write_text("x")
+        return ["relight", g, "--envmap", sky_exr, "--out", tmp_path / "taken"], "taken"
+    if kind == "parent_is_a_file":
+        (tmp_path / "f.txt").write_text("x")
+        return ["irradiance", sky_exr, "--out", tmp_path / "f.txt" / "e"], "f.txt"
+    if kind == "output_is_a_folder":
+        (tmp_path / "o" / "sky" / "g.png").mkdir(parents=True)
+        return ["relight", g, "--envmap", sky_exr, "--out", tmp_path / "o"], "g.png"
+    if kind == "garbage_pt":
+        (tmp_path / "bad.pt").write_bytes(b"garbage" * 10)
+        return ["relight", tmp_path / "bad.pt", "--envmap", sky_exr, "--out",
+                tmp_path / "o"], "bad.pt"
+    if kind == "pt_not_tensors":
+        torch.save({"normal": [1, 2, 3]}, tmp_path / "list.pt")
+        return ["relight", tmp_path / "list.pt", "--envmap", sky_exr, "--out",
+                tmp_path / "o"], "normal"
+    if kind == "pt_batch_mismatch":
+        s = sphere_scene(12, 20)
+        torch.save({"normal": s["normal"].repeat(2, 1, 1, 1), "albedo": s["albedo"]},
+                   tmp_path / "mix.pt")
+        return ["relight", tmp_path / "mix.pt", "--envmap", sky_exr, "--out",
+                tmp_path / "o"], "mix.pt"
+    if kind == "bad_brdf":
+        return ["relight", g, "--envmap", sky_exr, "--brdf", "mirror", "--out",
+                tmp_path / "o"], "phong:VALUE"
+    if kind == "brdf_without_channels":
+        return ["relight", g, "--envmap", sky_exr, "--brdf", "ggx:0.5", "--out",
+                tmp_path / "o"], "V.x"
+    if kind == "missing_map":
+        return ["project", tmp_path / "missing.exr", "--out", tmp_path / "o/"], "missing.exr"
+    if kind == "gbuffer_without_normals":
+        write_exr(tmp_path / "bad.exr", torch.ones(3, 4, 4))
+        return ["relight", tmp_path / "bad.exr", "--envmap", sky_exr, "--out",
+                tmp_path / "o"], "N.x"
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize("kind", ["out_is_a_file", "parent_is_a_file", "output_is_a_folder",
+                                  "garbage_pt", "pt_not_tensors", "pt_batch_mismatch",
+                                  "bad_brdf", "brdf_without_channels", "missing_map",
+                                  "gbuffer_without_normals"])
+def test_failures_are_one_line_and_leave_nothing_behind(kind, sky_exr, tmp_path, capsys):
+    argv, needle = _setup_failure(kind, tmp_path, sky_exr)
+    before = _tree(tmp_path)
+    code, _, err = _run(argv, capsys)
+    line = _one_line_error(code, err, needle)
+    assert ".tmp" not in line  # no temporary file name leaks into the message
+    assert _tree(tmp_path) == before
+
+
+def test_unwritable_folder_is_refused_before_writing(sky_exr, tmp_path, capsys, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real = os.access
+    monkeypatch.setattr(cli.os, "access", lambda p, mode: real(p, mode)
+                        and os.path.realpath(p) != str(locked.resolve()))
+    code, _, err = _run(["project", sky_exr, "--l-max", "2", "--out", locked / "sub" / "s"],
+                        capsys)
+    _one_line_error(code, err, "locked", "not writable")
+    assert not any(locked.iterdir())
+
+
+def test_a_failure_while_writing_removes_what_the_run_wrote(sky_exr, tmp_path, capsys,
+                                                            monkeypatch):
+    import torch_sh.io
+
+    g = _gbuffer_pt(tmp_path / "g.pt", batch=2)
+    calls = []
+    real = torch_sh.io.write_png
+
+    def flaky(path, *a, **k):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(torch_sh.io, "write_png", flaky)
+    before = _tree(tmp_path)
+    code, _, err = _run(["relight", g, "--envmap", sky_exr, "--out", tmp_path / "o" / "p"],
+                        capsys)
+    _one_line_error(code, err, "No space left")
+    assert len(calls) == 2 and _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("exc", [OSError(5, "Input/output error"), pickle.UnpicklingError("x"),
+                                 MemoryError(), RuntimeError("DefaultCPUAllocator: can't "
+                                                             "allocate memory: 1 GB")])
+def test_expected_exceptions_are_one_line(exc, sky_exr, capsys, monkeypatch):
+    def boom(args):
+        raise exc
+
+    monkeypatch.setattr(cli, "cmd_project", boom)
+    code, _, err = _run(["project", sky_exr], capsys)
+    _one_line_error(code, err, "torch-sh project:")
+
+
+def test_unexpected_exceptions_keep_their_traceback(sky_exr, monkeypatch):
+    def boom(args):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(cli, "cmd_project", boom)
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["project", str(sky_exr)])
+
+
+# ----------------------------------------------------------------------------- 12.3 layouts
+def test_per_map_layouts_and_square_maps(sky_exr, tmp_path, capsys):
+    g = _gbuffer_pt(tmp_path / "g.pt")
+    probe = tmp_path / "probe.exr"
+    write_exr(probe, _probe(16))  # square, no envmap attribute
+    colon = tmp_path / "c:sky.exr"            # a ':' in the name that is not a layout
+    colon.write_bytes(sky_exr.read_bytes())
+    code, _, err = _run(["relight", g, "--envmap", f"{probe}:angular", colon, "--out",
+                         tmp_path / "o", "--quiet"], capsys)
+    assert code == 0 and err == "", err
+    assert {p.parent.name for p in (tmp_path / "o").rglob("g.exr")} == {"probe", "c:sky"}
+    # a square map without a layout: read as an angular probe, with a one-line note
+    code, _, err = _run(["project", probe, "--l-max", "2", "--out", tmp_path / "p"], capsys)
+    assert code == 0 and len(err.strip().splitlines()) == 1 and "angular" in err
+    # a layout the file contradicts: the message names the CLI's words, not Python's
+    code, _, err = _run(["project", f"{sky_exr}:angular", "--out", tmp_path / "q"], capsys)
+    line = _one_line_error(code, err, "sky.exr:angular")
+    assert "layout=" not in line
+    code, _, err = _run(["irradiance", sky_exr, "--layout", "angular"], capsys)
+    assert "--layout angular" in _one_line_error(code, err)
+    odd = tmp_path / "odd.exr"
+    write_exr(odd, torch.ones(3, 8, 24))
+    code, _, err = _run(["project", odd], capsys)
+    line = _one_line_error(code, err, "--layout", ":LAYOUT")
+    assert "layout=" not in line
+
+
+# ----------------------------------------------------------------------------- 12.4 previews
+def _panels(png):
+    img = cv2.imread(str(png))
+    h, w = img.shape[:2]
+    assert w % 3 == 0
+    return h, [img[:, i * w // 3:(i + 1) * w // 3] for i in range(3)]
+
+
+def test_project_preview_original_reconstruction_error(tmp_path, capsys):
+    probe = tmp_path / "probe.exr"
+    img = _probe(16)
+    img[:, :4, :4] = 5.0  # a bright corner that the probe's disk does not hold
+    write_exr(probe, img)
+    code, out, _ = _run(["project", f"{probe}:angular", "--l-max", "3", "--out",
+                         tmp_path / "p"], capsys)
+    assert code == 0
+    h, (orig, recon, err) = _panels(tmp_path / "p.sh.png")
+    assert h == 16 and orig.shape[1] == 16
+    assert (orig != recon).any() and orig[:2, :2].max() > recon[:2, :2].max()
+    assert "auto window" in out and "pixels negative" in out
+
+
+def test_project_preview_window_dering(tmp_path, capsys):
+    write_exr(tmp_path / "sun.exr", _sunny(16), envmap="latlong")
+    code, out, _ = _run(["project", tmp_path / "sun.exr", "--l-max", "4", "--window", "none",
+                         "--out", tmp_path / "a"], capsys)
+    neg_plain = int(out.split("no window): ")[1].split(" of ")[0])
+    code, out, _ = _run(["project", tmp_path / "sun.exr", "--l-max", "4", "--out",
+                         tmp_path / "b"], capsys)
+    assert neg_plain > 0 and "auto window" in out and "): 0 of 512 pixels negative" in out
+
+
+def test_irradiance_is_nonnegative_by_default_and_exact_says_when_negative(tmp_path, capsys):
+    write_exr(tmp_path / "sun.exr", _sunny(16), envmap="latlong")
+    code, _, err = _run(["irradiance", tmp_path / "sun.exr", "--height", "16", "--out",
+                         tmp_path / "n"], capsys)
+    assert code == 0 and err == ""
+    assert read_exr(tmp_path / "n.irradiance.exr").pixels.min() >= 0
+    code, _, err = _run(["irradiance", tmp_path / "sun.exr", "--height", "16", "--window",
+                         "exact", "--out", tmp_path / "x"], capsys)
+    E = read_exr(tmp_path / "x.irradiance.exr").pixels
+    assert code == 0 and E.min() < 0
+    assert "negative" in err and f"{float(E.min()):.3g}" in err and "%" in err
+
+
+# ----------------------------------------------------------------------------- 12.5 outputs
+def test_out_folder_and_stem(sky_exr, tmp_path, capsys):
+    code, out, _ = _run(["project", sky_exr, "--l-max", "1", "--out", f"{tmp_path}/new/"],
+                        capsys)
+    assert code == 0 and (tmp_path / "new" / "sky.sh.pt").is_file()
+    code, _, _ = _run(["irradiance", sky_exr, "--height", "4", "--out", tmp_path / "new"],
+                      capsys)  # an existing folder
+    assert code == 0 and (tmp_path / "new" / "sky.irradiance.exr").is_file()
+    code, _, _ = _run(["project", sky_exr, "--l-max", "1", "--out", tmp_path / "a" / "b" / "s"],
+                      capsys)  # a stem: its parents are created
+    assert code == 0 and (tmp_path / "a" / "b" / "s.sh.json").is_file()
+
+
+@pytest.mark.parametrize("argv, first", [
+    (["project", "{sky}", "--l-max", "1", "--out", "{tmp}/p"], "p.sh.pt"),
+    (["irradiance", "{sky}", "--height", "4", "--out", "{tmp}/p"], "p.irradiance.exr"),
+    (["relight", "{g}", "--envmap", "{sky}", "--out", "{tmp}/p"], "g.exr"),
+])
+def test_existing_outputs_are_kept_unless_overwrite(argv, first, sky_exr, tmp_path, capsys):
+    g = _gbuffer_pt(tmp_path / "g.pt")
+    argv = [a.format(sky=sky_exr, tmp=tmp_path, g=g) for a in argv]
+    assert _run(argv, capsys)[0] == 0
+    stale = next(p for p in (tmp_path / "p").parent.rglob("*") if p.name == first)
+    stale.write_bytes(b"keep me")
+    before = _tree(tmp_path)
+    code, _, err = _run(argv, capsys)
+    _one_line_error(code, err, first, "--overwrite")
+    assert _tree(tmp_path) == before
+    assert _run(argv + ["--overwrite"], capsys)[0] == 0
+    assert stale.read_bytes() != b"keep me"
+
+
+def test_demo_refuses_to_overwrite_before_computing(tmp_path, capsys):
+    (tmp_path / "relit.png").write_bytes(b"keep me")
+    code, out, err = _run(["demo", "--out", tmp_path], capsys)
+    _one_line_error(code, err, "relit.png", "--overwrite")
+    assert out == "" and sorted(p.name for p in tmp_path.iterdir()) == ["relit.png"]
+
+
+# ----------------------------------------------------------------------------- 12.8 progress
+class _TTY(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_relight_progress_bar_and_summary(sky_exr, tmp_path, capsys, monkeypatch):
+    g = _gbuffer_pt(tmp_path / "g.pt", batch=3)
+    tty = _TTY()
+    monkeypatch.setattr(sys, "stderr", tty)
+    assert main(["relight", str(g), "--envmap", str(sky_exr), "--out", str(tmp_path / "o")]) == 0
+    assert "3/3" in tty.getvalue()
+    summary = capsys.readouterr().out.strip().splitlines()
+    assert len(summary) == 1 and "3 render(s)" in summary[0] and "per render" in summary[0]
+    assert str(tmp_path / "o") in summary[0]
+    tty = _TTY()
+    monkeypatch.setattr(sys, "stderr", tty)
+    assert main(["relight", str(g), "--envmap", str(sky_exr), "--out", str(tmp_path / "q"),
+                 "--quiet"]) == 0
+    assert tty.getvalue() == ""
+
+
+# ----------------------------------------------------------------------------- help
+def test_help_on_every_subcommand_shows_defaults(capsys):
+    parser = cli.build_parser()
+    subs = next(a for a in parser._actions if a.dest == "command").choices
+    assert set(subs) == {"demo", "project", "irradiance", "relight", "bench"}
+    for name, sub in subs.items():
+        with pytest.raises(SystemExit) as e:
+            main([name, "--help"])
+        assert e.value.code == 0
+        text = " ".join(capsys.readouterr().out.split())
+        for action in sub._actions:
+            if action.option_strings and action.default not in (None, False, "==SUPPRESS=="):
+                assert f"(default: {action.default})" in text, (name, action.dest)
+            elif action.option_strings and action.default is None and not action.required:
+                assert "default" in (action.help or ""), (name, action.dest)

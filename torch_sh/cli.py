@@ -1,9 +1,24 @@
 """The ``torch-sh`` command line (also ``python -m torch_sh``).
 
 Subcommands: ``demo`` (built-in sky and scene, no files needed), ``project MAP``,
-``irradiance MAP``, ``relight GBUFFER... --envmap MAP...``, ``bench``. User mistakes
-(missing file, wrong layout, mismatched channels) end with one line on stderr and exit
-code 2, never a traceback.
+``irradiance MAP``, ``relight GBUFFER... --envmap MAP...``, ``bench``.
+
+Contract (tested in ``tests/test_cli.py``):
+
+* A user mistake (bad option value, missing or unreadable file, an order the map cannot
+  hold or memory cannot fit, an unsafe output) ends with one line on stderr and exit
+  code 2, never a traceback; unexpected exceptions keep theirs.
+* A map is ``PATH`` or ``PATH:LAYOUT`` (LAYOUT one of latlong, angular, cube; any other
+  ``:`` is part of the path); ``--layout`` is the default for maps without a suffix. A
+  square map without a layout is read as an angular light probe, with a note.
+* Outputs: every input and output is checked before the first folder or byte is written
+  (:func:`_plan_outputs`). ``--out`` ending in ``/`` or naming an existing folder is a
+  folder; missing parents are created; existing files are kept unless ``--overwrite``.
+  A run that fails anyway removes the files and folders it created.
+
+New subcommands reuse :func:`_load_map`, :func:`_out_stem`, :func:`_plan_outputs` (then
+``with plan:`` around the writes), :func:`_int_arg`, :func:`_check_order`,
+:func:`_check_memory`, :func:`_progress` and :class:`UserError`.
 """
 
 from __future__ import annotations
@@ -11,18 +26,283 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import pickle
+import re
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import torch
 
 __all__ = ["main"]
 
+LAYOUTS = ("latlong", "angular", "cube")
+_PREVIEW_ROWS = 256      # preview panels are at most this tall (cube faces: half)
+_PIXEL_BYTES = 1024      # generous per-pixel memory of the demo's shading (~300 B measured)
+
 
 class UserError(Exception):
     """A mistake in the command's input: reported as one line, exit code 2."""
+
+
+# ----------------------------------------------------------------------------- messages
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _note(message: str) -> None:
+    print(f"torch-sh: note: {message}", file=sys.stderr)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Library warnings as one line on stderr (instead of file:line and source)."""
+    print(f"torch-sh: warning: {_first_line(Warning(message))}", file=sys.stderr)
+
+
+def _size(nbytes: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if nbytes < 1024 or unit == "TiB":
+            return f"{nbytes:.0f} {unit}" if unit == "B" else f"{nbytes:.1f} {unit}"
+        nbytes /= 1024
+    return ""
+
+
+def _progress(items, desc: str, quiet: bool, total: int | None = None):
+    """A tqdm bar on stderr (off with ``--quiet``, and where stderr is not a terminal)."""
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, total=total, unit="item", disable=True if quiet else None,
+                file=sys.stderr)
+
+
+# ----------------------------------------------------------------------------- options
+def _int_arg(lo: int, hi: int | None = None):
+    """argparse ``type`` for an int in ``[lo, hi]``: anything else is a usage error."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo or (hi is not None and value > hi):
+            bound = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+            raise argparse.ArgumentTypeError(f"must be an integer {bound}, got {value}")
+        return value
+    return parse
+
+
+def _fraction(text: str) -> float:
+    """argparse ``type`` for a float in (0, 1)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {value:g}")
+    return value
+
+
+# ----------------------------------------------------------------------------- resources
+def _available_memory() -> int | None:
+    """Bytes of memory available now (Linux MemAvailable, else free pages), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _check_memory(nbytes: int, what: str, way_out: str) -> None:
+    """Refuse a job whose estimated memory exceeds 80 % of what is available."""
+    avail = _available_memory()
+    if avail is not None and nbytes > 0.8 * avail:
+        raise UserError(f"{what} needs about {_size(nbytes)} of memory, {_size(avail)} is "
+                        f"available; {way_out}")
+
+
+def _sh_table_bytes(l_max: int, rows: int) -> int:
+    """Memory of the float64 lat-long SH tables of ``rows`` rows at ``l_max``: the basis and
+    Legendre tables ``(rows, (l_max+1)²)`` and their temporaries (3x, measured ~2x)."""
+    return 3 * 8 * (l_max + 1) ** 2 * rows
+
+
+def _order_limits(layout: str, shape) -> tuple[int, int]:
+    """(resolved, aliased) SH orders of a map: with ``n`` pixels per π of polar angle
+    (lat-long H rows; angular S/2; cube 2S), it resolves about ``l < n/2`` and every
+    ``l >= n`` is beyond its Nyquist limit."""
+    S = int(shape[-2])
+    n = {"latlong": S, "angular": S // 2, "cube": 2 * S}[layout]
+    return n // 2, n
+
+
+def _check_order(l_max: int, layout: str, shape, what: str, flag: str = "--l-max",
+                 more: str = "a larger map") -> None:
+    """Refuse ``l_max`` beyond the map's Nyquist limit; note when beyond what it resolves."""
+    res, nyq = _order_limits(layout, shape)
+    desc = f"{what} ({shape[-1]}x{shape[-2]} {layout})"
+    if l_max >= nyq:
+        fix = f"use {flag} {res - 1} or less, or {more}" if res >= 1 else f"use {more}"
+        raise UserError(f"{flag} {l_max} is beyond what {desc} can hold: it resolves l < "
+                        f"{res} and aliases every l >= {nyq}; {fix}")
+    if l_max >= res:
+        _note(f"{flag} {l_max}: {desc} resolves about l < {res}; the bands above are "
+              f"mostly aliasing")
+
+
+# ----------------------------------------------------------------------------- maps
+def _split_layout(text: str) -> tuple[str, str | None]:
+    """``PATH:LAYOUT`` → (PATH, LAYOUT); a text without a layout suffix (or naming an
+    existing file) → (text, None). Only the layout names count as suffixes, so
+    ``C:\\maps\\a.hdr`` stays a path."""
+    head, sep, tail = text.rpartition(":")
+    if sep and tail in LAYOUTS and not Path(text).is_file():
+        return head, tail
+    return text, None
+
+
+def _rephrase(message: str, where: str | None) -> str:
+    """A library message in the CLI's words: ``--layout X`` / ``MAP:X``, not ``layout=``."""
+    message = re.sub(r"pass layout=.*$", f"give it as MAP:LAYOUT or with --layout "
+                     f"({', '.join(LAYOUTS)})", message)
+    return re.sub(r"layout=('?)(\w+)\1", where if where else r"layout \2", message)
+
+
+def _load_map(text: str, default_layout: str | None):
+    """Load ``PATH[:LAYOUT]`` → (pixels float32, layout, path). Square maps without a
+    layout are angular probes (with a note); errors are UserErrors in CLI words."""
+    from .io import load_envmap
+
+    path, layout = _split_layout(text)
+    given = layout or default_layout
+    where = None if given is None else f"{path}:{layout}" if layout else f"--layout {given}"
+    try:
+        env = load_envmap(path, given)
+    except FileNotFoundError as e:
+        hint = ""
+        if ":" in text and not Path(path).exists() and re.fullmatch(r"\w+", text.rsplit(":", 1)[1]):
+            hint = f" (a layout suffix is one of {', '.join(LAYOUTS)})"
+        raise UserError(f"{_first_line(e)}{hint}") from None
+    except ValueError as e:
+        if given is not None:
+            raise UserError(_rephrase(_first_line(e), where)) from None
+        try:  # a square map is the one case the file cannot tell: an angular probe
+            env = load_envmap(path, "angular")
+        except (ValueError, OSError):
+            raise UserError(_rephrase(_first_line(e), None)) from None
+        _note(f"{path}: a square map, read as an angular light probe (write "
+              f"{path}:angular or --layout angular to say so)")
+    return env.pixels, env.layout, path
+
+
+# ----------------------------------------------------------------------------- outputs
+class _Outputs:
+    """Output files checked by :func:`_plan_outputs`. ``with plan:`` creates the missing
+    folders and, if the block raises, removes the files and folders this run created
+    (files that existed before are never removed)."""
+
+    def __init__(self, files: list[Path], folders: list[Path]):
+        self.files, self.folders = files, folders
+        self._new = [f for f in files if not f.exists()]
+        self._made: list[Path] = []
+
+    def __enter__(self) -> _Outputs:
+        try:
+            for d in self.folders:
+                d.mkdir()
+                self._made.append(d)
+        except BaseException:
+            self._undo()
+            raise
+        return self
+
+    def __exit__(self, kind, exc, tb) -> bool:
+        if kind is not None and issubclass(kind, Exception):
+            self._undo()
+        return False
+
+    def _undo(self) -> None:
+        for f in self._new:
+            try:
+                f.unlink()
+            except OSError:
+                pass
+        for d in reversed(self._made):
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+
+
+def _plan_outputs(paths, overwrite: bool) -> _Outputs:
+    """Check every planned output before anything is written: no two on one file (case
+    folded, for case-insensitive file systems), none on a folder, none over an existing
+    file without ``overwrite``, and each in a folder that exists and is writable or can
+    be created (its nearest existing ancestor is a writable folder). Returns the plan;
+    nothing is created until ``with plan:``."""
+    files = [Path(p) for p in paths]
+    seen: dict[str, Path] = {}
+    for f in files:
+        key = os.path.normcase(os.path.abspath(f)).casefold()
+        if key in seen:
+            raise UserError(f"two outputs would both be written to {f} ({seen[key]} and {f})")
+        seen[key] = f
+    folders: list[Path] = []
+    checked: set[Path] = set()
+    for f in files:
+        if f.is_dir():
+            raise UserError(f"{f}: a folder is in the way of this output file; remove it or "
+                            f"choose another --out")
+        if (f.exists() or f.is_symlink()) and not overwrite:
+            raise UserError(f"{f} exists; pass --overwrite to replace it")
+        d, missing = f.parent, []
+        while d not in checked and not d.exists() and d != d.parent:
+            missing.append(d)
+            d = d.parent
+        if d not in checked:
+            if not d.is_dir():
+                raise UserError(f"{d}: not a folder, so {f} cannot be written")
+            if not os.access(d, os.W_OK | os.X_OK):
+                raise UserError(f"{d}: not writable, so {f} cannot be written")
+            checked.add(d)
+        for m in reversed(missing):
+            if m not in checked:
+                folders.append(m)
+                checked.add(m)
+    return _Outputs(files, folders)
+
+
+def _out_stem(out: str | None, source: str) -> Path:
+    """The stem a one-input command's outputs extend (``STEM.sh.pt``, ...): beside the
+    input by default; inside ``--out`` when it ends in ``/`` or is an existing folder
+    (then with the input's stem); else ``--out`` itself."""
+    src = Path(source)
+    if out is None:
+        return src.with_suffix("")
+    if out.endswith(("/", os.sep)) or Path(out).is_dir():
+        return Path(out) / src.stem
+    return Path(out)
+
+
+def _unique_names(names: list[str]) -> list[str]:
+    """Names made distinct (case folded): every name shared by several entries gets
+    ``-N``, N its 1-based position, repeated until none is shared."""
+    names = list(names)
+    for _ in range(len(names) + 1):
+        keys = [n.casefold() for n in names]
+        shared = {i for i, k in enumerate(keys) if keys.count(k) > 1}
+        if not shared:
+            return names
+        names = [f"{n}-{i + 1}" if i in shared else n for i, n in enumerate(names)]
+    return [str(i + 1) for i in range(len(names))]  # unreachable in practice
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -36,21 +316,6 @@ def _timed(fn, repeats: int = 3):
     return out, sorted(times)[len(times) // 2]
 
 
-def _load_map(path: str, layout: str | None):
-    from .io import load_envmap
-
-    env = load_envmap(path, layout)
-    return env.pixels.double(), env.layout
-
-
-def _side_by_side(a, b):
-    """Two ``(3, H, W)`` images next to each other (b resized to a's height)."""
-    if b.shape[1:] != a.shape[1:]:
-        b = torch.nn.functional.interpolate(b[None], size=a.shape[1:], mode="bilinear",
-                                            align_corners=False)[0]
-    return torch.cat([a, b], 2)
-
-
 def _auto_exposure(img) -> float:
     """Exposure putting the median of the lit pixels at about 0.18 (mid grey)."""
     lum = img.mean(0)
@@ -59,6 +324,10 @@ def _auto_exposure(img) -> float:
 
 
 # ----------------------------------------------------------------------------- demo
+_DEMO_FILES = ("sky.exr", "sky.png", "irradiance.exr", "irradiance.png", "relit.exr",
+               "relit.png")
+
+
 def cmd_demo(args) -> int:
     from . import sh_basis
     from .brdf import GGX, Phong
@@ -68,8 +337,15 @@ def cmd_demo(args) -> int:
     from .scenes import procedural_sky, random_bandlimited, sphere_scene
     from .shading import DeferredShader, GBuffer
 
+    H = args.env_height
+    _check_order(args.l_max, "latlong", (3, H, 2 * H), "the procedural sky",
+                 more="a larger --env-height")
+    _check_memory(_sh_table_bytes(args.l_max, H), f"--l-max {args.l_max} on a {2 * H}x{H} "
+                  "sky", "use a smaller --l-max or --env-height")
+    _check_memory(args.width * args.height * _PIXEL_BYTES,
+                  f"a {args.width}x{args.height} scene", "use a smaller --width/--height")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    outputs = _plan_outputs([out / n for n in _DEMO_FILES], args.overwrite)
     torch.manual_seed(0)
 
     print("1. Real SH (no Condon-Shortley phase, z up) at a few directions:")
@@ -82,11 +358,10 @@ def cmd_demo(args) -> int:
 
     print("\n2. Projection round trip of a band-limited environment (l_max = 8):")
     c = random_bandlimited(8)
-    for H in (32, 64, 128):
-        back = project_latlong(render_latlong(c, H, 2 * H), 8)
-        print(f"   {H:4d}x{2 * H:<4d} lat-long: max |c - P(R(c))| = {(back - c).abs().max():.2e}")
+    for h in (32, 64, 128):
+        back = project_latlong(render_latlong(c, h, 2 * h), 8)
+        print(f"   {h:4d}x{2 * h:<4d} lat-long: max |c - P(R(c))| = {(back - c).abs().max():.2e}")
 
-    H = args.env_height
     # a sun ~4° wide at 3e3 × the sky: HDR, yet resolvable by l ≈ 8–12 highlights
     sky = procedural_sky(H, 2 * H, torch.float64, sun_intensity=3e3, sun_sharpness=400.0)
     print(f"\n3. Procedural HDR sky {H}x{2 * H}: sky ~{sky[:, : H // 3].median():.2f}, "
@@ -97,10 +372,6 @@ def cmd_demo(args) -> int:
     E = render_latlong(irradiance(coeffs, 2, window="nonnegative"), H, 2 * H)
     print(f"   9-term irradiance min/max: exact {E_exact.min():.3g}/{E_exact.max():.3g} "
           f"(the sun's negative ring), nonnegative window {E.min():.3g}/{E.max():.3g}")
-    write_exr(out / "sky.exr", sky.float(), envmap="latlong")
-    write_png(out / "sky.png", sky.float(), exposure=0.8)
-    write_exr(out / "irradiance.exr", E.float(), envmap="latlong")
-    write_png(out / "irradiance.png", (E / math.pi).float(), exposure=0.8)
 
     scene = sphere_scene(args.height, args.width, torch.float32)
     gb = GBuffer(normal=scene["normal"], albedo=scene["albedo"], mask=scene["mask"],
@@ -125,33 +396,105 @@ def cmd_demo(args) -> int:
     print(f"   relight {args.width}x{args.height}: diffuse + specular {t_shade:.1f} ms, "
           f"diffuse only {t_diffuse:.1f} ms; work done: {shader.stats}")
     print(f"   output min {float(img.min()):.3g} (never negative), max {float(img.max()):.3g}")
-    write_exr(out / "relit.exr", img[0])
-    write_png(out / "relit.png", img[0], exposure=_auto_exposure(img[0]))
-    print(f"\nWrote {', '.join(sorted(p.name for p in out.iterdir()))} to {out}/")
+    with outputs:  # everything computed: only now is anything written
+        write_exr(out / "sky.exr", sky.float(), envmap="latlong")
+        write_png(out / "sky.png", sky.float(), exposure=0.8)
+        write_exr(out / "irradiance.exr", E.float(), envmap="latlong")
+        write_png(out / "irradiance.png", (E / math.pi).float(), exposure=0.8)
+        write_exr(out / "relit.exr", img[0])
+        write_png(out / "relit.png", img[0], exposure=_auto_exposure(img[0]))
+    print(f"\nWrote {', '.join(_DEMO_FILES)} to {out}/")
     return 0
 
 
 # ----------------------------------------------------------------------------- project
+def _strip(faces):
+    """Cube faces ``(6, C, S, S)`` side by side: ``(C, S, 6S)``."""
+    return torch.cat(list(faces.unbind(0)), -1)
+
+
+def _preview(pixels, layout: str, coeffs, kind: str):
+    """``original | reconstruction | signed error`` of a projection, in the map's own
+    layout at most :data:`_PREVIEW_ROWS` tall; the reconstruction windowed by ``kind``
+    (``"auto"``: the weakest Laplacian window that does not ring negative). Returns the
+    ``(3, h, 3w)`` image and a caption naming the window and the negative pixels."""
+    from .projection import angular_directions, render_angular, render_cubemap, render_latlong
+    from .window import dering_lambda, window
+
+    name = f"{kind} window"
+    if kind == "none":
+        cw, name = coeffs, "no window"
+    elif kind == "auto":
+        try:
+            lam = dering_lambda(coeffs, target="radiance")
+            cw, name = window(coeffs, "laplacian", lam=lam), \
+                f"auto window, Laplacian lambda {float(lam):.3g}"
+        except ValueError as e:  # e.g. negative radiance: no window makes it non-negative
+            cw, name = coeffs, f"no window ({_first_line(e)})"
+    else:
+        cw = window(coeffs, kind)
+    pool = torch.nn.functional.adaptive_avg_pool2d
+    S = pixels.shape[-2]
+    inside = None
+    if layout == "latlong":
+        h = min(S, _PREVIEW_ROWS)
+        orig = pixels if h == S else pool(pixels[None], (h, 2 * h))[0]
+
+        def render(c):
+            return render_latlong(c, h, 2 * h)
+    elif layout == "angular":
+        h = min(S, _PREVIEW_ROWS)
+        orig = pixels if h == S else pool(pixels[None], (h, h))[0]
+        inside = angular_directions(h)[1]
+
+        def render(c):
+            return render_angular(c, h)
+    else:
+        h = min(S, _PREVIEW_ROWS // 2)
+        orig = _strip(pixels if h == S else pool(pixels, (h, h)))
+
+        def render(c):
+            return _strip(render_cubemap(c, h))
+    if inside is None:
+        inside = torch.ones(orig.shape[-2:], dtype=torch.bool)
+    recon, plain = render(cw), render(coeffs)
+    neg, neg_plain = (int(((r < 0).any(0) & inside).sum()) for r in (recon, plain))
+    err = (recon - orig).mean(0)
+    signed = torch.stack([err.clamp(min=0), torch.zeros_like(err), (-err).clamp(min=0)])
+    caption = (f"original | reconstruction ({name}): {neg} of {int(inside.sum())} pixels "
+               f"negative ({neg_plain} unwindowed) | signed error (red +, blue -)")
+    return torch.cat([orig, recon, signed], -1), caption
+
+
 def cmd_project(args) -> int:
     from .io import write_png
-    from .projection import project_envmap, render_latlong
+    from .projection import project_envmap
 
-    pixels, layout = _load_map(args.map, args.layout)
+    pixels, layout, path = _load_map(args.map, args.layout)
+    _check_order(args.l_max, layout, pixels.shape, path)
+    if layout == "latlong":  # the projection's tables and the preview's
+        rows = pixels.shape[-2] + min(pixels.shape[-2], _PREVIEW_ROWS)
+        _check_memory(_sh_table_bytes(args.l_max, rows), f"--l-max {args.l_max} on {path}",
+                      "use a smaller --l-max")
+    stem = _out_stem(args.out, path)
+    files = [Path(f"{stem}.sh.{ext}") for ext in ("pt", "json", "png")]
+    outputs = _plan_outputs(files, args.overwrite)
+    pixels = pixels.double()
     coeffs = project_envmap(pixels, layout, args.l_max)
-    stem = Path(args.out) if args.out else Path(args.map).with_suffix("")
-    torch.save({"coeffs": coeffs.float(), "l_max": args.l_max, "layout": layout,
-                "source": str(args.map)}, f"{stem}.sh.pt")
-    Path(f"{stem}.sh.json").write_text(json.dumps(
-        {"l_max": args.l_max, "source": str(args.map), "layout": layout,
-         "convention": "real orthonormal SH, no Condon-Shortley phase, z up, i = l(l+1)+m",
-         "coeffs": [[round(v, 7) for v in ch] for ch in coeffs.tolist()]}, indent=1))
-    H = 128 if layout != "latlong" else pixels.shape[-2]
-    recon = render_latlong(coeffs, H, 2 * H).float()
-    orig = pixels.float() if layout == "latlong" else recon
-    write_png(f"{stem}.sh.png", _side_by_side(orig, recon), exposure=_auto_exposure(orig))
-    print(f"{args.map}: {layout}, l_max={args.l_max}, L00 = "
+    preview, caption = _preview(pixels, layout, coeffs, args.window)
+    with outputs:
+        torch.save({"coeffs": coeffs.float(), "l_max": args.l_max, "layout": layout,
+                    "source": str(path)}, files[0])
+        files[1].write_text(json.dumps(
+            {"l_max": args.l_max, "source": str(path), "layout": layout,
+             "convention": "real orthonormal SH, no Condon-Shortley phase, z up, "
+                           "i = l(l+1)+m",
+             "coeffs": [[round(v, 7) for v in ch] for ch in coeffs.tolist()]}, indent=1))
+        write_png(files[2], preview.float(), exposure=_auto_exposure(pixels.float()))
+    print(f"{path}: {layout}, l_max={args.l_max}, L00 = "
           + ", ".join(f"{v:.4g}" for v in coeffs[:, 0].tolist())
-          + f" -> {stem}.sh.pt, {stem}.sh.json, {stem}.sh.png")
+          + f" -> {files[0]}, {files[1]}, {files[2]}")
+    print(f"preview {files[2]}: {caption}")
     return 0
 
 
@@ -161,14 +504,25 @@ def cmd_irradiance(args) -> int:
     from .io import write_exr, write_png
     from .projection import project_envmap, render_latlong
 
-    pixels, layout = _load_map(args.map, args.layout)
-    coeffs = project_envmap(pixels, layout, 2)
-    E = render_latlong(irradiance(coeffs, 2, window=args.window), args.height, 2 * args.height)
-    stem = Path(args.out) if args.out else Path(args.map).with_suffix("")
-    write_exr(f"{stem}.irradiance.exr", E.float(), envmap="latlong")
-    write_png(f"{stem}.irradiance.png", (E / math.pi).float(), exposure=_auto_exposure(E))
-    print(f"{args.map}: irradiance {args.height}x{2 * args.height} -> "
-          f"{stem}.irradiance.exr, {stem}.irradiance.png")
+    pixels, layout, path = _load_map(args.map, args.layout)
+    _check_order(2, layout, pixels.shape, path, flag="order")
+    H = args.height
+    _check_memory(4 * 8 * 3 * H * 2 * H, f"a {2 * H}x{H} irradiance map",
+                  "use a smaller --height")
+    stem = _out_stem(args.out, path)
+    files = [Path(f"{stem}.irradiance.{ext}") for ext in ("exr", "png")]
+    outputs = _plan_outputs(files, args.overwrite)
+    coeffs = project_envmap(pixels.double(), layout, 2)
+    kernel = None if args.window == "exact" else args.window
+    E = render_latlong(irradiance(coeffs, 2, window=kernel), H, 2 * H)
+    if args.window == "exact" and float(E.min()) < 0:
+        frac = float((E < 0).any(0).double().mean())
+        _note(f"the exact clamped-cosine irradiance goes negative: min {float(E.min()):.3g}, "
+              f"{100 * frac:.1f}% of the pixels (the default --window nonnegative does not)")
+    with outputs:
+        write_exr(files[0], E.float(), envmap="latlong")
+        write_png(files[1], (E / math.pi).float(), exposure=_auto_exposure(E))
+    print(f"{path}: irradiance {2 * H}x{H} ({args.window} kernel) -> {files[0]}, {files[1]}")
     return 0
 
 
@@ -193,7 +547,31 @@ def _parse_brdf(text: str | None):
     try:
         return kinds[name](float(value))
     except ValueError as e:
-        raise UserError(f"--brdf {text}: {e}") from None
+        raise UserError(f"--brdf {text}: {_first_line(e)}") from None
+
+
+def _read_pt(p: Path) -> dict:
+    """A .pt G-buffer: a dict of ``(B, C, H, W)`` or ``(C, H, W)`` tensors with 'normal'."""
+    try:
+        data = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # UnpicklingError, RuntimeError (not a zip), EOFError, ...
+        raise UserError(f"{p}: not a readable .pt file of tensors ({type(e).__name__})") from None
+    if not isinstance(data, dict) or "normal" not in data:
+        raise UserError(f"{p}: expected a dict of (B, C, H, W) tensors with 'normal', got "
+                        f"{type(data).__name__}" + (f" with keys {sorted(map(str, data))}"
+                                                    if isinstance(data, dict) else ""))
+    out = {}
+    for k, v in data.items():
+        if k not in _GBUFFER_FIELDS:
+            continue
+        if not isinstance(v, torch.Tensor) or v.ndim not in (3, 4):
+            got = f"shape {tuple(v.shape)}" if isinstance(v, torch.Tensor) else type(v).__name__
+            raise UserError(f"{p}: {k!r} must be a (B, C, H, W) or (C, H, W) tensor, got {got}")
+        v = v if v.ndim == 4 else v[None]
+        if v.is_floating_point() and v.dtype not in (torch.float32, torch.float64):
+            v = v.float()  # half / bfloat16 files shade in float32
+        out[k] = v
+    return out
 
 
 def _load_gbuffer(path: str):
@@ -203,11 +581,8 @@ def _load_gbuffer(path: str):
     p = Path(path)
     if not p.is_file():
         raise UserError(f"{path}: no such file")
-    if p.suffix == ".pt":
-        data = torch.load(p, map_location="cpu", weights_only=True)
-        if not isinstance(data, dict) or "normal" not in data:
-            raise UserError(f"{path}: expected a dict of (1, C, H, W) tensors with 'normal'")
-        data = {k: v if v.ndim == 4 else v[None] for k, v in data.items()}
+    if p.suffix in (".pt", ".pth"):
+        data = _read_pt(p)
     else:
         img = read_exr(p)
         idx = {n: i for i, n in enumerate(img.channels)}
@@ -227,51 +602,63 @@ def _load_gbuffer(path: str):
     if "albedo" not in data:
         data["albedo"] = torch.full_like(data["normal"], 0.8)
     try:
-        return GBuffer(**{k: v for k, v in data.items() if k in _GBUFFER_FIELDS})
+        return GBuffer(**data)
     except (TypeError, ValueError) as e:
-        raise UserError(f"{path}: {e}") from None
-
-
-def _unique_stems(paths: list[str]) -> list[str]:
-    """File stems, suffixed with their position where two inputs share one."""
-    stems = [Path(p).stem for p in paths]
-    return [f"{s}_{i}" if stems.count(s) > 1 else s for i, s in enumerate(stems)]
+        raise UserError(f"{path}: {_first_line(e)}") from None
 
 
 def cmd_relight(args) -> int:
-    from tqdm import tqdm
-
+    from . import io
     from .environment import Environment
-    from .io import write_exr, write_png
     from .shading import DeferredShader
 
-    # each map is an Environment: SH for rough lobes and diffuse, prefiltered chains for
-    # sharp ones, as the shader's planner decides per material (built once per map)
-    lightings = [Environment(*_load_map(m, args.layout)) for m in args.envmap]
-    gbuffers = [_load_gbuffer(g) for g in args.gbuffer]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    g_names, m_names = _unique_stems(args.gbuffer), _unique_stems(args.envmap)
     brdf = _parse_brdf(args.brdf)
     shader = DeferredShader(brdf=brdf, l_max=args.l_max, diffuse_l_max=2,
                             tolerance=args.tolerance)
+    # each map is an Environment: SH for rough lobes and diffuse, prefiltered chains for
+    # sharp ones, as the shader's planner decides per material (built once per map, dtype)
+    maps = [_load_map(m, args.layout) for m in args.envmap]
+    envs = {}
+    for i, (px, layout, path) in enumerate(maps):
+        try:
+            envs[(i, px.dtype)] = Environment(px, layout)
+        except ValueError as e:
+            raise UserError(f"{path}: {_first_line(e)}") from None
+    gbuffers = [_load_gbuffer(g) for g in args.gbuffer]
     if brdf is not None:
         for path, gb in zip(args.gbuffer, gbuffers):
             if gb.specular is None or gb.view is None:
                 raise UserError(f"{path}: --brdf needs specular (specular.R/G/B) and view "
                                 f"(V.x/V.y/V.z) channels")
-    jobs = [(g, m) for g in range(len(gbuffers)) for m in range(len(lightings))]
-    for gi, mi in tqdm(jobs, desc="relight", disable=len(jobs) < 4 or args.quiet):
-        gb = gbuffers[gi]
-        env = lightings[mi]
-        if env.dtype != gb.normal.dtype:
-            env = lightings[mi] = Environment(env.image.to(gb.normal.dtype), env.layout)
-        for img in shader(gb, env):
-            name = f"{g_names[gi]}__{m_names[mi]}"
-            write_exr(out / f"{name}.exr", img)
-            write_png(out / f"{name}.png", img, exposure=_auto_exposure(img))
-    if not args.quiet:
-        print(f"relit {len(gbuffers)} G-buffer(s) x {len(lightings)} map(s) into {out}/")
+    # names: one folder per map, one file per G-buffer batch item (stem, stem_bK),
+    # made distinct where inputs share a stem
+    m_names = _unique_names([Path(p).stem for _, _, p in maps])
+    g_names = _unique_names([Path(p).stem for p in args.gbuffer])
+    items = [(gi, k) for gi, gb in enumerate(gbuffers) for k in range(gb.batch)]
+    i_names = _unique_names([g_names[gi] if gbuffers[gi].batch == 1 else f"{g_names[gi]}_b{k}"
+                             for gi, k in items])
+    name_of = dict(zip(items, i_names))
+    out = Path(args.out)
+    files = [out / m / f"{n}.{ext}" for m in m_names for n in i_names for ext in ("exr", "png")]
+    outputs = _plan_outputs(files, args.overwrite)
+    jobs = [(gi, mi) for mi in range(len(maps)) for gi in range(len(gbuffers))]
+    n, t0 = len(items) * len(maps), time.perf_counter()
+    with outputs, _progress(None, "relight", args.quiet, total=n) as bar:
+        for gi, mi in jobs:
+            gb = gbuffers[gi]
+            key = (mi, gb.normal.dtype)
+            if key not in envs:
+                envs[key] = Environment(maps[mi][0].to(gb.normal.dtype), maps[mi][1])
+            for k, img in enumerate(shader(gb, envs[key])):
+                stem = out / m_names[mi] / name_of[(gi, k)]
+                io.write_exr(f"{stem}.exr", img)
+                io.write_png(f"{stem}.png", img, exposure=_auto_exposure(img))
+                bar.update(1)
+    dt = time.perf_counter() - t0
+    folders = m_names[0] if len(m_names) == 1 else "{" + ",".join(m_names) + "}"
+    print(f"relight: wrote {n} render(s) (EXR + PNG) of {len(items)} G-buffer item(s) x "
+          f"{len(maps)} map(s) to {out}/{folders}/ in {dt:.2f} s "
+          f"({1e3 * dt / n:.0f} ms per render)")
     return 0
 
 
@@ -284,94 +671,157 @@ def cmd_bench(args) -> int:
                      and p.stem != "report")
     if args.only:
         scripts = [p for p in scripts if p.stem in args.only]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if not scripts:
         raise UserError(f"no benchmark scripts to run in {root} (--only {args.only})")
-    sections, failed = [], []
-    for p in scripts:
-        cmd = [sys.executable, str(p)] + (["--quick"] if args.quick else [])
-        print(f"== {p.name}", flush=True)
-        r = subprocess.run(cmd, cwd=root, capture_output=True, text=True)
-        print(r.stdout[-4000:])
-        if r.returncode != 0:
-            failed.append(p.name)
-            print(r.stderr[-2000:], file=sys.stderr)
-        sections.append(f"## {p.stem}\n\n```\n{r.stdout.strip()}\n```\n")
-    report = out / "REPORT.md"
-    report.write_text("# torch_sh accuracy/time report\n\n" + "\n".join(sections))
-    print(f"wrote {report}")
+    report = Path(args.out) / "REPORT.md"
+    outputs = _plan_outputs([report], args.overwrite)
+    sections, failed, t0 = [], [], time.perf_counter()
+    with _progress(scripts, "bench", args.quiet) as bar:
+        for p in bar:
+            cmd = [sys.executable, str(p)] + (["--quick"] if args.quick else [])
+            bar.write(f"== {p.name}", file=sys.stdout)
+            r = subprocess.run(cmd, cwd=root, capture_output=True, text=True)
+            bar.write(r.stdout[-4000:], file=sys.stdout)
+            if r.returncode != 0:
+                failed.append(p.name)
+                bar.write(r.stderr[-2000:], file=sys.stderr)
+            sections.append(f"## {p.stem}\n\n```\n{r.stdout.strip()}\n```\n")
+    with outputs:
+        report.write_text("# torch_sh accuracy/time report\n\n" + "\n".join(sections))
+    dt = time.perf_counter() - t0
     if failed:
         raise UserError(f"benchmark(s) failed: {', '.join(failed)} (report written to {report})")
+    print(f"bench: ran {len(scripts)} script(s) in {dt:.1f} s ({dt / len(scripts):.1f} s per "
+          f"script); wrote {report}")
     return 0
 
 
 # ----------------------------------------------------------------------------- main
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (and exit code 2), pointing at --help."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """``(default: X)`` after every option whose default is a value; options defaulting to
+    None say in their help what happens then."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
+_MAP_HELP = "PATH or PATH:LAYOUT (latlong, angular, cube)"
+_LAYOUT_HELP = ("layout of maps without a :LAYOUT suffix (default: the file's EXR envmap "
+                "attribute, else 2:1 latlong, 1:6 cube strip, square angular probe)")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="torch-sh", description="Real spherical harmonics for "
-                                 "lighting: projection, irradiance, relighting.")
+    ap = _Parser(prog="torch-sh", description="Real spherical harmonics for lighting: "
+                 "projection, irradiance, relighting.")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="run the built-in demo (procedural sky and scene)")
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    p.add_argument("--l-max", type=int, default=12, help="SH order of the lighting")
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=192)
-    p.add_argument("--env-height", type=int, default=256, help="sky map height (W = 2H)")
-    p.set_defaults(fn=cmd_demo)
+    def command(name, help, fn):
+        p = sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+        p.set_defaults(fn=fn)
+        return p
 
-    p = sub.add_parser("project", help="project an environment map onto SH coefficients")
-    p.add_argument("map")
-    p.add_argument("--l-max", type=int, default=8)
-    p.add_argument("--layout", choices=["latlong", "angular", "cube"], default=None)
-    p.add_argument("--out", default=None, help="output stem (default: beside the map)")
-    p.set_defaults(fn=cmd_project)
+    def overwrite(p):
+        p.add_argument("--overwrite", action="store_true",
+                       help="replace existing output files (default: refuse)")
 
-    p = sub.add_parser("irradiance", help="irradiance map of an environment map")
-    p.add_argument("map")
-    p.add_argument("--layout", choices=["latlong", "angular", "cube"], default=None)
-    p.add_argument("--height", type=int, default=128)
-    p.add_argument("--window", choices=["nonnegative"], default=None,
-                   help="deringing kernel (default: exact clamped cosine)")
-    p.add_argument("--out", default=None)
-    p.set_defaults(fn=cmd_irradiance)
+    p = command("demo", "run the built-in demo (procedural sky and scene)", cmd_demo)
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.add_argument("--l-max", type=_int_arg(2), default=12, help="SH order of the lighting")
+    p.add_argument("--width", type=_int_arg(1), default=320, help="scene width in pixels")
+    p.add_argument("--height", type=_int_arg(1), default=192, help="scene height in pixels")
+    p.add_argument("--env-height", type=_int_arg(8), default=256,
+                   help="sky map height (W = 2H)")
+    overwrite(p)
 
-    p = sub.add_parser("relight", help="relight G-buffers (EXR or .pt) under environment maps")
-    p.add_argument("gbuffer", nargs="+")
-    p.add_argument("--envmap", nargs="+", required=True)
-    p.add_argument("--layout", choices=["latlong", "angular", "cube"], default=None)
+    p = command("project", "project an environment map onto SH coefficients", cmd_project)
+    p.add_argument("map", help=_MAP_HELP)
+    p.add_argument("--l-max", type=_int_arg(0), default=8, help="SH order")
+    p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
+    p.add_argument("--window", choices=["auto", "hann", "lanczos", "sinc4", "none"],
+                   default="auto", help="window of the preview's reconstruction (the saved "
+                   "coefficients are never windowed); auto: the weakest that does not ring "
+                   "negative")
+    p.add_argument("--out", default=None, help="output stem STEM (writes STEM.sh.pt, "
+                   ".sh.json, .sh.png) or folder (ends in / or exists) (default: beside "
+                   "the map)")
+    overwrite(p)
+
+    p = command("irradiance", "irradiance map of an environment map", cmd_irradiance)
+    p.add_argument("map", help=_MAP_HELP)
+    p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
+    p.add_argument("--height", type=_int_arg(1), default=128,
+                   help="height of the irradiance map (W = 2H)")
+    p.add_argument("--window", choices=["nonnegative", "exact"], default="nonnegative",
+                   help="kernel: nonnegative (never rings below 0) or exact (the clamped "
+                        "cosine, which goes negative around bright suns)")
+    p.add_argument("--out", default=None, help="output stem STEM (writes STEM.irradiance."
+                   "exr, .png) or folder (ends in / or exists) (default: beside the map)")
+    overwrite(p)
+
+    p = command("relight", "relight G-buffers (EXR or .pt) under environment maps",
+                cmd_relight)
+    p.add_argument("gbuffer", nargs="+", help="EXR (N.x N.y N.z [albedo.R/G/B] "
+                   "[specular.R/G/B V.x/V.y/V.z roughness]) or .pt dict of (B, C, H, W) "
+                   "tensors; each batch item is rendered to its own file")
+    p.add_argument("--envmap", nargs="+", required=True, help=_MAP_HELP)
+    p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
     p.add_argument("--brdf", default=None, help="glossy term where the G-buffer has specular "
-                   "and view channels: phong:EXPONENT, blinn:EXPONENT or ggx:ROUGHNESS")
-    p.add_argument("--tolerance", type=float, default=0.02,
-                   help="predicted mean relative error allowed per material (default 0.02); "
-                        "the planner picks SH, split-sum or importance samples to meet it")
-    p.add_argument("--l-max", type=int, default=None,
-                   help="cap of the SH orders the planner may pick (default 16)")
-    p.add_argument("--out", default="out/relight")
-    p.add_argument("--quiet", action="store_true")
-    p.set_defaults(fn=cmd_relight)
+                   "and view channels: phong:EXPONENT, blinn:EXPONENT or ggx:ROUGHNESS "
+                   "(default: diffuse only)")
+    p.add_argument("--tolerance", type=_fraction, default=0.02,
+                   help="predicted mean relative error allowed per material; the planner "
+                        "picks SH, split-sum or importance samples to meet it")
+    p.add_argument("--l-max", type=_int_arg(0), default=None,
+                   help="cap of the SH orders the planner may pick (default: 16)")
+    p.add_argument("--out", default="out/relight",
+                   help="output folder: OUT/MAP/GBUFFER.exr and .png (GBUFFER_bK for batch "
+                        "item K; -N appended where inputs share a name)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    overwrite(p)
 
-    p = sub.add_parser("bench", help="run benchmarks/ and write the accuracy/time report")
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--only", nargs="*", help="benchmark names, e.g. basis rotation")
-    p.add_argument("--out", default="out/report")
+    p = command("bench", "run benchmarks/ and write the accuracy/time report", cmd_bench)
+    p.add_argument("--quick", action="store_true", help="pass --quick to every script")
+    p.add_argument("--only", nargs="*", help="benchmark names, e.g. basis rotation "
+                   "(default: all)")
+    p.add_argument("--out", default="out/report", help="folder of REPORT.md")
     p.add_argument("--dir", default=None, help="folder of benchmark scripts (default: "
                    "the checkout's benchmarks/)")
-    p.set_defaults(fn=cmd_bench)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    overwrite(p)
     return ap
+
+
+def _is_out_of_memory(e: BaseException) -> bool:
+    return isinstance(e, MemoryError) or (
+        isinstance(e, RuntimeError) and re.search(r"out of memory|can't allocate memory|"
+                                                  r"not enough memory", str(e)) is not None)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return args.fn(args)
-    except UserError as e:
-        print(f"torch-sh {args.command}: {e}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, ValueError) as e:  # raised by io/projection on bad input
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        print(f"torch-sh {args.command}: {msg}", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        try:
+            return args.fn(args)
+        except (UserError, ValueError, OSError, pickle.UnpicklingError) as e:
+            # OSError covers FileNotFoundError, PermissionError, IsADirectoryError, ...
+            print(f"torch-sh {args.command}: {_first_line(e)}", file=sys.stderr)
+            return 2
+        except (MemoryError, RuntimeError) as e:
+            if not _is_out_of_memory(e):
+                raise
+            print(f"torch-sh {args.command}: out of memory ({_first_line(e)}); try a smaller "
+                  "--l-max or image size", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":
