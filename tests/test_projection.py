@@ -1,6 +1,7 @@
 import math
 import subprocess
 import sys
+import time
 import warnings
 
 import numpy as np
@@ -32,6 +33,8 @@ from torch_sh.projection import (
 )
 
 F64 = torch.float64
+# several exactness tests project tiny maps at orders they do not resolve, on purpose
+pytestmark = pytest.mark.filterwarnings(r"ignore:l_max = \d+ exceeds:UserWarning")
 
 
 def rand_coeffs(C, L, seed=0, batch=()):
@@ -325,11 +328,15 @@ def test_lstsq_beats_quadrature_on_scattered_samples():
 
 
 def test_lstsq_fewer_samples_than_coefficients():
+    """Underdetermined (N < K): refused up front with ridge = 0 (with the ways out), warned
+    with ridge > 0."""
     d = random_dirs(10, seed=17)
     v = torch.rand(10, 3, generator=torch.Generator().manual_seed(18), dtype=F64)
-    with pytest.raises(ValueError, match="condition number"):
+    with pytest.raises(ValueError, match=r"underdetermined: 10 samples for K = 25 .*ridge > 0, "
+                                         r"l_max <= 2"):
         project_samples(d, v, 4, method="lstsq")
-    c = project_samples(d, v, 4, method="lstsq", ridge=1e-3)
+    with pytest.warns(UserWarning, match="underdetermined"):
+        c = project_samples(d, v, 4, method="lstsq", ridge=1e-3)
     assert c.shape == (3, 25) and torch.isfinite(c).all()
     # ridge → the fit still interpolates the samples closely
     fit = sh_basis(d, 4) @ c.T
@@ -494,3 +501,207 @@ def test_project_envmap_dispatches_by_layout():
         torch.testing.assert_close(project_envmap(env, layout, 2), fns[layout](env, 2))
     with pytest.raises(ValueError, match="one of"):
         project_envmap(maps["latlong"], "equirect", 2)
+
+
+# --------------------------------------------------------------------------- hardening
+def test_geometry_getters_return_copies():
+    """Issue 11 item 2: the getters hand out copies; changing one changes no later call."""
+    S, H, W = 13, 11, 22                       # sizes no other test caches first
+    ones = torch.ones(6, 1, S, S, dtype=F64)
+    ref_cube = project_cubemap(ones, 0)
+    om = cube_solid_angles(S)
+    om /= om.sum()
+    cube_directions(S).zero_()
+    torch.testing.assert_close(project_cubemap(ones, 0), ref_cube, rtol=0, atol=0)
+    assert abs(float(cube_solid_angles(S).sum()) - 4 * math.pi) < 1e-12
+    assert float(cube_directions(S).norm(dim=-1).min()) > 0.999
+    angular_solid_angles(S).zero_()
+    d, mask = angular_directions(S)
+    d.zero_()
+    mask.zero_()
+    c = torch.zeros(1, 9, dtype=F64)
+    c[0, 0] = 1.0
+    assert float(render_angular(c, S).abs().max()) > 0.2      # not zeroed by the caller
+    assert abs(float(angular_solid_angles(S).sum()) - 4 * math.pi) < 1e-12
+    ll = latlong_solid_angles(H, W)
+    ll.mul_(2)                                  # its own storage: writable, no effect
+    assert abs(float(latlong_solid_angles(H, W).sum()) - 4 * math.pi) < 1e-12
+    latlong_directions(H, W).zero_()
+    env = torch.ones(1, H, W, dtype=F64)
+    assert abs(float(project_latlong(env, 0)[0, 0]) - math.sqrt(4 * math.pi)) < 1e-12
+
+
+def test_cached_tables_are_not_copied_per_call(monkeypatch):
+    """The hot paths read the cached tensors (a copy per call would slow them)."""
+    env = torch.rand(6, 3, 8, 8, dtype=F64)
+    project_cubemap(env, 3)
+    calls = []
+    real = torch.Tensor.clone
+    monkeypatch.setattr(torch.Tensor, "clone", lambda t, *a, **k: calls.append(1) or real(t))
+    project_cubemap(env, 3)
+    project_angular(env[0], 2)
+    project_latlong(env[0], 2)
+    assert not calls
+
+
+def test_lstsq_memory_checked_up_front():
+    """Item 14: 100 samples at l_max = 200 would need a 12 GiB Gram matrix: refused at once
+    with the estimate and the ways out."""
+    d = random_dirs(100, seed=30)
+    v = torch.rand(100, 1, dtype=F64)
+    t = time.perf_counter()
+    with pytest.raises(ValueError, match=r"(?s)12.2 GiB.*quadrature.*MEMORY_BUDGET"):
+        project_samples(d, v, 200, method="lstsq")
+    assert time.perf_counter() - t < 1.0
+
+
+def test_latlong_resolution_warning_and_memory_budget():
+    """Item 14: orders above what the map resolves warn; tables over the budget refuse."""
+    env = torch.rand(3, 16, 32, dtype=F64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        project_latlong(env, 14)                 # 7/8 · 16 = 14: resolved
+        project_cubemap(torch.rand(6, 1, 8, 8), 12)
+        project_angular(torch.rand(1, 16, 16), 7)
+    with pytest.warns(UserWarning, match=r"l_max = 15 exceeds l = 14.*16×32 lat-long"):
+        project_latlong(env, 15)
+    with pytest.warns(UserWarning, match="l = 12.*cube"):
+        project_cubemap(torch.rand(6, 1, 8, 8), 13)
+    with pytest.warns(UserWarning, match="l = 7.*angular"):
+        project_angular(torch.rand(1, 16, 16), 8)
+    with pytest.warns(UserWarning, match="exceeds"):
+        Projector("latlong", 15, (16, 32))
+    t = time.perf_counter()
+    with pytest.raises(ValueError, match=r"(?s)512×1024 lat-long projection at l_max = 1000 "
+                                         r"needs about 11.\d GiB.*MEMORY_BUDGET"):
+        project_latlong(torch.rand(3, 512, 1024), 1000)
+    with pytest.raises(ValueError, match="GiB"):
+        render_latlong(torch.zeros(3, 1001 ** 2), 512, 1024)
+    with pytest.raises(ValueError, match="GiB"):
+        project_cubemap(torch.rand(6, 3, 4, 4), 1000)
+    assert time.perf_counter() - t < 1.0
+
+
+def test_latlong_memory_budget_is_a_knob(monkeypatch):
+    monkeypatch.setattr(P, "MEMORY_BUDGET", 1 << 16)
+    with pytest.raises(ValueError, match="budget"):
+        project_latlong(torch.rand(1, 32, 64), 16)
+    monkeypatch.setattr(P, "MEMORY_BUDGET", 2 << 30)
+    assert project_latlong(torch.rand(1, 32, 64), 16).shape == (1, 289)
+
+
+def test_caches_bounded_by_bytes(monkeypatch):
+    """Item 15: every tensor cache holds at most its byte bound while sizes are swept; the
+    values served after evictions are still right."""
+    from torch_sh._cache import tensor_nbytes
+
+    caches = (P._latlong_tables, P._pixel_table, P._pixel_geometry, P._cube_geometry,
+              P._angular_geometry, P._latlong_geometry)
+    bound = 1 << 20
+    for cache in caches:
+        cache.cache_clear()
+        monkeypatch.setattr(cache, "max_bytes", bound)
+    try:
+        for n in (8, 16, 24, 32, 48, 64):
+            env = torch.rand(1, n, 2 * n, dtype=F64)
+            project_latlong(env, 32)
+            project_cubemap(torch.rand(6, 1, n, n, dtype=F64), 8)
+            project_angular(torch.rand(1, n, n, dtype=F64), 8)
+            for cache in caches:
+                assert cache.nbytes() <= bound, (cache.__name__, cache.nbytes())
+        assert P._latlong_tables.cache_info().entries < 6     # evicted, not unbounded
+        assert tensor_nbytes(P._latlong_tables.__wrapped__(64, 128, 32)) > bound // 2
+        env = torch.rand(2, 8, 16, dtype=F64)                 # evicted size: recomputed
+        torch.testing.assert_close(project_latlong(env, 4), torch.from_numpy(
+            poracle.plain_latlong_sum(env.numpy(), 4)), rtol=0, atol=1e-12)
+    finally:
+        for cache in caches:
+            cache.cache_clear()
+
+
+def test_project_samples_empty_batch_and_no_samples():
+    """Item 19: an empty batch gives an empty result; zero samples give zeros (quadrature)
+    or the underdetermined error (lstsq)."""
+    for method in ("quadrature", "lstsq"):
+        c = project_samples(torch.zeros(0, 30, 3, dtype=F64), torch.zeros(0, 30, 2, dtype=F64),
+                            2, method=method)
+        assert c.shape == (0, 2, 9)
+    c = project_samples(random_dirs(5), torch.zeros(4, 0, 5, 2, dtype=F64), 1)
+    assert c.shape == (4, 0, 2, 4)
+    assert project_samples(torch.zeros(0, 3), torch.zeros(0, 2), 2).abs().sum() == 0
+    with pytest.raises(ValueError, match="0 samples"):
+        project_samples(torch.zeros(0, 3), torch.zeros(0, 2), 2, method="lstsq")
+
+
+def test_dtype_policy():
+    """Item 20: half types work in every layout (float32 inside, input dtype out); mixed
+    floating dtypes raise naming both; integers list the accepted dtypes."""
+    g = torch.Generator().manual_seed(31)
+    ll = torch.rand(3, 16, 32, generator=g)
+    cube = torch.rand(6, 3, 8, 8, generator=g)
+    ang = torch.rand(3, 16, 16, generator=g)
+    d, v = random_dirs(200, dtype=torch.float32), torch.rand(200, 3, generator=g)
+    c = rand_coeffs(3, 3).float()
+    for half, tol in ((torch.float16, 2e-3), (torch.bfloat16, 1.6e-2)):
+        for fn, x in ((project_latlong, ll), (project_cubemap, cube), (project_angular, ang)):
+            got = fn(x.to(half), 3)
+            assert got.dtype == half
+            ref = fn(x.to(half).float(), 3)
+            torch.testing.assert_close(got.float(), ref, rtol=tol, atol=tol)
+        got = project_samples(d.to(half), v.to(half), 3)
+        assert got.dtype == half
+        torch.testing.assert_close(got.float(), project_samples(d.to(half).float(),
+                                                                v.to(half).float(), 3),
+                                   rtol=tol, atol=tol)
+        for fn, args in ((render_latlong, (8, 16)), (render_cubemap, (4,)),
+                         (render_angular, (8,))):
+            got = fn(c.to(half), *args)
+            assert got.dtype == half
+            torch.testing.assert_close(got.float(), fn(c.to(half).float(), *args),
+                                       rtol=tol, atol=tol)
+        assert Projector("latlong", 3, (16, 32))(ll.to(half)).dtype == half
+    with pytest.raises(TypeError, match=r"dirs and weights .* torch.float64 and torch.float32"):
+        project_samples(d.double(), v.double(), 2, weights=torch.ones(200))
+    with pytest.raises(TypeError, match="float16, bfloat16, float32 or float64"):
+        project_latlong(torch.zeros(3, 4, 8, dtype=torch.int32), 2)
+    with pytest.raises(TypeError, match="bfloat16"):
+        project_samples(d, torch.ones(200, 1, dtype=torch.bool), 2)
+
+
+def test_degenerate_inputs_raise_value_error():
+    """Item 21: our ValueErrors instead of torch's reshape / ZeroDivision / eigh errors."""
+    with pytest.raises(ValueError, match="at least one pixel"):
+        project_latlong(torch.rand(3, 0, 8), 2)
+    with pytest.raises(ValueError, match="at least one pixel"):
+        project_latlong(torch.rand(3, 8, 0), 2)
+    with pytest.raises(ValueError, match="at least one pixel"):
+        project_cubemap(torch.rand(6, 3, 0, 0), 2)
+    with pytest.raises(ValueError, match="at least one pixel"):
+        project_angular(torch.rand(3, 0, 0), 2)
+    d = random_dirs(50, seed=32)
+    d[3, 1] = float("nan")
+    v = torch.rand(50, 1, dtype=F64)
+    with pytest.raises(ValueError, match="dirs must be finite, got 1 NaN"):
+        project_samples(d, v, 2, method="lstsq")
+    w = torch.full((50,), 4 * math.pi / 50, dtype=F64)
+    w[0] = math.inf
+    with pytest.raises(ValueError, match="weights must be finite"):
+        project_samples(random_dirs(50), v, 2, weights=w, method="lstsq")
+    with pytest.raises(ValueError, match="non-negative weights"):
+        project_samples(random_dirs(50), v, 2, weights=-w.clamp(max=1), method="lstsq")
+    with pytest.raises(ValueError, match="do not broadcast"):
+        project_samples(random_dirs(64).reshape(2, 32, 3), torch.rand(3, 32, 1, dtype=F64), 2)
+
+
+def test_channel_last_latlong_is_refused():
+    """Item 22: an (H, W, C) image would project as C = H maps of W = 3 columns."""
+    img = torch.rand(64, 128, 3)
+    with pytest.raises(ValueError, match=r"channels-last.*permute\(2, 0, 1\)"):
+        project_latlong(img, 2)
+    with pytest.raises(ValueError, match=r"channels-last.*movedim"):
+        project_latlong(img[None], 2)
+    with pytest.raises(ValueError, match="channels-last"):
+        Projector("latlong", 2, (128, 3))(img)
+    with pytest.raises(ValueError, match="channels-last"):
+        project_angular(torch.rand(32, 32, 3), 2)
+    assert project_latlong(img.permute(2, 0, 1), 2).shape == (3, 9)

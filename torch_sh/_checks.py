@@ -2,6 +2,13 @@
 
 Errors say what was expected and what came (STYLE.md §6). Batch dimensions are
 flattened and restored in one place (``flatten_batch``) rather than in every function.
+
+Dtype policy (the "Dtypes" paragraph of :mod:`torch_sh`): (a) the floating tensors of one
+call share one dtype (:func:`check_same_dtype`, else TypeError naming both); (b) float16
+and bfloat16 are accepted wherever float32 is, computed in float32
+(:func:`compute_dtype`) and returned in the input dtype; (c) integer, bool and complex
+tensors raise TypeError listing the accepted dtypes (:func:`check_float_tensor`,
+:func:`check_float_dtype` for ``dtype=`` arguments).
 """
 
 from __future__ import annotations
@@ -9,10 +16,16 @@ from __future__ import annotations
 import math
 import numbers
 
+import torch
 from torch import Tensor
 
 __all__ = ["check_l_max", "check_float_tensor", "check_dirs", "check_coeffs", "l_max_of",
-           "flatten_batch", "check_choice", "check_real"]
+           "flatten_batch", "check_choice", "check_real", "check_float_dtype",
+           "check_same_dtype", "compute_dtype", "check_finite", "FLOAT_DTYPES"]
+
+#: The accepted floating dtypes, named in every dtype error.
+FLOAT_DTYPES = "float16, bfloat16, float32 or float64"
+_HALF = (torch.float16, torch.bfloat16)
 
 
 def check_l_max(l_max, name: str = "l_max") -> int:
@@ -28,7 +41,45 @@ def check_float_tensor(t, name: str) -> Tensor:
     if not isinstance(t, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     if not t.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor (float32/float64), got {t.dtype}")
+        raise TypeError(f"{name} must be a floating-point tensor ({FLOAT_DTYPES}), "
+                        f"got {t.dtype}")
+    return t
+
+
+def check_float_dtype(dtype, name: str = "dtype") -> torch.dtype:
+    """Check that a ``dtype=`` argument is a floating torch dtype; return it."""
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise TypeError(f"{name} must be a floating torch dtype ({FLOAT_DTYPES}), got {dtype!r}")
+    return dtype
+
+
+def check_same_dtype(*named) -> torch.dtype | None:
+    """``check_same_dtype(("coeffs", c), ("kernel", k), ...)``: the tensors (``None``
+    entries skipped) must share one dtype, else TypeError naming both; returns it."""
+    first = None
+    for name, t in named:
+        if t is None:
+            continue
+        if first is None:
+            first = (name, t.dtype)
+        elif t.dtype != first[1]:
+            raise TypeError(f"{first[0]} and {name} must share one dtype, got {first[1]} and "
+                            f"{t.dtype}; cast one with .to({first[0]}.dtype)")
+    return None if first is None else first[1]
+
+
+def compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype to compute in: float32 for float16/bfloat16, else ``dtype`` itself."""
+    return torch.float32 if dtype in _HALF else dtype
+
+
+def check_finite(t: Tensor, name: str) -> Tensor:
+    """ValueError when ``t`` holds NaN or ±inf (one reduction; syncs a GPU)."""
+    if not bool(torch.isfinite(t.detach()).all()):
+        n_nan = int(torch.isnan(t.detach()).sum())
+        n_inf = int(torch.isinf(t.detach()).sum())
+        raise ValueError(f"{name} must be finite, got {n_nan} NaN and {n_inf} inf "
+                         f"value(s) in a tensor of shape {tuple(t.shape)}")
     return t
 
 

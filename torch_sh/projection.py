@@ -36,8 +36,25 @@ Algorithms and exactness
     ``_TABLE_BUDGET`` elements, else by blocks of at most ``_CHUNK_ELEMENTS`` computed per call.
 
 Memory budget: scratch of at most ``_FFT_CHUNK`` input elements per FFT block (rows of
-a lat-long map are transformed in blocks), cached tables ≤ ``_TABLE_BUDGET`` float64
-elements (32 MiB), per-call blocks ≤ ``_CHUNK_ELEMENTS`` (8 MiB in float64).
+a lat-long map are transformed in blocks), cached pixel tables ≤ ``_TABLE_BUDGET`` float64
+elements (32 MiB), per-call blocks ≤ ``_CHUNK_ELEMENTS`` (8 MiB in float64). Every cache
+is a byte-bounded LRU (:func:`torch_sh._cache.byte_lru_cache`, ``_CACHE_BYTES`` = 256 MiB
+each; its ``max_bytes`` attribute is writable). A call whose estimated tables and scratch
+exceed :data:`MEMORY_BUDGET` (2 GiB; e.g. a lat-long table at ``l_max = 1000``, or an
+``lstsq`` Gram matrix at ``l_max = 200``) raises ValueError before allocating; raise the
+budget with ``torch_sh.projection.MEMORY_BUDGET = 8 << 30`` when the memory is there.
+
+Resolution: a map resolves bands up to about ``7/8 · min(H, W/2)`` (lat-long), ``3S/2``
+(cube) and ``7S/16`` (angular): measured, the render → project round trip of a random
+band-limited function keeps ~1e-2 error there and breaks down (≥ 5e-2) at ``min(H, W/2)``,
+``7S/4`` and ``S/2``. Asking a map for more bands warns (the coefficients above are
+aliased).
+
+Dtypes (:mod:`torch_sh`): float16/bfloat16 maps are projected in float32 (lat-long) or
+float64 (cube, angular, samples) and returned in the input dtype.
+
+Cached geometry and tables are shared: the public getters (``*_directions``,
+``*_solid_angles``) return copies, internal paths read the cached tensors.
 
 HDR care: every reduction over pixels or samples accumulates in float64 and the result is
 cast back to the input dtype. For lat-long maps the FFT runs in the input dtype (its
@@ -51,31 +68,65 @@ from __future__ import annotations
 
 import math
 import warnings
-from functools import lru_cache
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_choice, check_coeffs, check_dirs, check_float_tensor, check_l_max
-from .basis import lm_index, sh_basis
+from ._cache import byte_lru_cache
+from ._checks import (
+    check_choice,
+    check_coeffs,
+    check_dirs,
+    check_finite,
+    check_float_tensor,
+    check_l_max,
+    check_same_dtype,
+    compute_dtype,
+)
+from .basis import sh_basis
 
 __all__ = ["latlong_directions", "latlong_solid_angles", "cube_directions",
            "cube_solid_angles", "angular_directions", "angular_solid_angles",
            "project_latlong", "project_cubemap", "project_angular", "project_envmap",
            "project_samples",
            "project_function", "render_latlong", "render_cubemap", "render_angular",
-           "Projector"]
+           "Projector", "MEMORY_BUDGET"]
 
 _TABLE_BUDGET = 1 << 22      # cached (P, K) float64 tables: at most 32 MiB
 _CHUNK_ELEMENTS = 1 << 20    # per-call (n, K) blocks: at most 8 MiB in float64
 _FFT_CHUNK = 1 << 24         # input elements per rfft block (64 MiB of float32)
+_CACHE_BYTES = 256 << 20     # each table / geometry cache holds at most 256 MiB
+#: Largest estimated table + scratch memory (bytes) of one projection call; above it the
+#: call raises ValueError before allocating. Writable: ``projection.MEMORY_BUDGET = 8 << 30``.
+MEMORY_BUDGET = 2 << 30
 _F64 = torch.float64
 LAYOUTS = ("latlong", "cube", "angular")
 
 
 def _cast(t: Tensor, like: Tensor) -> Tensor:
-    return t.to(dtype=like.dtype, device=like.device, copy=True)
+    """``t`` in ``like``'s dtype and device; no copy when they match (read-only use)."""
+    return t.to(dtype=like.dtype, device=like.device)
+
+
+def _check_budget(nbytes: float, what: str, way_out: str) -> None:
+    if nbytes > MEMORY_BUDGET:
+        raise ValueError(f"{what} needs about {nbytes / 2**30:.3g} GiB, over the "
+                         f"{MEMORY_BUDGET / 2**30:.3g} GiB budget: {way_out}, or raise "
+                         f"torch_sh.projection.MEMORY_BUDGET (bytes, now {MEMORY_BUDGET})")
+
+
+def _warn_resolution(l_max: int, l_res: int, what: str, stacklevel: int = 3) -> None:
+    if l_max > l_res:
+        warnings.warn(f"l_max = {l_max} exceeds l = {l_res}, the highest band {what} "
+                      f"resolves (module docstring); the coefficients above it are aliased: "
+                      f"use a larger map or l_max <= {l_res}", stacklevel=stacklevel)
+
+
+def _latlong_bytes(H: int, L: int, N: int) -> int:
+    """Estimated peak bytes of the lat-long tables (basis, Legendre table and its weighted
+    copy, 3·H·(L+1)² float64) and the per-m results (4·N·(L+1)²)."""
+    return 8 * (L + 1) ** 2 * (3 * H + 4 * N)
 
 
 def _check_size(n, name: str) -> int:
@@ -85,7 +136,7 @@ def _check_size(n, name: str) -> int:
 
 
 # ============================================================================ geometry
-@lru_cache(maxsize=16)
+@byte_lru_cache(_CACHE_BYTES)
 def _latlong_geometry(H: int, W: int) -> tuple[Tensor, Tensor]:
     i = torch.arange(H, dtype=_F64)
     theta = math.pi * (i + 0.5) / H
@@ -106,9 +157,10 @@ def latlong_directions(H: int, W: int, dtype=_F64, device=None) -> Tensor:
 
 
 def latlong_solid_angles(H: int, W: int, dtype=_F64, device=None) -> Tensor:
-    """Exact pixel solid angles ``(H, W)``: ``(2π/W)(cos(πi/H) − cos(π(i+1)/H))``."""
+    """Exact pixel solid angles ``(H, W)``: ``(2π/W)(cos(πi/H) − cos(π(i+1)/H))`` (a new
+    tensor)."""
     H, W = _check_size(H, "H"), _check_size(W, "W")
-    return _latlong_geometry(H, W)[1][:, None].expand(H, W).to(dtype=dtype, device=device)
+    return _latlong_geometry(H, W)[1].to(dtype=dtype, device=device)[:, None].repeat(1, W)
 
 
 def _cube_face(f: int, a: Tensor, b: Tensor) -> Tensor:
@@ -117,7 +169,7 @@ def _cube_face(f: int, a: Tensor, b: Tensor) -> Tensor:
     return torch.stack(table[f], -1)
 
 
-@lru_cache(maxsize=8)
+@byte_lru_cache(_CACHE_BYTES)
 def _cube_geometry(S: int) -> tuple[Tensor, Tensor]:
     c = 2 * (torch.arange(S, dtype=_F64) + 0.5) / S - 1
     a, b = c[None, :].expand(S, S), c[:, None].expand(S, S)
@@ -134,13 +186,14 @@ def _cube_geometry(S: int) -> tuple[Tensor, Tensor]:
 
 
 def cube_directions(S: int, dtype=_F64, device=None) -> Tensor:
-    """Unit texel-centre directions ``(6, S, S, 3)`` (orientation: module docstring)."""
-    return _cube_geometry(_check_size(S, "S"))[0].to(dtype=dtype, device=device)
+    """Unit texel-centre directions ``(6, S, S, 3)`` (orientation: module docstring); a copy."""
+    return _cube_geometry(_check_size(S, "S"))[0].to(dtype=dtype, device=device, copy=True)
 
 
 def cube_solid_angles(S: int, dtype=_F64, device=None) -> Tensor:
-    """Exact texel solid angles ``(6, S, S)``, ``Σ± atan2(ab, sqrt(a²+b²+1))`` at the corners."""
-    return _cube_geometry(_check_size(S, "S"))[1].to(dtype=dtype, device=device)
+    """Exact texel solid angles ``(6, S, S)``, ``Σ± atan2(ab, sqrt(a²+b²+1))`` at the corners;
+    a copy."""
+    return _cube_geometry(_check_size(S, "S"))[1].to(dtype=dtype, device=device, copy=True)
 
 
 def _gauss(n: int) -> tuple[Tensor, Tensor]:
@@ -218,7 +271,7 @@ def _angular_edge(u0, u1, v0, v1, n: int = 16) -> Tensor:
     return (val * w * 0.5 * (b - a)).reshape(P, -1).sum(1)
 
 
-@lru_cache(maxsize=8)
+@byte_lru_cache(_CACHE_BYTES)
 def _angular_geometry(S: int) -> tuple[Tensor, Tensor]:
     h = 2.0 / S
     c = (torch.arange(S, dtype=_F64) + 0.5 - S / 2) / (S / 2)
@@ -244,20 +297,20 @@ def angular_directions(S: int, dtype=_F64, device=None) -> tuple[Tensor, Tensor]
     """Angular-map pixel directions ``(S, S, 3)`` and ``mask (S, S)`` (True: carries light).
 
     ``θ = π min(r, 1)``, ``φ = atan2(v, u)`` at the pixel centre; the mask is
-    ``solid angle > 0`` (the pixel meets the unit disk).
+    ``solid angle > 0`` (the pixel meets the unit disk). New tensors.
     """
     d, om = _angular_geometry(_check_size(S, "S"))
-    return d.to(dtype=dtype, device=device), (om > 0).to(device)
+    return d.to(dtype=dtype, device=device, copy=True), (om > 0).to(device)
 
 
 def angular_solid_angles(S: int, dtype=_F64, device=None) -> Tensor:
     """Exact solid angles ``(S, S)`` of angular-map pixels (∫ π² sinc(r) du dv over pixel ∩
-    disk; module docstring); 0 outside the disk; they sum to 4π."""
-    return _angular_geometry(_check_size(S, "S"))[1].to(dtype=dtype, device=device)
+    disk; module docstring); 0 outside the disk; they sum to 4π. A copy."""
+    return _angular_geometry(_check_size(S, "S"))[1].to(dtype=dtype, device=device, copy=True)
 
 
 # ============================================================================ tables
-@lru_cache(maxsize=16)
+@byte_lru_cache(_CACHE_BYTES)
 def _latlong_tables(H: int, W: int, l_max: int):
     """float64 tables of the separable lat-long transform.
 
@@ -273,22 +326,23 @@ def _latlong_tables(H: int, W: int, l_max: int):
     Y = sh_basis(dirs, L)                                            # (H, K) float64
     leg = torch.zeros(L + 1, H, L + 1, dtype=_F64)
     for m in range(L + 1):
-        for l in range(m, L + 1):
-            leg[m, :, l] = Y[:, lm_index(l, m)]
+        ls = torch.arange(m, L + 1)
+        leg[m, :, m:] = Y[:, ls * (ls + 1) + m]
+    del Y
     ms = torch.arange(L + 1)
     k = ms % W
     conj = k > W // 2
     mode = torch.where(conj, W - k, k)
     cs = torch.cos(math.pi * ms.double() / W)
     sn = torch.sin(math.pi * ms.double() / W)
-    gather = []
-    for l in range(L + 1):
-        for m in range(-l, l + 1):
-            gather.append((abs(m) + (L + 1 if m < 0 else 0)) * (L + 1) + l)
-    return leg, w, mode, conj, cs, sn, torch.tensor(gather)
+    i = torch.arange((L + 1) ** 2)
+    l = torch.sqrt(i.to(_F64)).floor().long()                        # flat index → (l, m)
+    m = i - l * (l + 1)
+    gather = (m.abs() + (L + 1) * (m < 0)) * (L + 1) + l
+    return leg, w, mode, conj, cs, sn, gather
 
 
-@lru_cache(maxsize=8)
+@byte_lru_cache(_CACHE_BYTES)
 def _pixel_geometry(layout: str, S: int) -> tuple[Tensor, Tensor, Tensor]:
     """Directions ``(P, 3)``, solid angles ``(P,)`` and flat pixel indices of the pixels
     with non-zero solid angle (cube: ``(6·S·S)``, face-major; angular: ``(S·S)``)."""
@@ -301,7 +355,7 @@ def _pixel_geometry(layout: str, S: int) -> tuple[Tensor, Tensor, Tensor]:
     return d[keep], om[keep], keep
 
 
-@lru_cache(maxsize=8)
+@byte_lru_cache(_CACHE_BYTES)
 def _pixel_table(layout: str, S: int, l_max: int) -> Tensor | None:
     """Cached float64 ``(P, K)`` table ``ω_p Y(d_p)``, or None above ``_TABLE_BUDGET``."""
     d, om, _ = _pixel_geometry(layout, S)
@@ -315,13 +369,26 @@ def _check_map(env, name: str, trailing: int) -> Tensor:
     check_float_tensor(env, name)
     if env.ndim < trailing:
         raise ValueError(f"{name} must have at least {trailing} dims, got {tuple(env.shape)}")
+    if 0 in env.shape[-2:]:
+        raise ValueError(f"{name} must have at least one pixel, got shape {tuple(env.shape)} "
+                         f"(its last two dims are the map's rows and columns)")
+    return env
+
+
+def _check_latlong(env, name: str = "env") -> Tensor:
+    _check_map(env, name, 3)
+    C, W = env.shape[-3], env.shape[-1]
+    if C > 4 and W <= 4:
+        raise ValueError(f"{name} must be channels-first (*, C, H, W); shape "
+                         f"{tuple(env.shape)} looks channels-last (*, H, W, C) with C = {W}: "
+                         f"pass {name}.permute(2, 0, 1) (batched: {name}.movedim(-1, -3))")
     return env
 
 
 def _latlong_apply(env: Tensor, l_max: int, tables, precise: bool = False) -> Tensor:
     leg, w, mode, conj, cs, sn, gather = (t.to(env.device) for t in tables)
     batch, (H, W) = env.shape[:-2], env.shape[-2:]
-    x = env.reshape(-1, H, W)
+    x = env.reshape(-1, H, W).to(compute_dtype(env.dtype))          # half types: float32
     N, L = x.shape[0], l_max
     if N == 0:
         return env.new_zeros(*batch, (L + 1) ** 2)
@@ -353,7 +420,10 @@ def project_latlong(env: Tensor, l_max: int, *, precise: bool = False) -> Tensor
     (Driscoll & Healy 1994; Schaeffer 2013), equal to the per-pixel sum up to rounding.
     For a band-limited map the pixel-centre rule errs by O(H⁻²) (a midpoint rule in θ);
     use :func:`project_function` for exact integration of a known function.
-    Differentiable w.r.t. ``env``; any H, W ≥ 1.
+    Differentiable w.r.t. ``env``; any H, W ≥ 1. Warns when ``l_max`` exceeds the
+    ``7/8 · min(H, W/2)`` bands the map resolves; raises ValueError when the tables would
+    exceed :data:`MEMORY_BUDGET` (about ``8 (L+1)² (3H + 4N)`` bytes, N = maps × channels).
+    A channels-last ``(H, W, C)`` image (C > 4 with W ≤ 4) is refused with a hint.
 
     ``precise=True`` runs the FFT in float64 too (each block of rows is cast): a float32
     map then carries only its own rounding. By default the FFT runs in the input dtype
@@ -362,10 +432,13 @@ def project_latlong(env: Tensor, l_max: int, *, precise: bool = False) -> Tensor
     plain float32 pixel×table matmul: 2.5e-5), on all coefficients 8e-8 of the largest
     (3.7e-8; matmul 1.4e-5).
     """
-    _check_map(env, "env", 3)
+    _check_latlong(env)
     L = check_l_max(l_max)
-    H, W = env.shape[-2:]
-    return _latlong_apply(env, L, _latlong_tables(int(H), int(W), L), precise)
+    H, W = int(env.shape[-2]), int(env.shape[-1])
+    _check_budget(_latlong_bytes(H, L, env[..., 0, 0].numel()),
+                  f"a {H}×{W} lat-long projection at l_max = {L}", "lower l_max")
+    _warn_resolution(L, 7 * min(H, W // 2) // 8, f"this {H}×{W} lat-long map")
+    return _latlong_apply(env, L, _latlong_tables(H, W, L), precise)
 
 
 def _pixels_apply(vals: Tensor, layout: str, S: int, l_max: int, table: Tensor | None
@@ -384,14 +457,37 @@ def _pixels_apply(vals: Tensor, layout: str, S: int, l_max: int, table: Tensor |
     return out
 
 
-def _cube_apply(env: Tensor, l_max: int, table) -> Tensor:
+def _check_cube(env: Tensor) -> None:
     if env.ndim < 4 or env.shape[-4] != 6 or env.shape[-1] != env.shape[-2]:
         raise ValueError(f"env must have shape (*, 6, C, S, S), got {tuple(env.shape)}")
+
+
+def _check_square(env: Tensor) -> None:
+    if env.shape[-1] != env.shape[-2]:
+        hint = ""
+        if env.shape[-1] <= 4 and env.shape[-3] == env.shape[-2]:
+            hint = " (channels-last? pass env.permute(2, 0, 1) or env.movedim(-1, -3))"
+        raise ValueError(f"env must have shape (*, C, S, S), got {tuple(env.shape)}{hint}")
+
+
+def _cube_apply(env: Tensor, l_max: int, table) -> Tensor:
+    _check_cube(env)
     S = int(env.shape[-1])
     batch, C = env.shape[:-4], env.shape[-3]
     vals = env.reshape(-1, 6, C, S * S).transpose(1, 2).reshape(-1, 6 * S * S)
     out = _pixels_apply(vals, "cube", S, l_max, table)
     return out.to(env.dtype).reshape(*batch, C, (l_max + 1) ** 2)
+
+
+def _check_pixels(layout: str, S: int, L: int, N: int) -> None:
+    """Budget (blocks of ``ω Y`` rows and the float64 results) and resolution checks."""
+    K = (L + 1) ** 2
+    block = max(256, _CHUNK_ELEMENTS // K)
+    _check_budget(8 * K * (3 * block + 2 * N), f"a {layout} projection at l_max = {L}",
+                  "lower l_max")
+    l_res = 3 * S // 2 if layout == "cube" else 7 * S // 16
+    what = f"this {S}×{S} angular map" if layout == "angular" else f"this {S}×{S}-face cube map"
+    _warn_resolution(L, l_res, what, stacklevel=4)
 
 
 def project_cubemap(env: Tensor, l_max: int) -> Tensor:
@@ -402,13 +498,14 @@ def project_cubemap(env: Tensor, l_max: int) -> Tensor:
     """
     _check_map(env, "env", 4)
     L = check_l_max(l_max)
+    _check_cube(env)
     S = int(env.shape[-1])
+    _check_pixels("cube", S, L, env[..., 0, 0].numel() // 6)
     return _cube_apply(env, L, _pixel_table("cube", S, L) if env.shape[-2] == S else None)
 
 
 def _angular_apply(env: Tensor, l_max: int, table) -> Tensor:
-    if env.shape[-1] != env.shape[-2]:
-        raise ValueError(f"env must have shape (*, C, S, S), got {tuple(env.shape)}")
+    _check_square(env)
     S = int(env.shape[-1])
     batch = env.shape[:-2]
     out = _pixels_apply(env.reshape(-1, S * S), "angular", S, l_max, table)
@@ -424,7 +521,9 @@ def project_angular(env: Tensor, l_max: int) -> Tensor:
     """
     _check_map(env, "env", 3)
     L = check_l_max(l_max)
+    _check_square(env)
     S = int(env.shape[-1])
+    _check_pixels("angular", S, L, env[..., 0, 0].numel())
     return _angular_apply(env, L, _pixel_table("angular", S, L) if env.shape[-2] == S else None)
 
 
@@ -459,42 +558,76 @@ def project_samples(dirs: Tensor, values: Tensor, l_max: int, weights: Tensor | 
             that sum to 4π).
 
     The Gram matrix and right-hand side accumulate in float64 over blocks of samples; the
-    solve is float64; the result has the input dtype. ``lstsq`` raises ValueError (with
-    the condition number) when ``G + ridge·I`` is singular (e.g. fewer samples than
-    coefficients with ``ridge = 0``) and warns when its condition number exceeds
-    ``1/sqrt(eps)`` of the input dtype. Differentiable w.r.t. ``values``, ``dirs``,
+    solve is float64; the result has the input dtype (float16/bfloat16 directions are
+    evaluated in float32). ``lstsq`` raises ValueError up front when there are fewer
+    samples than coefficients with ``ridge = 0`` (warns with ``ridge > 0``), when the
+    ``B`` float64 ``K × K`` Gram matrices and their solve (``24 B K²`` bytes) exceed
+    :data:`MEMORY_BUDGET`, or when ``dirs`` / ``weights`` hold NaN or inf; it raises
+    (with the condition number) when ``G + ridge·I`` is numerically singular and warns
+    when its condition number exceeds ``1/sqrt(eps)`` of the input dtype. An empty batch
+    gives an empty ``(*batch, C, K)`` result; zero samples (N = 0) give zeros with
+    ``"quadrature"`` (an empty sum). Differentiable w.r.t. ``values``, ``dirs``,
     ``weights``.
     """
     check_dirs(dirs)
     check_float_tensor(values, "values")
+    if weights is not None:
+        check_float_tensor(weights, "weights")
+    check_same_dtype(("dirs", dirs), ("values", values), ("weights", weights))
     L = check_l_max(l_max)
     check_choice(method, _METHODS, "method")
     if dirs.ndim < 2 or values.ndim < 2 or values.shape[-2] != dirs.shape[-2]:
         raise ValueError(f"dirs (*, N, 3) and values (*, N, C) must share N, got "
                          f"{tuple(dirs.shape)} and {tuple(values.shape)}")
-    if values.dtype != dirs.dtype:
-        raise TypeError(f"dirs and values must share a dtype, got {dirs.dtype} and {values.dtype}")
     N, C, K = dirs.shape[-2], values.shape[-1], (L + 1) ** 2
     if weights is None:
         weights = torch.full(dirs.shape[:-1], 4 * math.pi / max(N, 1), dtype=dirs.dtype,
                              device=dirs.device)
-    check_float_tensor(weights, "weights")
     if weights.ndim < 1 or weights.shape[-1] != N:
         raise ValueError(f"weights must have shape (*, N) with N = {N}, got {tuple(weights.shape)}")
-    if not isinstance(ridge, (int, float)) or not ridge >= 0 or math.isinf(ridge):
+    if isinstance(ridge, bool) or not isinstance(ridge, (int, float)) or not ridge >= 0 \
+            or math.isinf(ridge):
         raise ValueError(f"ridge must be a finite float >= 0, got {ridge!r}")
-    batch = torch.broadcast_shapes(dirs.shape[:-2], values.shape[:-2], weights.shape[:-1])
+    try:
+        batch = torch.broadcast_shapes(dirs.shape[:-2], values.shape[:-2], weights.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"the batch dims of dirs {tuple(dirs.shape)}, values "
+                         f"{tuple(values.shape)} and weights {tuple(weights.shape)} (all but "
+                         f"the last 2, 2 and 1) do not broadcast") from None
     B = math.prod(batch)
-    d = dirs.expand(*batch, N, 3).reshape(B, N, 3)
+    shared = dirs.ndim == 2  # one set of directions for the whole batch
+    n = max(64, _CHUNK_ELEMENTS // (K * (1 if shared else max(B, 1))))
+    _check_budget(8 * K * (2 * n * (1 if shared else B) + 2 * B * C),
+                  f"project_samples at l_max = {L}", "lower l_max")
+    if method == "lstsq":
+        gram = 8 * B * K * K
+        _check_budget(3 * gram, f"lstsq's {B} float64 Gram matrices of K × K = {K} × {K} "
+                      f"({gram / 2**30:.3g} GiB, ×3 with the solve)",
+                      "use method='quadrature' or a lower l_max")
+        if N < K:
+            msg = (f"least squares is underdetermined: {N} samples for K = {K} coefficients "
+                   f"(l_max = {L})")
+            fit = f"l_max <= {math.isqrt(N) - 1}, " if N else ""
+            if ridge == 0:
+                raise ValueError(f"{msg}; pass ridge > 0, {fit}more samples or "
+                                 "method='quadrature'")
+            warnings.warn(f"{msg}: the ridge term picks the solution", stacklevel=2)
+        check_finite(dirs, "dirs")
+        check_finite(weights, "weights")
+        if bool((weights < 0).any()):
+            raise ValueError(f"lstsq needs non-negative weights, got a minimum of "
+                             f"{float(weights.min()):.3g}")
+    if B == 0:
+        return values.new_zeros(*batch, C, K)
+    cdt = compute_dtype(dirs.dtype)
+    d = dirs.to(cdt).expand(*batch, N, 3).reshape(B, N, 3)
     v = values.expand(*batch, N, C).reshape(B, N, C).to(_F64)
     w = weights.expand(*batch, N).reshape(B, N).to(_F64)
-    shared = dirs.ndim == 2  # one set of directions for the whole batch
-    n = max(64, _CHUNK_ELEMENTS // (K * (1 if shared else B)))
     rhs = torch.zeros(B, C, K, dtype=_F64, device=dirs.device)
     G = torch.zeros(B, K, K, dtype=_F64, device=dirs.device) if method == "lstsq" else None
     for p0 in range(0, N, n):
         sl = slice(p0, p0 + n)
-        Y = sh_basis(dirs[sl] if shared else d[:, sl], L).to(_F64)
+        Y = sh_basis(dirs[sl].to(cdt) if shared else d[:, sl], L).to(_F64)
         Yb = Y.expand(B, *Y.shape) if shared else Y
         wv = v[:, sl] * w[:, sl, None]
         rhs = rhs + wv.transpose(1, 2) @ Yb
@@ -502,8 +635,6 @@ def project_samples(dirs: Tensor, values: Tensor, l_max: int, weights: Tensor | 
             G = G + (Yb * w[:, sl, None]).transpose(1, 2) @ Yb
     if G is None:
         return rhs.to(values.dtype).reshape(*batch, C, K)
-    if bool((w < 0).any()):
-        raise ValueError("lstsq needs non-negative weights")
     A = G + ridge * torch.eye(K, dtype=_F64, device=G.device)
     with torch.no_grad():
         ev = torch.linalg.eigvalsh(A)
@@ -560,34 +691,38 @@ def render_latlong(coeffs: Tensor, H: int, W: int) -> Tensor:
     """
     L = check_coeffs(coeffs)
     H, W = _check_size(H, "H"), _check_size(W, "W")
+    _check_budget(_latlong_bytes(H, L, coeffs[..., 0].numel()),
+                  f"a {H}×{W} lat-long rendering at l_max = {L}", "lower l_max")
     leg, *_ = _latlong_tables(H, W, L)
+    out_dtype, coeffs = coeffs.dtype, coeffs.to(compute_dtype(coeffs.dtype))
     leg = _cast(leg, coeffs)                                          # (L+1, H, L+1)
     batch, K = coeffs.shape[:-1], (L + 1) ** 2
     c = coeffs.reshape(-1, K)
     c = torch.cat([c, torch.zeros_like(c[:, :1])], 1)                 # column K is 0
-    idx_cos = [[lm_index(l, m) if l >= m else K for l in range(L + 1)] for m in range(L + 1)]
-    idx_sin = [[lm_index(l, -m) if l >= m and m else K for l in range(L + 1)]
-               for m in range(L + 1)]
-    cos_c = c[:, torch.tensor(idx_cos, device=c.device)].transpose(0, 1)   # (L+1, N, L+1)
-    sin_c = c[:, torch.tensor(idx_sin, device=c.device)].transpose(0, 1)
+    ll, mm = torch.arange(L + 1, device=c.device), torch.arange(L + 1, device=c.device)[:, None]
+    idx_cos = torch.where(ll >= mm, ll * (ll + 1) + mm, K)            # (m, l) → flat index
+    idx_sin = torch.where((ll >= mm) & (mm > 0), ll * (ll + 1) - mm, K)
+    cos_c = c[:, idx_cos].transpose(0, 1)                             # (L+1, N, L+1)
+    sin_c = c[:, idx_sin].transpose(0, 1)
     a_cos = torch.bmm(cos_c, leg.transpose(1, 2))                     # (L+1, N, H)
     a_sin = torch.bmm(sin_c, leg.transpose(1, 2))
     phi = 2 * math.pi * (torch.arange(W, dtype=_F64) + 0.5) / W
     mphi = torch.arange(L + 1, dtype=_F64)[:, None] * phi
     cosw, sinw = _cast(torch.cos(mphi), coeffs), _cast(torch.sin(mphi), coeffs)
     img = torch.einsum("mnh,mw->nhw", a_cos, cosw) + torch.einsum("mnh,mw->nhw", a_sin, sinw)
-    return img.reshape(*batch, H, W)
+    return img.reshape(*batch, H, W).to(out_dtype)
 
 
 def _render_dirs(coeffs: Tensor, dirs: Tensor) -> Tensor:
     """``(*, C, K), (P, 3) float64 → (*, C, P)`` in blocks of bounded size."""
     L = check_coeffs(coeffs)
     K = (L + 1) ** 2
-    c = coeffs.reshape(-1, K)
+    cdt = compute_dtype(coeffs.dtype)
+    c = coeffs.reshape(-1, K).to(cdt)
     n = max(256, _CHUNK_ELEMENTS // K)
-    out = [c @ sh_basis(dirs[p0:p0 + n], L).to(coeffs.dtype).T
-           for p0 in range(0, dirs.shape[0], n)]
-    return torch.cat(out, 1).reshape(*coeffs.shape[:-1], dirs.shape[0])
+    out = [c @ sh_basis(dirs[p0:p0 + n], L).to(cdt).T for p0 in range(0, dirs.shape[0], n)]
+    out = torch.cat(out, 1).to(coeffs.dtype)
+    return out.reshape(*coeffs.shape[:-1], dirs.shape[0])
 
 
 def render_cubemap(coeffs: Tensor, S: int) -> Tensor:
@@ -632,17 +767,25 @@ class Projector(nn.Module):
             if not (isinstance(size, (tuple, list)) and len(size) == 2):
                 raise ValueError(f"size must be (H, W) for a lat-long map, got {size!r}")
             self.size = (_check_size(size[0], "H"), _check_size(size[1], "W"))
+            H, W = self.size
+            _check_budget(_latlong_bytes(H, self.l_max, 0),
+                          f"a {H}×{W} lat-long Projector at l_max = {self.l_max}", "lower l_max")
+            _warn_resolution(self.l_max, 7 * min(H, W // 2) // 8, f"this {H}×{W} lat-long map")
             names = ("leg", "w", "mode", "conj", "cs", "sn", "gather")
             for name, t in zip(names, _latlong_tables(*self.size, self.l_max)):
                 self.register_buffer(name, t.clone(), persistent=False)
         else:
             self.size = _check_size(size, "S")
+            _check_pixels(layout, self.size, self.l_max, 0)
             table = _pixel_table(layout, self.size, self.l_max)
             self.register_buffer("table", None if table is None else table.clone(),
                                  persistent=False)
 
     def forward(self, env: Tensor) -> Tensor:
-        _check_map(env, "env", 4 if self.layout == "cube" else 3)
+        if self.layout == "latlong":
+            _check_latlong(env)
+        else:
+            _check_map(env, "env", 4 if self.layout == "cube" else 3)
         if self.layout == "latlong":
             if tuple(env.shape[-2:]) != self.size:
                 raise ValueError(f"env must be (*, C, {self.size[0]}, {self.size[1]}), "

@@ -1,0 +1,111 @@
+"""A least-recently-used cache bounded by the bytes of the tensors it holds.
+
+``functools.lru_cache(maxsize=n)`` bounds the number of entries, not their size: sixteen
+lat-long tables at ``l_max = 64`` hold hundreds of MB. :func:`byte_lru_cache` bounds the
+sum of the tensor storage held by its entries instead::
+
+    @byte_lru_cache(64 << 20)                 # at most 64 MiB of tensors
+    def _tables(H: int, l_max: int) -> tuple[Tensor, Tensor]: ...
+
+* Size of an entry: the bytes of the distinct storages of every tensor found in the
+  returned value (a tensor, or tuples / lists / dicts of them, nested; other objects
+  count 0, so a cache of plain tuples of floats should keep a count-bounded
+  ``lru_cache``). Views and expanded tensors count their storage once.
+* Eviction: least recently used entries first, until the new entry fits. A value larger
+  than the whole bound is returned but not stored (every such call recomputes it).
+* The cached value itself is returned (no copy): callers must not modify it in place.
+  Public functions hand out copies of cached tensors.
+* Keys are the positional and keyword arguments (hashable, as for ``lru_cache``).
+  Thread-safe: a lock guards the table (the function itself runs outside it).
+* The wrapper has ``cache_clear()``, ``cache_info()`` (``hits, misses, entries, nbytes,
+  max_bytes``), ``nbytes()`` and a writable ``max_bytes`` attribute (read at each
+  insertion; lowering it evicts at the next insertion or at ``cache_clear()``).
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+from collections import OrderedDict, namedtuple
+
+import torch
+
+__all__ = ["byte_lru_cache", "tensor_nbytes", "CacheInfo"]
+
+CacheInfo = namedtuple("CacheInfo", "hits misses entries nbytes max_bytes")
+_KWARGS = object()          # separates positional from keyword arguments in a key
+
+
+def tensor_nbytes(value) -> int:
+    """Bytes of the distinct tensor storages in ``value`` (nested tuples/lists/dicts)."""
+    seen: dict = {}
+
+    def walk(v):
+        if isinstance(v, torch.Tensor):
+            s = v.untyped_storage()
+            seen[(s.data_ptr(), v.device)] = max(seen.get((s.data_ptr(), v.device), 0),
+                                                 s.nbytes())
+        elif isinstance(v, (tuple, list)):
+            for x in v:
+                walk(x)
+        elif isinstance(v, dict):
+            for x in v.values():
+                walk(x)
+
+    walk(value)
+    return sum(seen.values())
+
+
+def byte_lru_cache(max_bytes: int):
+    """Decorator: memoise a function in an LRU cache holding at most ``max_bytes`` bytes of
+    tensors (module docstring)."""
+    if isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes < 0:
+        raise ValueError(f"max_bytes must be an int >= 0, got {max_bytes!r}")
+
+    def decorate(fn):
+        table: OrderedDict = OrderedDict()           # key -> (value, nbytes)
+        lock = threading.Lock()
+        stats = {"hits": 0, "misses": 0, "nbytes": 0}
+
+        def evict(limit: int) -> None:
+            while table and stats["nbytes"] > limit:
+                _, (_, nb) = table.popitem(last=False)
+                stats["nbytes"] -= nb
+
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            key = args + (_KWARGS, *sorted(kwargs.items())) if kwargs else args
+            with lock:
+                hit = table.get(key)
+                if hit is not None:
+                    table.move_to_end(key)
+                    stats["hits"] += 1
+                    return hit[0]
+                stats["misses"] += 1
+            value = fn(*args, **kwargs)
+            nb = tensor_nbytes(value)
+            with lock:
+                limit = wrapper.max_bytes
+                if nb <= limit and key not in table:
+                    evict(limit - nb)
+                    table[key] = (value, nb)
+                    stats["nbytes"] += nb
+            return value
+
+        def cache_clear() -> None:
+            with lock:
+                table.clear()
+                stats.update(hits=0, misses=0, nbytes=0)
+
+        def cache_info() -> CacheInfo:
+            with lock:
+                return CacheInfo(stats["hits"], stats["misses"], len(table), stats["nbytes"],
+                                 wrapper.max_bytes)
+
+        wrapper.max_bytes = max_bytes
+        wrapper.cache_clear = cache_clear
+        wrapper.cache_info = cache_info
+        wrapper.nbytes = lambda: stats["nbytes"]
+        return wrapper
+
+    return decorate
