@@ -163,6 +163,8 @@ def test_missing_channels_are_named_with_the_files_channels(tmp_path):
 def test_material_ids_must_be_integers(tmp_path):
     s = scene()
     p = planes(s, {"normal": ["N.x", "N.y", "N.z"]})
+    p["material"] = np.full((H, W), 4 - 1e-5)  # an id a float pipeline left a hair below 4
+    assert (read_gbuffer(write(tmp_path / "g.exr", p)).material == 4).all()
     p["material"] = np.full((H, W), 2.5)
     with pytest.raises(ValueError, match="material ids must be integers"):
         read_gbuffer(write(tmp_path / "g.exr", p))
@@ -273,8 +275,30 @@ def test_normals_and_views_from_depth_of_a_sphere(kind):
     assert inner.sum() > 3000
     assert (geo["normal"][0] - n).norm(dim=0)[inner].max() < 1e-3
     assert (geo["view"][0] - view).norm(dim=0)[hit].max() < 1e-9
+    assert (geo["position"][0] - P).norm(dim=0)[hit].max() < 1e-9
     assert torch.equal(geo["valid"][0, 0], hit)
-    assert not geo["mask"][0, 0][~hit].any() and (geo["normal"][0][:, ~hit] == 0).all()
+    assert torch.equal(geo["mask"][0, 0], erode(hit))  # the Sobel stencil inside the sphere
+    assert (geo["normal"][0][:, ~erode(hit)] == 0).all() and (geo["view"][0][:, ~hit] == 0).all()
+
+
+def erode(m):
+    """Pixels whose 3 x 3 neighbourhood (inside the image) is all in ``m`` ``(H, W)``."""
+    return -F.max_pool2d(-m[None, None].double(), 3, 1, 1)[0, 0] > 0.5
+
+
+def test_read_gbuffer_masks_what_depth_cannot_give(tmp_path):
+    """Derived normals need the 3 x 3 stencil on the surface; a file's normals only need
+    the pixel's own depth (for the view)."""
+    h = w = 24
+    cam = camera(h, w, (1.5, -2.0, 1.2), (0.1, 0.0, 0.2))
+    depth, _, n, hit = sphere_scene(h, w, cam, (0.1, 0.0, 0.2), 1.0, "z")
+    p = {"ViewLayer.Depth.Z": depth.numpy()}
+    gb = read_gbuffer(write(tmp_path / "d.exr", p), "blender", camera=cam)
+    assert torch.equal(gb.mask[0, 0], erode(hit)) and erode(hit).sum() > 50
+    n = torch.where(hit, n, 0.0)
+    p.update({f"ViewLayer.Normal.{a}": n[i].numpy() for i, a in enumerate("XYZ")})
+    gb = read_gbuffer(write(tmp_path / "dn.exr", p), "blender", camera=cam)
+    assert torch.equal(gb.mask[0, 0], hit) and torch.equal(gb.normal[0], n.float())
 
 
 def test_geometry_from_depth_gradcheck():
