@@ -1,0 +1,499 @@
+"""Gaussian-splat scenes (3DGS PLY files): read, write, and move them by a similarity.
+
+**File layout** (graphdeco's 3DGS, also written by gsplat and most tools): element ``vertex``
+with ``x y z`` (means), ``nx ny nz`` (normals, optional), ``f_dc_0..2`` and ``f_rest_0…``
+(SH, channel-major: the ``K−1`` higher coefficients of R, then G, then B), ``opacity``
+(pre-sigmoid), ``scale_0..2`` (log of the axis scales) and ``rot_0..3`` (a quaternion in
+**(w, x, y, z)** order, *not* normalised: the rasteriser normalises it). Any other property,
+element, comment and the format are kept: :func:`write_ply` writes every attribute a
+transform did not change back bit for bit (plyfile regenerates the header, so type names get
+their canonical spelling, e.g. ``float32`` → ``float``).
+
+**Transform** ``x ↦ s·R·x + t`` (``R`` a rotation, ``s > 0`` uniform): means
+``s R x + t``; quaternions ``q_R ⊗ q`` (Hamilton product through kornia, ``q_R`` with
+``w ≥ 0``; the norm of ``q`` is kept), so that ``Σ' = R Σ Rᵀ`` for ``Σ = R_q S Sᵀ R_qᵀ``;
+log-scales ``+ log s``; normals ``R n``; SH: the rasteriser evaluates the colour at the
+world-space direction ``d`` from the camera centre to the mean, which the transform turns
+into ``R d``, so every band is rotated by the real Wigner-D block of the same ``R``
+(:func:`torch_sh.rotation.rotation_matrices`, sign-conjugated to the 3DGS Condon–Shortley
+basis, see :func:`torch_sh.conventions.from_3dgs`): ``colour'(R d) = colour(d)``. The DC
+term and opacities do not change. Everything is computed in float64 and rounded once to the
+stored dtype.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import re
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ._checks import check_float_tensor, check_real
+from .conventions import condon_shortley_sign, from_3dgs, gs_degree
+from .rotation import nearest_rotation, rotation_matrices
+
+__all__ = ["Splats", "read_ply", "write_ply", "transform", "transform_file", "CHUNK"]
+
+#: Gaussians per chunk of :func:`transform` / :func:`transform_file` (float64 scratch of one
+#: chunk at degree 3: ≈ 4 MB).
+CHUNK = 1 << 13
+#: Above this many Gaussians :func:`transform_file` shows a progress bar by default.
+PROGRESS_MIN = 1_000_000
+
+_GROUPS = {"means": ("x", "y", "z"), "normals": ("nx", "ny", "nz"),
+           "features_dc": ("f_dc_0", "f_dc_1", "f_dc_2"), "opacities": ("opacity",),
+           "log_scales": ("scale_0", "scale_1", "scale_2"),
+           "quats": ("rot_0", "rot_1", "rot_2", "rot_3")}
+_REQUIRED = ("means", "features_dc")
+_REST = re.compile(r"f_rest_(\d+)$")
+_ROT_ATOL = 1e-5
+
+
+@dataclasses.dataclass
+class Splats:
+    """A Gaussian-splat scene: per-Gaussian tensors by role, plus the file they came from.
+
+    Attributes (``N`` Gaussians, floating tensors; the names of the PLY fields in brackets):
+        means: ``(N, 3)`` [x y z].
+        features_dc: ``(N, 3)`` [f_dc_0..2], 3DGS convention (colour = SH_C0·f_dc + 0.5 + …).
+        features_rest: ``(N, 3·(K−1))`` [f_rest_0…], channel-major, ``K = (degree+1)²``;
+            ``(N, 0)`` at degree 0. gsplat's ``shN`` ``(N, K−1, 3)`` is
+            ``shN.transpose(1, 2).flatten(1)``.
+        opacities: ``(N,)`` [opacity] or None.
+        log_scales: ``(N, 3)`` [scale_0..2] or None.
+        quats: ``(N, 4)`` [rot_0..3], (w, x, y, z), unnormalised, or None.
+        normals: ``(N, 3)`` [nx ny nz] or None.
+        ply: the ``plyfile.PlyData`` read (every other attribute and element), or None.
+
+    :meth:`coeffs` gives the SH in torch_sh's convention (:func:`~torch_sh.conventions.from_3dgs`).
+    """
+
+    means: Tensor
+    features_dc: Tensor
+    features_rest: Tensor
+    opacities: Tensor | None = None
+    log_scales: Tensor | None = None
+    quats: Tensor | None = None
+    normals: Tensor | None = None
+    ply: object | None = dataclasses.field(default=None, repr=False)
+
+    def __post_init__(self):
+        N = None
+        for role, width in (("means", 3), ("features_dc", 3), ("features_rest", None),
+                            ("opacities", 0), ("log_scales", 3), ("quats", 4), ("normals", 3)):
+            t = getattr(self, role)
+            if t is None:
+                if role in _REQUIRED or role == "features_rest":
+                    raise TypeError(f"Splats.{role} is required")
+                continue
+            check_float_tensor(t, f"Splats.{role}")
+            ok = t.ndim == 1 if width == 0 else (t.ndim == 2 and width in (None, t.shape[1]))
+            if not ok:
+                want = "(N,)" if width == 0 else f"(N, {width or '3·(K−1)'})"
+                raise ValueError(f"Splats.{role} must have shape {want}, got {tuple(t.shape)}")
+            N = t.shape[0] if N is None else N
+            if t.shape[0] != N:
+                raise ValueError(f"Splats.{role} has {t.shape[0]} rows, Splats.means has {N}")
+        gs_degree(self.features_rest.shape[1], "Splats.features_rest")
+
+    def __len__(self) -> int:
+        return self.means.shape[0]
+
+    @property
+    def degree(self) -> int:
+        """SH degree ``d`` (``K = (d+1)²`` coefficients per channel)."""
+        return gs_degree(self.features_rest.shape[1])
+
+    def coeffs(self) -> Tensor:
+        """``(N, 3, K)`` SH of the rendered colour in torch_sh's convention
+        (``sh_eval(coeffs, d)`` = the rasteriser's colour before its clamp)."""
+        return from_3dgs(self.features_dc, self.features_rest)
+
+
+# ----------------------------------------------------------------------------- file layout
+def _layout(element) -> dict[str, tuple[str, ...]]:
+    """Role → PLY property names of a vertex element; ValueError for a broken SH set."""
+    names = [p.name for p in element.properties]
+    have = set(names)
+    layout = {}
+    for role, fields in _GROUPS.items():
+        present = [f for f in fields if f in have]
+        if role in _REQUIRED and len(present) < len(fields):
+            what = "SH fields" if role == "features_dc" else "means"
+            raise ValueError(f"not a Gaussian-splat PLY: expected {what} {list(fields)} in element "
+                             f"'vertex', missing {[f for f in fields if f not in have]} "
+                             f"(properties: {names[:12]}{' …' if len(names) > 12 else ''})")
+        if present and len(present) < len(fields):
+            raise ValueError(f"incomplete {role} fields: {present} present, "
+                             f"{[f for f in fields if f not in have]} missing")
+        if present:
+            layout[role] = fields
+    idx = sorted(int(m.group(1)) for n in names if (m := _REST.match(n)))
+    gs_degree(len(idx), "the number of f_rest_* properties")
+    if idx != list(range(len(idx))):
+        raise ValueError(f"f_rest_* properties must be numbered 0 … {len(idx) - 1}, got {idx}")
+    layout["features_rest"] = tuple(f"f_rest_{i}" for i in idx)
+    for role, fields in layout.items():
+        bad = [f for f in fields if element.data.dtype[f].kind != "f"]
+        if bad:
+            raise ValueError(f"{role} properties must be floating point, got "
+                             f"{[(f, str(element.data.dtype[f])) for f in bad]}")
+    return layout
+
+
+def _vertex(ply):
+    try:
+        return ply["vertex"]
+    except KeyError:
+        raise ValueError(f"not a Gaussian-splat PLY: no element 'vertex' (elements: "
+                         f"{[e.name for e in ply.elements]})") from None
+
+
+def _columns(data: np.ndarray, fields: tuple[str, ...]) -> np.ndarray:
+    """``(n, k)`` array of the fields of a structured array in native byte order (a view
+    where the fields are evenly spaced with one dtype, else a copy)."""
+    from numpy.lib.recfunctions import structured_to_unstructured
+
+    if not fields:
+        return np.empty((len(data), 0), np.float32)
+    cols = structured_to_unstructured(data[list(fields)], copy=False)
+    return cols if cols.dtype.isnative else cols.astype(cols.dtype.newbyteorder("="))
+
+
+def _batch_last(data: np.ndarray, fields: tuple[str, ...]) -> Tensor:
+    """``(n, k)`` tensor of the fields, stored batch last (a transposed ``(k, n)`` buffer)."""
+    dtype = np.result_type(*[data.dtype[f] for f in fields]) if fields else np.float32
+    buf = np.empty((len(fields), len(data)), dtype.newbyteorder("="))
+    for j, f in enumerate(fields):
+        buf[j] = data[f]
+    return torch.from_numpy(buf).T
+
+
+def _put(out: np.ndarray, fields: tuple[str, ...], values: np.ndarray) -> None:
+    """Write ``(n, k)`` values into fields of a structured array (cast to each field's dtype)."""
+    for j, f in enumerate(fields):
+        out[f] = values[:, j]
+
+
+def read_ply(path) -> Splats:
+    """Read a 3DGS PLY into :class:`Splats` (tensors in the file's float dtype, CPU).
+
+    The file is memory-mapped where plyfile can (binary, no list properties in ``vertex``);
+    ``Splats.ply`` keeps it for :func:`write_ply`. ValueError for a file without means or SH
+    fields (``f_dc_0..2``), an ``f_rest`` count that is not ``3·((d+1)² − 1)``, or
+    non-floating fields.
+    """
+    from plyfile import PlyData
+
+    ply = PlyData.read(str(path), mmap="r")
+    v = _vertex(ply)
+    layout = _layout(v)
+    tensors = {role: _batch_last(v.data, fields) for role, fields in layout.items()}
+    if "opacities" in tensors:
+        tensors["opacities"] = tensors["opacities"][:, 0]
+    return Splats(**tensors, ply=ply)
+
+
+def _numpy(t: Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy()
+
+
+def _graphdeco_ply(splats: Splats):
+    """A fresh graphdeco PLY (binary little endian, float32) of ``splats``."""
+    from plyfile import PlyData, PlyElement
+
+    missing = [r for r in ("opacities", "log_scales", "quats") if getattr(splats, r) is None]
+    if missing:
+        raise ValueError(f"writing a PLY without a template (Splats.ply is None) needs "
+                         f"{missing} (the graphdeco attribute set)")
+    nrest = splats.features_rest.shape[1]
+    fields = {**{r: _GROUPS[r] for r in ("means", "normals", "features_dc")},
+              "features_rest": tuple(f"f_rest_{i}" for i in range(nrest)),
+              **{r: _GROUPS[r] for r in ("opacities", "log_scales", "quats")}}
+    data = np.zeros(len(splats), dtype=[(f, "<f4") for fs in fields.values() for f in fs])
+    return PlyData([PlyElement.describe(data, "vertex")], text=False, byte_order="<")
+
+
+def write_ply(path, splats: Splats) -> Path:
+    """Write :class:`Splats` to a PLY file (atomically: a temporary file, then ``os.replace``).
+
+    With ``splats.ply`` (from :func:`read_ply`) the file's layout, dtypes, other properties and
+    elements, comments and format are kept; each role tensor is written into its fields (a
+    field whose tensor was not changed is written back bit for bit) and a role that is None
+    keeps the file's values. Without it, the graphdeco layout is written (binary little
+    endian, float32; ``nx ny nz`` zero where ``normals`` is None). Returns the path.
+    """
+    from plyfile import PlyData
+
+    template = splats.ply if splats.ply is not None else _graphdeco_ply(splats)
+    v = _vertex(template)
+    layout = _layout(v)
+    if len(v.data) != len(splats):
+        raise ValueError(f"splats has {len(splats)} Gaussians but its PLY template has "
+                         f"{len(v.data)}; set ply=None to write a fresh graphdeco file")
+    out = np.empty(len(v.data), dtype=v.data.dtype)
+    out[...] = v.data
+    for role in ("means", "normals", "features_dc", "features_rest", "opacities", "log_scales",
+                 "quats"):
+        t = getattr(splats, role)
+        if t is None:
+            continue
+        if role not in layout:
+            raise ValueError(f"Splats.{role} is set but the PLY template has no "
+                             f"{list(_GROUPS[role])} properties")
+        if role == "features_rest" and t.shape[1] != len(layout[role]):
+            raise ValueError(f"Splats.features_rest has {t.shape[1]} columns, the PLY template "
+                             f"{len(layout[role])} f_rest_* properties")
+        _put(out, layout[role], _numpy(t.reshape(len(splats), -1)))
+    el = copy.copy(v)
+    el.data = out
+    ply = PlyData([el if e is v else e for e in template.elements], text=template.text,
+                  byte_order=template.byte_order, comments=template.comments,
+                  obj_info=template.obj_info)
+    return _atomic_write(Path(path), ply)
+
+
+def _atomic_write(path: Path, ply) -> Path:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            ply.write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+# ----------------------------------------------------------------------------- similarity
+class _Map:
+    """One role's affine map ``x ↦ M x + b`` on rows of ``groups × k`` values (each group of
+    ``k`` mapped alike), ``M`` block diagonal (``blocks``: ``(start, (r, r))`` float64 blocks
+    covering ``0 … k−1``), ``b`` a ``(k,)`` float64 shift or None. Arithmetic in float64,
+    one rounding to the input's dtype.
+
+    The chunked path works batch last: a chunk ``(n, groups·k)`` is read as ``(groups·k, n)``
+    float64 rows (free for the batch-last tensors of :func:`read_ply`, a transposing copy
+    otherwise) and each block is one ``(r, r) @ (r, n)`` product, the shape BLAS does well on.
+    """
+
+    def __init__(self, k: int, blocks, shift: Tensor | None = None, groups: int = 1):
+        self.k, self.blocks, self.shift, self.groups = k, blocks, shift, groups
+
+    def dense(self, device) -> Tensor:
+        M = torch.zeros(self.k, self.k, dtype=torch.float64, device=device)
+        for i, B in self.blocks:
+            M[i:i + B.shape[0], i:i + B.shape[0]] = B
+        return M
+
+    def __call__(self, x: Tensor) -> Tensor:
+        """Differentiable whole-tensor form: ``(n, groups·k) → (n, groups·k)``."""
+        y = x.to(torch.float64).reshape(len(x), self.groups, self.k) @ self.dense(x.device).T
+        if self.shift is not None:
+            y = y + self.shift.to(x.device)
+        return y.reshape(x.shape).to(x.dtype)
+
+    def chunked(self, x: Tensor, out: Tensor, chunk: int, label: str, offset: int = 0) -> None:
+        """``out[:] = self(x)`` chunk by chunk (no autograd); ValueError for non-finite results."""
+        g, k, dev = self.groups, self.k, x.device
+        blocks = [(c * k + i, B.to(dev)) for c in range(g) for i, B in self.blocks]
+        shift = None if self.shift is None else self.shift.to(dev).repeat(g)[:, None]
+        xT, outT = x.T, out.T
+        for i0 in range(0, len(x), chunk):
+            n = min(chunk, len(x) - i0)
+            if i0 == 0 or n != chunk:
+                A = torch.empty(g * k, n, dtype=torch.float64, device=dev)
+                B = torch.empty_like(A)
+                products = [(M, A[i:i + len(M)], B[i:i + len(M)]) for i, M in blocks]
+            A.copy_(xT[:, i0:i0 + n])
+            for M, a, b in products:
+                torch.mm(M, a, out=b)
+            if shift is not None:
+                B += shift
+            if not bool(torch.isfinite(B.sum())):
+                _report_nonfinite(label, x[i0:i0 + n], B.T, offset + i0)
+            outT[:, i0:i0 + n].copy_(B)
+
+
+class _Similarity:
+    """``x ↦ s R x + t`` as one :class:`_Map` per role (``R`` projected onto SO(3))."""
+
+    def __init__(self, R=None, t=None, scale=None):
+        self.R = self.q = self.t = self.s = None
+        self._sh: dict[int, _Map] = {}
+        if R is not None:
+            R = torch.as_tensor(R)
+            check_float_tensor(R, "R")
+            if R.shape != (3, 3):
+                raise ValueError(f"R must be one rotation matrix of shape (3, 3), got "
+                                 f"{tuple(R.shape)}")
+            R = R.to(torch.float64)
+            with torch.no_grad():
+                err = (R.T @ R - torch.eye(3, dtype=R.dtype, device=R.device)).abs().max()
+                det = torch.linalg.det(R)
+            if not (err <= _ROT_ATOL and det > 0):
+                raise ValueError(f"R must be a rotation matrix (max |RᵀR − I| <= {_ROT_ATOL:g}"
+                                 f", det R = +1), got max |RᵀR − I| = {err.item():.3g}, det R = "
+                                 f"{det.item():.3g}")
+            from kornia.geometry.conversions import rotation_matrix_to_quaternion
+            from kornia.geometry.quaternion import Quaternion
+
+            self.R = nearest_rotation(R)
+            q = rotation_matrix_to_quaternion(self.R)
+            q = torch.where(q[:1] < 0, -q, q)
+            # q_R ⊗ q is linear in q: its matrix, column i = q_R ⊗ e_i (kornia's product)
+            E = torch.eye(4, dtype=q.dtype, device=q.device)
+            self.q = (Quaternion(q) * Quaternion(E)).data.T
+        if t is not None:
+            t = torch.as_tensor(t)
+            check_float_tensor(t, "t")
+            if t.shape != (3,):
+                raise ValueError(f"t must have shape (3,), got {tuple(t.shape)}")
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"t must be finite, got {t.tolist()}")
+            self.t = t.to(torch.float64)
+        if scale is not None:
+            self.s = check_real(scale, "scale", low=0.0, low_open=True)
+
+    def maps(self, n_rest: int) -> dict[str, _Map]:
+        """Role → map, for the roles this transform changes."""
+        out = {}
+        eye = torch.eye(3, dtype=torch.float64)
+        if self.R is not None or self.t is not None or self.s is not None:
+            M = (self.R if self.R is not None else eye) * (self.s or 1.0)
+            out["means"] = _Map(3, [(0, M)], self.t)
+        if self.s is not None:
+            out["log_scales"] = _Map(3, [(0, eye)], torch.full((3,), math.log(self.s),
+                                                             dtype=torch.float64))
+        if self.R is not None:
+            out["quats"] = _Map(4, [(0, self.q)])
+            out["normals"] = _Map(3, [(0, self.R)])
+            if n_rest:
+                out["features_rest"] = self.sh_map(n_rest)
+        return out
+
+    def sh_map(self, n_rest: int) -> _Map:
+        """The map of ``f_rest`` (``(n, 3·(K−1))``, channel-major): per band the real Wigner-D
+        block ``D_l(R)`` conjugated by the CS sign ``(−1)^m`` of the 3DGS basis."""
+        L = gs_degree(n_rest)
+        if L not in self._sh:
+            D = rotation_matrices(self.R, L)
+            blocks = []
+            for l in range(1, L + 1):
+                sign = condon_shortley_sign(l, D[l].dtype, D[l].device)[l * l:]
+                blocks.append((l * l - 1, sign[:, None] * D[l] * sign))
+            self._sh[L] = _Map((L + 1) ** 2 - 1, blocks, groups=3)
+        return self._sh[L]
+
+
+def _report_nonfinite(label: str, x: Tensor, y: Tensor, offset: int = 0) -> None:
+    """Raise a ValueError naming the first non-finite input (or output) of a role."""
+    bad_in = ~torch.isfinite(x.reshape(len(x), -1)).all(1)
+    bad = bad_in if bool(bad_in.any()) else ~torch.isfinite(y.reshape(len(y), -1)).all(1)
+    rows = torch.nonzero(bad)[:, 0]
+    what = "NaN/inf values" if bool(bad_in.any()) else "values that overflow when transformed"
+    raise ValueError(f"{label} has {what} in {rows.numel()} Gaussian(s) of this batch, "
+                     f"first at index {offset + int(rows[0])}: {x[rows[0]].tolist()}; "
+                     f"fix or drop them before transforming")
+
+
+def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int = CHUNK) -> Splats:
+    """Move a splat scene by ``x ↦ scale·R·x + t``: a new :class:`Splats`.
+
+    Args:
+        splats: the scene (any float dtype and device; ``ply`` is carried over).
+        R: ``(3, 3)`` rotation (checked: ``max|RᵀR − I| ≤ 1e-5``, ``det R > 0``; then projected
+            onto SO(3) in float64 and used for means, quaternions, normals and SH alike).
+        t: ``(3,)`` translation. scale: uniform scale ``> 0``.
+
+    Changes means (``s R x + t``), log-scales (``+ log s``), quaternions (``q_R ⊗ q``, norm
+    kept), normals (``R n``) and every SH band (``colour'(R d) = colour(d)``, see the module
+    docstring); a role an argument does not change is the same tensor object, and the DC
+    term and opacities never change. Arithmetic in float64, rounded once to each tensor's
+    dtype. Without autograd it runs in chunks of ``chunk`` Gaussians (bounded scratch, one
+    output per role); with a tensor that requires grad it is one differentiable pass.
+    ValueError for non-finite inputs (naming the first Gaussian) or a non-rotation ``R``.
+    """
+    if not isinstance(splats, Splats):
+        raise TypeError(f"splats must be a Splats (see read_ply), got {type(splats).__name__}")
+    op = _Similarity(R, t, scale)
+    changes = {}
+    for role, m in op.maps(splats.features_rest.shape[1]).items():
+        x = getattr(splats, role)
+        if x is None:
+            continue
+        label = f"Splats.{role}"
+        params = [B for _, B in m.blocks] + ([] if m.shift is None else [m.shift])
+        if torch.is_grad_enabled() and any(p.requires_grad for p in [x, *params]):
+            y = m(x)
+            if not bool(torch.isfinite(y).all()):
+                _report_nonfinite(label, x.detach(), y.detach())
+        else:
+            y = torch.empty_like(x)
+            with torch.no_grad():
+                m.chunked(x, y, int(chunk), label)
+        changes[role] = y
+    return dataclasses.replace(splats, **changes)
+
+
+def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False,
+                   progress: bool | None = None, *, chunk: int = CHUNK) -> Path:
+    """Read the PLY ``src``, :func:`transform` it chunk by chunk, write ``dst``; return ``dst``.
+
+    The input is memory-mapped and the output table filled one chunk of ``chunk`` Gaussians at
+    a time (memory ≈ one copy of the vertex table plus one chunk's float64 scratch). Every
+    chunk is validated (means, SH, opacities, scales, quaternions, normals finite before and
+    after) before anything is written; then ``dst`` is written atomically (a temporary file
+    beside it, then ``os.replace``), so a failure never leaves a partial file. An existing
+    ``dst`` is refused (FileExistsError) unless ``overwrite``; ``dst`` may be ``src`` then.
+    ``progress``: a tqdm bar on stderr (None: for files of ≥ 10⁶ Gaussians).
+    """
+    from plyfile import PlyData
+    from tqdm import tqdm
+
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no such file")
+    if dst.exists() and not overwrite:
+        raise FileExistsError(f"{dst} exists; pass overwrite=True to replace it")
+    if not dst.parent.is_dir():
+        raise FileNotFoundError(f"{dst.parent}: no such folder for the output")
+    op = _Similarity(R, t, scale)
+    ply = PlyData.read(str(src), mmap="r")
+    v = _vertex(ply)
+    layout = _layout(v)
+    N, data = len(v.data), v.data
+    maps = op.maps(len(layout["features_rest"]))
+    out = np.empty(N, dtype=data.dtype)
+    show = N >= PROGRESS_MIN if progress is None else bool(progress)
+    with tqdm(total=N, unit="Gaussian", unit_scale=True, desc=f"transform {src.name}",
+              disable=not show) as bar, torch.no_grad():
+        for i0 in range(0, N, chunk):
+            oc = out[i0:i0 + chunk]
+            oc[...] = data[i0:i0 + chunk]
+            for role, fields in layout.items():
+                if not fields:
+                    continue
+                cols = _columns(oc, fields)
+                x = torch.from_numpy(cols)
+                label = f"{src.name}: {role} ({fields[0]} … {fields[-1]})"
+                if role in maps:
+                    maps[role].chunked(x, x, len(x), label, i0)     # in place, one chunk
+                    if not np.shares_memory(cols, oc):
+                        _put(oc, fields, cols)
+                elif not bool(torch.isfinite(torch.sum(x, dtype=torch.float64))):
+                    _report_nonfinite(label, x, x, i0)
+            bar.update(len(oc))
+    el = copy.copy(v)
+    el.data = out
+    new = PlyData([el if e is v else e for e in ply.elements], text=ply.text,
+                  byte_order=ply.byte_order, comments=ply.comments, obj_info=ply.obj_info)
+    return _atomic_write(dst, new)
