@@ -4,7 +4,7 @@ Convention everywhere: real orthonormal SH, no Condon–Shortley phase, z up, fl
 ``i = l(l+1) + m``; coefficients ``(*, C, K)``; images ``(B, C, H, W)``; linear radiance.
 """
 
-from . import brdf, conventions, glossy, io, rotation, scenes
+from . import brdf, conventions, glossy, io, rotation, scenes, splats
 from .basis import (
     SphericalHarmonics,
     index_lm,
@@ -53,6 +53,7 @@ from .window import dering_lambda, window, window_factors
 __all__ = [
     # submodules
     "brdf", "conventions", "glossy", "io", "rotation", "scenes",
+    "splats",
     # basis
     "SphericalHarmonics", "index_lm", "lm_index", "normalize_dirs", "num_coeffs", "sh_basis",
     "sh_eval",
