@@ -284,13 +284,17 @@ def _setup_failure(kind, tmp_path, sky_exr):
         write_exr(tmp_path / "bad.exr", torch.ones(3, 4, 4))
         return ["relight", tmp_path / "bad.exr", "--envmap", sky_exr, "--out",
                 tmp_path / "o"], "N.x"
+    if kind == "map_too_small":  # also: the square-map note is not printed on failure
+        write_exr(tmp_path / "tiny.exr", _probe(8))
+        return ["relight", g, "--envmap", tmp_path / "tiny.exr", "--out", tmp_path / "o"], \
+            "too small"
     raise AssertionError(kind)
 
 
 @pytest.mark.parametrize("kind", ["out_is_a_file", "parent_is_a_file", "output_is_a_folder",
                                   "garbage_pt", "pt_not_tensors", "pt_batch_mismatch",
                                   "bad_brdf", "brdf_without_channels", "missing_map",
-                                  "gbuffer_without_normals"])
+                                  "gbuffer_without_normals", "map_too_small"])
 def test_failures_are_one_line_and_leave_nothing_behind(kind, sky_exr, tmp_path, capsys):
     argv, needle = _setup_failure(kind, tmp_path, sky_exr)
     before = _tree(tmp_path)

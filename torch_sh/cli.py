@@ -54,8 +54,18 @@ def _first_line(e: BaseException) -> str:
     return text.splitlines()[0] if text else type(e).__name__
 
 
+_notes: list[str] = []  # notes wait until the inputs are validated: a failure is one line
+
+
 def _note(message: str) -> None:
-    print(f"torch-sh: note: {message}", file=sys.stderr)
+    """A one-line note on stderr, shown once the run's checks passed (dropped on failure)."""
+    _notes.append(f"torch-sh: note: {message}")
+
+
+def _flush_notes() -> None:
+    for line in _notes:
+        print(line, file=sys.stderr)
+    _notes.clear()
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -183,7 +193,8 @@ def _load_map(text: str, default_layout: str | None):
 
     path, layout = _split_layout(text)
     given = layout or default_layout
-    where = None if given is None else f"{path}:{layout}" if layout else f"--layout {given}"
+    where = None if given is None else f"layout {given} (from " + (
+        f"{path}:{layout})" if layout else f"--layout {given})")
     try:
         env = load_envmap(path, given)
     except FileNotFoundError as e:
@@ -206,8 +217,8 @@ def _load_map(text: str, default_layout: str | None):
 # ----------------------------------------------------------------------------- outputs
 class _Outputs:
     """Output files checked by :func:`_plan_outputs`. ``with plan:`` creates the missing
-    folders and, if the block raises, removes the files and folders this run created
-    (files that existed before are never removed)."""
+    folders and, if the block raises an Exception, removes the files and folders this run
+    created (files that existed before are never removed; Ctrl-C keeps what was written)."""
 
     def __init__(self, files: list[Path], folders: list[Path]):
         self.files, self.folders = files, folders
@@ -277,6 +288,7 @@ def _plan_outputs(paths, overwrite: bool) -> _Outputs:
             if m not in checked:
                 folders.append(m)
                 checked.add(m)
+    _flush_notes()
     return _Outputs(files, folders)
 
 
@@ -623,7 +635,11 @@ def cmd_relight(args) -> int:
         try:
             envs[(i, px.dtype)] = Environment(px, layout)
         except ValueError as e:
-            raise UserError(f"{path}: {_first_line(e)}") from None
+            msg = _first_line(e)
+            if "chain_height" in msg:  # the prefiltered chain needs >= 8 rows
+                msg = (f"a {px.shape[-1]}x{px.shape[-2]} {layout} map is too small to relight "
+                       f"(lat-long needs H >= 8, angular S >= 16, cube faces S >= 4)")
+            raise UserError(f"{path}: {msg}") from None
     gbuffers = [_load_gbuffer(g) for g in args.gbuffer]
     if brdf is not None:
         for path, gb in zip(args.gbuffer, gbuffers):
@@ -808,15 +824,20 @@ def _is_out_of_memory(e: BaseException) -> bool:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    _notes.clear()
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         try:
-            return args.fn(args)
+            code = args.fn(args)
+            _flush_notes()
+            return code
         except (UserError, ValueError, OSError, pickle.UnpicklingError) as e:
+            _notes.clear()
             # OSError covers FileNotFoundError, PermissionError, IsADirectoryError, ...
             print(f"torch-sh {args.command}: {_first_line(e)}", file=sys.stderr)
             return 2
         except (MemoryError, RuntimeError) as e:
+            _notes.clear()
             if not _is_out_of_memory(e):
                 raise
             print(f"torch-sh {args.command}: out of memory ({_first_line(e)}); try a smaller "
