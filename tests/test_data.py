@@ -53,6 +53,11 @@ def planes(s, names: dict) -> dict:
     return {c: s[f][i].numpy() for f, cs in names.items() for i, c in enumerate(cs)}
 
 
+def covered(s):
+    """The expected EXR mask: alpha > 0 where the normal is non-zero, ``(1, 1, H, W)``."""
+    return ((s["alpha"][0] > 0) & (s["normal"].abs().sum(0) > 0))[None, None]
+
+
 def check_fields(gb, s, fields):
     for f in fields:
         assert torch.equal(getattr(gb, f), s[f][None]), f
@@ -84,8 +89,20 @@ def test_blender_multilayer_any_view_layer(tmp_path, layer):
     gb = read_gbuffer(write(tmp_path / "b.exr", p), "blender")
     check_fields(gb, s, ("normal", "albedo", "specular"))
     assert torch.equal(gb.material, s["material"][None].long())
-    assert torch.equal(gb.mask, s["alpha"][None] > 0)  # alpha, not the normal, is the mask
+    assert torch.equal(gb.mask, covered(s))  # alpha > 0 where there is a normal
+    assert not torch.equal(gb.mask, (s["normal"].abs().sum(0) > 0)[None, None])
     assert gb.view is None and gb.roughness is None
+
+
+def test_opaque_film_alpha_does_not_unmask_the_background(tmp_path):
+    """Without Film > Transparent Blender writes Combined.A = 1 everywhere: pixels with no
+    normal (the background) stay masked out."""
+    s = scene(7)
+    p = planes(s, {"normal": ["ViewLayer.Normal.X", "ViewLayer.Normal.Y", "ViewLayer.Normal.Z"]})
+    p["ViewLayer.Combined.A"] = np.ones((H, W))
+    gb = read_gbuffer(write(tmp_path / "opaque.exr", p), "blender")
+    assert torch.equal(gb.mask, (s["normal"].abs().sum(0) > 0)[None, None])
+    assert not gb.mask[0, 0, 0, 0]
 
 
 def test_blender_file_output_names_without_prefix(tmp_path):
@@ -96,7 +113,8 @@ def test_blender_file_output_names_without_prefix(tmp_path):
     gb = read_gbuffer(write(tmp_path / "f.exr", p), "blender")
     check_fields(gb, s, ("normal", "roughness"))
     assert torch.equal(gb.material, s["material"][None].long())
-    assert torch.equal(gb.mask, s["alpha"][None] > 0)
+    assert torch.equal(gb.mask, covered(s))
+    assert not torch.equal(gb.mask, (s["normal"].abs().sum(0) > 0)[None, None])
 
 
 def test_blender_ambiguous_view_layer_is_an_error_unless_picked(tmp_path):
@@ -120,7 +138,7 @@ def test_explicit_mapping_string_and_dict(tmp_path):
         gb = read_gbuffer(path, channels)
         check_fields(gb, s, ("normal", "albedo"))
         assert torch.equal(gb.material, s["material"][None].long())
-        assert torch.equal(gb.mask, s["alpha"][None] > 0)
+        assert torch.equal(gb.mask, covered(s))
 
 
 def test_parse_channels_semicolons_allow_spaces_in_names():

@@ -403,9 +403,11 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
     ids; ``depth`` 1 channel in scene units, of the camera's kind. Dtypes are kept (EXR:
     float32).
 
-    Semantics: ``mask`` is the mask/alpha channel > 0 when present, else where the
-    file's normal is non-zero, else everywhere — and-ed with the depth mask of
-    :func:`geometry_from_depth` where geometry was derived. ``material`` becomes int64
+    Semantics: ``mask`` (EXR) is where the file's normal is non-zero and its mask/alpha
+    channel, if any, is > 0 (an opaque film's alpha is 1 on the background too); ``.pt``:
+    its ``mask`` as given, else normal ≠ 0. Where geometry is derived from depth the mask
+    is and-ed with :func:`geometry_from_depth`'s (its ``mask`` for derived normals, its
+    ``valid`` for the file's). ``material`` becomes int64
     ``(B, 1, H, W)`` (float ids must be integers: UINT EXR channels pass through float32,
     exact below 2²⁴). Absent fields stay None ("effect absent"; no albedo is filled in).
 
@@ -424,8 +426,9 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
     if "mask" in data:
         data["mask"] = data["mask"].bool() if data["mask"].dtype == torch.bool \
             else data["mask"] > 0
-    elif "normal" in data:
-        data["mask"] = data["normal"].abs().sum(1, keepdim=True) > 0
+    if "normal" in data and (info is not None or "mask" not in data):
+        covered = data["normal"].abs().sum(1, keepdim=True) > 0  # an alpha of 1 everywhere
+        data["mask"] = covered & data["mask"] if "mask" in data else covered
     if cam is not None and "depth" in data:
         geo = geometry_from_depth(check_float_tensor(data["depth"], f"{p}: depth"), cam)
         inside = geo["valid"] if "normal" in data else geo["mask"]
