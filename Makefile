@@ -18,14 +18,14 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/activate
 setup: $(VENV)/.installed
 
 demo: setup
-	$(BIN)/torch-sh demo
+	$(BIN)/torch-sh demo --overwrite
 
 test: setup
 	$(BIN)/python -m pytest -q
 
 bench: setup
 	$(BIN)/pip install -q -e '.[bench]'
-	$(BIN)/torch-sh bench
+	$(BIN)/torch-sh bench --overwrite
 
 lint: setup
 	$(BIN)/ruff check torch_sh tests benchmarks examples

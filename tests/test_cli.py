@@ -225,6 +225,11 @@ def test_l_max_over_the_memory_budget_is_refused_with_the_estimate(sky_exr, tmp_
     code, _, err = _run(["project", sky_exr, "--l-max", "4", "--out", tmp_path / "p"], capsys)
     line = _one_line_error(code, err, "memory", "smaller --l-max")
     assert "KiB" in line or "MiB" in line
+    fits = int(line.split("smaller --l-max (")[1].split()[0])  # the way out works
+    assert 0 <= fits < 4
+    code, _, _ = _run(["project", sky_exr, "--l-max", fits, "--out", tmp_path / "p"], capsys)
+    assert code == 0
+    before = _tree(tmp_path)
     code, _, err = _run(["demo", "--l-max", "4", "--env-height", "32", "--out",
                          tmp_path / "d"], capsys)
     _one_line_error(code, err, "memory")

@@ -139,10 +139,15 @@ def _check_memory(nbytes: int, what: str, way_out: str) -> None:
                         f"available; {way_out}")
 
 
-def _sh_table_bytes(l_max: int, rows: int) -> int:
-    """Memory of the float64 lat-long SH tables of ``rows`` rows at ``l_max``: the basis and
-    Legendre tables ``(rows, (l_max+1)²)`` and their temporaries (3x, measured ~2x)."""
-    return 3 * 8 * (l_max + 1) ** 2 * rows
+def _check_sh_memory(l_max: int, rows: int, what: str, more: str = "") -> None:
+    """Refuse an order whose float64 lat-long SH tables of ``rows`` rows do not fit: the
+    basis and Legendre tables ``(rows, (l_max+1)²)`` and temporaries, ``3 × 8 × K × rows``
+    bytes (measured: about 2x the two tables). The message names the largest order that fits."""
+    avail = _available_memory() or 0
+    fit = math.isqrt(int(0.8 * avail) // (24 * rows)) - 1
+    way = (f"use a smaller --l-max ({fit} or less fits){more}" if fit >= 0
+           else f"not even --l-max 0 fits{more}")
+    _check_memory(24 * (l_max + 1) ** 2 * rows, what, way)
 
 
 def _order_limits(layout: str, shape) -> tuple[int, int]:
@@ -352,8 +357,8 @@ def cmd_demo(args) -> int:
     H = args.env_height
     _check_order(args.l_max, "latlong", (3, H, 2 * H), "the procedural sky",
                  more="a larger --env-height")
-    _check_memory(_sh_table_bytes(args.l_max, H), f"--l-max {args.l_max} on a {2 * H}x{H} "
-                  "sky", "use a smaller --l-max or --env-height")
+    _check_sh_memory(args.l_max, H, f"--l-max {args.l_max} on a {2 * H}x{H} sky",
+                     " or a smaller --env-height")
     _check_memory(args.width * args.height * _PIXEL_BYTES,
                   f"a {args.width}x{args.height} scene", "use a smaller --width/--height")
     out = Path(args.out)
@@ -486,8 +491,7 @@ def cmd_project(args) -> int:
     _check_order(args.l_max, layout, pixels.shape, path)
     if layout == "latlong":  # the projection's tables and the preview's
         rows = pixels.shape[-2] + min(pixels.shape[-2], _PREVIEW_ROWS)
-        _check_memory(_sh_table_bytes(args.l_max, rows), f"--l-max {args.l_max} on {path}",
-                      "use a smaller --l-max")
+        _check_sh_memory(args.l_max, rows, f"--l-max {args.l_max} on {path}")
     stem = _out_stem(args.out, path)
     files = [Path(f"{stem}.sh.{ext}") for ext in ("pt", "json", "png")]
     outputs = _plan_outputs(files, args.overwrite)
