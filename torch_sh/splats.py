@@ -158,13 +158,17 @@ def _vertex(ply):
 
 def _columns(data: np.ndarray, fields: tuple[str, ...]) -> np.ndarray:
     """``(n, k)`` array of the fields of a structured array in native byte order (a view
-    where the fields are evenly spaced with one dtype, else a copy)."""
+    where the fields are evenly spaced with one dtype and aligned strides, else a copy)."""
     from numpy.lib.recfunctions import structured_to_unstructured
 
     if not fields:
         return np.empty((len(data), 0), np.float32)
     cols = structured_to_unstructured(data[list(fields)], copy=False)
-    return cols if cols.dtype.isnative else cols.astype(cols.dtype.newbyteorder("="))
+    if not cols.dtype.isnative:
+        return cols.astype(cols.dtype.newbyteorder("="))
+    if any(st % cols.itemsize for st in cols.strides):     # packed records (a uchar field)
+        return np.ascontiguousarray(cols)
+    return cols
 
 
 def _batch_last(data: np.ndarray, fields: tuple[str, ...]) -> Tensor:

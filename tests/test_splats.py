@@ -1,0 +1,408 @@
+"""Gaussian-splat interop: the 3DGS convention, PLY round trips and scene transforms.
+
+The rasteriser's colour comes from the independent NumPy oracle ``tests/oracle/gs_numpy.py``
+(graphdeco's / gsplat's constants); the torch side never sees it.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import random_dirs
+from tests.oracle import gs_numpy as gs
+from torch_sh import sh_eval
+from torch_sh.conventions import from_3dgs, from_gsplat, to_3dgs, to_gsplat
+from torch_sh.rotation import rotation_from_axis_angle, rotation_from_quaternion
+from torch_sh.splats import Splats, read_ply, transform, transform_file, write_ply
+
+plyfile = pytest.importorskip("plyfile")
+
+#: colour tolerances of the equivariance test (brief: 1e-6 in float32, 1e-12 in float64)
+COLOUR_TOL = {torch.float32: 1e-6, torch.float64: 1e-12}
+
+
+def n_rest(degree):
+    return 3 * ((degree + 1) ** 2 - 1)
+
+
+def graphdeco_names(degree):
+    return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+            + [f"f_rest_{i}" for i in range(n_rest(degree))]
+            + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
+
+
+def graphdeco_table(N, degree=3, seed=0, extra=()):
+    """A structured array with the graphdeco attribute set (float32), realistic magnitudes."""
+    rng = np.random.default_rng(seed)
+    names = graphdeco_names(degree)
+    data = np.empty(N, dtype=[(n, "<f4") for n in names] + list(extra))
+    for n in names:
+        data[n] = rng.standard_normal(N) * (0.3 if n.startswith("f_rest") else 1.0)
+    for n in ("nx", "ny", "nz"):
+        data[n] = 0.0
+    for n, _ in extra:
+        data[n] = rng.integers(0, 255, N)
+    return data
+
+
+def write_graphdeco(path, data, elements=(), comments=("made by tests",)):
+    el = plyfile.PlyElement.describe(data, "vertex")
+    plyfile.PlyData([el, *elements], text=False, byte_order="<", comments=list(comments)).write(
+        str(path))
+    return path
+
+
+def random_rotation(seed, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    return rotation_from_quaternion(torch.randn(4, generator=g, dtype=torch.float64)).to(dtype)
+
+
+def random_splats(N, degree, dtype, seed=0):
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*shape, s=1.0):
+        return (s * torch.randn(*shape, generator=g, dtype=torch.float64)).to(dtype)
+
+    return Splats(means=r(N, 3), features_dc=r(N, 3), features_rest=r(N, n_rest(degree), s=0.3),
+                  opacities=r(N), log_scales=r(N, 3), quats=r(N, 4), normals=r(N, 3))
+
+
+def oracle_colour(dc, rest, dirs, degree, clamp=False):
+    """The rasteriser's colour (NumPy oracle) of 3DGS PLY-layout features at dirs."""
+    sh = gs.ply_to_sh(np.asarray(dc, np.float64), np.asarray(rest, np.float64), degree)
+    return gs.gs_color(sh, np.asarray(dirs, np.float64), degree, clamp=clamp)
+
+
+# ----------------------------------------------------------------------------- convention
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+def test_from_3dgs_equals_rasteriser_colour(degree):
+    """sh_eval of the converted coefficients = the rasteriser's colour before the clamp."""
+    N = 200
+    s = random_splats(N, degree, torch.float64, seed=degree)
+    d = random_dirs(N, seed=degree + 10)
+    c = from_3dgs(s.features_dc, s.features_rest)
+    assert c.shape == (N, 3, (degree + 1) ** 2)
+    ref = oracle_colour(s.features_dc, s.features_rest, d, degree)
+    np.testing.assert_allclose(sh_eval(c, d).numpy(), ref, rtol=0, atol=1e-12)
+    dc, rest = to_3dgs(c)
+    torch.testing.assert_close(dc, s.features_dc, rtol=0, atol=1e-14)
+    torch.testing.assert_close(rest, s.features_rest, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3, 4])
+def test_from_gsplat_equals_rasteriser_colour(degree):
+    K, N = (degree + 1) ** 2, 200
+    sh = torch.randn(N, K, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    d = random_dirs(N, seed=4)
+    c = from_gsplat(sh)
+    ref = gs.gs_color(sh.numpy(), d.numpy(), degree)
+    np.testing.assert_allclose(sh_eval(c, d).numpy(), ref, rtol=0, atol=1e-12)
+    torch.testing.assert_close(to_gsplat(c), sh, rtol=0, atol=1e-14)
+    # graphdeco's in-memory (N, 1, 3) / (N, K-1, 3) tensors are the same layout
+    c2 = from_3dgs(sh[:, :1], sh[:, 1:], channels_last=True)
+    torch.testing.assert_close(c2, c, rtol=0, atol=0)
+    dc, rest = to_3dgs(c, channels_last=True)
+    assert dc.shape == (N, 1, 3) and rest.shape == (N, K - 1, 3)
+
+
+def test_dc_offset_is_folded_into_c00():
+    """A zero 3DGS feature set renders mid grey (0.5) everywhere; so does our c00 alone."""
+    c = from_3dgs(torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, 45, dtype=torch.float64))
+    assert torch.count_nonzero(c[..., 1:]) == 0
+    torch.testing.assert_close(sh_eval(c, random_dirs(1)), torch.full((1, 3), 0.5,
+                                                                      dtype=torch.float64))
+
+
+def test_convention_bad_input():
+    with pytest.raises(ValueError, match=r"3·\(\(d\+1\)² − 1\)"):
+        from_3dgs(torch.zeros(2, 3), torch.zeros(2, 44))
+    with pytest.raises(ValueError, match=r"\(\*, K, 3\)"):
+        from_gsplat(torch.zeros(2, 3, 16))
+    with pytest.raises(ValueError, match="batch shape"):
+        from_3dgs(torch.zeros(2, 3), torch.zeros(3, 45))
+
+
+# ----------------------------------------------------------------------------- equivariance
+def _equivariance(s, degree, dtype, R, colour_of):
+    """max |colour'(R d) − colour(d)| for a transform by R (and a translation and scale, which
+    must not change colours)."""
+    d = random_dirs(len(s), seed=7)
+    out = transform(s, R, t=torch.tensor([0.5, -2.0, 3.0]), scale=1.7)
+    before = colour_of(s, d.numpy())
+    after = colour_of(out, (d @ R.double().T).numpy())
+    assert out.features_rest.dtype == dtype
+    torch.testing.assert_close(out.features_dc, s.features_dc, rtol=0, atol=0)
+    return np.abs(after - before).max()
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+def test_colour_equivariance_ply_layout(degree, dtype):
+    s = random_splats(500, degree, dtype, seed=degree)
+    R = random_rotation(degree + 1)
+
+    def colour_of(sp, dirs):
+        return oracle_colour(sp.features_dc.double(), sp.features_rest.double(), dirs, degree)
+
+    assert _equivariance(s, degree, dtype, R, colour_of) <= COLOUR_TOL[dtype]
+
+
+@pytest.mark.parametrize("degree", [3, 4])
+def test_colour_equivariance_gsplat_layout(degree, dtype):
+    """gsplat's (N, K, 3) SH, moved through Splats (features_rest = shN transposed)."""
+    N, K = 500, (degree + 1) ** 2
+    g = torch.Generator().manual_seed(degree)
+    sh = (0.3 * torch.randn(N, K, 3, generator=g, dtype=torch.float64)).to(dtype)
+    s = Splats(means=torch.randn(N, 3, dtype=dtype), features_dc=sh[:, 0],
+               features_rest=sh[:, 1:].transpose(1, 2).flatten(1))
+    R = random_rotation(11)
+
+    def colour_of(sp, dirs):
+        shs = torch.cat([sp.features_dc[:, None], sp.features_rest.view(N, 3, K - 1).mT], 1)
+        return gs.gs_color(shs.double().numpy(), dirs, degree)
+
+    assert _equivariance(s, degree, dtype, R, colour_of) <= COLOUR_TOL[dtype]
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-7, math.pi / 2, math.pi])
+def test_colour_equivariance_hard_rotations(angle):
+    """Identity, near identity, quarter turn and half turn (q_R with w = 0)."""
+    s = random_splats(100, 3, torch.float64)
+    R = rotation_from_axis_angle(angle * torch.nn.functional.normalize(
+        torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64), dim=0))
+
+    def colour_of(sp, dirs):
+        return oracle_colour(sp.features_dc, sp.features_rest, dirs, 3)
+
+    assert _equivariance(s, 3, torch.float64, R, colour_of) <= 1e-12
+
+
+# ----------------------------------------------------------------------------- geometry
+def _covariance(quats, log_scales):
+    Rq = rotation_from_quaternion(quats)            # kornia normalises q
+    S = torch.diag_embed(log_scales.exp())
+    return Rq @ S @ S.mT @ Rq.mT
+
+
+def test_quaternion_composition_matches_covariance():
+    s = random_splats(300, 1, torch.float64, seed=5)
+    R, scale = random_rotation(6), 0.37
+    out = transform(s, R, scale=scale)
+    expected = scale**2 * R @ _covariance(s.quats, s.log_scales) @ R.T
+    torch.testing.assert_close(_covariance(out.quats, out.log_scales), expected, rtol=0,
+                               atol=1e-12)
+    # unnormalised quaternions keep their norm; the means move by s R x
+    torch.testing.assert_close(out.quats.norm(dim=1), s.quats.norm(dim=1), rtol=1e-15, atol=0)
+    torch.testing.assert_close(out.means, scale * s.means @ R.T, rtol=0, atol=1e-14)
+    torch.testing.assert_close(out.normals, s.normals @ R.T, rtol=0, atol=1e-14)
+
+
+def test_untouched_roles_are_the_same_tensors():
+    s = random_splats(10, 2, torch.float32)
+    out = transform(s, t=torch.tensor([1.0, 2.0, 3.0]))
+    for role in ("features_dc", "features_rest", "opacities", "log_scales", "quats", "normals"):
+        assert getattr(out, role) is getattr(s, role)
+    torch.testing.assert_close(out.means, s.means + torch.tensor([1.0, 2.0, 3.0]))
+
+
+def test_chunked_equals_whole_and_any_layout():
+    """Chunks of 7, the one-pass autograd form and row-major (gsplat-style) inputs agree."""
+    s = random_splats(50, 3, torch.float64, seed=8)
+    R = random_rotation(9)
+    a = transform(s, R, t=torch.ones(3, dtype=torch.float64), scale=2.0, chunk=7)
+    rows = Splats(**{k: getattr(s, k).contiguous() for k in
+                     ("means", "features_dc", "features_rest", "opacities", "log_scales",
+                      "quats", "normals")})
+    b = transform(rows, R, t=torch.ones(3, dtype=torch.float64), scale=2.0)
+    with torch.enable_grad():
+        means = s.means.clone().requires_grad_()
+        c = transform(Splats(means=means, features_dc=s.features_dc,
+                             features_rest=s.features_rest.clone().requires_grad_(),
+                             quats=s.quats, normals=s.normals, log_scales=s.log_scales),
+                      R, t=torch.ones(3, dtype=torch.float64), scale=2.0)
+    for role in ("means", "features_rest", "quats", "normals", "log_scales"):
+        torch.testing.assert_close(getattr(b, role), getattr(a, role), rtol=0, atol=1e-14)
+        torch.testing.assert_close(getattr(c, role).detach(), getattr(a, role), rtol=0,
+                                   atol=1e-14)
+
+
+def test_gradcheck_sh_means_and_rotation():
+    s = random_splats(6, 2, torch.float64, seed=12)
+    R0 = random_rotation(13)
+
+    def f(means, rest, t):
+        out = transform(Splats(means=means, features_dc=s.features_dc, features_rest=rest,
+                               quats=s.quats), R0, t=t, scale=1.3)
+        return out.means, out.features_rest, out.quats
+
+    inputs = (s.means.clone().requires_grad_(), s.features_rest.clone().requires_grad_(),
+              torch.randn(3, dtype=torch.float64, requires_grad=True))
+    assert torch.autograd.gradcheck(f, inputs)
+
+    def g(R):
+        out = transform(Splats(means=s.means, features_dc=s.features_dc,
+                               features_rest=s.features_rest, quats=s.quats), R)
+        return out.means, out.features_rest, out.quats
+
+    assert torch.autograd.gradcheck(g, (R0.clone().requires_grad_(),))
+
+
+# ----------------------------------------------------------------------------- files
+def _ulps(before, after, groups):
+    """max |after − before| in units of the float32 spacing of each group's norm (a rotated
+    vector's components are rounded relative to its length, not to themselves)."""
+    worst = 0.0
+    for g in groups:
+        a, b = before[:, g].astype(np.float64), after[:, g].astype(np.float64)
+        ulp = np.spacing(np.linalg.norm(a, axis=1, keepdims=True).astype(np.float32))
+        worst = max(worst, float((np.abs(b - a) / ulp).max()))
+    return worst
+
+
+def _table(path):
+    return plyfile.PlyData.read(str(path))["vertex"].data
+
+
+def test_round_trip_is_bit_exact_but_for_rounding(tmp_path):
+    """R then Rᵀ through files: untouched fields (and an extra uchar property, another element,
+    comments) bit for bit; changed fields within 2 ulp of their vector's norm."""
+    data = graphdeco_table(3000, 3, extra=[("red", "u1")])
+    data["nx"], data["ny"], data["nz"] = 0.6, 0.0, -0.8
+    face = plyfile.PlyElement.describe(np.array([([0, 1, 2],)], dtype=[("vertex_indices", "O")]),
+                                       "face", len_types={"vertex_indices": "u1"},
+                                       val_types={"vertex_indices": "i4"})
+    src = write_graphdeco(tmp_path / "a.ply", data, [face])
+    R = random_rotation(21)
+    transform_file(src, tmp_path / "b.ply", R)
+    transform_file(tmp_path / "b.ply", tmp_path / "c.ply", R.T)
+    a, c = _table(src), _table(tmp_path / "c.ply")
+    assert a.dtype == c.dtype
+    changed = {"x", "y", "z", "nx", "ny", "nz", "rot_0", "rot_1", "rot_2", "rot_3"} | {
+        f"f_rest_{i}" for i in range(45)}
+    for name in a.dtype.names:
+        if name not in changed:
+            assert a[name].tobytes() == c[name].tobytes(), name
+    def cols(t, names):
+        return np.stack([t[n] for n in names], 1)
+
+    assert _ulps(cols(a, "xyz"), cols(c, "xyz"), [slice(0, 3)]) <= 2
+    assert _ulps(cols(a, ["nx", "ny", "nz"]), cols(c, ["nx", "ny", "nz"]), [slice(0, 3)]) <= 2
+    assert _ulps(cols(a, [f"rot_{i}" for i in range(4)]), cols(c, [f"rot_{i}" for i in range(4)]),
+                 [slice(0, 4)]) <= 2
+    rest = [f"f_rest_{i}" for i in range(45)]
+    bands = [slice(15 * ch + l * l - 1, 15 * ch + (l + 1) ** 2 - 1) for ch in range(3)
+             for l in (1, 2, 3)]
+    assert _ulps(cols(a, rest), cols(c, rest), bands) <= 2
+    ply_a, ply_c = plyfile.PlyData.read(str(src)), plyfile.PlyData.read(str(tmp_path / "c.ply"))
+    assert ply_c.comments == ply_a.comments and not ply_c.text and ply_c.byte_order == "<"
+    assert [e.name for e in ply_c.elements] == ["vertex", "face"]
+    assert list(ply_c["face"].data["vertex_indices"][0]) == [0, 1, 2]
+
+
+def test_identity_and_in_memory_paths_agree(tmp_path):
+    data = graphdeco_table(500, 2)
+    src = write_graphdeco(tmp_path / "a.ply", data)
+    raw = (tmp_path / "a.ply").read_bytes()
+    # no argument: the file comes back byte for byte, through either path
+    transform_file(src, tmp_path / "same.ply")
+    assert (tmp_path / "same.ply").read_bytes() == raw
+    write_ply(tmp_path / "same2.ply", transform(read_ply(src)))
+    assert (tmp_path / "same2.ply").read_bytes() == raw
+    # a real transform: the streaming and the in-memory path write the same bytes
+    R, t = random_rotation(2), torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+    transform_file(src, tmp_path / "f.ply", R, t, 2.5)
+    write_ply(tmp_path / "m.ply", transform(read_ply(src), R, t, 2.5))
+    assert (tmp_path / "f.ply").read_bytes() == (tmp_path / "m.ply").read_bytes()
+    out = _table(tmp_path / "f.ply")
+    np.testing.assert_array_equal(out["scale_0"], (data["scale_0"] + np.log(2.5)).astype("f4"))
+
+
+def test_read_ply_roles_and_fresh_write(tmp_path):
+    data = graphdeco_table(40, 1)
+    s = read_ply(write_graphdeco(tmp_path / "a.ply", data))
+    assert s.degree == 1 and len(s) == 40 and s.features_rest.shape == (40, 9)
+    np.testing.assert_array_equal(s.quats[:, 0].numpy(), data["rot_0"])
+    np.testing.assert_array_equal(s.features_rest[:, 4].numpy(), data["f_rest_4"])
+    torch.testing.assert_close(s.coeffs(), from_3dgs(s.features_dc, s.features_rest))
+    # without a template, the graphdeco layout is written
+    fresh = Splats(**{k: getattr(s, k) for k in ("means", "features_dc", "features_rest",
+                                                 "opacities", "log_scales", "quats")})
+    write_ply(tmp_path / "fresh.ply", fresh)
+    back = _table(tmp_path / "fresh.ply")
+    assert list(back.dtype.names) == graphdeco_names(1)
+    for n in back.dtype.names:
+        expected = np.zeros(40, "f4") if n in ("nx", "ny", "nz") else data[n]
+        np.testing.assert_array_equal(back[n], expected)
+
+
+def test_progress_bar_on_request(tmp_path, capsys):
+    src = write_graphdeco(tmp_path / "a.ply", graphdeco_table(10, 0))
+    transform_file(src, tmp_path / "b.ply", random_rotation(0), progress=True)
+    assert "transform a.ply" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_refuses_ply_without_sh_fields(tmp_path):
+    data = np.zeros(3, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1")])
+    path = write_graphdeco(tmp_path / "mesh.ply", data)
+    with pytest.raises(ValueError, match=r"not a Gaussian-splat PLY: expected SH fields"):
+        read_ply(path)
+    with pytest.raises(ValueError, match="SH fields"):
+        transform_file(path, tmp_path / "out.ply", random_rotation(0))
+    assert not (tmp_path / "out.ply").exists()
+
+
+def test_refuses_bad_f_rest_count(tmp_path):
+    data = graphdeco_table(4, 3)
+    names = [n for n in data.dtype.names if n != "f_rest_44"]
+    from numpy.lib.recfunctions import repack_fields
+
+    path = write_graphdeco(tmp_path / "bad.ply", repack_fields(data[names]))
+    with pytest.raises(ValueError, match=r"3·\(\(d\+1\)² − 1\).*got 44"):
+        read_ply(path)
+
+
+@pytest.mark.parametrize("R, match", [
+    (torch.diag(torch.tensor([1.0, 1.0, -1.0])), r"det R = -1"),
+    (2 * torch.eye(3), r"max \|RᵀR − I\| = 3"),
+    (torch.eye(4), r"shape \(3, 3\)"),
+    (torch.full((3, 3), float("nan")), "rotation matrix"),
+])
+def test_refuses_non_rotations(R, match):
+    with pytest.raises(ValueError, match=match):
+        transform(random_splats(3, 1, torch.float32), R)
+
+
+def test_refuses_bad_scale_and_translation():
+    s = random_splats(3, 1, torch.float64)
+    for scale in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="scale"):
+            transform(s, scale=scale)
+    with pytest.raises(ValueError, match=r"t must have shape \(3,\)"):
+        transform(s, t=torch.zeros(2))
+
+
+def test_nan_attributes_are_reported(tmp_path):
+    s = random_splats(20, 2, torch.float32)
+    s.features_rest[13, 5] = float("nan")
+    with pytest.raises(ValueError, match=r"Splats.features_rest has NaN/inf .* index 13"):
+        transform(s, random_rotation(1))
+    data = graphdeco_table(20, 2)
+    data["opacity"][17] = np.nan            # a field the transform does not change
+    src = write_graphdeco(tmp_path / "nan.ply", data)
+    with pytest.raises(ValueError, match=r"opacities .*NaN/inf .* index 17"):
+        transform_file(src, tmp_path / "out.ply", random_rotation(1))
+    assert not (tmp_path / "out.ply").exists()
+    assert not list(tmp_path.glob(".out.ply*"))           # no temporary left behind
+
+
+def test_refuses_existing_output(tmp_path):
+    src = write_graphdeco(tmp_path / "a.ply", graphdeco_table(5, 1))
+    dst = tmp_path / "b.ply"
+    dst.write_bytes(b"keep me")
+    with pytest.raises(FileExistsError, match="overwrite"):
+        transform_file(src, dst, random_rotation(0))
+    assert dst.read_bytes() == b"keep me"
+    transform_file(src, dst, random_rotation(0), overwrite=True)
+    assert len(_table(dst)) == 5
