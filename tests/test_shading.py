@@ -377,3 +377,24 @@ def test_normals_from_depth_plane_sign_and_frame():
     torch.testing.assert_close(gb.normal, world)
     with pytest.raises(ValueError, match=r"\(1, 3, 3\)"):
         normals_from_depth(depth, K[0])
+
+
+# ----------------------------------------------------------------------------- issue 11
+@pytest.mark.parametrize("scale", [3e19, 1e30, 1e-20, 1e-30, 1e-39])
+@pytest.mark.parametrize("K", [9, 16])
+def test_normals_of_any_finite_length_shade_as_unit_ones(scale, K):
+    """float32 normals of length 2e19+ (x² overflows) or 1e-19- (x² underflows, 1e-39 is
+    subnormal) shade as their unit normals, in the no-grad kernel and the autograd path."""
+    n, alb = gbuffer_tensors(H=4, W=5, dtype=torch.float32, zero=False)
+    c = lighting(K=K, dtype=torch.float32)
+    unit = n / n.norm(dim=1, keepdim=True)
+    ref = shade_diffuse(unit, alb, c)
+    big = unit * scale
+    assert (big.abs().amax(1) > 0).all()
+    with torch.no_grad():
+        fast = shade_diffuse(big, alb, c)
+    grad = shade_diffuse(big.clone().requires_grad_(), alb, c).detach()
+    # a subnormal normal keeps few bits of its direction: compare with what it holds
+    held = shade_diffuse((big.double() / scale).float(), alb, c) if scale < 1e-37 else ref
+    for out in (fast, grad):
+        torch.testing.assert_close(out, held, atol=2e-6, rtol=2e-6)

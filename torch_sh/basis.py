@@ -126,12 +126,17 @@ def normalize_dirs(dirs: Tensor) -> Tensor:
     vector maps to the zero vector with zero gradient; a row with NaN or ±inf gives a NaN
     row (that row only).
     """
-    big = dirs.detach().abs().amax(-1, keepdim=True)
-    # dirs · 2^-e by float factors: exact, and differentiable (ldexp's own backward
+    return _normalize(dirs, -1)
+
+
+def _normalize(v: Tensor, dim: int) -> Tensor:
+    """:func:`normalize_dirs` along ``dim`` (the diffuse kernel's channels-first planes)."""
+    big = v.detach().abs().amax(dim, keepdim=True)
+    # v · 2^-e by float factors: exact, and differentiable (ldexp's own backward
     # rounds 2^-e to 0 for integer exponents in torch 2.13)
     s1, s2 = _pow2_factors(big)
-    u = dirs * s1 * s2
-    n2 = (u * u).sum(-1, keepdim=True)
+    u = v * s1 * s2
+    n2 = (u * u).sum(dim, keepdim=True)
     n2 = n2 + (n2 - n2)  # an infinite component makes the whole row NaN
     zero = n2 == 0  # NaN compares unequal, so NaN rows stay NaN
     return torch.where(zero, torch.zeros_like(u), u / torch.where(zero, 1, n2).sqrt())

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_float_tensor, check_l_max, l_max_of
-from ..basis import sh_basis
+from ..basis import _normalize, sh_basis
 from ..convolution import _quadratic_form, irradiance
 from .gbuffer import GBuffer
 from .plan import ShadingPlan, _make_plan
@@ -48,13 +48,13 @@ def _horner_weights(M: Tensor) -> Tensor:
 
 
 def _unit_planes(n: Tensor):
-    """Normalised x, y, z planes ``(G, 1, N)`` and the validity ``|n|² > 0``."""
-    x, y, z = n[:, 0:1], n[:, 1:2], n[:, 2:3]
-    r2 = x * x + y * y + z * z
-    valid = r2 > 0
-    s = torch.where(valid, torch.rsqrt(torch.where(valid, r2, torch.ones_like(r2))),
-                    torch.zeros_like(r2))
-    return x * s, y * s, z * s, valid
+    """Normalised x, y, z planes ``(G, 1, N)`` and the validity ``n ≠ 0`` ``(G, 1, N)``.
+
+    As :func:`torch_sh.basis.normalize_dirs` (scaled by the power of two of the largest
+    component first): normals of any finite length, subnormal ones included, give their
+    direction; NaN stays NaN."""
+    u = _normalize(n, 1)
+    return u[:, 0:1], u[:, 1:2], u[:, 2:3], (n != 0).any(1, keepdim=True)
 
 
 def _horner(w: Tensor, x: Tensor, y: Tensor, z: Tensor) -> Tensor:
@@ -83,7 +83,7 @@ def _basis_eval(n: Tensor, alb: Tensor, e: Tensor, clamp: bool) -> Tensor:
     parts = []
     for i0 in range(0, max(N, 1), step):
         nc = n[..., i0:i0 + step]
-        valid = (nc * nc).sum(1, keepdim=True) > 0
+        valid = (nc != 0).any(1, keepdim=True)  # |n|² may underflow for a non-zero normal
         Y = sh_basis(nc.transpose(1, 2), L)                     # (G, n, K)
         E = torch.matmul(e, Y.transpose(1, 2))                  # (B, C, n)
         if clamp:
@@ -104,6 +104,8 @@ def _quad_fast(n: Tensor, alb: Tensor, w: Tensor, clamp: bool, out: Tensor) -> T
                       w[..., 4] - w[..., 7], w[..., 1], w[..., 2], w[..., 5]], -1)
     bias = w[..., 9] + w[..., 7]
     P = min(_CHUNK, max(N, 1))
+    fi = torch.finfo(n.dtype)
+    safe, big = fi.tiny / fi.eps, fi.max  # |n|² in [safe, max]: every square kept exactly enough
     F = torch.empty(8, P, dtype=n.dtype, device=n.device)
     r2 = torch.empty(P, dtype=n.dtype, device=n.device)
     nl = Bl if G == 1 else 1
@@ -118,12 +120,16 @@ def _quad_fast(n: Tensor, alb: Tensor, w: Tensor, clamp: bool, out: Tensor) -> T
             Fc, r = F[:, :p], r2[:p]
             torch.mul(x, x, out=r)
             r.addcmul_(y, y).addcmul_(z, z)
-            has_zero = not bool(r.amin() > 0)
-            valid = r > 0 if has_zero else None
-            r.clamp_min_(torch.finfo(r.dtype).tiny).rsqrt_()
-            torch.mul(x, r, out=Fc[0])
-            torch.mul(y, r, out=Fc[1])
-            torch.mul(z, r, out=Fc[2])
+            lo, hi = torch.aminmax(r)
+            valid = None
+            if bool(lo > safe) and bool(hi <= big):  # |n|² exact enough: one rsqrt
+                r.rsqrt_()
+                torch.mul(x, r, out=Fc[0])
+                torch.mul(y, r, out=Fc[1])
+                torch.mul(z, r, out=Fc[2])
+            else:  # zero, NaN, or |n|² under/overflowing: as normalize_dirs
+                Fc[:3] = _normalize(n[g, :, i0:i0 + p], 0)
+                valid = (n[g, :, i0:i0 + p] != 0).any(0)
             xn, yn, zn = Fc[0], Fc[1], Fc[2]
             torch.mul(xn, xn, out=Fc[3])
             torch.mul(yn, yn, out=Fc[4])
@@ -142,11 +148,7 @@ def _quad_fast(n: Tensor, alb: Tensor, w: Tensor, clamp: bool, out: Tensor) -> T
 
 def _quad_nograd(n: Tensor, alb: Tensor, w: Tensor, clamp: bool) -> Tensor:
     """:func:`_quad_reference` without the autograd-safe double ``where`` (fuses better)."""
-    x, y, z = n[:, 0:1], n[:, 1:2], n[:, 2:3]
-    r2 = x * x + y * y + z * z
-    valid = r2 > 0
-    s = torch.where(valid, torch.rsqrt(r2), 0.0)
-    x, y, z = x * s, y * s, z * s
+    x, y, z, valid = _unit_planes(n)
     E = _horner(w[..., None], x, y, z)
     if clamp:
         E = E.clamp_min(0)
