@@ -526,3 +526,33 @@ def test_bad_input():
         BRDFTexture(42, 2, 4)
     with pytest.raises(ValueError, match="table"):
         sample_brdf_texture(torch.zeros(1, 4, 4), torch.zeros(2, 3), reduced=False)
+
+
+# ----------------------------------------------------------------------------- issue 11
+def test_ggx_near_mirror_roughness_is_raised_to_the_documented_minimum():
+    """Roughness below GGX.MIN_ROUGHNESS (0.02, the DFG table's lowest node too) is
+    evaluated at it: tiny roughness (1e-6 gave an all-NaN table, 1e-4 a table off by up to
+    2.3×) gives the minimum's table, which is still accurate (vs a 6× finer rule)."""
+    from torch_sh.shading.prefiltered import DFG_ROUGHNESS
+
+    r0 = GGX.MIN_ROUGHNESS
+    assert r0 == DFG_ROUGHNESS[0] and "0.02" in GGX.__doc__
+    wo = torch.cat([wo_at(t) for t in (0.0, 0.3, 0.8, 1.2, 1.45)])
+    ref = project_brdf(GGX(r0, 1.0), wo, 8)
+    fine = project_brdf(GGX(r0, 1.0), wo, 8, (200, 120))
+    assert ((ref - fine).abs().amax((1, 2)) <= 1e-6 * fine.abs().amax((1, 2))).all()
+    assert (ref[0, :, 0].sum() / Y00 > 0.999)                       # near-mirror albedo ≈ 1
+    for r in (1e-6, 3e-5, 1e-4, 1e-3):
+        g = GGX(r, 1.0)
+        assert g.roughness == r0 and g.alpha == r0 ** 2
+        b = project_brdf(g, wo, 8)
+        assert torch.isfinite(b).all()
+        torch.testing.assert_close(b, ref, rtol=0, atol=0)
+        wi = upper(50, seed=3)
+        alpha = torch.full((50,), r ** 2, dtype=F64)              # a roughness map's α
+        torch.testing.assert_close(g.with_alpha(wi, wo[1:2].expand(50, 3), alpha),
+                                   GGX(r0, 1.0)(wi, wo[1:2].expand(50, 3)))
+    tex = BRDFTexture(GGX(1e-6, 1.0), 6, resolution=8, dtype=F64)
+    assert torch.isfinite(tex.table).all()
+    torch.testing.assert_close(tex.table, BRDFTexture(GGX(r0, 1.0), 6, resolution=8,
+                                                      dtype=F64).table, rtol=0, atol=0)

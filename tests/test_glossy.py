@@ -1,4 +1,5 @@
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -377,3 +378,24 @@ def test_package_layout_and_aliases():
         assert sorted(mod.__all__) == sorted(names)
         for name in names:
             assert getattr(mod, name) is not None
+
+
+# --------------------------------------------------------------------------- issue 11
+def test_near_mirror_ggx_shades_as_its_minimum_roughness():
+    """GGX(1e-6) (an all-NaN texture before) shades, through SH and prefiltered methods,
+    exactly as GGX at its documented minimum roughness: finite, non-negative."""
+    gb = sphere_gbuffer(8)
+    sky = torch_sh.scenes.procedural_sky(16, 32, F64)
+    env, L = torch_sh.Environment(sky), torch_sh.project_latlong(sky, 4)[None]
+    from torch_sh.shading.prefiltered import DFG_ROUGHNESS
+
+    r0 = DFG_ROUGHNESS[0]  # = GGX.MIN_ROUGHNESS
+    for lighting in (L, env):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a near-mirror lobe misses SH tolerances
+            img = torch_sh.DeferredShader(brdf=GGX(1e-6, 1.0), texture_l_max=4,
+                                          texture_resolution=8)(gb, lighting)
+            ref = torch_sh.DeferredShader(brdf=GGX(r0, 1.0), texture_l_max=4,
+                                          texture_resolution=8)(gb, lighting)
+        assert torch.isfinite(img).all() and (img >= 0).all() and img.abs().max() > 0
+        torch.testing.assert_close(img, ref, rtol=0, atol=0)

@@ -196,12 +196,24 @@ class GGX(BRDF):
     them exactly with a per-pixel f0 colour: ``f = f0 · part0 + part1``
     (:meth:`part_weights`; ``f0`` here is only the default colour). Isotropic;
     ``roughness ∈ (0, 1]``.
+
+    Near-mirror lobes: roughness below :attr:`MIN_ROUGHNESS` = 0.02 (``α = 4e-4``) is
+    raised to it (``GGX(1e-6).roughness == 0.02``), here, in :meth:`with_alpha` (``α ≥
+    4e-4``) and in the DFG table of the prefiltered path
+    (:data:`torch_sh.shading.prefiltered.DFG_ROUGHNESS`). Such a lobe is narrower than any
+    SH band the textures hold and than any map texel, so the picture does not change,
+    while float64 cannot place the half vectors of much sharper lobes (at roughness 1e-4,
+    ``cos θh`` rounds to 1 and the projection is off by 2×; at 3e-5 it was NaN). At 0.02
+    the projection agrees with a 6× finer rule to ≤ 1e-6.
     """
 
     parts = 2
+    #: Smallest roughness evaluated (smaller values are raised to it).
+    MIN_ROUGHNESS = 0.02
 
     def __init__(self, roughness: float = 0.5, f0: float = 0.04):
-        self.roughness = check_real(roughness, "roughness", 0.0, 1.0, low_open=True)
+        r = check_real(roughness, "roughness", 0.0, 1.0, low_open=True)
+        self.roughness = max(r, self.MIN_ROUGHNESS)
         self.f0 = check_real(f0, "f0", 0.0, 1.0)
 
     @property
@@ -213,9 +225,11 @@ class GGX(BRDF):
 
     def with_alpha(self, wi: Tensor, wo: Tensor, alpha: Tensor) -> Tensor:
         """The parts ``(*, 2)`` at a per-element ``α`` ``(*)`` (a roughness map) instead of
-        the BRDF's own; 0 below the horizon, as :meth:`__call__`."""
+        the BRDF's own, ``α`` raised to ``MIN_ROUGHNESS²``; 0 below the horizon, as
+        :meth:`__call__`."""
         wi, wo = _pair(wi, wo)
         up = (wi[..., 2] > 0) & (wo[..., 2] > 0)
+        alpha = alpha.clamp_min(self.MIN_ROUGHNESS ** 2)
         return torch.where(up[..., None], _ggx_parts(wi, wo, alpha ** 2), 0)
 
     def _nodes(self, wo: Tensor, n_polar: int, n_az: int, l_max: int
@@ -226,14 +240,14 @@ class GGX(BRDF):
         a2 = self.alpha ** 2
         c1, c2 = _half_vector_breaks(wo)
 
-        def eta_of(c):
-            return 1 - (c * c * a2 / (1 + c * c * (a2 - 1))).sqrt()
+        def eta_of(c):  # 1 + c²(α² − 1) = s² + α² c², s² = 1 − c² computed apart
+            return 1 - (c * c * a2 / ((1 - c) * (1 + c) + a2 * c * c)).sqrt()
         e1, e2 = eta_of(c1), eta_of(c2)
         ea, wa = _gl_segment(torch.zeros_like(e1), e1, n_polar, graded=True)
         eb, wb = _gl_segment(e1, e2, n_polar, graded=True)
         eta, w_eta = torch.cat([ea, eb], 1), torch.cat([wa, wb], 1)
         xi = 1 - (1 - eta) ** 2
-        q = 1 + (a2 - 1) * xi
+        q = (1 - eta) ** 2 + a2 * xi  # = 1 + (α² − 1) ξ without cancellation near ξ = 1
         c = (1 - eta) / q.sqrt()
         wc = w_eta * a2 * q ** -1.5
         return _half_vector_nodes(wo, c, wc, n_az)

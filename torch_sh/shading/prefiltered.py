@@ -44,8 +44,9 @@ __all__ = ["supports", "equivalent_alpha", "lights_resolve", "light_rows", "dfg_
            "dfg_lookup", "shade_prefiltered",
            "DFG_ROUGHNESS"]
 
-#: Roughness nodes of the GGX DFG table (per-pixel roughness is clamped to this range).
-DFG_ROUGHNESS = (0.02, 1.0)
+#: Roughness range of the GGX DFG table (per-pixel roughness is clamped to it); its low
+#: end is :attr:`GGX.MIN_ROUGHNESS`, below which GGX is evaluated at that roughness.
+DFG_ROUGHNESS = (GGX.MIN_ROUGHNESS, 1.0)
 _DFG_THETA_NODES = 49
 _DFG_ROUGH_NODES = 34
 _DFG_QUADRATURE = (20, 16)  # band 0 only: far fewer nodes than a texture needs
@@ -61,10 +62,13 @@ def supports(brdf) -> bool:
 
 
 def equivalent_alpha(brdf, roughness: Tensor | None = None) -> Tensor | float:
-    """GGX ``α`` of the chain lookup: ``roughness²`` (GGX; per pixel when given), else
+    """GGX ``α`` of the chain lookup: ``roughness²`` (GGX; per pixel when given, clamped
+    to :data:`DFG_ROUGHNESS`), else
     the half-maximum match ``1.83/√s`` (Blinn–Phong) or ``0.915/√s`` (Phong), ≤ 1."""
     if isinstance(brdf, GGX):
-        return (roughness if roughness is not None else brdf.roughness) ** 2
+        if roughness is None:
+            return brdf.roughness ** 2
+        return roughness.clamp(*DFG_ROUGHNESS) ** 2
     s = max(brdf.exponent, 1e-6)
     c = 1.829 if isinstance(brdf, BlinnPhong) else 0.915
     return min(1.0, c / math.sqrt(s))
