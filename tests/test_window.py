@@ -1,4 +1,5 @@
 import math
+import time
 
 import numpy as np
 import pytest
@@ -135,3 +136,97 @@ def test_gradcheck():
     (g_auto,) = torch.autograd.grad(window(cs, "auto").square().sum(), cs)
     (g_fix,) = torch.autograd.grad(window(cs, "laplacian", lam=lam).square().sum(), cs)
     torch.testing.assert_close(g_auto, g_fix)
+
+
+# --------------------------------------------------------------------------- hardening
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_dering_rejects_non_finite_at_once(bad):
+    """Issue 11 item 9: NaN/inf gave a finite garbage λ (6e131) after seconds."""
+    c = sun_coeffs(2).clone()
+    c[0, 3] = bad
+    t = time.perf_counter()
+    with pytest.raises(ValueError, match="coeffs must be finite"):
+        dering_lambda(c)
+    with pytest.raises(ValueError, match="coeffs must be finite"):
+        window(c, "auto")
+    assert time.perf_counter() - t < 0.5
+
+
+def test_window_factors_reject_integer_dtype():
+    """Item 11: an integer dtype truncated the factors silently."""
+    with pytest.raises(TypeError, match="float16, bfloat16, float32 or float64"):
+        window_factors("hann", 3, dtype=torch.int64)
+    with pytest.raises(TypeError, match="dtype"):
+        window_factors("laplacian", 3, lam=0.1, dtype=torch.bool)
+    assert window_factors("hann", 3, dtype=torch.float16).dtype == torch.float16
+
+
+def test_dering_black_channel_and_hopeless_channel():
+    """Item 23: a map with an all-zero channel (pure red light) was refused as 'a channel
+    with c_00 <= 0 and negative values'; it is deringed. A channel with zero mean that is
+    not identically zero is refused, and the message names it."""
+    c = sun_coeffs(4, power=(1e3, 0.0, 0.0))
+    c[1:] = 0                                              # green and blue: black
+    lam = dering_lambda(c)
+    assert lam > 0
+    out = window(c, "auto")
+    assert oracle_min(out) >= -1e-6 * float(c[0, 0])
+    z = torch.zeros(3, 9, dtype=F64)
+    z[:, 0] = 1.0
+    z[2, 0], z[2, 2] = 0.0, 0.3                            # channel 2: mean 0, not zero
+    with pytest.raises(ValueError, match=r"map 0 .*channel 2 has mean c_00 = 0"):
+        dering_lambda(z)
+
+
+def test_lam_tensor_checks_and_dtypes():
+    """Items 20 and 23: a scalar lam tensor works on (K,) coefficients (it was refused
+    with 'must have the batch shape (), got ()'); lam shares coeffs' dtype; integer lam
+    tensors are refused; half coefficients are windowed in float32."""
+    c = torch.randn(9, dtype=F64)
+    lam = torch.tensor(0.1, dtype=F64)
+    torch.testing.assert_close(window(c, "laplacian", lam=lam), window(c, "laplacian", lam=0.1))
+    with pytest.raises(ValueError, match=r"no dims for coeffs of shape \(9,\), got \(2,\)"):
+        window(c, "laplacian", lam=torch.ones(2, dtype=F64))
+    with pytest.raises(TypeError, match="coeffs and lam must share one dtype"):
+        window(c[None], "laplacian", lam=lam.float())
+    with pytest.raises(TypeError, match="lam must be a floating-point tensor"):
+        window(torch.randn(2, 3, 9, dtype=F64), "laplacian", lam=torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match=r"lam must be >= 0, got a minimum of -1"):
+        window_factors("laplacian", 2, lam=torch.tensor([0.5, -1.0], dtype=F64))
+    with pytest.raises(ValueError, match="lam must be finite, got 1 NaN"):
+        window_factors("laplacian", 2, lam=torch.tensor([0.5, math.nan], dtype=F64))
+    c32 = sun_coeffs(4).float()
+    for half in (torch.float16, torch.bfloat16):
+        for kind in ("hann", "auto"):
+            got = window(c32.to(half), kind)
+            assert got.dtype == half
+            ref = window(c32.to(half).float(), kind)
+            torch.testing.assert_close(got.float(), ref.to(half).float(), rtol=0, atol=0)
+
+
+def test_check_grid_cache_bounded_and_built_once(monkeypatch):
+    """Item 15: the check-grid cache is bounded by bytes; a grid too big to cache is
+    built once per call, not once per bisection step."""
+    import importlib
+
+    W = importlib.import_module("torch_sh.window")         # torch_sh.window is the function
+
+    calls = []
+    real = W._check_grid
+
+    def counting(L, n):
+        calls.append((L, n))
+        return real(L, n)
+
+    for attr in ("max_bytes", "nbytes", "cache_clear"):
+        setattr(counting, attr, getattr(real, attr))
+    monkeypatch.setattr(real, "max_bytes", 0)              # nothing fits: nothing cached
+    monkeypatch.setattr(W, "_check_grid", counting)
+    real.cache_clear()
+    dering_lambda(sun_coeffs(4))
+    assert len(calls) == 1 and real.nbytes() == 0
+    monkeypatch.setattr(real, "max_bytes", 1 << 20)
+    for L in (2, 4, 6, 8):
+        dering_lambda(sun_coeffs(L))
+        assert real.nbytes() <= 1 << 20
+    real.cache_clear()

@@ -26,18 +26,29 @@ Windows (``w`` is the width, default ``l_max + 1``; ``σ_l = 0`` for ``l ≥ w``
 
 Convention: real orthonormal SH, no Condon–Shortley phase, flat index ``l(l+1) + m``
 (:mod:`torch_sh.basis`); ``σ_0 = 1`` for every window, so the mean is kept.
+Dtypes (:mod:`torch_sh`): a ``lam`` tensor shares the dtype of ``coeffs``; float16 /
+bfloat16 coefficients are windowed in float32 and returned in their dtype.
 """
 
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import check_choice, check_coeffs, check_l_max
+from ._cache import byte_lru_cache
+from ._checks import (
+    check_choice,
+    check_coeffs,
+    check_finite,
+    check_float_dtype,
+    check_float_tensor,
+    check_l_max,
+    check_same_dtype,
+    compute_dtype,
+)
 from .basis import sh_basis
 from .convolution import clamped_cosine
 
@@ -62,6 +73,7 @@ def window_factors(kind: str, l_max: int, *, width=None, lam=None, dtype=torch.f
     ``width``) or ``"laplacian"`` (with ``lam``); formulas in the module docstring."""
     check_choice(kind, WINDOWS[:-1], "kind")
     L = check_l_max(l_max)
+    check_float_dtype(dtype)
     l = torch.arange(L + 1, dtype=torch.float64, device=device)
     if kind == "laplacian":
         if lam is None:
@@ -69,8 +81,10 @@ def window_factors(kind: str, l_max: int, *, width=None, lam=None, dtype=torch.f
         if width is not None:
             raise ValueError("the 'laplacian' window takes lam, not width")
         if isinstance(lam, Tensor):
-            if bool((lam.detach() < 0).any()) or not bool(torch.isfinite(lam.detach()).all()):
-                raise ValueError("lam must be finite and >= 0")
+            check_float_tensor(lam, "lam")
+            check_finite(lam, "lam")
+            if bool((lam.detach() < 0).any()):
+                raise ValueError(f"lam must be >= 0, got a minimum of {float(lam.min()):.3g}")
             s = 1 / (1 + lam[..., None].to(torch.float64) * (l * (l + 1)) ** 2)
         else:
             if not isinstance(lam, (int, float)) or not lam >= 0 or math.isinf(lam):
@@ -93,13 +107,14 @@ def _band_index(L: int, device) -> Tensor:
 
 
 def _apply(coeffs: Tensor, factors: Tensor, L: int) -> Tensor:
-    f = factors.to(coeffs.dtype)[..., _band_index(L, coeffs.device)]
+    cdt = compute_dtype(coeffs.dtype)
+    f = factors.to(cdt)[..., _band_index(L, coeffs.device)]
     if f.ndim > 1:  # per-map factors (*, K) → (*, 1, K) against (*, C, K)
         f = f[..., None, :]
-    return coeffs * f
+    return (coeffs.to(cdt) * f).to(coeffs.dtype)
 
 
-@lru_cache(maxsize=16)
+@byte_lru_cache(256 << 20)
 def _check_grid(L: int, n: int) -> tuple[Tensor, Tensor]:
     """float64 directions ``(P, 3)`` of a Gauss–Legendre (n) × uniform (2n) grid plus the
     poles, and the basis ``(K, P)`` on them."""
@@ -113,16 +128,16 @@ def _check_grid(L: int, n: int) -> tuple[Tensor, Tensor]:
     return d, sh_basis(d, L).T.contiguous()
 
 
-def _minimum(c: Tensor, L: int, n: int, starts: int = 2, steps: int = 30) -> Tensor:
+def _minimum(c: Tensor, L: int, n: int, d: Tensor, Y: Tensor, starts: int = 2,
+             steps: int = 30) -> Tensor:
     """Minimum over the sphere and channels of ``Σ c_k Y_k``: ``(B, C, K) → (B,)``.
 
     Grid minimum, then a pattern search from the ``starts`` lowest grid nodes of each
     channel: 8 neighbours on a tangent circle of radius ρ (from the grid spacing), move to
     the best, halve ρ when the centre is best. Converges to the local minimum near each
-    start to ~ρ_final² (ρ_final = spacing · 2^-steps when it keeps halving).
+    start to ~ρ_final² (ρ_final = spacing · 2^-steps when it keeps halving). ``d, Y``: the
+    check grid (:func:`_check_grid`) on ``c``'s device.
     """
-    d, Y = _check_grid(L, n)
-    d, Y = d.to(c.device), Y.to(c.device)
     v = c @ Y                                                     # (B, C, P)
     k = min(starts, v.shape[-1])
     best_v, idx = v.topk(k, dim=-1, largest=False)
@@ -148,7 +163,6 @@ def _minimum(c: Tensor, L: int, n: int, starts: int = 2, steps: int = 30) -> Ten
     return torch.minimum(v.amin(-1), best_v.amin(-1)).amin(-1)
 
 
-@torch.no_grad()
 def dering_lambda(coeffs: Tensor, target: str = "irradiance", n_check: int | None = None,
                   iters: int = 40) -> Tensor:
     """Smallest Laplacian ``λ`` (Sloan 2008) making each map's reconstruction non-negative.
@@ -159,24 +173,41 @@ def dering_lambda(coeffs: Tensor, target: str = "irradiance", n_check: int | Non
     on a Gauss–Legendre ``n_check × 2 n_check`` grid plus both poles (default
     ``n_check = 2 l_max + 8``) refined by a pattern search from the two lowest nodes of
     each channel (a separate dip narrower than the grid spacing π/n_check can escape);
-    ``λ = 0`` where the map already passes. ``λ`` is bracketed by ×4 steps from 1e-8 and
+    ``λ = 0`` where the map already passes (an identically zero channel passes). ``λ`` is
+    bracketed by ×4 steps from 1e-8 and
     bisected in ``log λ`` (``iters`` steps) on the grid alone, then stepped up by ×1.25
     and bisected again (``iters // 3`` steps, relative precision ~3e-5 for the default)
     with the refined minimum; the returned end of the bracket always passes. Raises
-    ValueError for a map with a channel whose mean (``c_00``) is ≤ 0 and that is negative
-    somewhere: no window fixes it.
+    ValueError at once for NaN or inf coefficients, and for a map with a channel whose
+    mean ``c_00`` is < 0, or = 0 while the channel is not identically zero (of the
+    target): it is negative somewhere for every λ, so no window fixes it.
     """
+    return _dering_lambda(coeffs, target, n_check, iters).to(coeffs.dtype)
+
+
+@torch.no_grad()
+def _dering_lambda(coeffs: Tensor, target: str, n_check, iters: int) -> Tensor:
+    """:func:`dering_lambda` in float64."""
     L = check_coeffs(coeffs)
     check_choice(target, _TARGETS, "target")
     if coeffs.ndim < 2:
         raise ValueError(f"coeffs must have shape (*, C, K), got {tuple(coeffs.shape)}")
-    n = 2 * L + 8 if n_check is None else int(n_check)
+    check_finite(coeffs, "coeffs")
+    n = 2 * L + 8 if n_check is None else check_l_max(n_check, "n_check")
     if n < 1:
         raise ValueError(f"n_check must be >= 1, got {n_check!r}")
     batch = coeffs.shape[:-2]
     c = coeffs.detach().to(torch.float64).reshape(-1, *coeffs.shape[-2:])
     if target == "irradiance":
         c = c * clamped_cosine(L, device=c.device)[_band_index(L, c.device)]
+    c00 = c[..., 0]
+    hopeless = (c00 < 0) | ((c00 == 0) & (c[..., 1:] != 0).any(-1))      # (B, C)
+    if bool(hopeless.any()):
+        i, j = (int(k) for k in torch.nonzero(hopeless)[0])
+        raise ValueError(f"map {i} (flattened batch index), channel {j} has mean c_00 = "
+                         f"{float(coeffs.reshape(-1, *coeffs.shape[-2:])[i, j, 0]):.3g} <= 0 "
+                         f"and is not identically zero ({target}): it is negative somewhere "
+                         "for every λ, so no window makes it non-negative")
     ll = torch.arange(L + 1, dtype=torch.float64, device=c.device)
     ll = (ll * (ll + 1))[_band_index(L, c.device)] ** 2
 
@@ -187,7 +218,7 @@ def dering_lambda(coeffs: Tensor, target: str = "irradiance", n_check: int | Non
         return (scaled(lam) @ Y).amin((1, 2)) >= 0
 
     def ok(lam: Tensor) -> Tensor:
-        return _minimum(scaled(lam), L, n) >= 0
+        return _minimum(scaled(lam), L, n, d, Y) >= 0
 
     def bisect(test, lo: Tensor, hi: Tensor, steps: int) -> tuple[Tensor, Tensor]:
         for _ in range(steps):
@@ -196,15 +227,9 @@ def dering_lambda(coeffs: Tensor, target: str = "irradiance", n_check: int | Non
             hi, lo = torch.where(g, mid, hi), torch.where(g, lo, mid)
         return lo, hi
 
-    _, Y = _check_grid(L, n)
-    Y = Y.to(c.device)
+    d, Y = (t.to(c.device) for t in _check_grid(L, n))
     zero = torch.zeros(c.shape[0], dtype=torch.float64, device=c.device)
     good0 = ok(zero)
-    bad_mean = (c[..., 0] <= 0).any(-1) & ~good0
-    if bool(bad_mean.any()):
-        i = int(torch.nonzero(bad_mean)[0])
-        raise ValueError(f"map {i} (flattened batch index) has a channel with c_00 <= 0 and "
-                         "negative values: no window makes it non-negative")
     # phase 1, on the grid alone (a necessary condition, so its λ is a lower bound)
     hi, lo = torch.full_like(zero, 1e-8), torch.zeros_like(zero)
     for _ in range(200):
@@ -221,7 +246,7 @@ def dering_lambda(coeffs: Tensor, target: str = "irradiance", n_check: int | Non
             break
         lo, hi = torch.where(g, lo, hi), torch.where(g, hi, hi * 1.25)
     lo, hi = bisect(ok, lo, hi, max(1, iters // 3))
-    return torch.where(good0, zero, hi).reshape(batch).to(coeffs.dtype)
+    return torch.where(good0, zero, hi).reshape(batch)
 
 
 def window(coeffs: Tensor, kind: str, *, width=None, lam=None, target: str = "irradiance",
@@ -239,11 +264,15 @@ def window(coeffs: Tensor, kind: str, *, width=None, lam=None, target: str = "ir
     if kind == "auto":
         if width is not None or lam is not None:
             raise ValueError("the 'auto' window takes neither width nor lam")
-        lam = dering_lambda(coeffs, target=target, n_check=n_check)
-        kind = "laplacian"
+        lam = _dering_lambda(coeffs, target, n_check, 40)     # float64, held constant
+        return _apply(coeffs, window_factors("laplacian", L, lam=lam, device=coeffs.device), L)
     if isinstance(lam, Tensor):
-        if coeffs.ndim < 2 or (lam.ndim and tuple(lam.shape) != tuple(coeffs.shape[:-2])):
-            raise ValueError(f"a lam tensor must have the batch shape {tuple(coeffs.shape[:-2])} "
-                             f"of coeffs (*, C, K), got {tuple(lam.shape)}")
-    f = window_factors(kind, L, width=width, lam=lam, dtype=coeffs.dtype, device=coeffs.device)
+        check_float_tensor(lam, "lam")
+        check_same_dtype(("coeffs", coeffs), ("lam", lam))
+        batch = tuple(coeffs.shape[:-2])
+        if lam.ndim and (coeffs.ndim < 2 or tuple(lam.shape) != batch):
+            want = (f"the batch shape {batch} of coeffs (*, C, K)" if coeffs.ndim >= 2 else
+                    f"no dims for coeffs of shape {tuple(coeffs.shape)}")
+            raise ValueError(f"a lam tensor must have {want}, got {tuple(lam.shape)}")
+    f = window_factors(kind, L, width=width, lam=lam, device=coeffs.device)   # float64
     return _apply(coeffs, f, L)
