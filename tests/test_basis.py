@@ -348,3 +348,28 @@ def test_memory_budget_is_checked_before_allocating(monkeypatch):
         sh_basis(d[:1], 400)                                       # K alone is over
     with torch.no_grad():  # a given out= is not counted: only the scratch
         sh_basis(d, 8, out=torch.empty(1000, 81, dtype=torch.float64))
+
+
+def test_table_caches_are_bounded_by_bytes(monkeypatch):
+    """A sweep over orders keeps at most each cache's byte bound of tables (unbounded,
+    l_max 0…299 kept 286 MB), and evicted tables are rebuilt identically."""
+    import torch_sh.basis as basis
+    from torch_sh._cache import tensor_nbytes
+
+    caches = (basis._recurrence_tables, basis._derivative_tables, basis._tables_as)
+    assert all(c.max_bytes <= 32 << 20 for c in caches)
+    for c in caches:
+        monkeypatch.setattr(c, "max_bytes", 1 << 20)
+        c.cache_clear()
+    d = random_dirs(3, seed=18).requires_grad_()
+    first = sh_basis(d, 180)
+    swept = 0
+    for L in range(100, 260, 20):
+        sh_basis(d, L).sum().backward()
+        swept += tensor_nbytes(basis._recurrence_tables(L))
+    assert swept > 3 << 20                                         # more than the bound…
+    for c in caches:
+        assert 0 < c.cache_info().nbytes <= 1 << 20               # …is never kept
+    assert torch.equal(sh_basis(d, 180), first)
+    for c in caches:
+        c.cache_clear()

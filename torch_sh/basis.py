@@ -29,11 +29,11 @@ result is the *solid* harmonic ``r^l Y_lm(x/r)``, a homogeneous polynomial: it e
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import torch
 from torch import Tensor, nn
 
+from ._cache import byte_lru_cache
 from ._checks import check_coeffs, check_dirs, check_l_max, flatten_batch
 
 __all__ = ["num_coeffs", "lm_index", "index_lm", "normalize_dirs", "sh_basis", "sh_eval",
@@ -48,6 +48,9 @@ _MIN_CHUNK = 64
 #: Bytes one :func:`sh_basis` call may allocate (result, scratch and, with autograd, the
 #: backward's scratch), checked before anything is allocated: above it, MemoryError.
 MEMORY_BUDGET = 8 << 30
+#: Bytes of tables each cache below keeps (least recently used out first): the tables of
+#: every order up to ~1400 fit; larger ones are rebuilt per call (a few ms).
+_CACHE_BYTES = 32 << 20
 
 
 # ----------------------------------------------------------------------------- indexing
@@ -76,7 +79,7 @@ def index_lm(i: int) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------- tables
-@lru_cache(maxsize=None)
+@byte_lru_cache(_CACHE_BYTES)
 def _recurrence_tables(l_max: int) -> tuple[Tensor, ...]:
     """float64 recurrence constants on the "doubled" rows m = −l … l of each band.
 
@@ -96,7 +99,7 @@ def _recurrence_tables(l_max: int) -> tuple[Tensor, ...]:
     return tuple(a), tuple(b), tuple(edge)
 
 
-@lru_cache(maxsize=32)
+@byte_lru_cache(_CACHE_BYTES)
 def _tables_as(l_max: int, dtype: torch.dtype, device: torch.device):
     a, b, edge = _recurrence_tables(l_max)
     cast = [None] + [t.to(dtype=dtype, device=device)[:, None] for t in a[1:]]
@@ -285,7 +288,7 @@ def _solid_fast(xyz: Tensor, l_max: int, out: Tensor, normalize: bool = False) -
     return out
 
 
-@lru_cache(maxsize=None)
+@byte_lru_cache(_CACHE_BYTES)
 def _derivative_tables(l_max: int) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
     """float64 constants of the derivative identities of the normalised rows.
 
