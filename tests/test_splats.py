@@ -315,7 +315,8 @@ def test_identity_and_in_memory_paths_agree(tmp_path):
     write_ply(tmp_path / "m.ply", transform(read_ply(src), R, t, 2.5))
     assert (tmp_path / "f.ply").read_bytes() == (tmp_path / "m.ply").read_bytes()
     out = _table(tmp_path / "f.ply")
-    np.testing.assert_array_equal(out["scale_0"], (data["scale_0"] + np.log(2.5)).astype("f4"))
+    np.testing.assert_array_equal(out["scale_0"],
+                                  (data["scale_0"].astype(np.float64) + np.log(2.5)).astype("f4"))
 
 
 def test_read_ply_roles_and_fresh_write(tmp_path):

@@ -41,9 +41,9 @@ from .rotation import nearest_rotation, rotation_matrices
 
 __all__ = ["Splats", "read_ply", "write_ply", "transform", "transform_file", "CHUNK"]
 
-#: Gaussians per chunk of :func:`transform` / :func:`transform_file` (float64 scratch of one
-#: chunk at degree 3: ≈ 4 MB).
-CHUNK = 1 << 13
+#: Values per chunk of :func:`transform` (one role's rows × width; its float64 scratch is
+#: 2 × 8 B per value ≈ 3 MB).
+CHUNK = 3 << 16
 #: Above this many Gaussians :func:`transform_file` shows a progress bar by default.
 PROGRESS_MIN = 1_000_000
 
@@ -281,50 +281,64 @@ def _atomic_write(path: Path, ply) -> Path:
 class _Map:
     """One role's affine map ``x ↦ M x + b`` on rows of ``groups × k`` values (each group of
     ``k`` mapped alike), ``M`` block diagonal (``blocks``: ``(start, (r, r))`` float64 blocks
-    covering ``0 … k−1``), ``b`` a ``(k,)`` float64 shift or None. Arithmetic in float64,
-    one rounding to the input's dtype.
+    covering ``0 … k−1``), ``b`` a ``(k,)`` float64 shift or None. Arithmetic in the compute
+    dtype, one rounding to the input's dtype.
 
-    The chunked path works batch last: a chunk ``(n, groups·k)`` is read as ``(groups·k, n)``
-    float64 rows (free for the batch-last tensors of :func:`read_ply`, a transposing copy
-    otherwise) and each block is one ``(r, r) @ (r, n)`` product, the shape BLAS does well on.
+    The chunked path works batch last, as ``(k, groups, n)`` views: each block is one
+    ``(r, r) @ (r, groups·n)`` product, the shape BLAS does well on, on a chunk copied (and
+    cast) into contiguous scratch; a one-group map already in the compute dtype reads the
+    input and writes the output directly.
     """
 
     def __init__(self, k: int, blocks, shift: Tensor | None = None, groups: int = 1):
         self.k, self.blocks, self.shift, self.groups = k, blocks, shift, groups
 
-    def dense(self, device) -> Tensor:
-        M = torch.zeros(self.k, self.k, dtype=torch.float64, device=device)
+    def dense(self, device, dtype=torch.float64) -> Tensor:
+        M = torch.zeros(self.k, self.k, dtype=dtype, device=device)
         for i, B in self.blocks:
             M[i:i + B.shape[0], i:i + B.shape[0]] = B
         return M
 
-    def __call__(self, x: Tensor) -> Tensor:
+    def __call__(self, x: Tensor, cdt=torch.float64) -> Tensor:
         """Differentiable whole-tensor form: ``(n, groups·k) → (n, groups·k)``."""
-        y = x.to(torch.float64).reshape(len(x), self.groups, self.k) @ self.dense(x.device).T
+        y = x.to(cdt).reshape(len(x), self.groups, self.k) @ self.dense(x.device, cdt).T
         if self.shift is not None:
-            y = y + self.shift.to(x.device)
+            y = y + self.shift.to(x.device, cdt)
         return y.reshape(x.shape).to(x.dtype)
 
-    def chunked(self, x: Tensor, out: Tensor, chunk: int, label: str, offset: int = 0) -> None:
-        """``out[:] = self(x)`` chunk by chunk (no autograd); ValueError for non-finite results."""
+    def chunked(self, x: Tensor, out: Tensor, chunk: int, label: str, offset: int = 0,
+                cdt=torch.float64) -> None:
+        """``out[:] = self(x)`` chunk by chunk (no autograd; ``out`` may be ``x``); ValueError
+        for non-finite results."""
         g, k, dev = self.groups, self.k, x.device
-        blocks = [(c * k + i, B.to(dev)) for c in range(g) for i, B in self.blocks]
-        shift = None if self.shift is None else self.shift.to(dev).repeat(g)[:, None]
-        xT, outT = x.T, out.T
+        blocks = [(i, B.to(dev, cdt)) for i, B in self.blocks]
+        shift = None if self.shift is None else self.shift.to(dev, cdt)[:, None]
+        direct = (g == 1 and x.dtype == cdt == out.dtype
+                  and x.untyped_storage().data_ptr() != out.untyped_storage().data_ptr())
+        xs = x.T.view(g, k, len(x)).transpose(0, 1)                 # (k, g, N) views
+        os_ = out.T.view(g, k, len(x)).transpose(0, 1)
         for i0 in range(0, len(x), chunk):
             n = min(chunk, len(x) - i0)
-            if i0 == 0 or n != chunk:
-                A = torch.empty(g * k, n, dtype=torch.float64, device=dev)
-                B = torch.empty_like(A)
-                products = [(M, A[i:i + len(M)], B[i:i + len(M)]) for i, M in blocks]
-            A.copy_(xT[:, i0:i0 + n])
-            for M, a, b in products:
-                torch.mm(M, a, out=b)
-            if shift is not None:
-                B += shift
-            if not bool(torch.isfinite(B.sum())):
-                _report_nonfinite(label, x[i0:i0 + n], B.T, offset + i0)
-            outT[:, i0:i0 + n].copy_(B)
+            xc, oc = xs[..., i0:i0 + n], os_[..., i0:i0 + n]
+            if direct:
+                src, dst = xc, oc
+            else:
+                if i0 == 0 or n != chunk:
+                    A = torch.empty(k, g, n, dtype=cdt, device=dev)
+                    B = torch.empty_like(A)
+                A.copy_(xc)
+                src, dst = A, B
+            for i, M in blocks:
+                r = len(M)
+                a, b = src[i:i + r].reshape(r, -1), dst[i:i + r].view(r, -1)
+                if shift is None:
+                    torch.mm(M, a, out=b)
+                else:                                   # M a + b, b broadcast over the chunk
+                    torch.addmm(shift[i:i + r], M, a, out=b)
+            if not bool(torch.isfinite(dst.sum())) and not bool(torch.isfinite(dst).all()):
+                _report_nonfinite(label, x[i0:i0 + n], dst.permute(2, 1, 0), offset + i0)
+            if not direct:
+                oc.copy_(B)
 
 
 class _Similarity:
@@ -409,7 +423,8 @@ def _report_nonfinite(label: str, x: Tensor, y: Tensor, offset: int = 0) -> None
                      f"fix or drop them before transforming")
 
 
-def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int = CHUNK) -> Splats:
+def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int | None = None,
+              compute_dtype: torch.dtype | None = None) -> Splats:
     """Move a splat scene by ``x ↦ scale·R·x + t``: a new :class:`Splats`.
 
     Args:
@@ -421,35 +436,44 @@ def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int = CHUNK)
     Changes means (``s R x + t``), log-scales (``+ log s``), quaternions (``q_R ⊗ q``, norm
     kept), normals (``R n``) and every SH band (``colour'(R d) = colour(d)``, see the module
     docstring); a role an argument does not change is the same tensor object, and the DC
-    term and opacities never change. Arithmetic in float64, rounded once to each tensor's
-    dtype. Without autograd it runs in chunks of ``chunk`` Gaussians (bounded scratch, one
-    output per role); with a tensor that requires grad it is one differentiable pass.
-    ValueError for non-finite inputs (naming the first Gaussian) or a non-rotation ``R``.
+    term and opacities never change. Arithmetic in ``compute_dtype`` (default float64),
+    rounded once to each tensor's dtype: a round trip ``R`` then ``Rᵀ`` of float32 data comes
+    back within 1 ulp of each vector's norm (2 ulp is the test's bound); ``torch.float32`` is
+    faster on float32 data and within ≈ 3 ulp. Without autograd it runs in chunks of
+    :data:`CHUNK` values per role (``chunk``: Gaussians per chunk instead), so its memory is
+    the outputs plus a few MB of scratch; with a tensor that requires grad it is one
+    differentiable pass. ValueError for non-finite inputs (naming the first
+    Gaussian) or a non-rotation ``R``.
     """
     if not isinstance(splats, Splats):
         raise TypeError(f"splats must be a Splats (see read_ply), got {type(splats).__name__}")
+    cdt = torch.float64 if compute_dtype is None else compute_dtype
+    if not (isinstance(cdt, torch.dtype) and cdt.is_floating_point):
+        raise TypeError(f"compute_dtype must be a floating torch.dtype or None, got "
+                        f"{compute_dtype!r}")
     op = _Similarity(R, t, scale)
     changes = {}
     for role, m in op.maps(splats.features_rest.shape[1]).items():
         x = getattr(splats, role)
         if x is None:
             continue
+        rows = int(chunk) if chunk is not None else max(1, CHUNK // (m.groups * m.k))
         label = f"Splats.{role}"
         params = [B for _, B in m.blocks] + ([] if m.shift is None else [m.shift])
         if torch.is_grad_enabled() and any(p.requires_grad for p in [x, *params]):
-            y = m(x)
+            y = m(x, cdt)
             if not bool(torch.isfinite(y).all()):
                 _report_nonfinite(label, x.detach(), y.detach())
         else:
             y = torch.empty_like(x)
             with torch.no_grad():
-                m.chunked(x, y, int(chunk), label)
+                m.chunked(x, y, rows, label, cdt=cdt)
         changes[role] = y
     return dataclasses.replace(splats, **changes)
 
 
 def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False,
-                   progress: bool | None = None, *, chunk: int = CHUNK) -> Path:
+                   progress: bool | None = None, *, chunk: int = 1 << 13) -> Path:
     """Read the PLY ``src``, :func:`transform` it chunk by chunk, write ``dst``; return ``dst``.
 
     The input is memory-mapped and the output table filled one chunk of ``chunk`` Gaussians at
