@@ -1,6 +1,7 @@
 """Zonal kernels, Funk–Hecke convolution, irradiance and the R&H quadratic form."""
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -163,7 +164,7 @@ def test_zonal_convolve_gradcheck():
 
 
 def test_convolution_bad_input():
-    c = torch.randn(3, 9)
+    c = torch.randn(3, 9, dtype=F64)
     with pytest.raises(ValueError, match="K = 8"):
         zonal_convolve(torch.randn(3, 8), clamped_cosine(3))
     with pytest.raises(ValueError, match="L'"):
@@ -343,3 +344,91 @@ def test_realdata_nine_term_error_vs_bruteforce(envmaps):
         assert rel.max() < 1.5 * max_b, (path.name, rel.max())
         E4 = O.sh_eval(irradiance(torch.from_numpy(c), l_max=4).numpy(), n)
         assert (np.abs(E4 - bf) / bf).mean() < rel.mean()           # more bands, less error
+
+
+# ----------------------------------------------------------------------------- hardening
+def test_kernels_reject_integer_dtype():
+    """Issue 11 item 11: clamped_cosine(2, dtype=int64) gave [3, 2, 0]."""
+    for fn, args in ((clamped_cosine, (2,)), (phong_lobe, (3.0, 2)), (vmf_lobe, (5.0, 2))):
+        with pytest.raises(TypeError, match="float16, bfloat16, float32 or float64"):
+            fn(*args, dtype=torch.int64)
+        with pytest.raises(TypeError, match="dtype"):
+            fn(*args, dtype=torch.bool)
+        assert fn(*args, dtype=torch.bfloat16).dtype == torch.bfloat16
+
+
+def test_vmf_large_kappa_fast_and_accurate():
+    """Item 16: κ = 1e14 looped 10√κ = 1e8 times (8.8 s). The terminating Hankel series
+    takes over for κ ≥ 20 and 2κ ≥ l_max(l_max+1); it agrees with the recurrence where
+    both apply and tends to exp(−l(l+1)/(2κ))."""
+    t = time.perf_counter()
+    v = vmf_lobe(1e14, 64)
+    assert time.perf_counter() - t < 0.1
+    ls = np.arange(65)
+    np.testing.assert_allclose(v.numpy(), np.exp(-ls * (ls + 1) / 2e14), rtol=1e-15, atol=0)
+    from torch_sh.convolution import _vmf_recurrence, _vmf_series
+    for kappa, L in ((20.0, 5), (100.0, 12), (2000.0, 40), (1e6, 200)):
+        assert 2 * kappa >= L * (L + 1)
+        np.testing.assert_allclose(_vmf_series(kappa, L), _vmf_recurrence(kappa, L),
+                                   rtol=1e-13, atol=1e-300)
+    # the large-κ lobe still matches its Funk–Hecke integral (as in the small-κ test)
+    kappa = 5000.0
+    c = kappa / (2 * math.pi * -math.expm1(-2 * kappa))
+    ref = _funk_hecke(lambda t: c * math.exp(kappa * (t - 1)), 12,
+                      points=[1 - 1 / kappa, 1 - 5 / kappa])
+    np.testing.assert_allclose(vmf_lobe(kappa, 12).numpy(), ref, atol=1e-10)
+    # and scipy's exponentially scaled Bessel functions (an independent evaluation)
+    from scipy.special import ive
+    # (series: 2e-16 measured; recurrence: a product of up to 1000 ratios, 1.1e-13)
+    for kappa, L, rtol in ((1e3, 44, 1e-14), (5.01e5, 1000, 1e-14), (1e5, 1000, 3e-13)):
+        ls = np.arange(L + 1)
+        np.testing.assert_allclose(vmf_lobe(kappa, L).numpy(),
+                                   ive(ls + 0.5, kappa) / ive(0.5, kappa), rtol=rtol, atol=0)
+
+
+def test_zonal_convolve_dtype_policy():
+    """Item 20: mixed dtypes raise naming both (they were cast silently); half types are
+    computed in float32 and returned in their dtype."""
+    c = torch.randn(3, 9, generator=torch.Generator().manual_seed(5))
+    with pytest.raises(TypeError, match=r"coeffs and kernel .* torch.float32 and torch.float64"):
+        zonal_convolve(c, clamped_cosine(2))
+    with pytest.raises(TypeError, match="float16, bfloat16, float32 or float64"):
+        zonal_convolve(c, torch.ones(3, dtype=torch.int64))
+    for half in (torch.float16, torch.bfloat16):
+        k = phong_lobe(3.0, 2, dtype=half)
+        got = zonal_convolve(c.to(half), k)
+        assert got.dtype == half
+        ref = zonal_convolve(c.to(half).float(), k.float()).to(half)
+        torch.testing.assert_close(got, ref, rtol=0, atol=0)
+        assert irradiance(c.to(half)).dtype == half
+        M = irradiance_matrix(c.to(half))
+        assert M.dtype == half
+        torch.testing.assert_close(M.float(), irradiance_matrix(c.to(half).float()),
+                                   rtol=1e-2, atol=1e-2)
+
+
+def test_zonal_convolve_broadcast_error_is_ours():
+    """Item 21: a kernel whose leading dims do not broadcast gave torch's size error."""
+    c = torch.randn(2, 3, 9, dtype=F64)
+    with pytest.raises(ValueError, match=r"kernel \(4, 3\).*coeffs \(2, 3, 9\)"):
+        zonal_convolve(c, torch.rand(4, 3, dtype=F64))
+    assert zonal_convolve(c, torch.rand(2, 1, 3, dtype=F64)).shape == (2, 3, 9)
+
+
+def test_irradiance_window_type_message():
+    """Item 23: a list window was reported as 'must be a torch.Tensor' only."""
+    with pytest.raises(TypeError, match=r"window must be None, one of \['nonnegative'\] or"):
+        irradiance(torch.randn(3, 9, dtype=F64), window=[1.0, 1.0, 1.0])
+
+
+def test_band_index_cache_bounded_by_bytes(monkeypatch):
+    """Item 15: the (K,) band-index tensors are held in a byte-bounded cache."""
+    from torch_sh.convolution import _band_index
+
+    monkeypatch.setattr(_band_index, "max_bytes", 64 << 10)
+    _band_index.cache_clear()
+    for L in range(0, 80, 4):
+        assert _band_index(L).shape == ((L + 1) ** 2,)
+        assert _band_index.nbytes() <= 64 << 10
+    assert 0 < _band_index.cache_info().entries < 20
+    _band_index.cache_clear()

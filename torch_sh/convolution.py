@@ -42,6 +42,11 @@ windows) that absolute error lands on normals that receive little light, so the 
 divided by their small irradiance exceeds 1. Relative to the mean irradiance the same
 errors are at most 6–28 %; with more bands they fall fast (l_max = 8: mean 0.15–6 %).
 
+Dtypes (:mod:`torch_sh`): ``coeffs`` and ``kernel`` share one dtype (TypeError naming
+both otherwise); float16 / bfloat16 are convolved in float32 and returned in their dtype;
+the kernel functions take any floating ``dtype`` (an integer one is a TypeError). The
+``window`` tensor of :func:`irradiance` (band factors, like ``dtype=``) is cast.
+
 References: Ramamoorthi & Hanrahan, "An efficient representation for irradiance
 environment maps", SIGGRAPH 2001 (A_l, the quadratic form); Ramamoorthi & Hanrahan,
 "Frequency space environment map rendering", SIGGRAPH 2002 (Phong lobes); Basri & Jacobs
@@ -56,12 +61,16 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
+from ._cache import byte_lru_cache
 from ._checks import (
     check_choice,
     check_coeffs,
+    check_float_dtype,
     check_float_tensor,
     check_l_max,
     check_real,
+    check_same_dtype,
+    compute_dtype,
     l_max_of,
 )
 
@@ -83,11 +92,12 @@ RH_CONSTANTS = (math.pi / 4 * _C2 / 2, math.pi / 3 * _C1, math.pi / 4 * 3 * _C20
 
 
 def _out(table: tuple, dtype, device) -> Tensor:
+    check_float_dtype(dtype)
     return torch.tensor(table, dtype=torch.float64).to(dtype=dtype, device=device, copy=True)
 
 
 # ----------------------------------------------------------------------------- kernels
-@lru_cache(maxsize=None)
+@lru_cache(maxsize=64)
 def _clamped_cosine_table(l_max: int) -> tuple:
     out = []
     for l in range(l_max + 1):
@@ -142,12 +152,10 @@ def phong_lobe(exponent: float, l_max: int, dtype: torch.dtype = torch.float64,
     return _out(_phong_table(check_real(exponent, "exponent"), check_l_max(l_max)), dtype, device)
 
 
-@lru_cache(maxsize=256)
-def _vmf_table(kappa: float, l_max: int) -> tuple:
-    if kappa == 0.0:
-        return (1.0,) + (0.0,) * l_max
-    # r_l = λ_l/λ_{l−1} = I_{l+½}(κ)/I_{l−½}(κ) by the backward recurrence
-    # 1/r_l = (2l+1)/κ + r_{l+1} (stable; the tail error decays like exp(−N²/κ)).
+def _vmf_recurrence(kappa: float, l_max: int) -> tuple:
+    """λ_l from the ratios r_l = λ_l/λ_{l−1} = I_{l+½}(κ)/I_{l−½}(κ) by the backward
+    recurrence 1/r_l = (2l+1)/κ + r_{l+1} (stable; the tail error decays like
+    exp(−N²/κ)), started at N = l_max + 30 + 10√κ: O(√κ) steps."""
     n_top = l_max + 30 + int(10.0 * math.sqrt(kappa))
     r, ratios = 0.0, {}
     for l in range(n_top, 0, -1):
@@ -160,6 +168,34 @@ def _vmf_table(kappa: float, l_max: int) -> tuple:
     return tuple(out)
 
 
+def _vmf_series(kappa: float, l_max: int) -> tuple:
+    """λ_l for large κ from the terminating Hankel series of half-integer orders:
+    ``I_{l+½}(κ)/I_{½}(κ) = (Σ_k (−1)^k a_k(l) (2κ)^{−k} + O(e^{−2κ})) / (1 − e^{−2κ})``,
+    ``a_k(l) = (l+k)!/(k!(l−k)!)``. For ``2κ ≥ l_max(l_max+1)`` the terms shrink by at
+    least ``l(l+1)/(2κ) ≤ 1`` each (an alternating, decreasing series, summed until the
+    terms fall below 1e-17); ``κ ≥ 20`` makes the ``e^{−2κ}`` terms < 1e-17."""
+    scale = 1.0 / -math.expm1(-2.0 * kappa)
+    out = []
+    for l in range(l_max + 1):
+        term, total = 1.0, 1.0
+        for k in range(l):
+            term *= -(l - k) * (l + k + 1) / ((k + 1) * 2.0 * kappa)
+            total += term
+            if abs(term) < 1e-17 * abs(total):
+                break
+        out.append(total * scale)
+    return tuple(out)
+
+
+@lru_cache(maxsize=256)
+def _vmf_table(kappa: float, l_max: int) -> tuple:
+    if kappa == 0.0:
+        return (1.0,) + (0.0,) * l_max
+    if kappa >= 20.0 and 2.0 * kappa >= l_max * (l_max + 1):
+        return _vmf_series(kappa, l_max)
+    return _vmf_recurrence(kappa, l_max)
+
+
 def vmf_lobe(kappa: float, l_max: int, dtype: torch.dtype = torch.float64,
              device=None) -> Tensor:
     """Funk–Hecke eigenvalues of the normalised von Mises–Fisher (spherical Gaussian) lobe.
@@ -168,11 +204,16 @@ def vmf_lobe(kappa: float, l_max: int, dtype: torch.dtype = torch.float64,
     ``κ ≥ 0`` (``κ ≈ 1/σ²`` for a Gaussian of angular width σ); ``κ = 0`` is the uniform
     kernel. ``λ_l = I_{l+½}(κ) / I_{½}(κ)`` (modified Bessel functions), ≈
     ``exp(−l(l+1)/(2κ))`` for large κ. Returns ``(L+1,)``, ``λ_l`` normalisation.
+
+    Algorithm: for ``κ ≥ 20`` and ``2κ ≥ l_max(l_max+1)`` the terminating series of the
+    half-integer Bessel functions (a few terms each); otherwise the backward recurrence of
+    the ratios (``l_max + 30 + 10√κ`` steps, so at most ``≈ 8 l_max`` there). Both agree
+    to ~1e-15 where both apply (tested).
     """
     return _out(_vmf_table(check_real(kappa, "kappa"), check_l_max(l_max)), dtype, device)
 
 
-@lru_cache(maxsize=64)
+@byte_lru_cache(64 << 20)
 def _band_index(l_max: int) -> Tensor:
     return torch.tensor([l for l in range(l_max + 1) for _ in range(2 * l + 1)])
 
@@ -196,18 +237,33 @@ def zonal_convolve(coeffs: Tensor, kernel: Tensor, normalization: str = "eigenva
             ``"zonal"``: ``kernel[l] = k_l = ∫ h Y_l0 dω`` (the kernel's own SH
             coefficients), scaled here by ``sqrt(4π/(2l+1))``.
 
-    Differentiable w.r.t. both ``coeffs`` and ``kernel``.
+    ``coeffs`` and ``kernel`` share one dtype (TypeError otherwise); float16 / bfloat16
+    are computed in float32. Differentiable w.r.t. both ``coeffs`` and ``kernel``.
     """
     L = check_coeffs(coeffs)
     check_float_tensor(kernel, "kernel")
+    check_same_dtype(("coeffs", coeffs), ("kernel", kernel))
     check_choice(normalization, _NORMALIZATIONS, "normalization")
     if kernel.ndim == 0 or kernel.shape[-1] < L + 1:
         raise ValueError(f"kernel must have shape (*, L'+1) with L' >= l_max = {L} of coeffs, "
                          f"got {tuple(kernel.shape)}")
+    try:
+        torch.broadcast_shapes(coeffs.shape[:-1], kernel.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"the leading dims of kernel {tuple(kernel.shape)} (all but L'+1) "
+                         f"must broadcast against those of coeffs {tuple(coeffs.shape)} "
+                         f"(all but K)") from None
     k = kernel[..., :L + 1]
     if normalization == "zonal":
         k = k * torch.tensor(_zonal_scale(L), dtype=k.dtype, device=k.device)
-    return coeffs * k[..., _band_index(L).to(k.device)].to(coeffs.dtype)
+    return _scale_bands(coeffs, k, L)
+
+
+def _scale_bands(coeffs: Tensor, k: Tensor, L: int) -> Tensor:
+    """``coeffs (*, K) · k[..., l(i)]`` in the compute dtype, returned in coeffs' dtype."""
+    cdt = compute_dtype(coeffs.dtype)
+    out = coeffs.to(cdt) * k[..., _band_index(L).to(k.device)].to(cdt)
+    return out.to(coeffs.dtype)
 
 
 # ----------------------------------------------------------------------------- irradiance
@@ -230,6 +286,9 @@ def _irradiance_kernel(L: int, window, dtype, device) -> Tensor:
     if isinstance(window, str):
         check_choice(window, IRRADIANCE_WINDOWS, "window")
         return _out(_nonnegative_table(L), dtype, device)
+    if not isinstance(window, Tensor):
+        raise TypeError(f"window must be None, one of {list(IRRADIANCE_WINDOWS)} or a (L+1,) "
+                        f"tensor of band factors, got {type(window).__name__}")
     check_float_tensor(window, "window")
     if window.ndim != 1 or window.shape[0] < L + 1:
         raise ValueError(f"window must be a (L+1,) tensor of band factors with L >= {L}, "
@@ -259,8 +318,8 @@ def irradiance(coeffs: Tensor, l_max: int | None = 2, window=None) -> Tensor:
     if L > L_in:
         raise ValueError(f"l_max = {L} needs (l_max+1)**2 = {(L + 1) ** 2} coefficients, "
                          f"coeffs has K = {coeffs.shape[-1]}")
-    kernel = _irradiance_kernel(L, window, coeffs.dtype, coeffs.device)
-    return zonal_convolve(coeffs[..., :(L + 1) ** 2], kernel)
+    kernel = _irradiance_kernel(L, window, compute_dtype(coeffs.dtype), coeffs.device)
+    return _scale_bands(coeffs[..., :(L + 1) ** 2], kernel, L)
 
 
 def _quadratic_form(e: Tensor) -> Tensor:
@@ -299,7 +358,7 @@ def irradiance_matrix(coeffs9: Tensor, window=None) -> Tensor:
         raise ValueError(f"coeffs9 must have K = 9 (or 1, 4) coefficients, got K = {K}; "
                          f"truncate with coeffs[..., :9] for the 9-term approximation")
     L = l_max_of(K)
-    e = irradiance(coeffs9, L, window)
+    e = irradiance(coeffs9.to(compute_dtype(coeffs9.dtype)), L, window)
     if K < 9:
         e = torch.nn.functional.pad(e, (0, 9 - K))
-    return _quadratic_form(e)
+    return _quadratic_form(e).to(coeffs9.dtype)
