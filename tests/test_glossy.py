@@ -399,3 +399,43 @@ def test_near_mirror_ggx_shades_as_its_minimum_roughness():
                                           texture_resolution=8)(gb, lighting)
         assert torch.isfinite(img).all() and (img >= 0).all() and img.abs().max() > 0
         torch.testing.assert_close(img, ref, rtol=0, atol=0)
+
+
+def test_nan_view_gives_nan_in_every_glossy_path():
+    """NaN in, NaN out (that pixel only): texture reads (full and reduced, whose border
+    padding swallowed a NaN coordinate), the SH glossy term, the prefiltered methods and
+    the shader, whose planner must not score a NaN probe as 0 % error."""
+    from torch_sh.shading.prefiltered import shade_prefiltered
+
+    nan = float("nan")
+    n = torch.nn.functional.normalize(torch.tensor([[0.0, 0, 1], [0.6, 0, 0.8], [0, 0.6, 0.8],
+                                                    [0.3, 0.2, 0.9]], dtype=F64), dim=-1)
+    v = torch.tensor([[nan, 0, 1], [0, nan, 1], [0, 0, nan], [0, 0, 1]], dtype=F64)
+    bad = torch.tensor([True, True, True, False])
+    full = BRDFTexture(Phong(20.0), 4, resolution=8, reduced=False, dtype=F64)
+    red = BRDFTexture(Phong(20.0), 4, resolution=8, dtype=F64)
+    for tex in (full, red):
+        for s in (tex.sample(v), tex.sample_any(v)):
+            assert torch.isnan(s[bad]).all() and torch.isfinite(s[~bad]).all()
+    L = random_bandlimited(4, seed=3)[None]
+    ones = torch.ones(4, 3, dtype=F64)
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32, F64))
+    outs = [shade_specular(tex, tex.brdf, n, v, ones, L)[0] for tex in (full, red)]
+    outs += [shade_prefiltered(env, b, n, v, ones, None, k, lights=li)[0]
+             for b in (GGX(0.3, 1.0), Phong(20.0)) for k, li in ((0, False), (4, False),
+                                                                  (16, True))]
+    for out in outs:
+        assert torch.isnan(out[bad]).all() and torch.isfinite(out[~bad]).all()
+    gb = sphere_gbuffer(8)
+    view = gb.view.clone()
+    view[0, :, 4, 4] = nan
+    gbn = torch_sh.GBuffer(normal=gb.normal, view=view, mask=gb.mask, specular=gb.specular)
+    for brdf in (GGX(0.3, 1.0), Phong(20.0)):
+        shader = torch_sh.DeferredShader(brdf=brdf, texture_l_max=8, texture_resolution=8)
+        plan, clean = shader.plan(gbn, env), shader.plan(gb, env)
+        p, c = plan.specular.methods[None], clean.specular.methods[None]
+        assert p.predicted_error > 0 and abs(p.predicted_error - c.predicted_error) < 0.05
+        img = shader(gbn, env, plan)
+        assert torch.isnan(img[0, :, 4, 4]).all()
+        img[0, :, 4, 4] = 0
+        assert torch.isfinite(img).all()

@@ -220,7 +220,8 @@ def reduced_factors(table: Tensor, cos_theta: Tensor, wx: Tensor, wy: Tensor,
     ``b_{l,m}(u) = b_{l,m}(u_1) (u/u_1)^{|m|}`` (``(cw, sw) = (wx, wy)/(u_1 (1 + c))``), and
     ``b_{l,0}(u) = b_{l,0}(0) + (b_{l,0}(u_1) − b_{l,0}(0)) (u/u_1)²``, so that the sample
     is a smooth function of ``(wx, wy)`` at ``wo ∥ n`` (a piecewise-linear cell would put a
-    cone there). Differentiable, with finite gradients at ``wo = n``.
+    cone there). Differentiable, with finite gradients at ``wo = n``. NaN in any input
+    gives NaN entries for that direction.
     """
     R = table.shape[-1]
     dt = cos_theta.dtype
@@ -243,6 +244,8 @@ def reduced_factors(table: Tensor, cos_theta: Tensor, wx: Tensor, wy: Tensor,
         d0 = d0[..., None]
     lift = torch.where(first, 1 - w2 / (s * s), 0)  # 1 − (u/u_1)² in the first cell
     A = A.index_add(1, zonal, d0 * lift)
+    # NaN in, NaN out: the border padding clamps a NaN coordinate to a finite texel
+    A = A + 0 * (cos_theta + w2)
     return A.permute(2, 0, 1), wx / s, wy / s
 
 
@@ -275,7 +278,8 @@ def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
     ``d/d roughness`` is the segment's slope, the end segment's at the end nodes (and up to
     :data:`ROUGHNESS_SLACK` beyond them, where the end segment is extrapolated); further
     outside the range → ValueError. Differentiable w.r.t. ``table``, ``wo`` and
-    ``roughness``. The result may be a non-contiguous view.
+    ``roughness``. A NaN in ``wo`` gives NaN coefficients for that direction (the border
+    padding alone would read a finite texel). The result may be a non-contiguous view.
     """
     check_dirs(wo, "wo_local")
     has_r = roughness_values is not None
@@ -296,7 +300,8 @@ def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
             x = ((1 - c) * (1 + c)).clamp(min=1e-30).sqrt()
             y = torch.zeros_like(x)
         A, cw, sw = reduced_factors(table, c, x, y, r, roughness_values)
-        return restore(rotate_about_z(A, cw, sw))
+        guard = 0 * flat.sum(-1)  # NaN in any component (x, y unread without rotate)
+        return restore(rotate_about_z(A, cw, sw) + guard[:, None, None])
     P, K = table.shape[:2]
     N = flat.shape[0]
     tab = table.to(flat.dtype).reshape(1, P * K, *table.shape[2:])
@@ -306,7 +311,8 @@ def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
     else:
         out = nn.functional.grid_sample(tab, uv.reshape(1, 1, N, 2), mode="bilinear",
                                         padding_mode="border", align_corners=False)
-    return restore(out.reshape(P, K, N).permute(2, 0, 1))
+    out = out.reshape(P, K, N) + 0 * flat.sum(-1)  # NaN in, NaN out (as reduced_factors)
+    return restore(out.permute(2, 0, 1))
 
 
 # ----------------------------------------------------------------------------- module

@@ -10,6 +10,7 @@ probe pixels of the material against a converged reference, meets the tolerance.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -282,12 +283,16 @@ def method_cost(method: str, *, l_max: int = 0, samples: int = 0, parts: int = 1
 
 def mean_relative_error(pred: Tensor, ref: Tensor) -> float:
     """Mean over pixels of ``|Σ_c pred − Σ_c ref| / Σ_c ref`` (``(…, N, C)`` tensors; pixels
-    whose reference is below 1e-9 of the largest are skipped)."""
+    whose reference is non-finite (a NaN input) or below 1e-9 of the largest are skipped;
+    a non-finite prediction where the reference is finite counts as an infinite error)."""
     p, r = pred.detach().sum(-1).reshape(-1), ref.detach().sum(-1).reshape(-1)
-    keep = r > 1e-9 * r.abs().max().clamp_min(1e-300)
+    finite = torch.isfinite(r)
+    top = torch.where(finite, r.abs(), 0).max() if r.numel() else r.new_zeros(())
+    keep = finite & (r > 1e-9 * top.clamp_min(1e-300))
     if not bool(keep.any()):
         return 0.0
-    return float(((p - r).abs()[keep] / r[keep]).mean())
+    err = torch.where(torch.isfinite(p), (p - r).abs(), math.inf)[keep] / r[keep]
+    return float(err.mean())
 
 
 def choose_method(candidates: list, tolerance: float, material) -> MaterialPlan:
