@@ -225,8 +225,9 @@ def test_check_grid_cache_bounded_and_built_once(monkeypatch):
     real.cache_clear()
     dering_lambda(sun_coeffs(4))
     assert len(calls) == 1 and real.nbytes() == 0
-    monkeypatch.setattr(real, "max_bytes", 1 << 20)
-    for L in (2, 4, 6, 8):
+    monkeypatch.setattr(real, "max_bytes", 128 << 10)      # grids of 28, 60, 115, 203 kB
+    for L in (2, 3, 4, 5):
         dering_lambda(sun_coeffs(L))
-        assert real.nbytes() <= 1 << 20
+        assert 0 < real.nbytes() <= 128 << 10 or L == 5
+    assert real.cache_info().entries == 1                  # L = 4 alone; L = 5 too big
     real.cache_clear()

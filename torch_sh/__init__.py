@@ -2,6 +2,13 @@
 
 Convention everywhere: real orthonormal SH, no Condon–Shortley phase, z up, flat index
 ``i = l(l+1) + m``; coefficients ``(*, C, K)``; images ``(B, C, H, W)``; linear radiance.
+
+Dtypes: (a) the floating tensors of one call share one dtype, else TypeError naming both
+(cast one with ``.to(other.dtype)``); (b) float16 and bfloat16 are accepted wherever
+float32 is, computed in float32 (or float64 where the float32 path accumulates in
+float64) and returned in the input dtype; (c) integer, bool and complex tensors, and
+integer ``dtype=`` arguments, raise TypeError listing float16, bfloat16, float32, float64.
+Scalars (Python numbers) and ``dtype=`` arguments set no dtype of their own.
 """
 
 from . import brdf, conventions, glossy, io, rotation, scenes, splats

@@ -435,7 +435,7 @@ def project_latlong(env: Tensor, l_max: int, *, precise: bool = False) -> Tensor
     _check_latlong(env)
     L = check_l_max(l_max)
     H, W = int(env.shape[-2]), int(env.shape[-1])
-    _check_budget(_latlong_bytes(H, L, env[..., 0, 0].numel()),
+    _check_budget(_latlong_bytes(H, L, math.prod(env.shape[:-2])),
                   f"a {H}×{W} lat-long projection at l_max = {L}", "lower l_max")
     _warn_resolution(L, 7 * min(H, W // 2) // 8, f"this {H}×{W} lat-long map")
     return _latlong_apply(env, L, _latlong_tables(H, W, L), precise)
@@ -500,7 +500,7 @@ def project_cubemap(env: Tensor, l_max: int) -> Tensor:
     L = check_l_max(l_max)
     _check_cube(env)
     S = int(env.shape[-1])
-    _check_pixels("cube", S, L, env[..., 0, 0].numel() // 6)
+    _check_pixels("cube", S, L, math.prod(env.shape[:-4]) * env.shape[-3])
     return _cube_apply(env, L, _pixel_table("cube", S, L) if env.shape[-2] == S else None)
 
 
@@ -523,7 +523,7 @@ def project_angular(env: Tensor, l_max: int) -> Tensor:
     L = check_l_max(l_max)
     _check_square(env)
     S = int(env.shape[-1])
-    _check_pixels("angular", S, L, env[..., 0, 0].numel())
+    _check_pixels("angular", S, L, math.prod(env.shape[:-2]))
     return _angular_apply(env, L, _pixel_table("angular", S, L) if env.shape[-2] == S else None)
 
 
@@ -691,7 +691,7 @@ def render_latlong(coeffs: Tensor, H: int, W: int) -> Tensor:
     """
     L = check_coeffs(coeffs)
     H, W = _check_size(H, "H"), _check_size(W, "W")
-    _check_budget(_latlong_bytes(H, L, coeffs[..., 0].numel()),
+    _check_budget(_latlong_bytes(H, L, math.prod(coeffs.shape[:-1])),
                   f"a {H}×{W} lat-long rendering at l_max = {L}", "lower l_max")
     leg, *_ = _latlong_tables(H, W, L)
     out_dtype, coeffs = coeffs.dtype, coeffs.to(compute_dtype(coeffs.dtype))
