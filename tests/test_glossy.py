@@ -439,3 +439,21 @@ def test_nan_view_gives_nan_in_every_glossy_path():
         assert torch.isnan(img[0, :, 4, 4]).all()
         img[0, :, 4, 4] = 0
         assert torch.isfinite(img).all()
+
+
+def test_empty_pixel_lists_in_the_glossy_functions():
+    from torch_sh.shading.prefiltered import shade_prefiltered
+
+    e = torch.zeros(0, 3, dtype=F64)
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32, F64))
+    r0 = torch.zeros(0, dtype=F64)
+    for tex in (BRDFTexture(Phong(20.0), 4, resolution=8, dtype=F64),
+                BRDFTexture(Phong(20.0), 4, resolution=8, reduced=False, dtype=F64),
+                BRDFTexture(GGX(0.3), 4, resolution=8, roughness=[0.1, 0.5], dtype=F64)):
+        r = None if tex.roughness_values is None else r0
+        assert tex.sample_any(e, r).shape == (0, tex.parts, 25)
+        out = shade_specular(tex, tex.brdf, e, e, e, torch.rand(2, 3, 25, dtype=F64), r)
+        assert out.shape == (2, 0, 3)
+    for k, li in ((0, False), (4, False), (4, True)):
+        for r in (None, r0):
+            assert shade_prefiltered(env, GGX(0.3), e, e, e, r, k, lights=li).shape == (1, 0, 3)

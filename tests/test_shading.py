@@ -398,3 +398,27 @@ def test_normals_of_any_finite_length_shade_as_unit_ones(scale, K):
     held = shade_diffuse((big.double() / scale).float(), alb, c) if scale < 1e-37 else ref
     for out in (fast, grad):
         torch.testing.assert_close(out, held, atol=2e-6, rtol=2e-6)
+
+
+@pytest.mark.parametrize("shape", [(1, 3, 0, 4), (2, 3, 4, 0), (0, 3, 4, 4)])
+def test_empty_gbuffers_give_empty_images(shape):
+    """Empty in, empty out, with or without a mask, with autograd, through shade_diffuse
+    and the DeferredShader's diffuse and glossy terms (SH coefficients or an Environment)."""
+    import torch_sh
+    from torch_sh.brdf import GGX, Phong
+
+    B, _, H, W = shape
+    z = torch.zeros(shape, dtype=F64, requires_grad=True)
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32, F64))
+    for mask in (None, torch.zeros(B, 1, H, W, dtype=torch.bool)):
+        for K in (9, 16):
+            out = shade_diffuse(z, z, lighting(K=K), mask)
+            assert out.shape == (B, 3, H, W)
+            out.sum().backward()
+        gb = GBuffer(normal=z, albedo=z, specular=z + 1, view=z + 1, mask=mask,
+                     roughness=z[:, :1] + 0.3)
+        for brdf in (None, GGX(0.3, 1.0), Phong(20.0)):
+            for light in (lighting(), env):
+                out = DeferredShader(brdf=brdf, texture_l_max=4, texture_resolution=8)(gb, light)
+                assert out.shape == (B, 3, H, W)
+                out.sum().backward()

@@ -241,6 +241,8 @@ def _shade(plan: ShadingPlan, normal: Tensor, albedo: Tensor, coeffs: Tensor, *,
         else:  # the kernel allocates its result: no extra copy
             out = _evaluate(nf, af, weights, method, clamp, backend, None)
         return out.reshape(Bout, C, H, W)
+    if B == 0:  # an empty batch: nothing to gather or scatter
+        return _evaluate(nf, af, weights, method, clamp, backend, None).reshape(Bout, C, H, W)
     out = None if grad else albedo.new_zeros(Bout, C, HW)
     pieces = []
     for b in range(B):

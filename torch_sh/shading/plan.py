@@ -79,7 +79,7 @@ def _make_plan(normal: Tensor | None, albedo: Tensor | None, mask: Tensor | None
     total = B * HW
     if not terms:
         return ShadingPlan(B, H, W, (), ((),) * B, (None,) * B, total, 0)
-    if mask is None or B == 0:
+    if mask is None or total == 0:  # no mask, or nothing to cover (B, H or W is 0)
         return ShadingPlan(B, H, W, terms, (((0, HW),),) * B, (None,) * B, total, total)
     T = _TILE
     nt = -(-HW // T)

@@ -315,7 +315,7 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     u = _hammersley(k).to(dtype=cos_o.dtype, device=cos_o.device)
     out = []
     step = max(1, _POINTS_PER_CHUNK // k)
-    for i0 in range(0, N, step):
+    for i0 in range(0, max(N, 1), step):  # N = 0: one empty chunk (empty in, empty out)
         sl = slice(i0, i0 + step)
         m = cos_o[sl].shape[0]
         l, pdf, w = _lobe_samples(brdf, sin_o[sl], cos_o[sl], alpha[sl], u)
@@ -323,7 +323,8 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
         lw = torch.einsum("nki,nij->nkj", l, Fi)            # local → world: Fᵀ l
         lw = lw / lw.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         a_f = (FOOTPRINT_BIAS / (4 * math.pi * k * pdf.clamp_min(1e-30))).sqrt().clamp(max=1.0)
-        L = chain.sample(lw.reshape(-1, 3), a_f.reshape(-1)).reshape(-1, m, k, chain.channels)
+        L = chain.sample(lw.reshape(-1, 3), a_f.reshape(-1))
+        L = L.reshape(L.shape[0], m, k, chain.channels)
         num = torch.einsum("bnkc,nkp->bncp", L, w)
         den = w.sum(1)                                                             # (m, P)
         ok = den > 0
