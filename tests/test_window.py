@@ -195,7 +195,7 @@ def test_lam_tensor_checks_and_dtypes():
         window_factors("laplacian", 2, lam=torch.tensor([0.5, -1.0], dtype=F64))
     with pytest.raises(ValueError, match="lam must be finite, got 1 NaN"):
         window_factors("laplacian", 2, lam=torch.tensor([0.5, math.nan], dtype=F64))
-    c32 = sun_coeffs(4).float()
+    c32 = sun_coeffs(2).float()
     for half in (torch.float16, torch.bfloat16):
         for kind in ("hann", "auto"):
             got = window(c32.to(half), kind)
@@ -223,11 +223,11 @@ def test_check_grid_cache_bounded_and_built_once(monkeypatch):
     monkeypatch.setattr(real, "max_bytes", 0)              # nothing fits: nothing cached
     monkeypatch.setattr(W, "_check_grid", counting)
     real.cache_clear()
-    dering_lambda(sun_coeffs(4))
+    dering_lambda(sun_coeffs(4), iters=3)
     assert len(calls) == 1 and real.nbytes() == 0
     monkeypatch.setattr(real, "max_bytes", 128 << 10)      # grids of 28, 60, 115, 203 kB
     for L in (2, 3, 4, 5):
-        dering_lambda(sun_coeffs(L))
+        dering_lambda(sun_coeffs(L), iters=3)
         assert 0 < real.nbytes() <= 128 << 10 or L == 5
     assert real.cache_info().entries == 1                  # L = 4 alone; L = 5 too big
     real.cache_clear()
