@@ -422,3 +422,29 @@ def test_empty_gbuffers_give_empty_images(shape):
                 out = DeferredShader(brdf=brdf, texture_l_max=4, texture_resolution=8)(gb, light)
                 assert out.shape == (B, 3, H, W)
                 out.sum().backward()
+
+
+def test_bad_input_gets_our_errors():
+    """Broadcast mismatches, wrongly shaped camera origins, a non-plan ``plan`` and a
+    non-integer texture resolution: TypeError/ValueError saying what was expected."""
+    import torch_sh
+    from torch_sh.brdf import Phong
+
+    with pytest.raises(ValueError, match=r"coeffs .*\(4, 3, 9\).* dirs .*\(5, 3\).*broadcast"):
+        torch_sh.sh_eval(torch.rand(4, 3, 9), torch.rand(5, 3))
+    n, alb = gbuffer_tensors(B=2)
+    gb = GBuffer(normal=n, albedo=alb, specular=alb, position=n)
+    for origin in ([1.0, 2.0], torch.zeros(3, 3, dtype=F64), torch.zeros(2, 3, 1, dtype=F64)):
+        with pytest.raises(ValueError, match=r"camera_origin must have shape \(3,\) or \(B, 3\)"):
+            DeferredShader(brdf=Phong(20.0), camera_origin=origin)(gb, lighting())
+    with pytest.raises(TypeError, match="camera_origin must be"):
+        DeferredShader(brdf=Phong(20.0), camera_origin="origin")
+    ok = DeferredShader(brdf=Phong(20.0), camera_origin=torch.zeros(2, 3, dtype=F64))
+    assert ok(gb, lighting()).shape == (2, 3, 3, 4)
+    with pytest.raises(TypeError, match=r"plan must be a ShadingPlan \(from shader.plan"):
+        DeferredShader()(gb, lighting(), plan="x")
+    with pytest.raises(TypeError, match="gbuffer must be a GBuffer"):
+        DeferredShader()({"normal": n}, lighting(), plan=DeferredShader().plan(gb))
+    for bad in (2.7, True, "32", 1, 0):
+        with pytest.raises((TypeError, ValueError), match="texture_resolution must be an int"):
+            DeferredShader(texture_resolution=bad)

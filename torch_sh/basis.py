@@ -444,6 +444,12 @@ def sh_eval(coeffs: Tensor, dirs: Tensor, normalize: bool = True) -> Tensor:
     check_dirs(dirs)
     if coeffs.dtype != dirs.dtype:
         raise TypeError(f"coeffs and dirs must share a dtype, got {coeffs.dtype} and {dirs.dtype}")
+    try:
+        torch.broadcast_shapes(coeffs.shape[:-2], dirs.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"the batch dims of coeffs (*, C, K) = {tuple(coeffs.shape)} and dirs "
+                         f"(*, 3) = {tuple(dirs.shape)} must broadcast: "
+                         f"{tuple(coeffs.shape[:-2])} vs {tuple(dirs.shape[:-1])}") from None
     Y = sh_basis(dirs, L, normalize=normalize)
     return torch.matmul(coeffs, Y[..., :, None])[..., 0]
 

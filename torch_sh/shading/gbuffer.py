@@ -134,11 +134,30 @@ def normals_from_depth(depth: Tensor, camera_matrix: Tensor, cam_to_light: Tenso
     return torch.matmul(R, n.reshape(B, 3, H * W)).reshape(B, 3, H, W)
 
 
+def _check_origin(camera_origin, batch: int | None = None) -> Tensor | None:
+    """``camera_origin`` as a float64 tensor ``(3,)`` or ``(n, 3)`` (``n`` = 1 or ``batch``
+    when given), else TypeError/ValueError."""
+    if camera_origin is None:
+        return None
+    try:
+        o = torch.as_tensor(camera_origin, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError("camera_origin must be a (3,) or (B, 3) tensor or sequence of numbers, "
+                        f"got {type(camera_origin).__name__} {camera_origin!r}") from None
+    n = o.shape[0] if o.ndim == 2 else 1
+    if not (o.shape == (3,) or (o.ndim == 2 and o.shape[1] == 3
+                                and (batch is None or n in (1, batch)))):
+        b = "B" if batch is None else f"B = {batch}"
+        raise ValueError(f"camera_origin must have shape (3,) or (B, 3) ({b}, or 1), "
+                         f"got {tuple(o.shape)}")
+    return o
+
+
 def _view_dirs(gbuffer: GBuffer, camera_origin) -> Tensor | None:
     if gbuffer.view is not None:
         return gbuffer.view
     if gbuffer.position is None or camera_origin is None:
         return None
-    o = torch.as_tensor(camera_origin, dtype=gbuffer.position.dtype,
-                        device=gbuffer.position.device).reshape(-1, 3, 1, 1)
-    return o - gbuffer.position
+    p = gbuffer.position
+    o = _check_origin(camera_origin, p.shape[0])
+    return o.to(dtype=p.dtype, device=p.device).reshape(-1, 3, 1, 1) - p

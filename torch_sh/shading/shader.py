@@ -6,6 +6,7 @@ It plans (:mod:`torch_sh.shading.plan`), then executes the plan: the diffuse ter
 
 from __future__ import annotations
 
+import numbers
 import warnings
 from dataclasses import replace
 
@@ -16,7 +17,7 @@ from .._checks import check_choice, check_float_tensor, check_l_max
 from ..convolution import irradiance
 from . import plan as _plan
 from .diffuse import BACKENDS, _bcast, _shade
-from .gbuffer import GBuffer, _view_dirs
+from .gbuffer import GBuffer, _check_origin, _view_dirs
 from .plan import MaterialPlan, ShadingPlan, _make_plan, _make_specular_plan
 
 #: Roughness nodes of the SH texture of a GGX material with a per-pixel roughness map.
@@ -108,7 +109,14 @@ class DeferredShader(nn.Module):
             raise ValueError(f"tolerance must be a float in (0, 1), got {tolerance!r}")
         self.tolerance = float(tolerance)
         self.texture_l_max = check_l_max(texture_l_max, "texture_l_max")
+        if isinstance(texture_resolution, bool) or not isinstance(texture_resolution,
+                                                                   numbers.Integral):
+            raise TypeError(f"texture_resolution must be an int >= 2, got "
+                            f"{type(texture_resolution).__name__} {texture_resolution!r}")
+        if texture_resolution < 2:
+            raise ValueError(f"texture_resolution must be an int >= 2, got {texture_resolution}")
         self.texture_resolution = int(texture_resolution)
+        _check_origin(camera_origin)
         self.camera_origin = camera_origin
         self.stats: dict = {}
         if isinstance(window, Tensor):
@@ -293,8 +301,13 @@ class DeferredShader(nn.Module):
         ``(B or 1, C, K)`` (SH methods only) → ``(max(B, B_light), C, H, W)``."""
         from ..environment import Environment
 
+        if not isinstance(gbuffer, GBuffer):
+            raise TypeError(f"gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
         if plan is None:
             plan = self.plan(gbuffer, lighting)
+        elif not isinstance(plan, ShadingPlan):
+            raise TypeError(f"plan must be a ShadingPlan (from shader.plan(gbuffer, lighting)) "
+                            f"or None, got {type(plan).__name__}")
         elif (plan.batch, (plan.height, plan.width)) != (gbuffer.batch, gbuffer.size):
             raise ValueError(f"plan is for batch {plan.batch}, size ({plan.height}, {plan.width}); "
                              f"gbuffer has batch {gbuffer.batch}, size {gbuffer.size}")
