@@ -38,7 +38,7 @@ Algorithms and exactness
 Memory budget: scratch of at most ``_FFT_CHUNK`` input elements per FFT block (rows of
 a lat-long map are transformed in blocks), cached pixel tables ≤ ``_TABLE_BUDGET`` float64
 elements (32 MiB), per-call blocks ≤ ``_CHUNK_ELEMENTS`` (8 MiB in float64). Every cache
-is a byte-bounded LRU (:func:`torch_sh._cache.byte_lru_cache`, ``_CACHE_BYTES`` = 256 MiB
+is a byte-bounded LRU (:func:`torch_sh._cache.byte_lru_cache`, ``_CACHE_BYTES`` = 128 MiB
 each; its ``max_bytes`` attribute is writable). A call whose estimated tables and scratch
 exceed :data:`MEMORY_BUDGET` (2 GiB; e.g. a lat-long table at ``l_max = 1000``, or an
 ``lstsq`` Gram matrix at ``l_max = 200``) raises ValueError before allocating; raise the
@@ -96,7 +96,7 @@ __all__ = ["latlong_directions", "latlong_solid_angles", "cube_directions",
 _TABLE_BUDGET = 1 << 22      # cached (P, K) float64 tables: at most 32 MiB
 _CHUNK_ELEMENTS = 1 << 20    # per-call (n, K) blocks: at most 8 MiB in float64
 _FFT_CHUNK = 1 << 24         # input elements per rfft block (64 MiB of float32)
-_CACHE_BYTES = 256 << 20     # each table / geometry cache holds at most 256 MiB
+_CACHE_BYTES = 128 << 20     # each table / geometry cache holds at most 128 MiB
 #: Largest estimated table + scratch memory (bytes) of one projection call; above it the
 #: call raises ValueError before allocating. Writable: ``projection.MEMORY_BUDGET = 8 << 30``.
 MEMORY_BUDGET = 2 << 30
@@ -352,6 +352,8 @@ def _pixel_geometry(layout: str, S: int) -> tuple[Tensor, Tensor, Tensor]:
         d, om = _angular_geometry(S)
     d, om = d.reshape(-1, 3), om.reshape(-1)
     keep = torch.nonzero(om > 0)[:, 0]
+    if keep.numel() == om.numel():      # every pixel (cube): views of the cached geometry
+        return d, om, keep
     return d[keep], om[keep], keep
 
 
