@@ -373,3 +373,37 @@ def test_table_caches_are_bounded_by_bytes(monkeypatch):
     assert torch.equal(sh_basis(d, 180), first)
     for c in caches:
         c.cache_clear()
+
+
+@pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
+def test_half_precision_is_computed_in_float32(half):
+    """Dtype policy: float16/bfloat16 in, computed in float32, returned in the input dtype
+    (values, gradients, out=, sh_eval)."""
+    d = random_dirs(50, seed=19).to(half)
+    Y = sh_basis(d, 6)
+    assert Y.dtype == half and torch.equal(Y, sh_basis(d.float(), 6).to(half))
+    x, x32 = d.clone().requires_grad_(), d.float().requires_grad_()
+    g = torch.randn(50, 49, generator=torch.Generator().manual_seed(1))
+    (gx,) = torch.autograd.grad(sh_basis(x, 6), x, g.to(half))
+    (g32,) = torch.autograd.grad(sh_basis(x32, 6), x32, g.to(half).float())
+    assert gx.dtype == half and torch.equal(gx, g32.to(half))
+    buf = torch.empty(50, 49, dtype=half)
+    with torch.no_grad():
+        assert sh_basis(d, 6, out=buf) is buf and torch.equal(buf, Y)
+    c = torch.randn(50, 2, 49, generator=torch.Generator().manual_seed(2)).to(half)
+    f = sh_eval(c, d)
+    assert f.dtype == half
+    assert torch.equal(f, sh_eval(c.float(), d.float()).to(half))
+
+
+def test_dtype_policy_errors_name_the_dtypes():
+    with pytest.raises(TypeError, match="float16, bfloat16, float32 or float64"):
+        sh_basis(torch.zeros(2, 3, dtype=torch.int32), 2)
+    with pytest.raises(TypeError, match="float16, bfloat16, float32 or float64"):
+        sh_eval(torch.zeros(2, 9, dtype=torch.int64), torch.zeros(3))
+    with pytest.raises(TypeError, match=r"coeffs and dirs must share one dtype, got "
+                                        r"torch.float32 and torch.float64"):
+        sh_eval(torch.zeros(2, 9), torch.zeros(3, dtype=torch.float64))
+    with pytest.raises(TypeError, match=r"coeffs and dirs must share one dtype, got "
+                                        r"torch.float16 and torch.float32"):
+        sh_eval(torch.zeros(2, 9, dtype=torch.float16), torch.zeros(3))

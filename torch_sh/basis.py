@@ -34,7 +34,14 @@ import torch
 from torch import Tensor, nn
 
 from ._cache import byte_lru_cache
-from ._checks import check_coeffs, check_dirs, check_l_max, flatten_batch
+from ._checks import (
+    check_coeffs,
+    check_dirs,
+    check_l_max,
+    check_same_dtype,
+    compute_dtype,
+    flatten_batch,
+)
 
 __all__ = ["num_coeffs", "lm_index", "index_lm", "normalize_dirs", "sh_basis", "sh_eval",
            "SphericalHarmonics"]
@@ -397,8 +404,9 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
     ``l(l+1) + m``).
 
     Args:
-        dirs: ``(*, 3)`` float32/float64 directions, any device. Non-contiguous and
-            broadcast (expanded) inputs are fine.
+        dirs: ``(*, 3)`` float directions, any device (float16/bfloat16 are computed in
+            float32 and returned in their dtype; integers raise TypeError). Non-contiguous
+            and broadcast (expanded) inputs are fine.
         l_max: highest band, any ``int ≥ 0``.
         normalize: divide by the length first (robustly, see :func:`normalize_dirs`).
             A zero vector then gives ``Y_00 = 1/√(4π)`` and 0 for every ``l ≥ 1`` (the
@@ -416,6 +424,7 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
     l_max = check_l_max(l_max)
     flat, restore = flatten_batch(dirs, 1)
     K = (l_max + 1) ** 2
+    cdt = compute_dtype(dirs.dtype)
     if out is not None:
         expected = (*dirs.shape[:-1], K)
         if tuple(out.shape) != expected or out.dtype != dirs.dtype or not out.is_contiguous():
@@ -424,34 +433,39 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
         if torch.is_grad_enabled() and flat.requires_grad:
             raise RuntimeError("sh_basis(out=...) does not support autograd; "
                                "call it under torch.no_grad() or without out=")
-        _check_memory(flat.shape[0], l_max, dirs.dtype, False, False)
-        _solid_fast(flat, l_max, out.view(-1, K), normalize)
+        half = cdt != dirs.dtype  # float16/bfloat16: a float32 result, then one copy
+        _check_memory(flat.shape[0], l_max, cdt, half, False)
+        target = out.view(-1, K) if not half else flat.new_empty(flat.shape[0], K, dtype=cdt)
+        _solid_fast(flat.to(cdt), l_max, target, normalize)
+        if half:
+            out.view(-1, K).copy_(target)
         return out
-    _check_memory(flat.shape[0], l_max, dirs.dtype, True,
+    _check_memory(flat.shape[0], l_max, cdt, True,
                   torch.is_grad_enabled() and flat.requires_grad)
-    return restore(_SolidHarmonics.apply(flat, l_max, normalize))
+    return restore(_SolidHarmonics.apply(flat.to(cdt), l_max, normalize).to(dirs.dtype))
 
 
 def sh_eval(coeffs: Tensor, dirs: Tensor, normalize: bool = True) -> Tensor:
     """Evaluate SH expansions at directions: ``(*, C, K), (*, 3) → (*, C)``.
 
     ``f_c(d) = Σ_i coeffs[..., c, i] · Y_i(d)``; batch dims of ``coeffs[..., :, :]`` and
-    ``dirs[..., :]`` broadcast. Convention as :func:`sh_basis`.
+    ``dirs[..., :]`` broadcast. Convention as :func:`sh_basis`. ``coeffs`` and ``dirs``
+    share one dtype (float16/bfloat16: computed in float32, returned in it).
     """
     L = check_coeffs(coeffs)
     if coeffs.ndim < 2:
         raise ValueError(f"coeffs must have shape (*, C, K), got {tuple(coeffs.shape)}")
     check_dirs(dirs)
-    if coeffs.dtype != dirs.dtype:
-        raise TypeError(f"coeffs and dirs must share a dtype, got {coeffs.dtype} and {dirs.dtype}")
+    dt = check_same_dtype(("coeffs", coeffs), ("dirs", dirs))
     try:
         torch.broadcast_shapes(coeffs.shape[:-2], dirs.shape[:-1])
     except RuntimeError:
         raise ValueError(f"the batch dims of coeffs (*, C, K) = {tuple(coeffs.shape)} and dirs "
                          f"(*, 3) = {tuple(dirs.shape)} must broadcast: "
                          f"{tuple(coeffs.shape[:-2])} vs {tuple(dirs.shape[:-1])}") from None
-    Y = sh_basis(dirs, L, normalize=normalize)
-    return torch.matmul(coeffs, Y[..., :, None])[..., 0]
+    cdt = compute_dtype(dt)
+    Y = sh_basis(dirs.to(cdt), L, normalize=normalize)
+    return torch.matmul(coeffs.to(cdt), Y[..., :, None])[..., 0].to(dt)
 
 
 class SphericalHarmonics(nn.Module):
