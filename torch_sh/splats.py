@@ -476,10 +476,10 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
                    progress: bool | None = None, *, chunk: int = 1 << 13) -> Path:
     """Read the PLY ``src``, :func:`transform` it chunk by chunk, write ``dst``; return ``dst``.
 
-    The input is memory-mapped and the output table filled one chunk of ``chunk`` Gaussians at
-    a time (memory ≈ one copy of the vertex table plus one chunk's float64 scratch). Every
-    chunk is validated (means, SH, opacities, scales, quaternions, normals finite before and
-    after) before anything is written; then ``dst`` is written atomically (a temporary file
+    The vertex table is read once and transformed in place, ``chunk`` Gaussians at a time
+    (memory ≈ the file's size plus one chunk's float64 scratch). Every chunk is validated
+    (means, SH, opacities, scales, quaternions, normals finite before and after) before
+    anything is written; then ``dst`` is written atomically (a temporary file
     beside it, then ``os.replace``), so a failure never leaves a partial file. An existing
     ``dst`` is refused (FileExistsError) unless ``overwrite``; ``dst`` may be ``src`` then.
     ``progress``: a tqdm bar on stderr (None: for files of ≥ 10⁶ Gaussians).
@@ -495,33 +495,29 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
     if not dst.parent.is_dir():
         raise FileNotFoundError(f"{dst.parent}: no such folder for the output")
     op = _Similarity(R, t, scale)
-    ply = PlyData.read(str(src), mmap="r")
+    ply = PlyData.read(str(src), mmap="c")            # private pages: src is never written
     v = _vertex(ply)
     layout = _layout(v)
     N, data = len(v.data), v.data
+    if not data.flags.writeable:
+        data = v.data = data.copy()
     maps = op.maps(len(layout["features_rest"]))
-    out = np.empty(N, dtype=data.dtype)
     show = N >= PROGRESS_MIN if progress is None else bool(progress)
     with tqdm(total=N, unit="Gaussian", unit_scale=True, desc=f"transform {src.name}",
               disable=not show) as bar, torch.no_grad():
         for i0 in range(0, N, chunk):
-            oc = out[i0:i0 + chunk]
-            oc[...] = data[i0:i0 + chunk]
+            block = data[i0:i0 + chunk]
             for role, fields in layout.items():
                 if not fields:
                     continue
-                cols = _columns(oc, fields)
+                cols = _columns(block, fields)
                 x = torch.from_numpy(cols)
                 label = f"{src.name}: {role} ({fields[0]} … {fields[-1]})"
                 if role in maps:
                     maps[role].chunked(x, x, len(x), label, i0)     # in place, one chunk
-                    if not np.shares_memory(cols, oc):
-                        _put(oc, fields, cols)
-                elif not bool(torch.isfinite(torch.sum(x, dtype=torch.float64))):
+                    if not np.shares_memory(cols, block):
+                        _put(block, fields, cols)
+                elif not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
                     _report_nonfinite(label, x, x, i0)
-            bar.update(len(oc))
-    el = copy.copy(v)
-    el.data = out
-    new = PlyData([el if e is v else e for e in ply.elements], text=ply.text,
-                  byte_order=ply.byte_order, comments=ply.comments, obj_info=ply.obj_info)
-    return _atomic_write(dst, new)
+            bar.update(len(block))
+    return _atomic_write(dst, ply)
