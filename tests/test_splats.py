@@ -407,3 +407,29 @@ def test_refuses_existing_output(tmp_path):
     assert dst.read_bytes() == b"keep me"
     transform_file(src, dst, random_rotation(0), overwrite=True)
     assert len(_table(dst)) == 5
+
+
+def test_float32_compute_is_close_and_checked():
+    """compute_dtype=float32: within a few ulp of the float64 default, colours still equal."""
+    s = random_splats(2000, 3, torch.float32, seed=30)
+    R = random_rotation(31)
+    fast, ref = transform(s, R, compute_dtype=torch.float32), transform(s, R)
+    bands = [slice(15 * ch + l * l - 1, 15 * ch + (l + 1) ** 2 - 1) for ch in range(3)
+             for l in (1, 2, 3)]
+    assert 0 < _ulps(ref.features_rest.numpy(), fast.features_rest.numpy(), bands) <= 4
+    d = random_dirs(2000, seed=32)
+    before = oracle_colour(s.features_dc.double(), s.features_rest.double(), d, 3)
+    after = oracle_colour(fast.features_dc.double(), fast.features_rest.double(), d @ R.T, 3)
+    assert np.abs(after - before).max() <= 1e-6
+    with pytest.raises(TypeError, match="compute_dtype"):
+        transform(s, R, compute_dtype="float32")
+
+
+def test_transform_file_leaves_src_alone_and_may_replace_it(tmp_path):
+    src = write_graphdeco(tmp_path / "a.ply", graphdeco_table(300, 3))
+    raw = src.read_bytes()
+    R = random_rotation(40)
+    transform_file(src, tmp_path / "b.ply", R, chunk=64)
+    assert src.read_bytes() == raw                       # a private mapping: src untouched
+    transform_file(src, src, R, overwrite=True)          # in place, atomically
+    assert src.read_bytes() == (tmp_path / "b.ply").read_bytes()
