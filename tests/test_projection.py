@@ -542,6 +542,10 @@ def test_cached_tables_are_not_copied_per_call(monkeypatch):
     project_angular(env[0], 2)
     project_latlong(env[0], 2)
     assert not calls
+    # the caches serve the same tensors again (no copy per lookup)
+    assert P._pixel_table("cube", 8, 3) is P._pixel_table("cube", 8, 3)
+    assert P._latlong_tables(3, 8, 2)[0] is P._latlong_tables(3, 8, 2)[0]
+    assert P._pixel_geometry("cube", 8)[0].data_ptr() == P._cube_geometry(8)[0].data_ptr()
 
 
 def test_lstsq_memory_checked_up_front():
