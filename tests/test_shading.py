@@ -448,3 +448,57 @@ def test_bad_input_gets_our_errors():
     for bad in (2.7, True, "32", 1, 0):
         with pytest.raises((TypeError, ValueError), match="texture_resolution must be an int"):
             DeferredShader(texture_resolution=bad)
+
+
+@pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
+def test_half_precision_shading_is_computed_in_float32(half):
+    """Dtype policy: float16/bfloat16 G-buffers and lighting are shaded in float32 and
+    returned in their dtype (shade_diffuse, masked, with autograd; the shader's diffuse and
+    glossy terms under SH coefficients and an Environment)."""
+    import torch_sh
+    from torch_sh.brdf import GGX
+
+    n, alb = gbuffer_tensors(B=1, H=4, W=5)
+    n, alb, c = n.to(half), alb.to(half), lighting(K=16).to(half)
+    mask = torch.rand(1, 1, 4, 5, generator=torch.Generator().manual_seed(3)) > 0.3
+    f32 = (n.float(), alb.float(), c.float())
+    for m in (None, mask):
+        out = shade_diffuse(n, alb, c, m)
+        assert out.dtype == half and torch.equal(out, shade_diffuse(*f32, m).to(half))
+    x = n.clone().requires_grad_()
+    shade_diffuse(x, alb, c).sum().backward()
+    assert x.grad.dtype == half and torch.isfinite(x.grad).all()
+    view = torch.nn.functional.normalize(n.float() + 2 * n.float().abs(), dim=1)
+    gb = GBuffer(normal=n, albedo=alb, mask=mask, specular=alb, view=view.to(half))
+    gb32 = GBuffer(normal=f32[0], albedo=f32[1], mask=mask, specular=f32[1],
+                   view=view.to(half).float())
+    sky = torch_sh.scenes.procedural_sky(16, 32).to(half)
+    for light, light32 in ((c, f32[2]), (torch_sh.Environment(sky),
+                                         torch_sh.Environment(sky.float()))):
+        shader = DeferredShader(brdf=GGX(0.4, 1.0), texture_l_max=4, texture_resolution=8,
+                                tolerance=0.5)
+        out = shader(gb, light)
+        assert out.dtype == half
+        torch.testing.assert_close(out, shader(gb32, light32).to(half), rtol=0, atol=0)
+
+
+def test_shading_dtype_mismatch_names_both():
+    import torch_sh
+
+    n, alb = gbuffer_tensors()
+    c = lighting()
+    with pytest.raises(TypeError, match=r"normals and albedo must share one dtype, got "
+                                        r"torch.float64 and torch.float32"):
+        shade_diffuse(n, alb.float(), c)
+    with pytest.raises(TypeError, match=r"normals and lighting must share one dtype"):
+        shade_diffuse(n, alb, c.half())
+    with pytest.raises(TypeError, match="float16, bfloat16, float32 or float64"):
+        shade_diffuse(n, alb, c.long())
+    with pytest.raises(TypeError, match=r"GBuffer.normal and GBuffer.albedo must share one "
+                                        r"dtype, got torch.float64 and torch.float32"):
+        DeferredShader()(GBuffer(normal=n, albedo=alb.float()), c)
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32))
+    for light in (c.float(), env):
+        with pytest.raises(TypeError, match=r"GBuffer.normal and lighting must share one dtype, "
+                                            r"got torch.float64 and torch.float32"):
+            DeferredShader()(GBuffer(normal=n, albedo=alb), light)

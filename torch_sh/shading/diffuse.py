@@ -24,7 +24,14 @@ import math
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_float_tensor, check_l_max, l_max_of
+from .._checks import (
+    check_choice,
+    check_float_tensor,
+    check_l_max,
+    check_same_dtype,
+    compute_dtype,
+    l_max_of,
+)
 from ..basis import _normalize, sh_basis
 from ..convolution import _quadratic_form, irradiance
 from .gbuffer import GBuffer
@@ -306,10 +313,17 @@ def shade_diffuse(normals: Tensor, albedo: Tensor, coeffs: Tensor, mask: Tensor 
         backend: one of :data:`BACKENDS`; ``"compile"`` fuses the 9-term kernel with
             ``torch.compile`` (no-grad calls only; the first call compiles).
 
-    Differentiable w.r.t. ``normals``, ``albedo`` and ``coeffs`` (first and second order).
+    ``normals``, ``albedo`` and ``coeffs`` share one dtype; float16/bfloat16 are computed
+    in float32 and returned in their dtype. Differentiable w.r.t. ``normals``, ``albedo``
+    and ``coeffs`` (first and second order).
     """
     _check_image(normals, "normals", 3)
     _check_image(albedo, "albedo")
+    check_float_tensor(coeffs, "lighting")
+    dt = check_same_dtype(("normals", normals), ("albedo", albedo), ("lighting", coeffs))
+    cdt = compute_dtype(dt)
+    if cdt != dt:
+        normals, albedo, coeffs = normals.to(cdt), albedo.to(cdt), coeffs.to(cdt)
     check_choice(backend, BACKENDS, "backend")
     if normals.shape[0] != albedo.shape[0] or normals.shape[2:] != albedo.shape[2:]:
         raise ValueError(f"normals {tuple(normals.shape)} and albedo {tuple(albedo.shape)} must "
@@ -318,4 +332,4 @@ def shade_diffuse(normals: Tensor, albedo: Tensor, coeffs: Tensor, mask: Tensor 
     B, (H, W) = gb.batch, gb.size
     plan = _make_plan(normals, albedo, mask, B, H, W)
     return _shade(plan, normals, albedo, coeffs, l_max=l_max, clamp=clamp, window=window,
-                  backend=backend)
+                  backend=backend).to(dt)

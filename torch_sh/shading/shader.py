@@ -8,12 +8,19 @@ from __future__ import annotations
 
 import numbers
 import warnings
+import weakref
 from dataclasses import replace
 
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_float_tensor, check_l_max
+from .._checks import (
+    check_choice,
+    check_float_tensor,
+    check_l_max,
+    check_same_dtype,
+    compute_dtype,
+)
 from ..convolution import irradiance
 from . import plan as _plan
 from .diffuse import BACKENDS, _bcast, _shade
@@ -24,6 +31,37 @@ from .plan import MaterialPlan, ShadingPlan, _make_plan, _make_specular_plan
 TEXTURE_ROUGHNESS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
 
 __all__ = ["DeferredShader", "TEXTURE_ROUGHNESS"]
+
+_FLOAT_FIELDS = ("normal", "albedo", "specular", "roughness", "view", "position", "tangent")
+_ENVIRONMENTS_F32: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _in_compute_dtype(gbuffer: GBuffer, lighting):
+    """Dtype policy of a shader call: the G-buffer's float fields and the lighting (SH
+    coefficients or an Environment's map) share one dtype, else TypeError naming both.
+    Returns ``(gbuffer, lighting, dtype)``, with float32 copies for float16/bfloat16 (a
+    half Environment's float32 twin is kept while the Environment lives)."""
+    from ..environment import Environment
+
+    env = isinstance(lighting, Environment)
+    light = lighting.image if env else lighting if isinstance(lighting, Tensor) else None
+    dt = check_same_dtype(*((f"GBuffer.{k}", getattr(gbuffer, k)) for k in _FLOAT_FIELDS),
+                          ("lighting", light))
+    if dt is None or compute_dtype(dt) == dt:
+        return gbuffer, lighting, dt
+    cdt = compute_dtype(dt)
+    gbuffer = replace(gbuffer, **{k: getattr(gbuffer, k).to(cdt) for k in _FLOAT_FIELDS
+                                  if getattr(gbuffer, k) is not None})
+    if env:
+        twin = _ENVIRONMENTS_F32.get(lighting)
+        if twin is None:
+            twin = Environment(lighting.image.to(cdt), lighting.layout,
+                               chain_height=lighting.chain_height)
+            _ENVIRONMENTS_F32[lighting] = twin
+        lighting = twin
+    elif light is not None:
+        lighting = lighting.to(cdt)
+    return gbuffer, lighting, dt
 
 
 def l_max_of_lighting(coeffs: Tensor) -> int:
@@ -168,6 +206,7 @@ class DeferredShader(nn.Module):
         count, predicted error and cost (``forward`` plans this way when not given one)."""
         if not isinstance(gbuffer, GBuffer):
             raise TypeError(f"gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
+        gbuffer, lighting, _ = _in_compute_dtype(gbuffer, lighting)
         B, (H, W) = gbuffer.batch, gbuffer.size
         plan = _make_plan(gbuffer.normal, gbuffer.albedo, gbuffer.mask, B, H, W)
         has_glossy = (self._brdfs and gbuffer.specular is not None
@@ -298,11 +337,16 @@ class DeferredShader(nn.Module):
     def forward(self, gbuffer: GBuffer, lighting, plan: ShadingPlan | None = None) -> Tensor:
         """``gbuffer`` shaded under ``lighting``: an
         :class:`~torch_sh.environment.Environment` (every method) or radiance SH
-        ``(B or 1, C, K)`` (SH methods only) → ``(max(B, B_light), C, H, W)``."""
+        ``(B or 1, C, K)`` (SH methods only) → ``(max(B, B_light), C, H, W)``. The
+        G-buffer's float fields and the lighting share one dtype (else TypeError);
+        float16/bfloat16 are shaded in float32 and returned in their dtype."""
         from ..environment import Environment
 
         if not isinstance(gbuffer, GBuffer):
             raise TypeError(f"gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
+        if not isinstance(lighting, Environment):
+            check_float_tensor(lighting, "lighting")
+        gbuffer, lighting, dt = _in_compute_dtype(gbuffer, lighting)
         if plan is None:
             plan = self.plan(gbuffer, lighting)
         elif not isinstance(plan, ShadingPlan):
@@ -346,7 +390,7 @@ class DeferredShader(nn.Module):
                                f"tolerance {self.tolerance:g} cannot be met; best predicted "
                                f"error {100 * mp.predicted_error:.2f}% ({mp.method})")
             out = self._add_specular(out, plan, sp, gbuffer, lighting)
-        return out
+        return out if dt is None else out.to(dt)
 
     def _add_specular(self, out: Tensor, plan: ShadingPlan, sp, gb: GBuffer, lighting
                       ) -> Tensor:
