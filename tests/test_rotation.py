@@ -487,9 +487,211 @@ def test_bad_arguments():
         rotate(torch.randn(16, dtype=F64), R)
     with pytest.raises(TypeError, match="dtype"):
         rotate(torch.randn(2, 3, 16), R)
-    with pytest.raises(RuntimeError):
+    with pytest.raises(ValueError, match=r"broadcast, got \(3,\) and \(2,\)"):
         rotate(torch.randn(3, 2, 16, dtype=F64), R)          # batch 3 vs 2
     with pytest.raises(ValueError, match="blocks"):
         apply_blocks(torch.randn(2, 1, 16, dtype=F64), rotation_matrices(R, 2))
     with pytest.raises(ValueError, match=r"\(\*, 3\)"):
         rotate_zonal(torch.randn(2, 1, 3, dtype=F64), torch.randn(2, 2, dtype=F64))
+
+
+# --------------------------------------------------------------------------- high l
+def hard_rotations(n_random, seed):
+    """Random rotations plus the named hard cases: identity, half turns about x, y, z, a
+    rotation 1e-8 from the identity and one whose z axis is 1e-9 from −z (both Euler charts)."""
+    hard = [torch.eye(3, dtype=F64)] + [axis_rotation(a, math.pi) for a in
+                                        ((1, 0, 0), (0, 1, 0), (0, 0, 1))]
+    hard += [axis_rotation((0.3, -0.5, 0.8), 1e-8), axis_rotation((1, 2, 0), math.pi - 1e-9)]
+    return torch.cat([torch.stack(hard), random_rotations(n_random, seed=seed)])
+
+
+def test_orthogonality_float64_high_l():
+    """Issue 11: the recursion loses orthogonality (3e-11 at l = 64, 2e-4 at 140); the
+    quarter-turn factorisation keeps it at rounding level."""
+    R = hard_rotations(6, seed=40)
+    D = rotation_matrices(R, 128)
+    for l in (49, 64, 100, 128):
+        e = (D[l] @ D[l].mT - torch.eye(2 * l + 1, dtype=F64)).abs().max().item()
+        assert e <= 1e-12, (l, e)
+    # l = 256: one band (the blocks of all 257 bands would be 181 MB per rotation)
+    import torch_sh.rotation as rotation
+
+    D1 = rotation._band1(R[[0, 3, 5, 7]], F64, 1e-5)[0]
+    D256 = rotation._blocks_high(D1, 256, 256)[0]
+    e = (D256 @ D256.mT - torch.eye(513, dtype=F64)).abs().max().item()
+    assert e <= 1e-12, e
+
+
+def test_equivariance_high_l():
+    """Y(R x) = D(R) Y(x) against sh_basis (an independent recurrence) at l = 64 … 128."""
+    R = hard_rotations(3, seed=41)
+    x = random_dirs(25, seed=42)
+    D = rotation_matrices(R, 128)
+    Y, YR = sh_basis(x, 128).double(), sh_basis(x[None] @ R.mT, 128).double()
+    for l in (64, 90, 128):
+        err = (YR[..., band(l)] - Y[None, :, band(l)] @ D[l].mT).abs().max().item()
+        assert err <= 1e-11, (l, err)
+
+
+def test_rotate_preserves_norm_at_l_256():
+    """Issue 11: rotate multiplied the norm by 13 at l_max 200 and by 2.6e9 at 400."""
+    L = 256
+    R = torch.cat([rotation_from_axis_angle(torch.tensor([[0.3, 0.2, 0.1]], dtype=F64)),
+                   hard_rotations(2, seed=43)[[0, 2, 5, 6]]])
+    c = torch.randn(R.shape[0], 3, (L + 1) ** 2, generator=g_seed(44), dtype=F64)
+    out = rotate(c, R)
+    for l in (20, 64, 128, 200, 256):                  # per band, so no band hides another
+        ratio = out[..., band(l)].norm(dim=-1) / c[..., band(l)].norm(dim=-1)
+        assert (ratio - 1).abs().max().item() <= 1e-10, l
+    # it is the rotation: the inverse brings the coefficients back, z turns agree with rotate_z
+    torch.testing.assert_close(rotate(out, R.mT), c, rtol=0, atol=1e-11)
+    a = torch.tensor([0.7, -2.0], dtype=F64)
+    Rz = torch.stack([axis_rotation((0, 0, 1), t.item()) for t in a])
+    torch.testing.assert_close(rotate(c[:2], Rz), rotate_z(c[:2], a), rtol=0, atol=1e-11)
+
+
+def test_quarter_turn_path_matches_recursion(monkeypatch):
+    """The factorisation (forced from l = 2) against the recursion at l ≤ 32, where the
+    recursion is accurate to 4e-14: blocks, rotate (shared, one-to-one, broadcast)."""
+    import torch_sh.rotation as rotation
+
+    R = hard_rotations(12, seed=45)
+    L = 32
+    ref = rotation_matrices(R, L)
+    c1 = torch.randn(1, 3, (L + 1) ** 2, generator=g_seed(46), dtype=F64)
+    cn = torch.randn(R.shape[0], 2, (L + 1) ** 2, generator=g_seed(47), dtype=F64)
+    ref_rot = [rotate(c1, R), rotate(cn, R), rotate(cn, R[3])]
+    ref32 = rotation_matrices(R.float().double(), 8)
+    monkeypatch.setitem(rotation._IR_MAX_L, "blocks", 1)
+    monkeypatch.setitem(rotation._IR_MAX_L, "rotate", 1)
+    new = rotation_matrices(R, L)
+    for l in range(L + 1):
+        torch.testing.assert_close(new[l], ref[l], rtol=0, atol=1e-12)
+    for a, b in zip([rotate(c1, R), rotate(cn, R), rotate(cn, R[3])], ref_rot):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    # float32 input: computed in float64, rounded once
+    D32 = rotation_matrices(R.float(), 8)
+    assert all(d.dtype == torch.float32 for d in D32)
+    assert max((a.double() - b).abs().max().item() for a, b in zip(D32, ref32)) <= 1e-7
+
+
+def test_quarter_turn_tables():
+    """J = D_l(Rx(−90°)) from d^l(π/2): equal to the recursion's block at low l, orthogonal
+    at high l, and its cache bounded by bytes."""
+    import torch_sh.rotation as rotation
+
+    Rx = axis_rotation((1, 0, 0), -math.pi / 2)
+    ref = rotation_matrices(Rx, 30)
+
+    def dense(l):
+        perm, inv, *_, blocks = rotation._quarter_turn(l, F64, torch.device("cpu"))
+        J = torch.zeros(2 * l + 1, 2 * l + 1, dtype=F64)
+        for d, s, M in blocks:
+            J[d, s] = M
+        return J[inv][:, inv]
+
+    for l in range(1, 31):
+        torch.testing.assert_close(dense(l), ref[l], rtol=0, atol=1e-13)
+    for l in (255, 400):
+        J = dense(l)
+        assert (J @ J.T - torch.eye(2 * l + 1, dtype=F64)).abs().max().item() <= 1e-12
+    cache = rotation._QUARTER_CACHE
+    assert cache.budget == 128 << 20 and 0 < cache.used <= cache.budget
+    small = rotation._ByteLRU(1000)
+    for i in range(5):
+        small.get(i, lambda: (torch.zeros(50, dtype=F64),))          # 400 bytes each
+    assert small.used == 800 and list(small._d) == [3, 4]
+    big = small.get("big", lambda: (torch.zeros(200, dtype=F64),))   # over budget: not kept
+    assert big[0].numel() == 200 and "big" not in small._d
+
+
+def test_table_caches_are_bounded():
+    import torch_sh.rotation as rotation
+
+    for f in (rotation._ir_table, rotation._tables_as, rotation._bands, rotation._z_rows,
+              rotation._perm9):
+        assert f.cache_info().maxsize is not None and f.cache_info().maxsize <= 64, f
+
+
+def test_gradcheck_quarter_turn_path(monkeypatch):
+    """First and second derivatives through the factorisation (forced from l = 2), in both
+    Euler charts and at the identity (polar chart, where z-y-z angles are singular)."""
+    import torch_sh.rotation as rotation
+
+    monkeypatch.setitem(rotation._IR_MAX_L, "blocks", 1)
+    monkeypatch.setitem(rotation._IR_MAX_L, "rotate", 1)
+    q = torch.cat([torch.tensor([[1.0, 0, 0, 0], [0.2, 0.1, 0.05, 0.97]], dtype=F64),
+                   torch.randn(2, 4, generator=g_seed(48), dtype=F64)]).requires_grad_()
+    assert rotation._euler(rotation._band1(rotation_from_quaternion(q.detach()), F64, 1e-5)[0]
+                           )[3].tolist() == [True, True, False, False]
+    c = torch.randn(4, 1, 9, generator=g_seed(49), dtype=F64, requires_grad=True)
+
+    def blocks(q):
+        return rotation_matrices(rotation_from_quaternion(q), 2)[2]
+
+    def f(c, q):
+        return rotate(c, rotation_from_quaternion(q))
+
+    assert gradcheck(blocks, (q,))
+    assert gradcheck(f, (c, q))
+    assert gradgradcheck(f, (c, q))
+
+
+def test_l_limit():
+    import torch_sh.rotation as rotation
+
+    with pytest.raises(ValueError, match=f"l_max <= {rotation.L_LIMIT}"):
+        rotation_matrices(torch.empty(0, 3, 3, dtype=F64), rotation.L_LIMIT + 1)
+    with pytest.raises(ValueError, match=f"l_max <= {rotation.L_LIMIT}"):
+        rotate(torch.empty(0, 1, (rotation.L_LIMIT + 2) ** 2, dtype=F64),
+               torch.empty(0, 3, 3, dtype=F64))
+
+
+# --------------------------------------------------------------------------- bad input (issue)
+@pytest.mark.parametrize("q", [torch.zeros(4), torch.tensor([[1.0, 0, 0, 0], [0, 0, 0, 0]]),
+                               torch.tensor([float("nan"), 0, 0, 1]),
+                               torch.tensor([float("inf"), 0, 0, 1])],
+                         ids=["zero", "zero-in-batch", "nan", "inf"])
+def test_quaternion_without_norm_is_rejected(q):
+    """Issue 6: a zero quaternion gave the identity."""
+    with pytest.raises(ValueError, match="non-zero norm"):
+        rotation_from_quaternion(q.double())
+
+
+def test_broadcast_mismatches_are_value_errors():
+    """Issue 21: torch's RuntimeError became ours, naming the shapes."""
+    R = random_rotations(2, seed=50)
+    c = torch.randn(3, 1, 16, dtype=F64)
+    a2 = torch.zeros(2, dtype=F64)
+    cases = [
+        (lambda: rotate(c, R), r"coeffs \(\*, C, K\) and R \(\*, 3, 3\).*\(3,\) and \(2,\)"),
+        (lambda: rotate_z(c, a2), r"angle \(\*\).*\(3,\) and \(2,\)"),
+        (lambda: rotate_about_z(c, a2, a2), r"cos_phi, sin_phi.*\(3,\) and \(2,\)"),
+        (lambda: rotation_from_euler(torch.zeros(3, dtype=F64), a2, a2),
+         r"roll, pitch and yaw.*\(3,\) and \(2,\)"),
+        (lambda: rotate_zonal(torch.randn(3, 1, 4, dtype=F64), torch.randn(2, 3, dtype=F64)),
+         r"zonal.*axis.*\(3,\) and \(2,\)"),
+        (lambda: apply_blocks(c, rotation_matrices(R, 3)), r"blocks.*\(3,\) and \(2,\)"),
+    ]
+    for fn, msg in cases:
+        with pytest.raises(ValueError, match=msg):
+            fn()
+
+
+def test_rotate_zonal_empty_coefficients():
+    """Issue 23: an empty last dimension said "l_max must be >= 0, got -1"."""
+    with pytest.raises(ValueError, match=r"zonal must have shape \(\*, C, L\+1\).*z_0.*"
+                                         r"\(2, 1, 0\)"):
+        rotate_zonal(torch.empty(2, 1, 0, dtype=F64), torch.randn(2, 3, dtype=F64))
+
+
+def test_mixed_dtypes_are_type_errors():
+    """Issue 20: apply_blocks cast float64 blocks to float32 coefficients silently."""
+    R = random_rotations(2, seed=51)
+    msg = r"must share a dtype, got torch.float32 and torch.float64"
+    with pytest.raises(TypeError, match="coeffs and R " + msg):
+        rotate(torch.randn(2, 3, 16), R)
+    with pytest.raises(TypeError, match="coeffs and blocks " + msg + r" \(blocks\[0\]\)"):
+        apply_blocks(torch.randn(2, 3, 16), rotation_matrices(R, 3))
+    blocks = rotation_matrices(R.float(), 3)                  # same dtype: fine
+    assert apply_blocks(torch.randn(2, 3, 16), blocks).dtype == torch.float32

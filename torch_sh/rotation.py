@@ -16,9 +16,9 @@ the identity. ``R`` acts on column vectors from the left (``x ↦ R x``), as in 
 (:func:`blocks_to_dense`). :func:`rotate` applies the blocks without materialising them when it
 can (many rotations of shared coefficients, the shader's case).
 
-**Algorithm.** The recursion of Ivanic & Ruedenberg, "Rotation matrices for real spherical
-harmonics. Direct determination by recursion", J. Phys. Chem. 100 (1996) 6342, with the
-errata of J. Phys. Chem. A 102 (1998) 9099: ``D_l`` is a bilinear function of ``D_1`` and
+**Algorithms.** Low bands: the recursion of Ivanic & Ruedenberg, "Rotation matrices for real
+spherical harmonics. Direct determination by recursion", J. Phys. Chem. 100 (1996) 6342, with
+the errata of J. Phys. Chem. A 102 (1998) 9099: ``D_l`` is a bilinear function of ``D_1`` and
 ``D_{l-1}``,
 
     D_l[m, n] = u P(0, m, n) + v V(m, n) + w W(m, n),   P(i, a, n) = D_1[i, 0] D_{l-1}[a, n]
@@ -31,23 +31,41 @@ their column factor, and the inner columns take ``D_1[i, 0]``, the boundary colu
 ``n = ±l`` the pair ``D_1[i, ±1]``. The constants are float64 tables built once per ``l`` and
 cached; the batch is the last (contiguous) dimension of every operand, so each of the
 ~15 vectorised ops of a band runs over contiguous batch rows, chunk by chunk. Cost per
-rotation ≈ 8 Σ_l (2l+1)² multiply–adds, no trigonometry.
+rotation ≈ 8 Σ_l (2l+1)² multiply–adds, no trigonometry. Its rounding errors grow
+geometrically with ``l`` (float64 ``max|D Dᵀ − I|`` ≈ 4e-14 at l = 32, 3e-11 at 64, 5e-8 at
+100, 2e-4 at 140), so it serves only bands up to ``_IR_MAX_L`` (48 for blocks, 16 inside
+:func:`rotate`, where the other method is faster).
 
-**Accuracy.** The recursion evaluates a degree-``l`` polynomial of ``R``: for a matrix that
-is orthonormal only to ``ε`` (every float32 matrix is, to ε ≈ 1e-7), ``D_l`` is orthogonal
-only to about ``2lε``. ``R`` is therefore first projected onto SO(3) in float64 (two
-Newton steps of the polar decomposition, exact to rounding for inputs within ``atol``),
-and by default float32 input is computed in float64 and rounded once at the end
-(``compute_dtype``); this gives ``max|D Dᵀ − I| ≲ 1e-7`` in float32 at every ``l`` instead of
-≈ 1e-6 at l = 16 and 2e-5 at l = 32 with float32 arithmetic. See ``benchmarks/rotation.py``
-for the cost.
+High bands: the quarter-turn factorisation (Kautz, Sloan & Snyder 2002, §4), with
+``Ry(β) = Rx(−90°) Rz(β) Rx(90°)``,
+
+    R = Rz(α) Ry(β) Rz(γ)  ⇒  D_l(R) = Z(α) J Z(β) Jᵀ Z(γ),   J = D_l(Rx(−90°)),
+
+``Z(φ) = D_l(Rz(φ))`` the 2×2 turns of the pairs ``(c_m, c_−m)``. ``J`` is built once per band
+from ``d^l(π/2)`` by a stable three-term recurrence (:func:`_delta_quadrant`), in float64
+(orthogonal to 2e-14 at l = 256, 5e-14 at 1000), split into its four dense parity blocks and
+cached (128 MiB in all). Rotations with ``|R₂₂| > 0.9`` (near the Euler singularity) use
+``D(R) = J D(Rx(90°) R)``, so ``sin β ≥ 0.44`` and the angles and their derivatives stay
+well conditioned. Applied to coefficients this costs ≈ 2 l² multiply–adds per band and
+channel; building a block costs ≈ 2 l³ (one GEMM). Bands up to ``L_LIMIT = 1000``.
+
+**Accuracy.** Either method evaluates a polynomial of ``R``: for a matrix that is orthonormal
+only to ``ε`` (every float32 matrix is, to ε ≈ 1e-7), ``D_l`` is orthogonal only to about
+``2lε``. ``R`` is therefore first projected onto SO(3) in float64 (two Newton steps of the
+polar decomposition, exact to rounding for inputs within ``atol``), and by default float32
+input is computed in float64 and rounded once at the end (``compute_dtype``). In float64,
+``max|D Dᵀ − I| ≲ 1e-12`` at every ``l ≤ L_LIMIT`` (≈ 1e-14 above l = 48); in float32
+``≲ 1e-7``. See ``benchmarks/rotation.py`` for the cost.
 """
 
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from functools import lru_cache
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -66,10 +84,21 @@ _CHUNK_ELEMENTS = {"cpu": 1 << 19}
 _CHUNK_ELEMENTS_DEFAULT = 1 << 24   # accelerators: few, large launches
 # Permutation (x, y, z) → (y, z, x) of band 1: D_1[i, j] = R[p[i], p[j]].
 _P = (1, 2, 0)
+# Bands up to _IR_MAX_L[path] come from the Ivanic–Ruedenberg recursion, higher ones from the
+# quarter-turn factorisation (stable at every l). Chosen by measurement (float64, 1 thread):
+# the recursion's max |D Dᵀ − I| over random rotations is 4e-14 at l = 32, 1.1e-12 at 48,
+# 3e-11 at 64 and 5e-8 at 100; building blocks it is ≈ 2× faster than the factorisation at
+# l = 64, so "blocks" keeps it while it is accurate to ~1e-12; applied to coefficients the
+# factorisation (≈ 2 l² multiply–adds per channel) is faster from l ≈ 16 on.
+_IR_MAX_L = {"blocks": 48, "rotate": 16}
+#: Highest band of rotation_matrices / rotate: d^l_ll(π/2) = 2^(−l) stays a normal float64.
+L_LIMIT = 1000
+# |R₂₂| above which a rotation takes the polar Euler chart (:func:`_euler`).
+_POLAR = 0.9
 
 
 # ----------------------------------------------------------------------------- tables
-@lru_cache(maxsize=None)
+@lru_cache(maxsize=64)          # bands l ≤ _IR_MAX_L: ≤ 7 (2l+1) float64 each
 def _ir_table(l: int) -> tuple:
     """float64 Ivanic–Ruedenberg constants of band ``l ≥ 2``: ``(u, c1, c2, c3, c4, s, s_edge)``.
 
@@ -125,6 +154,137 @@ def _tables_as(l_max: int, dtype: torch.dtype, device: torch.device) -> tuple:
         rev = torch.arange(2 * l - 2, -1, -1, device=device)
         out.append((*rows, s.to(dtype=dtype, device=device)[:, None], e, rev))
     return tuple(out)
+
+
+# ----------------------------------------------------------------------------- quarter turns
+def _delta_quadrant(l: int) -> np.ndarray:
+    """``Δ[m, m'] = d^l_{mm'}(π/2)``, ``m, m' = 0 … l`` (complex basis, Condon–Shortley), float64.
+
+    Column ``m'`` is the eigenvector of ``J_x`` for the eigenvalue ``m'`` (``J_x Δ = Δ J_z``), so
+    ``Δ[m−1] = (2m' Δ[m] − √((l−m)(l+m+1)) Δ[m+1]) / √((l+m)(l−m+1))`` from the exact top row
+    ``Δ[l, m'] = (−1)^(l−m') 2^(−l) √C(2l, l+m')`` downward. That is the stable direction: it
+    grows out of the region ``m² > l(l+1) − m'²`` where the column is exponentially small and
+    never recurs into it (the use Trapani & Navaza, Acta Cryst. A62 (2006) 262, make of it).
+    Each entry is exact to a few ulps up to ``l = 1000`` (``2^(−l)`` stays a normal float).
+    """
+    top, n = np.empty(l + 1), math.comb(2 * l, l)
+    for k in range(l + 1):           # 2^(−l) √C(2l, l+k), rounded once (exact integers)
+        e = max(0, (n.bit_length() - 120) // 2)
+        top[k] = (-1.0) ** (l - k) * math.ldexp(math.sqrt(n >> (2 * e)), e - l)
+        n = n * (l - k) // (l + k + 1)
+    m = np.arange(l + 1.0)
+    up, down = np.sqrt((l - m) * (l + m + 1)), np.sqrt((l + m) * (l - m + 1))
+    Q = np.empty((l + 1, l + 1))
+    Q[l], nxt = top, np.zeros(l + 1)
+    for i in range(l, 0, -1):
+        Q[i - 1] = (2 * m * Q[i] - up[i] * nxt) / down[i]
+        nxt = Q[i]
+    return Q
+
+
+def _quarter_turn_np(l: int) -> tuple[np.ndarray, np.ndarray]:
+    """float64 ``J = D_l(Rx(−90°))`` of band ``l ≥ 1`` as its two parity blocks ``(J_E, J_O)``.
+
+    ``J`` commutes with the reflection ``x → −x``, under which ``Y_lm`` is even for
+    ``m ≥ 0`` even and ``m < 0`` odd (class E, one member per ``k = |m| = 0 … l``) and odd
+    otherwise (class O, ``k = 1 … l``); ``J_E[i, j]``, ``J_O[i, j]`` are indexed by
+    ``k``. From the complex matrix: ``J = Re(T conj(𝒟) Tᴴ)`` with ``𝒟[m, m'] = i^(m−m')
+    d^l_{m'm}(π/2)`` (``Rx(θ) = Rz(−90°) Ry(θ) Rz(90°)``, ``d(−β) = d(β)ᵀ``) and ``T`` the
+    complex-to-real map of :mod:`torch_sh.basis` (no Condon–Shortley phase). Each real entry
+    is ``c · Δ[j, i]`` for a small exact ``c`` summed over the supports ``±i``, ``±j`` of T's
+    rows, using ``Δ[−a, b] = (−1)^(l−b) Δ[a, b]`` and ``Δ[a, −b] = (−1)^(l+a) Δ[a, b]``.
+    """
+    Q = _delta_quadrant(l)
+    ipow = np.array([1, 1j, -1, -1j])
+    rep = np.arange(5)                   # c depends on k only through k = 0 and k mod 4
+    out = []
+    for k0, odd_sign in ((0, -1), (1, 1)):       # E: a = +k (k even) / −k (k odd); O: opposite
+        sa = np.where(rep % 2 == 0, -odd_sign, odd_sign)        # sign of the real index a
+        par = (-1.0) ** rep
+        # T[a, s k] / w for s = ±1 (w = 1/√2, or 1 at k = 0 where only s = +1 exists)
+        t = {1: np.where(rep == 0, 1, np.where(sa > 0, par, -1j * par)),
+             -1: np.where(rep == 0, 0, np.where(sa > 0, 1, 1j))}
+        i, j = rep[:, None], rep[None, :]
+        c = 0
+        for s in (1, -1):
+            for s2 in (1, -1):
+                sig = ((-1.0) ** (l + i) if s2 < 0 else 1) * ((-1.0) ** (l + j) if s < 0 else 1)
+                c = c + t[s][:, None] * ipow[(s2 * j - s * i) % 4] * sig * np.conj(t[s2])[None]
+        c = c.real * np.where((i > 0) & (j > 0), 0.5, np.where((i > 0) | (j > 0), 0.5 ** 0.5, 1))
+        k = np.arange(k0, l + 1)
+        r = np.where(k == 0, 0, (k - 1) % 4 + 1)
+        out.append(c[r[:, None], r[None, :]] * Q[k0:, k0:].T)
+    return out[0], out[1]
+
+
+def _nbytes(x) -> int:
+    if isinstance(x, Tensor):
+        return x.numel() * x.element_size()
+    return sum(_nbytes(t) for t in x) if isinstance(x, (tuple, list)) else 0
+
+
+class _ByteLRU:
+    """Least-recently-used cache bounded by the bytes of its tensors (thread-safe)."""
+
+    def __init__(self, budget: int):
+        self.budget, self.used, self._d, self._lock = budget, 0, OrderedDict(), threading.Lock()
+
+    def get(self, key, make):
+        with self._lock:
+            if key in self._d:
+                self._d.move_to_end(key)
+                return self._d[key][0]
+        value = make()
+        size = _nbytes(value)
+        with self._lock:
+            if key not in self._d and size <= self.budget:
+                self._d[key] = (value, size)
+                self.used += size
+                while self.used > self.budget:
+                    self.used -= self._d.popitem(last=False)[1][1]
+        return value
+
+
+#: Per-band quarter-turn tables of every (band, dtype, device) in use, bounded to 128 MiB in
+#: all: every band up to l = 290 at once in float64 (≈ 2 (l+1)³/3 · 8 bytes).
+_QUARTER_CACHE = _ByteLRU(128 << 20)
+
+
+def _quarter_turn(l: int, dtype: torch.dtype, device: torch.device) -> tuple:
+    """``J = D_l(Rx(−90°))`` of band ``l ≥ 1`` in the *sorted order* of the band, cached.
+
+    Sorted order: ``[k = 0 | A | B]``, ``A`` the class-E and ``B`` the class-O members (see
+    :func:`_quarter_turn_np`) of ``k = 2, 4, … , 1, 3, …`` (same k at ``A[t]`` and ``B[t]``),
+    so a turn about z mixes ``A[t]`` with ``B[t]`` and ``J`` is four dense square blocks
+    (``J_E[i, j] ≠ 0`` only for ``i + j ≡ l``, ``J_O`` for ``i + j ≡ l + 1``, mod 2).
+    Returns ``(perm, inv, k, sign, blocks)``: ``v_sorted = v[..., perm]``, ``v = v_sorted[...,
+    inv]``, ``k`` and ``(−1)^k`` ``(l,)`` of ``A``/``B`` in ``dtype``, and ``blocks`` a tuple
+    of ``(dst, src, M)``: ``(J v)[dst] = M v[src]`` with ``dst``, ``src`` slices.
+    """
+    def make():
+        JE, JO = _quarter_turn_np(l)
+        ev, od = list(range(2, l + 1, 2)), list(range(1, l + 1, 2))
+        kA = ev + od
+        e_pos = [l] + [(q if q % 2 == 0 else -q) + l for q in kA]
+        o_pos = [(-q if q % 2 == 0 else q) + l for q in kA]
+        perm = torch.tensor(e_pos + o_pos, device=device)
+        ne = len(ev) + 1                                  # |E_ev|: k = 0, 2, 4, …
+        sl = {"Ee": slice(0, ne), "Eo": slice(ne, l + 1), "Oe": slice(l + 1, l + ne),
+              "Oo": slice(l + ne, 2 * l + 1)}
+        kE, kO = {"Ee": [0] + ev, "Eo": od}, {"Oe": ev, "Oo": od}
+        flip = l % 2 == 1                                 # J maps parity p to p + l (E)
+        pairs = (("Ee", "Eo" if flip else "Ee"), ("Eo", "Ee" if flip else "Eo"),
+                 ("Oe", "Oe" if flip else "Oo"), ("Oo", "Oo" if flip else "Oe"))
+        blocks = []
+        for dst, src in pairs:
+            J, ks, off = (JE, kE, 0) if dst[0] == "E" else (JO, kO, 1)
+            M = J[np.ix_(np.array(ks[dst], dtype=int) - off, np.array(ks[src], dtype=int) - off)]
+            blocks.append((sl[dst], sl[src], torch.from_numpy(np.ascontiguousarray(M)).to(
+                dtype=dtype, device=device)))
+        k = torch.tensor(kA, dtype=dtype, device=device)
+        return (perm, torch.argsort(perm), k, 1 - 2 * (k % 2), tuple(blocks))
+
+    return _QUARTER_CACHE.get((l, dtype, torch.device(device)), make)
 
 
 # ----------------------------------------------------------------------------- checks
@@ -334,7 +494,7 @@ def _work_size(l_max: int, n: int) -> int:
     return (3 * r * k + k * k + 2 * r * r) * n
 
 
-@lru_cache(maxsize=None)
+@lru_cache(maxsize=64)          # 64 tuples of L+1 slices
 def _bands(l_max: int) -> tuple[slice, ...]:
     """Flat-index slices of bands ``0 … l_max``."""
     return tuple(slice(l * l, (l + 1) ** 2) for l in range(l_max + 1))
@@ -342,6 +502,128 @@ def _bands(l_max: int) -> tuple[slice, ...]:
 
 def _needs_grad(*ts: Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in ts)
+
+
+# ----------------------------------------------------------------------------- quarter turns
+def _euler(D1: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """z-y-z angles of rotations in two charts: batch-last band-1 blocks ``D1`` ``(3, 3, n)``
+    (exact rotations) → ``(α, β, γ, polar)``, each ``(n,)``.
+
+    ``R = Rz(α) Ry(β) Rz(γ)`` where ``|R₂₂| ≤ _POLAR``; elsewhere (``polar``, ``R e_z`` near
+    ``±e_z``, where α and γ are ill-defined) ``Rx(90°) R = Rz(α) Ry(β) Rz(γ)``. So
+    ``sin β ≥ √(1 − 0.9²) ≈ 0.44`` in both charts: the angles are well conditioned and every
+    derivative is finite (identity and half turns included)."""
+    R = D1[[2, 0, 1]][:, [2, 0, 1]]                    # R[a, b] = D_1[p⁻¹(a), p⁻¹(b)]
+    polar = R[2, 2].detach().abs() > _POLAR
+    R = torch.where(polar, torch.stack((R[0], -R[2], R[1])), R)   # rows of Rx(90°) R
+    alpha = torch.atan2(R[1, 2], R[0, 2])
+    gamma = torch.atan2(R[2, 1], -R[2, 0])
+    beta = torch.atan2(torch.hypot(R[0, 2], R[1, 2]), R[2, 2])
+    return alpha, beta, gamma, polar
+
+
+def _turn(v: Tensor, C: Tensor, S: Tensor, dim: int = 0) -> Tensor:
+    """``Z(φ) v`` along ``dim`` of band vectors in sorted order (:func:`_quarter_turn`):
+    ``A' = C A − S B``, ``B' = S A + C B`` with ``C = cos(kφ)``, ``S = (−1)^k sin(kφ)``
+    (the 2×2 turn of ``(c_m, c_−m)`` of :func:`rotate_about_z` in the E/O members)."""
+    l = (v.shape[dim] - 1) // 2
+    a, b = v.narrow(dim, 1, l), v.narrow(dim, l + 1, l)
+    if _needs_grad(v, C, S):
+        return torch.cat((v.narrow(dim, 0, 1), C * a - S * b, S * a + C * b), dim)
+    out = torch.empty_like(v)
+    out.narrow(dim, 0, 1).copy_(v.narrow(dim, 0, 1))
+    torch.mul(C, a, out=out.narrow(dim, 1, l)).addcmul_(S, b, value=-1)
+    torch.mul(S, a, out=out.narrow(dim, l + 1, l)).addcmul_(C, b)
+    return out
+
+
+def _quarter_rows(v: Tensor, blocks: tuple, transpose: bool = False) -> Tensor:
+    """``J v`` (``Jᵀ v``) for band rows ``v`` ``(..., 2l+1)`` in sorted order."""
+    parts = [(s, d, M) for d, s, M in blocks] if transpose else [(d, s, M.mT) for d, s, M in blocks]
+    parts.sort(key=lambda p: p[0].start)
+    return torch.cat([v[..., src] @ M for _, src, M in parts], -1)
+
+
+def _quarter_lead(T: Tensor, blocks: tuple) -> Tensor:
+    """``J T`` on the leading dim of a contiguous ``(2l+1, ...)`` stack: one GEMM per block."""
+    rest = T.shape[1:]
+    return torch.cat([(M @ T[src].reshape(M.shape[1], -1)).view(-1, *rest)
+                      for _, src, M in blocks], 0)
+
+
+def _angle_tables(kx: Tensor, sign: Tensor) -> tuple[Tensor, Tensor]:
+    """``cos(kφ)``, ``(−1)^k sin(kφ)`` from the products ``kφ``."""
+    return kx.cos(), kx.sin() * sign
+
+
+def _rotate_high(x: Tensor, D1: Tensor, l0: int) -> Tensor:
+    """Bands ``l0 … L`` of :func:`rotate` by the quarter-turn factorisation: ``x`` ``(N, C,
+    K_hi)`` holds them, ``D1`` ``(3, 3, N)`` the exact band-1 blocks; differentiable.
+
+    Per band, ``c → Z(α) J Z(β) Jᵀ Z(γ) c`` (then ``J c`` for the polar chart): two products
+    with the four dense blocks of ``J`` and three O(l) turns, ≈ 2 l² multiply–adds per
+    channel against (2l+1)² for applying a built block."""
+    alpha, beta, gamma, polar = _euler(D1)
+    idx = polar.nonzero().squeeze(1)
+    ang = torch.stack((gamma, beta, alpha), -1)[:, :, None]         # (N, 3, 1)
+    out, off, l = [], 0, l0
+    while off < x.shape[-1]:
+        perm, inv, k, sign, blocks = _quarter_turn(l, x.dtype, x.device)
+        v = x[..., off:off + 2 * l + 1].index_select(-1, perm)
+        C, S = _angle_tables(ang[..., None] * k, sign)             # (N, 3, 1, l)
+        v = _quarter_rows(_turn(v, C[:, 0], S[:, 0], -1), blocks, transpose=True)
+        v = _turn(_quarter_rows(_turn(v, C[:, 1], S[:, 1], -1), blocks), C[:, 2], S[:, 2], -1)
+        if idx.numel() == v.shape[0]:
+            v = _quarter_rows(v, blocks)
+        elif idx.numel():
+            v = v.index_copy(0, idx, _quarter_rows(v.index_select(0, idx), blocks))
+        out.append(v.index_select(-1, inv))
+        off, l = off + 2 * l + 1, l + 1
+    return torch.cat(out, -1)
+
+
+def _blocks_high(D1: Tensor, l0: int, l_max: int) -> list[Tensor]:
+    """Blocks ``D_l`` ``(n, 2l+1, 2l+1)`` for ``l = l0 … l_max`` from the exact band-1 blocks
+    ``D1`` ``(3, 3, n)``: ``D_l = Z(α) J Z(β) Jᵀ Z(γ)`` (``J D_l`` in the polar chart), batch
+    last, chunk by chunk. ``Z(β) Jᵀ`` is one product per entry (``Jᵀ`` maps A to E and B to
+    O), ``J ·`` one GEMM per block of ``J`` over all columns of a chunk, and the outer turns
+    are row mixings (of the transpose for ``Z(γ)``). Differentiable."""
+    alpha, beta, gamma, polar = _euler(D1)
+    n, dt, dev = D1.shape[-1], D1.dtype, D1.device
+    budget = _CHUNK_ELEMENTS.get(dev.type, _CHUNK_ELEMENTS_DEFAULT)
+    grad = _needs_grad(D1)
+    out = []
+    for l in range(l0, l_max + 1):
+        perm, inv, k, sign, blocks = _quarter_turn(l, dt, dev)
+        r, kc, sc = 2 * l + 1, k[:, None], sign[:, None]
+        Jt = D1.new_zeros(r, r)
+        for d, s, M in blocks:
+            Jt[s, d] = M.T
+        j0, JAE, JBO = Jt[0, :l + 1, None], Jt[1:l + 1, :l + 1, None], Jt[l + 1:, l + 1:, None]
+        flat = (inv * r + inv[:, None]).view(-1)        # D[i, j] = (Dᵀ sorted)[inv j, inv i]
+        chunk, parts = max(1, budget // (r * r)), []
+        D = None if grad else D1.new_empty(n, r, r)
+        for i0 in range(0, n, chunk):
+            sl = slice(i0, i0 + chunk)
+            m = min(chunk, n - i0)
+            C, S = (t[:, None] for t in _angle_tables(kc * beta[sl], sc))     # (l, 1, m)
+            X = torch.cat((torch.cat((j0.expand(l + 1, m), j0.new_zeros(l, m)))[None],
+                           torch.cat((C * JAE, -S * JBO), 1), torch.cat((S * JAE, C * JBO), 1)))
+            C, S = (t[:, None] for t in _angle_tables(kc * alpha[sl], sc))
+            T = _turn(_quarter_lead(X, blocks), C, S)         # Z(α) J Z(β) Jᵀ
+            C, S = (t[:, None] for t in _angle_tables(kc * gamma[sl], sc))
+            T = _turn(T.transpose(0, 1).contiguous(), C, -S)  # its transpose, times Z(γ)ᵀ
+            idx = polar[sl].nonzero().squeeze(1)
+            if idx.numel():                                   # Dᵀ Jᵀ in the polar chart
+                T = T.index_copy(2, idx, _quarter_lead(T.index_select(2, idx).transpose(
+                    0, 1).contiguous(), blocks).transpose(0, 1))
+            T = T.reshape(r * r, m).index_select(0, flat).T
+            if grad:
+                parts.append(T)
+            else:
+                D[sl].view(m, r * r).copy_(T)
+        out.append(D if D is not None else torch.cat(parts).view(n, r, r))
+    return out
 
 
 # ----------------------------------------------------------------------------- public
@@ -357,14 +639,15 @@ def rotation_matrices(R: Tensor, l_max: int, *, orthonormalize: bool = False,
 
     Args:
         R: ``(*, 3, 3)`` rotation matrices acting on column vectors, float32/float64.
-        l_max: highest band (``int ≥ 0``).
+        l_max: highest band (``0 ≤ l_max ≤ L_LIMIT = 1000``). Bands above 48 come from the
+            quarter-turn factorisation (module docstring), orthogonal to ≈ 1e-14 in float64.
         orthonormalize: project ``R`` onto the nearest rotation first
             (:func:`nearest_rotation`) instead of checking it.
         atol: without ``orthonormalize``, ``max|RᵀR − I|`` allowed (``ValueError`` beyond it
             or for ``det R ≤ 0``). Accepted matrices are projected onto SO(3) in float64
             (two Newton steps of the polar decomposition), so ``D`` is that of the nearest
             rotation (the gradient w.r.t. ``R`` is tangent to SO(3)).
-        compute_dtype: dtype of the recursion; default float64 for float32 input (float32
+        compute_dtype: dtype of the computation; default float64 for float32 input (float32
             orthogonality error ≲ 1e-7 at any ``l``), else the input's dtype. Pass
             ``torch.float32`` for speed (≈ 1.3–1.5× on CPU): the error then grows to
             ≈ 1e-6 at l = 16 and 1e-5 at l = 32.
@@ -377,12 +660,27 @@ def rotation_matrices(R: Tensor, l_max: int, *, orthonormalize: bool = False,
     """
     _check_matrices(R)
     l_max = check_l_max(l_max)
+    _check_l_limit(l_max)
     R = _prepare(R, orthonormalize)
     return _blocks(R, l_max, _compute_dtype(R.dtype, compute_dtype), atol)
 
 
 def _blocks(R: Tensor, l_max: int, cdt: torch.dtype, atol: float) -> list[Tensor]:
-    """:func:`rotation_matrices` after the argument checks: recursion in ``cdt``."""
+    """:func:`rotation_matrices` after the argument checks: the recursion in ``cdt`` up to
+    ``_IR_MAX_L``, the quarter-turn factorisation above."""
+    low = min(l_max, _IR_MAX_L["blocks"])
+    out = _blocks_ir(R, low, cdt, atol)
+    if l_max == low or R.numel() == 0:
+        return out + [R.new_empty(*R.shape[:-2], 2 * l + 1, 2 * l + 1)
+                      for l in range(low + 1, l_max + 1)]
+    with torch.set_grad_enabled(_needs_grad(R)):
+        D1 = _band1(R.reshape(-1, 3, 3), cdt, atol)[0]       # validated by _blocks_ir
+        high = _blocks_high(D1, low + 1, l_max)
+    return out + [D.to(R.dtype).reshape(*R.shape[:-2], *D.shape[1:]).contiguous() for D in high]
+
+
+def _blocks_ir(R: Tensor, l_max: int, cdt: torch.dtype, atol: float) -> list[Tensor]:
+    """:func:`rotation_matrices` by the recursion in ``cdt`` (checks ``R`` against ``atol``)."""
     batch, N = R.shape[:-2], R[..., 0, 0].numel()
     Rf = R.reshape(N, 3, 3)
     tables = _tables_as(l_max, cdt, R.device)
@@ -437,6 +735,21 @@ def blocks_to_dense(blocks: list[Tensor]) -> Tensor:
     return out
 
 
+def _check_l_limit(l_max: int) -> None:
+    if l_max > L_LIMIT:
+        raise ValueError(f"rotations support l_max <= {L_LIMIT} (the float64 quarter-turn tables "
+                         f"underflow beyond), got l_max = {l_max}")
+
+
+def _broadcast(what: str, *shapes) -> torch.Size:
+    """``torch.broadcast_shapes`` with our error: which batch shapes came for ``what``."""
+    try:
+        return torch.broadcast_shapes(*shapes)
+    except RuntimeError:
+        got = " and ".join(str(tuple(s)) for s in shapes)
+        raise ValueError(f"the batch dimensions of {what} must broadcast, got {got}") from None
+
+
 def _check_channel_coeffs(coeffs) -> int:
     """Check ``(*, C, K)`` coefficients; return their ``l_max``."""
     L = check_coeffs(coeffs)
@@ -466,8 +779,14 @@ def apply_blocks(coeffs: Tensor, blocks: list[Tensor]) -> Tensor:
     """
     L = _check_channel_coeffs(coeffs)
     _check_blocks(blocks, L)
-    out = [coeffs[..., l * l:(l + 1) ** 2] @ blocks[l].mT.to(coeffs.dtype) for l in range(L + 1)]
-    return torch.cat(out, -1)
+    for l in range(L + 1):
+        if blocks[l].dtype != coeffs.dtype:
+            raise TypeError(f"coeffs and blocks must share a dtype, got {coeffs.dtype} and "
+                            f"{blocks[l].dtype} (blocks[{l}])")
+    batch = _broadcast("coeffs (*, C, K) and blocks (*, 2l+1, 2l+1)", coeffs.shape[:-2],
+                       *(blocks[l].shape[:-2] for l in range(L + 1)))
+    out = [coeffs[..., l * l:(l + 1) ** 2] @ blocks[l].mT for l in range(L + 1)]
+    return torch.cat([o.expand(*batch, *o.shape[-2:]) for o in out], -1)
 
 
 def rotate(coeffs: Tensor, R: Tensor, *, orthonormalize: bool = False,
@@ -480,27 +799,42 @@ def rotate(coeffs: Tensor, R: Tensor, *, orthonormalize: bool = False,
     lightings by one rotation, or one to one). To express coefficients given in a frame A in
     a frame B whose axes are the rows of ``F`` (``v_B = F v_A``), rotate by ``F``.
 
-    ``orthonormalize``, ``atol`` and ``compute_dtype`` as in :func:`rotation_matrices`.
-    With one rotation per output the blocks are built chunk by chunk and applied at once,
-    never stored for the whole batch; so is the gradient w.r.t. ``coeffs`` (a rotation by
-    ``Rᵀ``). A gradient w.r.t. ``R`` goes through the stored blocks. Differentiable (first
-    and second order) w.r.t. both.
+    ``orthonormalize``, ``atol`` and ``compute_dtype`` as in :func:`rotation_matrices`;
+    ``l_max ≤ L_LIMIT = 1000``. Bands up to 16: with one rotation per output the blocks are
+    built chunk by chunk and applied at once, never stored for the whole batch; so is the
+    gradient w.r.t. ``coeffs`` (a rotation by ``Rᵀ``); a gradient w.r.t. ``R`` goes through
+    the stored blocks. Bands above 16: the quarter-turn factorisation applied to the
+    coefficients (≈ 2 l² multiply–adds per band and channel, no block built; orthogonal and
+    norm-preserving to ≈ 1e-14 in float64 at any ``l``). Batch shapes that do not broadcast
+    are a ``ValueError``. Differentiable (first and second order) w.r.t. both.
     """
     L = _check_channel_coeffs(coeffs)
     _check_matrices(R)
+    _check_l_limit(L)
     if coeffs.dtype != R.dtype:
         raise TypeError(f"coeffs and R must share a dtype, got {coeffs.dtype} and {R.dtype}")
+    batch = _broadcast("coeffs (*, C, K) and R (*, 3, 3)", coeffs.shape[:-2], R.shape[:-2])
     R = _prepare(R, orthonormalize)
     cdt = _compute_dtype(R.dtype, compute_dtype)
-    batch = torch.broadcast_shapes(coeffs.shape[:-2], R.shape[:-2])
+    low = min(L, _IR_MAX_L["rotate"])
+    c_low = coeffs[..., :(low + 1) ** 2]
     N = math.prod(batch)
     if _needs_grad(R) or N <= 1 or R[..., 0, 0].numel() != N:
         # Rotations shared by several coefficient sets (or a gradient w.r.t. R): build each
         # block once and multiply.
-        return apply_blocks(coeffs, _blocks(R, L, cdt, atol)).expand(*batch, *coeffs.shape[-2:])
-    if _needs_grad(coeffs):
-        return _RotateCoeffs.apply(coeffs, R, atol, cdt)
-    return _rotate_fused(coeffs, R, atol, cdt)
+        out = apply_blocks(c_low, _blocks_ir(R, low, cdt, atol)).expand(*batch, *c_low.shape[-2:])
+    elif _needs_grad(coeffs):
+        out = _RotateCoeffs.apply(c_low, R, atol, cdt)
+    else:
+        out = _rotate_fused(c_low, R, atol, cdt)
+    if L == low or N == 0:
+        return out if L == low else coeffs.new_empty(*batch, *coeffs.shape[-2:])
+    C, K = coeffs.shape[-2:]
+    x = coeffs[..., (low + 1) ** 2:].expand(*batch, C, K - (low + 1) ** 2)
+    with torch.set_grad_enabled(_needs_grad(coeffs, R)):
+        D1 = _band1(R.expand(*batch, 3, 3).reshape(N, 3, 3), cdt, atol)[0]
+        high = _rotate_high(x.reshape(N, C, -1).to(cdt), D1, low + 1).to(coeffs.dtype)
+    return torch.cat((out, high.view(*batch, C, -1)), -1)
 
 
 def _rotate_fused(coeffs: Tensor, R: Tensor, atol: float, cdt: torch.dtype) -> Tensor:
@@ -578,7 +912,8 @@ def rotate_about_z(coeffs: Tensor, cos_phi: Tensor, sin_phi: Tensor) -> Tensor:
     c = torch.as_tensor(cos_phi, dtype=dt, device=dev)[..., None]   # (*, 1): against C
     s = torch.as_tensor(sin_phi, dtype=dt, device=dev)[..., None]
     zonal, plus, minus = _z_rows(L, dev)
-    batch = torch.broadcast_shapes(coeffs.shape[:-1], c.shape, s.shape)
+    batch = _broadcast("coeffs (*, C, K) and cos_phi, sin_phi (*)", coeffs.shape[:-2],
+                       c.shape[:-1], s.shape[:-1]) + coeffs.shape[-2:-1]
     extra = len(batch) + 1 - coeffs.ndim                            # cos, sin with more dims
     x = coeffs.reshape((1,) * extra + coeffs.shape).movedim(-1, 0)  # (K, *, C) view
     shape = (x.shape[0], *batch)
@@ -602,10 +937,11 @@ def rotate_z(coeffs: Tensor, angle: Tensor) -> Tensor:
     """
     _check_channel_coeffs(coeffs)
     angle = torch.as_tensor(angle, dtype=coeffs.dtype, device=coeffs.device)
+    _broadcast("coeffs (*, C, K) and angle (*)", coeffs.shape[:-2], angle.shape)
     return rotate_about_z(coeffs, torch.cos(angle), torch.sin(angle))
 
 
-@lru_cache(maxsize=32)
+@lru_cache(maxsize=16)          # ≤ 16 entries of 8 (L+1)² bytes (int64 indices)
 def _z_rows(L: int, device: torch.device) -> tuple[Tensor, tuple, tuple]:
     """Flat indices of the rows ``(l, 0)``, and per ``m = 1 … L`` of ``(l, m)`` and
     ``(l, −m)`` for ``l = m … L``."""
@@ -625,11 +961,13 @@ def rotate_zonal(zonal: Tensor, axis: Tensor) -> Tensor:
     no rotation matrix built. ``axis`` is normalised; batch dims broadcast. Differentiable.
     """
     check_float_tensor(zonal, "zonal")
-    if zonal.ndim < 2:
-        raise ValueError(f"zonal must have shape (*, C, L+1), got {tuple(zonal.shape)}")
+    if zonal.ndim < 2 or zonal.shape[-1] == 0:
+        raise ValueError(f"zonal must have shape (*, C, L+1) with at least one coefficient z_0 "
+                         f"in its last dimension, got {tuple(zonal.shape)}")
     check_dirs(axis, "axis")
     if zonal.dtype != axis.dtype:
         raise TypeError(f"zonal and axis must share a dtype, got {zonal.dtype} and {axis.dtype}")
+    _broadcast("zonal (*, C, L+1) and axis (*, 3)", zonal.shape[:-2], axis.shape[:-1])
     from .basis import sh_basis
 
     L = zonal.shape[-1] - 1
@@ -647,13 +985,22 @@ def rotation_from_quaternion(q: Tensor) -> Tensor:
     Hamilton convention, real part first (kornia's
     :func:`kornia.geometry.conversions.quaternion_to_rotation_matrix`, which normalises ``q``;
     ``q`` and ``−q`` give the same matrix). A quaternion in (x, y, z, w) order is not
-    detected and gives a wrong rotation.
+    detected and gives a wrong rotation. A zero, infinite or NaN norm is a ``ValueError``.
     """
     from kornia.geometry.conversions import quaternion_to_rotation_matrix
 
     check_float_tensor(q, "q")
     if q.ndim == 0 or q.shape[-1] != 4:
         raise ValueError(f"q must have shape (*, 4) in (w, x, y, z) order, got {tuple(q.shape)}")
+    if q.numel():
+        with torch.no_grad():
+            norm = torch.linalg.vector_norm(q.reshape(-1, 4).double(), dim=-1)
+            bad = ~(norm.isfinite() & (norm > 0))
+            if bool(bad.any()):
+                i = int(bad.nonzero()[0])
+                raise ValueError(f"q must have a finite, non-zero norm (it is normalised), got "
+                                 f"norm {norm[i].item():g} at flat batch index {i}: a zero or "
+                                 f"NaN quaternion is no rotation")
     return quaternion_to_rotation_matrix(q)
 
 
@@ -675,7 +1022,8 @@ def rotation_from_euler(roll: Tensor, pitch: Tensor, yaw: Tensor) -> Tensor:
 
     for name, t in (("roll", roll), ("pitch", pitch), ("yaw", yaw)):
         check_float_tensor(t, name)
-    roll, pitch, yaw = torch.broadcast_tensors(roll, pitch, yaw)
+    shape = _broadcast("roll, pitch and yaw (*)", roll.shape, pitch.shape, yaw.shape)
+    roll, pitch, yaw = (t.expand(shape) for t in (roll, pitch, yaw))
     w, x, y, z = quaternion_from_euler(roll.contiguous(), pitch.contiguous(), yaw.contiguous())
     return rotation_from_quaternion(torch.stack((w, x, y, z), -1))
 
