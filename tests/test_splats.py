@@ -451,3 +451,76 @@ def test_readme_splat_snippet_runs(tmp_path, monkeypatch):
     out = read_ply(tmp_path / "scene_zup.ply")
     # y-up → z-up: +90° about x takes the old y axis to z
     np.testing.assert_allclose(out.means[:, 2].numpy(), data["y"] + 1.0, rtol=0, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- CLI
+def _cli(*argv):
+    from torch_sh.cli import main
+
+    return main([str(a) for a in argv])
+
+
+def _view_colours(data, cams, degree=3):
+    """Rendered colours (clamped, as the rasteriser) of every Gaussian from every camera."""
+    mu = np.stack([data["x"], data["y"], data["z"]], 1).astype(np.float64)
+    dc = np.stack([data[f"f_dc_{i}"] for i in range(3)], 1)
+    rest = np.stack([data[f"f_rest_{i}"] for i in range(n_rest(degree))], 1)
+    out = []
+    for c in cams:
+        d = mu - c
+        out.append(oracle_colour(dc, rest, d / np.linalg.norm(d, axis=1, keepdims=True),
+                                 degree, clamp=True))
+    return np.stack(out)
+
+
+def test_cli_rotated_file_renders_the_same_from_rotated_views(tmp_path, capsys):
+    data = graphdeco_table(400, 3, seed=50)
+    src = write_graphdeco(tmp_path / "scene.ply", data)
+    aa, t, scale = np.array([0.3, -1.1, 0.7]), np.array([1.0, -2.0, 0.5]), 1.5
+    assert _cli("splat-transform", src, "--rotate-axis-angle", *aa, "--translate", *t,
+                "--scale", scale, "--out", tmp_path / "moved.ply") == 0
+    assert "400 Gaussians" in capsys.readouterr().out
+    moved = _table(tmp_path / "moved.ply")
+    R = rotation_from_axis_angle(torch.tensor(aa)).numpy()
+    cams = np.array([[8.0, 0.0, 0.0], [0.0, -9.0, 3.0], [-5.0, 6.0, -7.0]])
+    before = _view_colours(data, cams)
+    after = _view_colours(moved, scale * cams @ R.T + t)
+    assert np.abs(after - before).max() <= 1e-5
+    assert np.abs(before - _view_colours(data, cams[::-1])).max() > 0.1   # views differ
+    for name in ("f_dc_0", "opacity"):
+        assert moved[name].tobytes() == data[name].tobytes()
+    # the same rotation as a quaternion (w, x, y, z)
+    q = torch.cat([torch.cos(torch.tensor(np.linalg.norm(aa) / 2)).reshape(1),
+                   torch.sin(torch.tensor(np.linalg.norm(aa) / 2)) * torch.tensor(aa)
+                   / np.linalg.norm(aa)])
+    assert _cli("splat-transform", src, "--rotate-quaternion", *q.tolist(), "--translate", *t,
+                "--scale", scale, "--out", tmp_path / "q.ply", "--quiet") == 0
+    np.testing.assert_allclose(_table(tmp_path / "q.ply")["x"], moved["x"], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("args, match", [
+    (["missing.ply", "--scale", "2"], "missing.ply: no such file"),
+    (["{src}"], "nothing to do"),
+    (["{src}", "--scale", "0"], "must be a finite number > 0"),
+    (["{src}", "--rotate-quaternion", "0", "0", "0", "0"], "non-zero"),
+    (["{src}", "--rotate-axis-angle", "1", "0", "0", "--rotate-quaternion", "1", "0", "0", "0"],
+     "not allowed with"),
+    (["{mesh}", "--scale", "2"], "not a Gaussian-splat PLY"),
+    (["{src}", "--scale", "2", "--existing"], "exists; pass --overwrite"),
+])
+def test_cli_errors_are_one_line_exit_2(tmp_path, capsys, args, match):
+    src = write_graphdeco(tmp_path / "scene.ply", graphdeco_table(5, 1))
+    mesh = write_graphdeco(tmp_path / "mesh.ply", np.zeros(2, dtype=[("x", "f4"), ("y", "f4"),
+                                                                        ("z", "f4")]))
+    out = tmp_path / "out.ply"
+    if "--existing" in args:
+        args = [a for a in args if a != "--existing"]
+        out.write_bytes(b"keep")
+    argv = [a.format(src=src, mesh=mesh) for a in args] + ["--out", out]
+    try:
+        code = _cli("splat-transform", *argv)
+    except SystemExit as e:                    # argparse's usage errors
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2 and match in err and len(err.strip().splitlines()) == 1, err
+    assert out.read_bytes() == b"keep" if "--overwrite" in match else not out.exists()

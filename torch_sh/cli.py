@@ -1,7 +1,8 @@
 """The ``torch-sh`` command line (also ``python -m torch_sh``).
 
 Subcommands: ``demo`` (built-in sky and scene, no files needed), ``project MAP``,
-``irradiance MAP``, ``relight GBUFFER... --envmap MAP...``, ``bench``.
+``irradiance MAP``, ``relight GBUFFER... --envmap MAP...``, ``bench``,
+``splat-transform PLY`` (Gaussian-splat scenes, :mod:`torch_sh.splats`).
 
 Contract (tested in ``tests/test_cli.py``):
 
@@ -716,6 +717,77 @@ def cmd_bench(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- splat-transform
+def _positive(text: str) -> float:
+    """argparse ``type`` for a finite float > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value:g}")
+    return value
+
+
+def cmd_splat_transform(args) -> int:
+    """Move a Gaussian-splat PLY by ``x ↦ scale·R·x + t`` (:func:`torch_sh.splats.transform_file`:
+    means, quaternions, log-scales, normals and SH bands; every other field bit for bit)."""
+    try:
+        import plyfile
+    except ImportError:
+        raise UserError("needs plyfile: pip install 'torch_sh[splats]'") from None
+    from .rotation import rotation_from_axis_angle, rotation_from_quaternion
+    from .splats import transform_file
+
+    src, out = Path(args.ply), Path(args.out)
+    if not src.is_file():
+        raise UserError(f"{src}: no such file")
+    R = None
+    if args.rotate_axis_angle is not None:
+        R = rotation_from_axis_angle(torch.tensor(args.rotate_axis_angle, dtype=torch.float64))
+    elif args.rotate_quaternion is not None:
+        q = torch.tensor(args.rotate_quaternion, dtype=torch.float64)
+        if not (torch.isfinite(q).all() and q.norm() > 1e-12):
+            raise UserError(f"--rotate-quaternion must be a finite non-zero (w, x, y, z), got "
+                            f"{args.rotate_quaternion}")
+        R = rotation_from_quaternion(q)
+    t = None if args.translate is None else torch.tensor(args.translate, dtype=torch.float64)
+    if t is not None and not torch.isfinite(t).all():
+        raise UserError(f"--translate must be finite, got {args.translate}")
+    if R is None and t is None and args.scale is None:
+        raise UserError("nothing to do: give --rotate-axis-angle, --rotate-quaternion, "
+                        "--translate or --scale")
+    plan = _plan_outputs([out], args.overwrite)
+    t0 = time.perf_counter()
+    with plan:
+        try:
+            transform_file(src, out, R, t, args.scale, overwrite=True,
+                           progress=False if args.quiet else None)
+        except plyfile.PlyParseError as e:
+            raise UserError(f"{src}: not a readable PLY file ({_first_line(e)})") from None
+    n = plyfile.PlyData.read(str(out), mmap="r")["vertex"].count
+    if not args.quiet:
+        print(f"{src}: {n} Gaussians moved -> {out} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _add_splat_parser(command, overwrite) -> None:
+    p = command("splat-transform", "rotate, translate and scale a Gaussian-splat PLY (3DGS / "
+                "gsplat), turning its SH colours with it", cmd_splat_transform)
+    p.add_argument("ply", help="input PLY (x y z, f_dc_*, f_rest_*, rot_*, scale_*, ...)")
+    rot = p.add_mutually_exclusive_group()
+    rot.add_argument("--rotate-axis-angle", type=float, nargs=3, metavar=("AX", "AY", "AZ"),
+                     help="rotation as an axis-angle vector (radians, right-hand rule)")
+    rot.add_argument("--rotate-quaternion", type=float, nargs=4, metavar=("W", "X", "Y", "Z"),
+                     help="rotation as a quaternion, real part first (normalised)")
+    p.add_argument("--translate", type=float, nargs=3, metavar=("TX", "TY", "TZ"),
+                   help="translation, applied after the rotation and scale")
+    p.add_argument("--scale", type=_positive, default=None, help="uniform scale > 0")
+    p.add_argument("--out", required=True, help="output PLY")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    overwrite(p)
+
+
 # ----------------------------------------------------------------------------- main
 class _Parser(argparse.ArgumentParser):
     """Usage errors as one line (and exit code 2), pointing at --help."""
@@ -817,6 +889,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "the checkout's benchmarks/)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     overwrite(p)
+
+    _add_splat_parser(command, overwrite)
     return ap
 
 
