@@ -512,3 +512,72 @@ def test_help_on_every_subcommand_shows_defaults(capsys):
                 assert f"(default: {action.default})" in text, (name, action.dest)
             elif action.option_strings and action.default is None and not action.required:
                 assert "default" in (action.help or ""), (name, action.dest)
+
+
+def _blender_sphere_exr(path, cam_path, h=24, w=32):
+    """A Cycles-style multilayer EXR of a unit sphere (ViewLayer.Normal, DiffCol, GlossCol,
+    IndexMA 1 | 2 by the sign of x, Depth.Z; background depth 1e10) and its camera JSON."""
+    import numpy as np
+    import OpenEXR
+
+    eye, f = torch.tensor([0.0, -4.0, 0.0], dtype=torch.float64), 1.2 * w
+    cam = {"fx": f, "fy": f, "cx": (w - 1) / 2, "cy": (h - 1) / 2, "depth": "z",
+           # OpenCV axes (x right, y down, z forward) looking along +y in a z-up world
+           "cam_to_world": [[1, 0, 0, 0], [0, 0, 1, -4], [0, -1, 0, 0], [0, 0, 0, 1]]}
+    cam_path.write_text(json.dumps(cam))
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64),
+                          torch.arange(w, dtype=torch.float64), indexing="ij")
+    d = torch.stack([(u - cam["cx"]) / f, torch.ones_like(u), -(v - cam["cy"]) / f])  # world
+    a, b, c = (d * d).sum(0), 2 * (d * eye[:, None, None]).sum(0), float(eye @ eye) - 1
+    disc = b * b - 4 * a * c
+    hit = disc > 0
+    t = torch.where(hit, (-b - disc.clamp(min=0).sqrt()) / (2 * a), torch.zeros_like(a))
+    P = eye[:, None, None] + t * d
+    n = torch.where(hit, P, torch.zeros_like(P))
+    mat = torch.where(P[0] < 0, 1.0, 2.0) * hit
+    planes = {"ViewLayer.Depth.Z": torch.where(hit, t, torch.full_like(t, 1e10))}
+    for i, ax in enumerate("XYZ"):
+        planes[f"ViewLayer.Normal.{ax}"] = n[i]
+    for ch in "RGB":
+        planes[f"ViewLayer.DiffCol.{ch}"] = 0.5 * hit + 0 * t
+        planes[f"ViewLayer.GlossCol.{ch}"] = 0.9 * hit + 0 * t
+    planes["ViewLayer.IndexMA.X"] = mat
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, {k: np.ascontiguousarray(p.numpy(), np.float32)
+                          for k, p in planes.items()}).write(str(path))
+    return hit, mat
+
+
+def test_relight_blender_exr_per_material_under_a_probe_and_a_latlong(sky_exr, tmp_path,
+                                                                       capsys):
+    """The issue's newcomer run: a Blender multilayer EXR (views from depth + camera),
+    per-material BRDFs, an angular probe and a lat-long map in one command."""
+    gb, cam = tmp_path / "shot.exr", tmp_path / "cam.json"
+    hit, mat = _blender_sphere_exr(gb, cam)
+    probe = tmp_path / "probe.exr"
+    write_exr(probe, _probe(32))
+    code, out, err = _run(["relight", gb, "--channels", "blender", "--camera", cam,
+                           "--material", "1=ggx:0.3", "--material", "2=phong:60",
+                           "--envmap", f"{probe}:angular", sky_exr, "--out",
+                           tmp_path / "o", "--quiet"], capsys)
+    assert code == 0, err
+    imgs = [read_exr(tmp_path / "o" / m / "shot.exr").pixels for m in ("probe", "sky")]
+    for img in imgs:
+        assert torch.isfinite(img).all() and float(img.min()) >= 0
+        assert (img.sum(0)[~hit] == 0).all() and (img.sum(0)[hit] > 0).all()
+    # per material: with material 1 turned into Phong 60 too, only its pixels change
+    code, _, err = _run(["relight", gb, "--channels", "blender", "--camera", cam,
+                         "--material", "1=phong:60", "--material", "2=phong:60",
+                         "--envmap", sky_exr, "--out", tmp_path / "o2", "--quiet"], capsys)
+    assert code == 0, err
+    both = read_exr(tmp_path / "o2" / "sky" / "shot.exr").pixels
+    assert torch.equal(both[:, mat == 2], imgs[1][:, mat == 2])
+    assert (both[:, mat == 1] - imgs[1][:, mat == 1]).abs().max() > 1e-3
+    code, _, err = _run(["relight", gb, "--channels", "blender", "--material", "1=ggx:0.3",
+                         "--envmap", sky_exr, "--out", tmp_path / "p"], capsys)
+    _one_line_error(code, err, "--material needs specular", "--camera")
+    code, _, err = _run(["relight", gb, "--channels", "blender", "--camera", cam,
+                         "--material", "x=ggx:0.3", "--envmap", sky_exr, "--out",
+                         tmp_path / "q"], capsys)
+    _one_line_error(code, err, "--material must be ID=BRDF")
+    assert not (tmp_path / "p").exists() and not (tmp_path / "q").exists()

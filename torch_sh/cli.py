@@ -544,14 +544,7 @@ def cmd_irradiance(args) -> int:
 
 
 # ----------------------------------------------------------------------------- relight
-_GBUFFER_CHANNELS = {"normal": ("N.x", "N.y", "N.z"), "albedo": ("albedo.R", "albedo.G",
-                                                                   "albedo.B"),
-                     "specular": ("specular.R", "specular.G", "specular.B"),
-                     "view": ("V.x", "V.y", "V.z")}
-_GBUFFER_FIELDS = ("normal", "albedo", "mask", "specular", "roughness", "view")
-
-
-def _parse_brdf(text: str | None):
+def _parse_brdf(text: str | None, flag: str = "--brdf"):
     """``phong:EXPONENT``, ``blinn:EXPONENT`` or ``ggx:ROUGHNESS`` → a BRDF (None: diffuse)."""
     if text is None:
         return None
@@ -560,63 +553,48 @@ def _parse_brdf(text: str | None):
     kinds = {"phong": Phong, "blinn": BlinnPhong, "ggx": GGX}
     name, _, value = text.partition(":")
     if name not in kinds or not value:
-        raise UserError(f"--brdf must be one of {[k + ':VALUE' for k in kinds]}, got {text!r}")
+        raise UserError(f"{flag} must be one of {[k + ':VALUE' for k in kinds]}, got {text!r}")
     try:
         return kinds[name](float(value))
     except ValueError as e:
-        raise UserError(f"--brdf {text}: {_first_line(e)}") from None
+        raise UserError(f"{flag} {text}: {_first_line(e)}") from None
 
 
-def _read_pt(p: Path) -> dict:
-    """A .pt G-buffer: a dict of ``(B, C, H, W)`` or ``(C, H, W)`` tensors with 'normal'."""
-    try:
-        data = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # UnpicklingError, RuntimeError (not a zip), EOFError, ...
-        raise UserError(f"{p}: not a readable .pt file of tensors ({type(e).__name__})") from None
-    if not isinstance(data, dict) or "normal" not in data:
-        raise UserError(f"{p}: expected a dict of (B, C, H, W) tensors with 'normal', got "
-                        f"{type(data).__name__}" + (f" with keys {sorted(map(str, data))}"
-                                                    if isinstance(data, dict) else ""))
-    out = {}
-    for k, v in data.items():
-        if k not in _GBUFFER_FIELDS:
-            continue
-        if not isinstance(v, torch.Tensor) or v.ndim not in (3, 4):
-            got = f"shape {tuple(v.shape)}" if isinstance(v, torch.Tensor) else type(v).__name__
-            raise UserError(f"{p}: {k!r} must be a (B, C, H, W) or (C, H, W) tensor, got {got}")
-        v = v if v.ndim == 4 else v[None]
-        if v.is_floating_point() and v.dtype not in (torch.float32, torch.float64):
-            v = v.float()  # half / bfloat16 files shade in float32
-        out[k] = v
-    return out
+def _parse_materials(items: list[str] | None) -> dict:
+    """``--material ID=BRDF`` entries → ``{id: BRDF}``."""
+    table = {}
+    for text in items or []:
+        key, sep, spec = text.partition("=")
+        try:
+            mid = int(key)
+        except ValueError:
+            mid = None
+        if not sep or mid is None or mid < 0:
+            raise UserError(f"--material must be ID=BRDF with an integer ID >= 0, e.g. "
+                            f"2=ggx:0.3, got {text!r}")
+        if mid in table:
+            raise UserError(f"--material {mid} is given twice")
+        table[mid] = _parse_brdf(spec, f"--material {mid}")
+    return table
 
 
-def _load_gbuffer(path: str):
-    from .io import read_exr
+def _load_gbuffer(path: str, channels, camera):
+    """A G-buffer through :func:`torch_sh.data.read_gbuffer`; no albedo → 0.8 grey (so
+    that a normals-only buffer shows its shape), half types → float32."""
+    from .data import read_gbuffer
     from .shading import GBuffer
 
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"{path}: no such file")
-    if p.suffix in (".pt", ".pth"):
-        data = _read_pt(p)
-    else:
-        img = read_exr(p)
-        idx = {n: i for i, n in enumerate(img.channels)}
-        data = {}
-        for field, chans in _GBUFFER_CHANNELS.items():
-            missing = [c for c in chans if c not in idx]
-            if missing and field == "normal":
-                raise UserError(f"{path}: missing G-buffer channels {missing} "
-                                f"(found {img.channels})")
-            if not missing:
-                data[field] = img.pixels[[idx[c] for c in chans]][None]
-        if "roughness" in idx:
-            data["roughness"] = img.pixels[[idx["roughness"]]][None]
-    if "mask" not in data:
-        data["mask"] = (data["normal"].abs().sum(1, keepdim=True) > 0)
-    data["mask"] = data["mask"].bool()
-    if "albedo" not in data:
+    try:
+        gb = read_gbuffer(path, channels, camera)
+    except (ValueError, TypeError, OSError) as e:
+        raise UserError(_first_line(e)) from None
+    data = {k: getattr(gb, k) for k in ("normal", "albedo", "mask", "specular", "roughness",
+                                        "view", "position", "tangent", "material")}
+    for k, v in data.items():
+        if v is not None and v.is_floating_point() and v.dtype not in (torch.float32,
+                                                                       torch.float64):
+            data[k] = v.float()  # half / bfloat16 files shade in float32
+    if data["albedo"] is None:
         data["albedo"] = torch.full_like(data["normal"], 0.8)
     try:
         return GBuffer(**data)
@@ -630,6 +608,19 @@ def cmd_relight(args) -> int:
     from .shading import DeferredShader
 
     brdf = _parse_brdf(args.brdf)
+    materials = _parse_materials(args.material)
+    if materials and brdf is not None:
+        raise UserError("give either --brdf (one BRDF for every glossy pixel) or --material "
+                        "ID=BRDF (per material id), not both")
+    channels = " ".join(args.channels or ["torch_sh"])
+    camera = None
+    if args.camera is not None:
+        from .data import read_camera
+        try:
+            camera = read_camera(args.camera)
+        except (ValueError, TypeError, OSError) as e:
+            raise UserError(f"--camera {args.camera}: {_first_line(e)}") from None
+    brdf = materials or brdf
     shader = DeferredShader(brdf=brdf, l_max=args.l_max, diffuse_l_max=2,
                             tolerance=args.tolerance)
     # each map is an Environment: SH for rough lobes and diffuse, prefiltered chains for
@@ -645,12 +636,16 @@ def cmd_relight(args) -> int:
                 msg = (f"a {px.shape[-1]}x{px.shape[-2]} {layout} map is too small to relight "
                        f"(lat-long needs H >= 8, angular S >= 16, cube faces S >= 4)")
             raise UserError(f"{path}: {msg}") from None
-    gbuffers = [_load_gbuffer(g) for g in args.gbuffer]
+    gbuffers = [_load_gbuffer(g, channels, camera) for g in args.gbuffer]
+    flag = "--material" if materials else "--brdf"
     if brdf is not None:
         for path, gb in zip(args.gbuffer, gbuffers):
             if gb.specular is None or gb.view is None:
-                raise UserError(f"{path}: --brdf needs specular (specular.R/G/B) and view "
-                                f"(V.x/V.y/V.z) channels")
+                raise UserError(f"{path}: {flag} needs specular (specular.R/G/B) and view "
+                                f"(V.x/V.y/V.z, or depth and --camera) channels")
+            if materials and gb.material is None:
+                raise UserError(f"{path}: --material needs a material id channel (material; "
+                                f"IndexMA with --channels blender)")
     # names: one folder per map, one file per G-buffer batch item (stem, stem_bK),
     # made distinct where inputs share a stem
     m_names = _unique_names([Path(p).stem for _, _, p in maps])
@@ -861,9 +856,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("relight", "relight G-buffers (EXR or .pt) under environment maps",
                 cmd_relight)
-    p.add_argument("gbuffer", nargs="+", help="EXR (N.x N.y N.z [albedo.R/G/B] "
-                   "[specular.R/G/B V.x/V.y/V.z roughness]) or .pt dict of (B, C, H, W) "
-                   "tensors; each batch item is rendered to its own file")
+    p.add_argument("gbuffer", nargs="+", help="EXR or .pt G-buffers; each batch item is "
+                   "rendered to its own file. EXR channels by --channels; .pt: a dict of "
+                   "(B, C, H, W) or (C, H, W) tensors keyed normal, albedo, specular, view "
+                   "(3 channels, z-up world frame, view toward the eye), roughness, mask, "
+                   "material (1 channel), depth, position. Without albedo: 0.8 grey")
+    p.add_argument("--channels", action="append", default=None, metavar="PRESET|FIELD=CH,..",
+                   help="EXR channel names: a preset (torch_sh: N.x N.y N.z, albedo.R/G/B, "
+                   "specular.R/G/B, V.x/y/z, roughness, material, Z; blender: Cycles passes "
+                   "Normal, DiffCol, GlossCol, IndexMA, Depth, Roughness AOV under any view "
+                   "layer, blender:LAYER for one; Blender is z-up like torch_sh), or a "
+                   "mapping, one --channels per field, e.g. --channels normal=Normal.X,Normal.Y,"
+                   "Normal.Z --channels albedo=DiffCol.R,DiffCol.G,DiffCol.B (default: "
+                   "torch_sh)")
+    p.add_argument("--camera", default=None, metavar="JSON",
+                   help="camera JSON (fx fy cx cy, cam_to_world or R t, depth z|distance; "
+                   "OpenCV axes) to derive normals and views from a depth channel (default: the "
+                   "G-buffer's own normals and views)")
+    p.add_argument("--material", action="append", default=None, metavar="ID=BRDF",
+                   help="per material id, e.g. --material 2=ggx:0.3 --material 3=phong:60 "
+                   "(pixels of other ids: diffuse only; GGX reads a roughness channel per "
+                   "pixel where the G-buffer has one) (default: --brdf for every glossy pixel)")
     p.add_argument("--envmap", nargs="+", required=True, help=_MAP_HELP)
     p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
     p.add_argument("--brdf", default=None, help="glossy term where the G-buffer has specular "

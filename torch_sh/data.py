@@ -346,7 +346,11 @@ def _material_ids(t: Tensor, path) -> Tensor:
 
 
 def _read_pt(p: Path) -> dict:
-    data = torch.load(p, map_location="cpu", weights_only=True)
+    try:
+        data = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # UnpicklingError, RuntimeError (not a zip), EOFError, ...
+        raise ValueError(f"{p}: not a readable .pt file of tensors ({type(e).__name__})"
+                         ) from None
     if not isinstance(data, dict):
         raise ValueError(f"{p}: expected a dict of tensors, got {type(data).__name__}")
     unknown = sorted(set(data) - set(FIELDS))
