@@ -407,3 +407,18 @@ def test_dtype_policy_errors_name_the_dtypes():
     with pytest.raises(TypeError, match=r"coeffs and dirs must share one dtype, got "
                                         r"torch.float16 and torch.float32"):
         sh_eval(torch.zeros(2, 9, dtype=torch.float16), torch.zeros(3))
+
+
+def test_float32_beyond_its_range_is_computed_in_float64():
+    """Q̄_l^m = P̄_l^m / sin^m θ reaches 1e38 near l = 186 (near the poles first), where
+    float32 gave NaN rows (4 % of random directions at l_max = 200): such orders are
+    computed in float64 and returned in float32."""
+    t = torch.tensor([0.0, 1e-6, 1e-3, 1e-2, 0.1, 0.5, 1.5], dtype=torch.float64)
+    d = torch.cat([torch.stack([t.sin() * 0.6, t.sin() * 0.8, t.cos()], -1),
+                   random_dirs(300, seed=20)])
+    x = d.float().requires_grad_()
+    Y = sh_basis(x, 200)
+    assert Y.dtype == torch.float32 and torch.isfinite(Y).all()
+    torch.testing.assert_close(Y, sh_basis(d.float().double(), 200).float(), rtol=0, atol=0)
+    Y[:, -401:].sum().backward()
+    assert torch.isfinite(x.grad).all()

@@ -20,8 +20,12 @@ in ``z`` and ``r²``),
     Q̄_l^m = a_lm z Q̄_{l-1}^m − b_lm r² Q̄_{l-2}^m,
     a_lm = √((4l²−1)/(l²−m²)),  b_lm = √(((l−1)²−m²)(2l+1)/((2l−3)(l²−m²)))
 
-(the fully normalised recurrence, e.g. Limpanuparb & Milthorpe 2014). Every quantity stays
-O(1) up to any order, so float32 neither overflows nor underflows. With ``r²`` kept the
+(the fully normalised recurrence, e.g. Limpanuparb & Milthorpe 2014). No quantity
+underflows, but ``Q̄_l^m`` grows like ``P̄_l^m / sin^m θ`` near the poles: it passes float32's
+range from l = 186 and float64's from l = 1477 (θ ≲ 0.1 from a pole; l = 1608 at 0.3 rad,
+1929 at 0.52, none to 2000 beyond 0.8). So float32 inputs with ``l_max >``
+:data:`FLOAT32_MAX_L` are computed in float64 (and returned in float32); above l ≈ 1476
+rows near the poles are NaN. With ``r²`` kept the
 result is the *solid* harmonic ``r^l Y_lm(x/r)``, a homogeneous polynomial: it equals
 ``Y_lm`` on unit vectors and is 0 for ``l ≥ 1`` at the origin.
 """
@@ -55,6 +59,9 @@ _MIN_CHUNK = 64
 #: Bytes one :func:`sh_basis` call may allocate (result, scratch and, with autograd, the
 #: backward's scratch), checked before anything is allocated: above it, MemoryError.
 MEMORY_BUDGET = 8 << 30
+#: Highest order computed in float32 for float32 (and float16/bfloat16) input: above it
+#: the rows Q̄ near the poles approach float32's range (1e38 at l ≈ 186), so float64.
+FLOAT32_MAX_L = 160
 #: Bytes of tables each cache below keeps (least recently used out first): the tables of
 #: every order up to ~1400 fit; larger ones are rebuilt per call (a few ms).
 _CACHE_BYTES = 32 << 20
@@ -245,16 +252,19 @@ def _chunks(N: int, K: int):
     return chunk, [(i0, min(chunk, N - i0)) for i0 in range(0, N, chunk)]
 
 
-def _check_memory(N: int, l_max: int, dtype: torch.dtype, result: bool, backward: bool) -> None:
+def _check_memory(N: int, l_max: int, dtype: torch.dtype, result: bool, backward: bool,
+                  out_dtype: torch.dtype) -> None:
     """MemoryError, before any allocation, if the call would need more than
-    :data:`MEMORY_BUDGET` bytes: the ``(N, K)`` result (unless given), the ``(K, n)``
-    scratch and phase rows of a chunk, and with ``backward`` the backward's two blocks."""
+    :data:`MEMORY_BUDGET` bytes: the ``(N, K)`` result in the compute ``dtype`` (unless
+    given) and its copy in ``out_dtype`` if that differs, the ``(K, n)`` scratch and phase
+    rows of a chunk, and with ``backward`` the backward's two blocks."""
     K = (l_max + 1) ** 2
     item = torch.empty((), dtype=dtype).element_size()
+    copy = torch.empty((), dtype=out_dtype).element_size() if out_dtype != dtype else 0
 
     def need(n: int) -> int:
         scratch = (K + 2 * l_max + 1) * (_chunks(n, K)[0] if n else 0)
-        return item * (n * K * result + scratch + backward * (2 * scratch))
+        return item * (n * K * result + scratch + backward * (2 * scratch)) + copy * n * K
 
     total = need(N)
     if total > MEMORY_BUDGET:
@@ -405,8 +415,9 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
 
     Args:
         dirs: ``(*, 3)`` float directions, any device (float16/bfloat16 are computed in
-            float32 and returned in their dtype; integers raise TypeError). Non-contiguous
-            and broadcast (expanded) inputs are fine.
+            float32, and float32 in float64 above ``l_max =`` :data:`FLOAT32_MAX_L`, then
+            returned in their dtype; integers raise TypeError). Non-contiguous and
+            broadcast (expanded) inputs are fine.
         l_max: highest band, any ``int ≥ 0``.
         normalize: divide by the length first (robustly, see :func:`normalize_dirs`).
             A zero vector then gives ``Y_00 = 1/√(4π)`` and 0 for every ``l ≥ 1`` (the
@@ -425,6 +436,8 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
     flat, restore = flatten_batch(dirs, 1)
     K = (l_max + 1) ** 2
     cdt = compute_dtype(dirs.dtype)
+    if cdt == torch.float32 and l_max > FLOAT32_MAX_L:
+        cdt = torch.float64
     if out is not None:
         expected = (*dirs.shape[:-1], K)
         if tuple(out.shape) != expected or out.dtype != dirs.dtype or not out.is_contiguous():
@@ -433,15 +446,15 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
         if torch.is_grad_enabled() and flat.requires_grad:
             raise RuntimeError("sh_basis(out=...) does not support autograd; "
                                "call it under torch.no_grad() or without out=")
-        half = cdt != dirs.dtype  # float16/bfloat16: a float32 result, then one copy
-        _check_memory(flat.shape[0], l_max, cdt, half, False)
+        half = cdt != dirs.dtype  # half input or a high order: computed apart, then copied
+        _check_memory(flat.shape[0], l_max, cdt, half, False, cdt)
         target = out.view(-1, K) if not half else flat.new_empty(flat.shape[0], K, dtype=cdt)
         _solid_fast(flat.to(cdt), l_max, target, normalize)
         if half:
             out.view(-1, K).copy_(target)
         return out
     _check_memory(flat.shape[0], l_max, cdt, True,
-                  torch.is_grad_enabled() and flat.requires_grad)
+                  torch.is_grad_enabled() and flat.requires_grad, dirs.dtype)
     return restore(_SolidHarmonics.apply(flat.to(cdt), l_max, normalize).to(dirs.dtype))
 
 
