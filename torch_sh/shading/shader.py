@@ -7,6 +7,7 @@ It plans (:mod:`torch_sh.shading.plan`), then executes the plan: the diffuse ter
 from __future__ import annotations
 
 import numbers
+import threading
 import warnings
 import weakref
 from dataclasses import replace
@@ -34,6 +35,7 @@ __all__ = ["DeferredShader", "TEXTURE_ROUGHNESS"]
 
 _FLOAT_FIELDS = ("normal", "albedo", "specular", "roughness", "view", "position", "tangent")
 _ENVIRONMENTS_F32: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_ENVIRONMENTS_LOCK = threading.Lock()
 
 
 def _in_compute_dtype(gbuffer: GBuffer, lighting):
@@ -53,11 +55,12 @@ def _in_compute_dtype(gbuffer: GBuffer, lighting):
     gbuffer = replace(gbuffer, **{k: getattr(gbuffer, k).to(cdt) for k in _FLOAT_FIELDS
                                   if getattr(gbuffer, k) is not None})
     if env:
-        twin = _ENVIRONMENTS_F32.get(lighting)
-        if twin is None:
-            twin = Environment(lighting.image.to(cdt), lighting.layout,
-                               chain_height=lighting.chain_height)
-            _ENVIRONMENTS_F32[lighting] = twin
+        with _ENVIRONMENTS_LOCK:
+            twin = _ENVIRONMENTS_F32.get(lighting)
+            if twin is None:
+                twin = Environment(lighting.image.to(cdt), lighting.layout,
+                                   chain_height=lighting.chain_height)
+                _ENVIRONMENTS_F32[lighting] = twin
         lighting = twin
     elif light is not None:
         lighting = lighting.to(cdt)
