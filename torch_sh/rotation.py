@@ -164,8 +164,8 @@ def _delta_quadrant(l: int) -> np.ndarray:
     ``Δ[m−1] = (2m' Δ[m] − √((l−m)(l+m+1)) Δ[m+1]) / √((l+m)(l−m+1))`` from the exact top row
     ``Δ[l, m'] = (−1)^(l−m') 2^(−l) √C(2l, l+m')`` downward. That is the stable direction: it
     grows out of the region ``m² > l(l+1) − m'²`` where the column is exponentially small and
-    never recurs into it (the use Trapani & Navaza, Acta Cryst. A62 (2006) 262, make of it).
-    Each entry is exact to a few ulps up to ``l = 1000`` (``2^(−l)`` stays a normal float).
+    never recurs into it (the negative rows follow by symmetry). The result is orthogonal to
+    ≈ 2e-14 at l = 256 and 5e-14 at l = 1000 (``2^(−l)`` stays a normal float up to there).
     """
     top, n = np.empty(l + 1), math.comb(2 * l, l)
     for k in range(l + 1):           # 2^(−l) √C(2l, l+k), rounded once (exact integers)
