@@ -595,14 +595,8 @@ def test_quarter_turn_tables():
     for l in (255, 400):
         J = dense(l)
         assert (J @ J.T - torch.eye(2 * l + 1, dtype=F64)).abs().max().item() <= 1e-12
-    cache = rotation._QUARTER_CACHE
-    assert cache.budget == 128 << 20 and 0 < cache.used <= cache.budget
-    small = rotation._ByteLRU(1000)
-    for i in range(5):
-        small.get(i, lambda: (torch.zeros(50, dtype=F64),))          # 400 bytes each
-    assert small.used == 800 and list(small._d) == [3, 4]
-    big = small.get("big", lambda: (torch.zeros(200, dtype=F64),))   # over budget: not kept
-    assert big[0].numel() == 200 and "big" not in small._d
+    info = rotation._quarter_turn.cache_info()
+    assert info.max_bytes == 128 << 20 and 0 < info.nbytes <= info.max_bytes
 
 
 def test_table_caches_are_bounded():

@@ -61,14 +61,13 @@ input is computed in float64 and rounded once at the end (``compute_dtype``). In
 from __future__ import annotations
 
 import math
-import threading
-from collections import OrderedDict
 from functools import lru_cache
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ._cache import byte_lru_cache
 from ._checks import check_coeffs, check_dirs, check_float_tensor, check_l_max, l_max_of
 
 __all__ = ["rotation_matrices", "rotate", "apply_blocks", "blocks_to_dense", "rotate_z",
@@ -217,39 +216,12 @@ def _quarter_turn_np(l: int) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
-def _nbytes(x) -> int:
-    if isinstance(x, Tensor):
-        return x.numel() * x.element_size()
-    return sum(_nbytes(t) for t in x) if isinstance(x, (tuple, list)) else 0
-
-
-class _ByteLRU:
-    """Least-recently-used cache bounded by the bytes of its tensors (thread-safe)."""
-
-    def __init__(self, budget: int):
-        self.budget, self.used, self._d, self._lock = budget, 0, OrderedDict(), threading.Lock()
-
-    def get(self, key, make):
-        with self._lock:
-            if key in self._d:
-                self._d.move_to_end(key)
-                return self._d[key][0]
-        value = make()
-        size = _nbytes(value)
-        with self._lock:
-            if key not in self._d and size <= self.budget:
-                self._d[key] = (value, size)
-                self.used += size
-                while self.used > self.budget:
-                    self.used -= self._d.popitem(last=False)[1][1]
-        return value
-
-
 #: Per-band quarter-turn tables of every (band, dtype, device) in use, bounded to 128 MiB in
 #: all: every band up to l = 290 at once in float64 (≈ 2 (l+1)³/3 · 8 bytes).
-_QUARTER_CACHE = _ByteLRU(128 << 20)
+_QUARTER_BYTES = 128 << 20
 
 
+@byte_lru_cache(_QUARTER_BYTES)
 def _quarter_turn(l: int, dtype: torch.dtype, device: torch.device) -> tuple:
     """``J = D_l(Rx(−90°))`` of band ``l ≥ 1`` in the *sorted order* of the band, cached.
 
@@ -261,30 +233,28 @@ def _quarter_turn(l: int, dtype: torch.dtype, device: torch.device) -> tuple:
     inv]``, ``k`` and ``(−1)^k`` ``(l,)`` of ``A``/``B`` in ``dtype``, and ``blocks`` a tuple
     of ``(dst, src, M)``: ``(J v)[dst] = M v[src]`` with ``dst``, ``src`` slices.
     """
-    def make():
-        JE, JO = _quarter_turn_np(l)
-        ev, od = list(range(2, l + 1, 2)), list(range(1, l + 1, 2))
-        kA = ev + od
-        e_pos = [l] + [(q if q % 2 == 0 else -q) + l for q in kA]
-        o_pos = [(-q if q % 2 == 0 else q) + l for q in kA]
-        perm = torch.tensor(e_pos + o_pos, device=device)
-        ne = len(ev) + 1                                  # |E_ev|: k = 0, 2, 4, …
-        sl = {"Ee": slice(0, ne), "Eo": slice(ne, l + 1), "Oe": slice(l + 1, l + ne),
-              "Oo": slice(l + ne, 2 * l + 1)}
-        kE, kO = {"Ee": [0] + ev, "Eo": od}, {"Oe": ev, "Oo": od}
-        flip = l % 2 == 1                                 # J maps parity p to p + l (E)
-        pairs = (("Ee", "Eo" if flip else "Ee"), ("Eo", "Ee" if flip else "Eo"),
-                 ("Oe", "Oe" if flip else "Oo"), ("Oo", "Oo" if flip else "Oe"))
-        blocks = []
-        for dst, src in pairs:
-            J, ks, off = (JE, kE, 0) if dst[0] == "E" else (JO, kO, 1)
-            M = J[np.ix_(np.array(ks[dst], dtype=int) - off, np.array(ks[src], dtype=int) - off)]
-            blocks.append((sl[dst], sl[src], torch.from_numpy(np.ascontiguousarray(M)).to(
-                dtype=dtype, device=device)))
-        k = torch.tensor(kA, dtype=dtype, device=device)
-        return (perm, torch.argsort(perm), k, 1 - 2 * (k % 2), tuple(blocks))
+    JE, JO = _quarter_turn_np(l)
+    ev, od = list(range(2, l + 1, 2)), list(range(1, l + 1, 2))
+    kA = ev + od
+    e_pos = [l] + [(q if q % 2 == 0 else -q) + l for q in kA]
+    o_pos = [(-q if q % 2 == 0 else q) + l for q in kA]
+    perm = torch.tensor(e_pos + o_pos, device=device)
+    ne = len(ev) + 1                                  # |E_ev|: k = 0, 2, 4, …
+    sl = {"Ee": slice(0, ne), "Eo": slice(ne, l + 1), "Oe": slice(l + 1, l + ne),
+          "Oo": slice(l + ne, 2 * l + 1)}
+    kE, kO = {"Ee": [0] + ev, "Eo": od}, {"Oe": ev, "Oo": od}
+    flip = l % 2 == 1                                 # J maps parity p to p + l (E)
+    pairs = (("Ee", "Eo" if flip else "Ee"), ("Eo", "Ee" if flip else "Eo"),
+             ("Oe", "Oe" if flip else "Oo"), ("Oo", "Oo" if flip else "Oe"))
+    blocks = []
+    for dst, src in pairs:
+        J, ks, off = (JE, kE, 0) if dst[0] == "E" else (JO, kO, 1)
+        M = J[np.ix_(np.array(ks[dst], dtype=int) - off, np.array(ks[src], dtype=int) - off)]
+        blocks.append((sl[dst], sl[src], torch.from_numpy(np.ascontiguousarray(M)).to(
+            dtype=dtype, device=device)))
+    k = torch.tensor(kA, dtype=dtype, device=device)
+    return (perm, torch.argsort(perm), k, 1 - 2 * (k % 2), tuple(blocks))
 
-    return _QUARTER_CACHE.get((l, dtype, torch.device(device)), make)
 
 
 # ----------------------------------------------------------------------------- checks
