@@ -1,0 +1,150 @@
+"""Fused CPU kernel of :func:`torch_sh.sh_basis`: loader and autograd wrapper.
+
+The C++ source ships in the package (``torch_sh/csrc/sh_basis.cpp``) and is compiled on
+first use with ``torch.utils.cpp_extension.load`` into torch's extension cache
+(``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``), which persists between runs;
+later processes load the cached library directly. Where that fails (no compiler, no
+ninja, a build error) torch_sh warns once and keeps its eager path. ``TORCH_SH_NO_EXT=1``
+forces the eager path.
+
+Same values as the eager path (same recurrence, normalisation and rounding steps, to a
+few ulps): real orthonormal SH, no Condon–Shortley phase, flat index ``l(l+1) + m``.
+One ``at::parallel_for`` over points per call, so one fork/join per call, not per op.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+__all__ = ["available", "load_extension", "info", "usable", "FusedSH", "fill"]
+
+_SOURCE = Path(__file__).with_name("csrc") / "sh_basis.cpp"
+_lock = threading.Lock()
+_state: dict = {}  # set once: "ok", and "path", "built", "build_seconds", "load_seconds"
+
+
+def _flags() -> tuple[list[str], list[str]]:
+    """Compiler and linker flags: optimised, OpenMP where torch's ATen uses it (Linux)."""
+    if sys.platform == "win32":
+        return ["/O2", "/openmp", "/fp:precise"], []
+    # no errno or FP-trap semantics (so sqrt and selects vectorise); no implicit a·b+c
+    # contraction: the kernel fuses exactly where torch's own kernels do
+    flags = ["-O3", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off"]
+    if sys.platform.startswith("linux"):
+        return flags + ["-fopenmp"], ["-fopenmp"]
+    return flags, []  # macOS: serial kernel (no OpenMP flag without libomp)
+
+
+def _name() -> str:
+    """Extension name keyed by source, flags and torch version (one cache folder each)."""
+    cflags, ldflags = _flags()
+    h = hashlib.sha256(_SOURCE.read_bytes())
+    h.update(repr((cflags, ldflags, torch.__version__)).encode())
+    return f"torch_sh_sh_basis_{h.hexdigest()[:12]}"
+
+
+def _load() -> dict:
+    from torch.utils import cpp_extension
+
+    name = _name()
+    build_dir = Path(cpp_extension._get_build_directory(name, verbose=False))
+    lib = build_dir / f"{name}.so"
+    timing = build_dir / "build_seconds.txt"
+    t0 = time.perf_counter()
+    if lib.is_file():  # cached: skip ninja
+        try:
+            torch.ops.load_library(str(lib))
+            seconds = float(timing.read_text()) if timing.is_file() else float("nan")
+            return {"ok": True, "path": str(lib), "built": False, "build_seconds": seconds,
+                    "load_seconds": time.perf_counter() - t0}
+        except (OSError, RuntimeError, ValueError):
+            pass  # partial or stale file: let load() rebuild it under its lock
+    cflags, ldflags = _flags()
+    path = cpp_extension.load(name, [str(_SOURCE)], extra_cflags=cflags,
+                              extra_ldflags=ldflags, build_directory=str(build_dir),
+                              is_python_module=False, verbose=False)
+    seconds = time.perf_counter() - t0
+    timing.write_text(f"{seconds:.3f}\n")
+    return {"ok": True, "path": path, "built": True, "build_seconds": seconds,
+            "load_seconds": seconds}
+
+
+def load_extension() -> bool:
+    """Build (first use) or load the extension once per process; False if impossible.
+
+    Never raises: a failure warns once (RuntimeWarning) and the eager path is used.
+    """
+    if _state:
+        return _state["ok"]
+    with _lock:
+        if not _state:
+            try:
+                _state.update(_load())
+            except Exception as e:  # no compiler, no ninja, build or load error
+                warnings.warn(f"torch_sh: fused CPU kernel unavailable, using the eager path "
+                              f"({type(e).__name__}: {str(e).strip()[:500]})", RuntimeWarning,
+                              stacklevel=2)
+                _state.update(ok=False, error=repr(e))
+    return _state["ok"]
+
+
+def available() -> bool:
+    """Whether the fused kernel is usable (builds it on first call); honours TORCH_SH_NO_EXT."""
+    return os.environ.get("TORCH_SH_NO_EXT", "") in ("", "0") and load_extension()
+
+
+def info() -> dict:
+    """Loader record: ``ok``, ``path``, ``built`` (this process compiled it),
+    ``build_seconds`` (measured first build, kept next to the library), ``load_seconds``."""
+    return dict(_state)
+
+
+def usable(t: Tensor) -> bool:
+    """The fused kernel serves CPU float32/float64 tensors outside tracing/compilation."""
+    return (t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+            and not torch.compiler.is_compiling() and available())
+
+
+def _ops():
+    if not load_extension():
+        raise RuntimeError(f"torch_sh fused kernel unavailable: {_state.get('error')}")
+    return torch.ops.torch_sh
+
+
+def fill(xyz: Tensor, l_max: int, normalize: bool, out: Tensor) -> Tensor:
+    """Write the SH of ``xyz`` ``(N, 3)`` into contiguous ``out`` ``(N, K)`` (no autograd)."""
+    _ops().sh_forward(xyz, l_max, normalize, out)
+    return out
+
+
+class FusedSH(torch.autograd.Function):
+    """Fused forward and analytic backward; a double backward (``create_graph=True``)
+    goes through the eager out-of-place reference, as :class:`basis._SolidHarmonics`."""
+
+    @staticmethod
+    def forward(ctx, xyz: Tensor, l_max: int, normalize: bool) -> Tensor:
+        out = xyz.new_empty(xyz.shape[0], (l_max + 1) ** 2)
+        _ops().sh_forward(xyz, l_max, normalize, out)
+        ctx.save_for_backward(xyz)
+        ctx.l_max, ctx.normalize = l_max, normalize
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        (xyz,) = ctx.saved_tensors
+        L, normalize = ctx.l_max, ctx.normalize
+        if torch.is_grad_enabled():  # create_graph=True: keep the computation traced
+            from .basis import _solid_reference, normalize_dirs
+
+            y = _solid_reference(normalize_dirs(xyz) if normalize else xyz, L)
+            return torch.autograd.grad(y, xyz, grad_out, create_graph=True)[0], None, None
+        return _ops().sh_backward(xyz, L, normalize, grad_out), None, None
