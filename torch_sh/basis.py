@@ -69,7 +69,12 @@ _CACHE_BYTES = 32 << 20
 
 # ----------------------------------------------------------------------------- indexing
 def num_coeffs(l_max: int) -> int:
-    """Number of coefficients ``K = (l_max + 1)²`` of bands ``0 … l_max``."""
+    """Number of coefficients ``K = (l_max + 1)²`` of bands ``0 … l_max``.
+
+    Example:
+        >>> num_coeffs(0), num_coeffs(2), num_coeffs(8)  # 1 constant, 9 for R&H irradiance
+        (1, 9, 81)
+    """
     l_max = check_l_max(l_max)
     return (l_max + 1) ** 2
 
@@ -78,6 +83,10 @@ def lm_index(l: int, m: int) -> int:
     """Flat index ``i = l(l+1) + m`` of ``(l, m)``, ``|m| ≤ l``.
 
     Order: (0,0), (1,-1), (1,0), (1,1), (2,-2), (2,-1), (2,0), (2,1), (2,2), (3,-3), …
+
+    Example:
+        >>> lm_index(0, 0), lm_index(1, -1), lm_index(2, 0)  # Y_00, Y_1-1 (∝ y), Y_20
+        (0, 1, 6)
     """
     l = check_l_max(l, "l")
     if isinstance(m, bool) or not isinstance(m, int) or abs(m) > l:
@@ -86,7 +95,14 @@ def lm_index(l: int, m: int) -> int:
 
 
 def index_lm(i: int) -> tuple[int, int]:
-    """Inverse of :func:`lm_index`: flat index ``i`` → ``(l, m)``."""
+    """Inverse of :func:`lm_index`: flat index ``i`` → ``(l, m)``.
+
+    Example:
+        >>> [index_lm(i) for i in range(5)]
+        [(0, 0), (1, -1), (1, 0), (1, 1), (2, -2)]
+        >>> all(lm_index(*index_lm(i)) == i for i in range(100))
+        True
+    """
     i = check_l_max(i, "i")
     l = math.isqrt(i)
     return l, i - l * (l + 1)
@@ -142,6 +158,12 @@ def normalize_dirs(dirs: Tensor) -> Tensor:
     divided by its correctly rounded length (≈ 1 ulp; ``rsqrt`` would cost a few). A zero
     vector maps to the zero vector with zero gradient; a row with NaN or ±inf gives a NaN
     row (that row only).
+
+    Example (a 3-4-5 vector, a zero vector, and one whose squared length underflows):
+        >>> normalize_dirs(torch.tensor([[3.0, 0.0, 4.0], [0.0, 0.0, 0.0], [1e-30, 0.0, 0.0]]))
+        tensor([[0.6000, 0.0000, 0.8000],
+                [0.0000, 0.0000, 0.0000],
+                [1.0000, 0.0000, 0.0000]])
     """
     return _normalize(dirs, -1)
 
@@ -430,6 +452,18 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
 
     Differentiable (first and second order) w.r.t. ``dirs``; values and gradients are
     finite at the poles and on every axis.
+
+    Example: at +z only ``Y_00 = 1/√(4π) ≈ 0.2821`` and ``Y_10 = √(3/4π) ≈ 0.4886`` are
+    non-zero, at +x ``Y_00`` and ``Y_11``; the rows are orthonormal under an exact quadrature
+    (``G[i, j] = ∫ Y_i Y_j dω = δ_ij``):
+
+        >>> from torch_sh.projection import project_function
+        >>> sh_basis(torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], dtype=torch.float64), 1)
+        tensor([[0.2821, 0.0000, 0.4886, 0.0000],
+                [0.2821, 0.0000, 0.0000, 0.4886]], dtype=torch.float64)
+        >>> G = project_function(lambda d: sh_basis(d, 2), l_max=2)  # (9, 9)
+        >>> bool(torch.allclose(G, torch.eye(9, dtype=torch.float64), atol=1e-12))
+        True
     """
     check_dirs(dirs)
     l_max = check_l_max(l_max)
@@ -464,6 +498,15 @@ def sh_eval(coeffs: Tensor, dirs: Tensor, normalize: bool = True) -> Tensor:
     ``f_c(d) = Σ_i coeffs[..., c, i] · Y_i(d)``; batch dims of ``coeffs[..., :, :]`` and
     ``dirs[..., :]`` broadcast. Convention as :func:`sh_basis`. ``coeffs`` and ``dirs``
     share one dtype (float16/bfloat16: computed in float32, returned in it).
+
+    Example: one channel with ``c_00 = 1`` and ``c_10 = 0.5`` is
+    ``0.2821 + 0.5·0.4886 = 0.5264`` at +z and ``Y_00 = 0.2821`` alone at +x:
+
+        >>> c = torch.tensor([[1.0, 0.0, 0.5, 0.0]], dtype=torch.float64)  # (C=1, K=4)
+        >>> d = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], dtype=torch.float64)
+        >>> sh_eval(c, d)  # (2 dirs, C=1)
+        tensor([[0.5264],
+                [0.2821]], dtype=torch.float64)
     """
     L = check_coeffs(coeffs)
     if coeffs.ndim < 2:
@@ -482,14 +525,29 @@ def sh_eval(coeffs: Tensor, dirs: Tensor, normalize: bool = True) -> Tensor:
 
 
 class SphericalHarmonics(nn.Module):
-    """Module form of :func:`sh_basis`: ``(*, 3) → (*, (l_max+1)²)``."""
+    """Module form of :func:`sh_basis`: ``(*, 3) → (*, (l_max+1)²)``.
+
+    Args:
+        l_max: highest band, any ``int ≥ 0``.
+        normalize: divide the directions by their length first (as :func:`sh_basis`).
+
+    Example:
+        >>> Y = SphericalHarmonics(l_max=2)
+        >>> Y
+        SphericalHarmonics(l_max=2, normalize=True)
+        >>> d = torch.randn(4, 5, 3, dtype=torch.float64)
+        >>> Y(d).shape, bool(torch.equal(Y(d), sh_basis(d, 2)))
+        (torch.Size([4, 5, 9]), True)
+    """
 
     def __init__(self, l_max: int, normalize: bool = True):
+        """Store ``l_max`` and ``normalize`` (see the class docstring); no tables."""
         super().__init__()
         self.l_max = check_l_max(l_max)
         self.normalize = normalize
 
     def forward(self, dirs: Tensor) -> Tensor:
+        """:func:`sh_basis` of ``dirs`` ``(*, 3)`` → ``(*, K)``, ``K = (l_max+1)²``."""
         return sh_basis(dirs, self.l_max, normalize=self.normalize)
 
     def extra_repr(self) -> str:
