@@ -41,6 +41,7 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from ._checks import check_choice, check_float_tensor
+from .io import load_envmap, read_exr
 from .shading.gbuffer import GBuffer, normals_from_depth
 
 __all__ = ["PRESETS", "FIELDS", "parse_channels", "read_gbuffer", "Camera", "read_camera",
@@ -366,7 +367,6 @@ def _read_pt(p: Path) -> dict:
 
 
 def _read_exr_fields(p: Path, spec: _Spec) -> tuple[dict, dict]:
-    from .io import read_exr
 
     img = read_exr(p)
     idx = {n: i for i, n in enumerate(img.channels)}
@@ -565,7 +565,6 @@ class EnvironmentDataset(torch.utils.data.Dataset):
         return len(self.entries)
 
     def __getitem__(self, i: int) -> dict:
-        from .io import load_envmap
 
         path, layout = self.entries[i]
         env = load_envmap(path, layout, convention=self.convention)

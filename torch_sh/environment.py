@@ -31,7 +31,9 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from ._checks import check_choice, check_float_tensor, check_l_max
+from .io import load_envmap
 from .projection import latlong_directions, latlong_solid_angles, project_envmap
+from .window import window as apply_window
 
 __all__ = ["Environment", "PrefilteredChain", "LAYOUTS", "latlong_coords", "to_latlong",
            "ggx_prefilter_weight"]
@@ -396,7 +398,6 @@ class Environment:
     @classmethod
     def load(cls, path, layout: str | None = None, **kwargs) -> Environment:
         """Read an EXR or Radiance ``.hdr`` map (:func:`torch_sh.io.load_envmap`)."""
-        from .io import load_envmap
 
         env = load_envmap(path, layout, **kwargs)
         return cls(env.pixels, env.layout)
@@ -447,7 +448,6 @@ class Environment:
             c = project_envmap(self.image, self.layout, l_max)
             if window is None:
                 return c
-            from .window import window as apply_window
 
             if window == "auto":
                 return apply_window(c, "auto", target="radiance")

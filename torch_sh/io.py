@@ -28,6 +28,7 @@ from torch import Tensor
 
 from ._checks import check_choice as _choice
 from ._checks import check_float_tensor
+from .projection import cube_directions
 
 __all__ = ["Image", "EnvMap", "LAYOUTS", "LATLONG_CONVENTIONS", "FRAMES", "read_exr",
            "write_exr", "read_hdr", "load_envmap", "frame_change", "latlong_to_library",
@@ -644,7 +645,6 @@ def cube_to_library(faces: Tensor, convention: str = "openexr") -> Tensor:
     this is an interpolation, not a permutation: the two layouts put texel centres at
     different places. Radiance per texel is kept (not re-weighted by solid angle).
     """
-    from .projection import cube_directions
 
     _choice(convention, ("openexr",), "convention")
     check_float_tensor(faces, "faces")

@@ -69,6 +69,7 @@ from torch import Tensor, nn
 
 from ._cache import byte_lru_cache
 from ._checks import check_coeffs, check_dirs, check_float_tensor, check_l_max, l_max_of
+from .basis import sh_basis
 
 __all__ = ["rotation_matrices", "rotate", "apply_blocks", "blocks_to_dense", "rotate_z",
            "rotate_about_z", "rotate_zonal", "nearest_rotation", "check_rotation",
@@ -938,7 +939,6 @@ def rotate_zonal(zonal: Tensor, axis: Tensor) -> Tensor:
     if zonal.dtype != axis.dtype:
         raise TypeError(f"zonal and axis must share a dtype, got {zonal.dtype} and {axis.dtype}")
     _broadcast("zonal (*, C, L+1) and axis (*, 3)", zonal.shape[:-2], axis.shape[:-1])
-    from .basis import sh_basis
 
     L = zonal.shape[-1] - 1
     Y = sh_basis(axis, L)                                     # (*, K)

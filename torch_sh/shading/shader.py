@@ -6,6 +6,7 @@ It plans (:mod:`torch_sh.shading.plan`), then executes the plan: the diffuse ter
 
 from __future__ import annotations
 
+import math
 import numbers
 import threading
 import warnings
@@ -22,11 +23,22 @@ from .._checks import (
     check_same_dtype,
     compute_dtype,
 )
+from ..brdf import BRDF, GGX, BRDFTexture
 from ..convolution import irradiance
+from ..environment import Environment
+from ..window import window as apply_window
 from . import plan as _plan
 from .diffuse import BACKENDS, _bcast, _shade
 from .gbuffer import GBuffer, _check_origin, _view_dirs
 from .plan import MaterialPlan, ShadingPlan, _make_plan, _make_specular_plan
+from .prefiltered import (
+    equivalent_alpha,
+    light_rows,
+    lights_resolve,
+    shade_prefiltered,
+    supports,
+)
+from .sh_specular import shade_specular
 
 #: Roughness nodes of the SH texture of a GGX material with a per-pixel roughness map.
 TEXTURE_ROUGHNESS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
@@ -43,7 +55,6 @@ def _in_compute_dtype(gbuffer: GBuffer, lighting):
     coefficients or an Environment's map) share one dtype, else TypeError naming both.
     Returns ``(gbuffer, lighting, dtype)``, with float32 copies for float16/bfloat16 (a
     half Environment's float32 twin is kept while the Environment lives)."""
-    from ..environment import Environment
 
     env = isinstance(lighting, Environment)
     light = lighting.image if env else lighting if isinstance(lighting, Tensor) else None
@@ -69,7 +80,6 @@ def _in_compute_dtype(gbuffer: GBuffer, lighting):
 
 def l_max_of_lighting(coeffs: Tensor) -> int:
     """SH order of radiance coefficients ``(B, C, K)``."""
-    import math
 
     return math.isqrt(coeffs.shape[-1]) - 1
 
@@ -172,7 +182,6 @@ class DeferredShader(nn.Module):
 
     @staticmethod
     def _brdf_table(brdf) -> dict:
-        from ..brdf import BRDF, BRDFTexture
 
         if brdf is None:
             return {}
@@ -189,7 +198,6 @@ class DeferredShader(nn.Module):
         """The BRDF texture of a material id (``None``: the single BRDF), built on first use
         at ``texture_l_max``; a GGX material shaded with a roughness map gets a roughness
         axis (:data:`TEXTURE_ROUGHNESS`)."""
-        from ..brdf import GGX, BRDFTexture
 
         b = self._brdfs[key]
         if isinstance(b, BRDFTexture):
@@ -228,14 +236,6 @@ class DeferredShader(nn.Module):
 
     # -- the accuracy planner
     def _plan_methods(self, gb: GBuffer, spec, lighting) -> dict:
-        from ..environment import Environment
-        from .prefiltered import (
-            equivalent_alpha,
-            light_rows,
-            lights_resolve,
-            shade_prefiltered,
-            supports,
-        )
 
         env = lighting if isinstance(lighting, Environment) else None
         view = _view_dirs(gb, self.camera_origin)
@@ -309,9 +309,6 @@ class DeferredShader(nn.Module):
 
     def _sh_term(self, tex, n, v, sp, r, lighting, L: int, window) -> Tensor:
         """The SH glossy term ``(B_l, N, C)`` at order ``L``, lighting windowed, ≥ 0."""
-        from ..environment import Environment
-        from ..window import window as apply_window
-        from .sh_specular import shade_specular
 
         if isinstance(lighting, Environment):
             coeffs = lighting.sh(L, window)
@@ -343,7 +340,6 @@ class DeferredShader(nn.Module):
         ``(B or 1, C, K)`` (SH methods only) → ``(max(B, B_light), C, H, W)``. The
         G-buffer's float fields and the lighting share one dtype (else TypeError);
         float16/bfloat16 are shaded in float32 and returned in their dtype."""
-        from ..environment import Environment
 
         if not isinstance(gbuffer, GBuffer):
             raise TypeError(f"gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
@@ -397,7 +393,6 @@ class DeferredShader(nn.Module):
 
     def _add_specular(self, out: Tensor, plan: ShadingPlan, sp, gb: GBuffer, lighting
                       ) -> Tensor:
-        from .prefiltered import shade_prefiltered
 
         Bout, C, H, W = out.shape
         B = plan.batch
