@@ -33,11 +33,11 @@ Algorithms and exactness
     float64 tables ``w_i Λ_lm(θ_i)``. It equals the plain per-pixel sum up to rounding
     (tested at ~1e-13 in float64); no ``(H·W × K)`` table exists. Cube and angular maps
     multiply by a cached float64 ``(P × K)`` table of ``ω_p Y(d_p)`` when it holds at most
-    ``_TABLE_BUDGET`` elements, else by blocks of at most ``_CHUNK_ELEMENTS`` computed per call.
+    ``_TABLE_BUDGET`` elements, else by blocks of at most ``CHUNK_ELEMENTS`` computed per call.
 
 Memory budget: scratch of at most ``_FFT_CHUNK`` input elements per FFT block (rows of
 a lat-long map are transformed in blocks), cached pixel tables ≤ ``_TABLE_BUDGET`` float64
-elements (32 MiB), per-call blocks ≤ ``_CHUNK_ELEMENTS`` (8 MiB in float64). Every cache
+elements (32 MiB), per-call blocks ≤ ``CHUNK_ELEMENTS`` (16 MiB in float64). Every cache
 is a byte-bounded LRU (:func:`torch_sh._cache.byte_lru_cache`, ``_CACHE_BYTES`` = 128 MiB
 each; its ``max_bytes`` attribute is writable). A call whose estimated tables and scratch
 exceed :data:`MEMORY_BUDGET` (2 GiB; e.g. a lat-long table at ``l_max = 1000``, or an
@@ -69,7 +69,6 @@ from __future__ import annotations
 import math
 import warnings
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -84,6 +83,7 @@ from ._checks import (
     check_same_dtype,
     compute_dtype,
 )
+from ._numerics import CHUNK_ELEMENTS, gauss_legendre
 from .basis import sh_basis
 
 __all__ = ["latlong_directions", "latlong_solid_angles", "cube_directions",
@@ -94,7 +94,6 @@ __all__ = ["latlong_directions", "latlong_solid_angles", "cube_directions",
            "Projector", "MEMORY_BUDGET"]
 
 _TABLE_BUDGET = 1 << 22      # cached (P, K) float64 tables: at most 32 MiB
-_CHUNK_ELEMENTS = 1 << 20    # per-call (n, K) blocks: at most 8 MiB in float64
 _FFT_CHUNK = 1 << 24         # input elements per rfft block (64 MiB of float32)
 _CACHE_BYTES = 128 << 20     # each table / geometry cache holds at most 128 MiB
 #: Largest estimated table + scratch memory (bytes) of one projection call; above it the
@@ -146,7 +145,13 @@ def _latlong_geometry(H: int, W: int) -> tuple[Tensor, Tensor]:
 
 
 def latlong_directions(H: int, W: int, dtype=_F64, device=None) -> Tensor:
-    """Pixel-centre directions ``(H, W, 3)``: ``θ = π(i+½)/H``, ``φ = 2π(j+½)/W``."""
+    """Pixel-centre directions ``(H, W, 3)``: ``θ = π(i+½)/H``, ``φ = 2π(j+½)/W``.
+
+    Example: pixel (0, 0) of a 4×8 map is at θ = φ = π/8, so ``z = cos(π/8) = 0.9239``:
+        >>> d = latlong_directions(4, 8)
+        >>> d.shape, d[0, 0]
+        (torch.Size([4, 8, 3]), tensor([0.3536, 0.1464, 0.9239], dtype=torch.float64))
+    """
     H, W = _check_size(H, "H"), _check_size(W, "W")
     theta, _ = _latlong_geometry(H, W)
     phi = 2 * math.pi * (torch.arange(W, dtype=_F64) + 0.5) / W
@@ -158,7 +163,13 @@ def latlong_directions(H: int, W: int, dtype=_F64, device=None) -> Tensor:
 
 def latlong_solid_angles(H: int, W: int, dtype=_F64, device=None) -> Tensor:
     """Exact pixel solid angles ``(H, W)``: ``(2π/W)(cos(πi/H) − cos(π(i+1)/H))`` (a new
-    tensor)."""
+    tensor).
+
+    Example: the pixels tile the sphere, 4π in all:
+        >>> w = latlong_solid_angles(4, 8)
+        >>> w.shape, round(float(w.sum() / math.pi), 12)
+        (torch.Size([4, 8]), 4.0)
+    """
     H, W = _check_size(H, "H"), _check_size(W, "W")
     return _latlong_geometry(H, W)[1].to(dtype=dtype, device=device)[:, None].repeat(1, W)
 
@@ -186,19 +197,31 @@ def _cube_geometry(S: int) -> tuple[Tensor, Tensor]:
 
 
 def cube_directions(S: int, dtype=_F64, device=None) -> Tensor:
-    """Unit texel-centre directions ``(6, S, S, 3)`` (orientation: module docstring); a copy."""
+    """Unit texel-centre directions ``(6, S, S, 3)`` (orientation: module docstring); a copy.
+
+    Example: face 4 is +Z, every texel on it points up:
+        >>> d = cube_directions(2)
+        >>> d.shape, bool((d[4, ..., 2] > 0).all()), bool((d[5, ..., 2] < 0).all())
+        (torch.Size([6, 2, 2, 3]), True, True)
+    """
     return _cube_geometry(_check_size(S, "S"))[0].to(dtype=dtype, device=device, copy=True)
 
 
 def cube_solid_angles(S: int, dtype=_F64, device=None) -> Tensor:
     """Exact texel solid angles ``(6, S, S)``, ``Σ± atan2(ab, sqrt(a²+b²+1))`` at the corners;
-    a copy."""
+    a copy.
+
+    Example: the six faces tile the sphere, 4π in all:
+        >>> w = cube_solid_angles(8)
+        >>> w.shape, round(float(w.sum() / math.pi), 12)
+        (torch.Size([6, 8, 8]), 4.0)
+    """
     return _cube_geometry(_check_size(S, "S"))[1].to(dtype=dtype, device=device, copy=True)
 
 
 def _gauss(n: int) -> tuple[Tensor, Tensor]:
-    x, w = np.polynomial.legendre.leggauss(n)
-    return torch.from_numpy(x), torch.from_numpy(w)
+    x, w = gauss_legendre(n)
+    return torch.tensor(x), torch.tensor(w)
 
 
 def _angular_interior(u0, v0, h: float, S: int) -> Tensor:
@@ -298,6 +321,11 @@ def angular_directions(S: int, dtype=_F64, device=None) -> tuple[Tensor, Tensor]
 
     ``θ = π min(r, 1)``, ``φ = atan2(v, u)`` at the pixel centre; the mask is
     ``solid angle > 0`` (the pixel meets the unit disk). New tensors.
+
+    Example: 60 of an 8×8 probe's 64 pixels meet the disk (the 4 corners carry no light):
+        >>> d, mask = angular_directions(8)
+        >>> d.shape, mask.shape, int(mask.sum())
+        (torch.Size([8, 8, 3]), torch.Size([8, 8]), 60)
     """
     d, om = _angular_geometry(_check_size(S, "S"))
     return d.to(dtype=dtype, device=device, copy=True), (om > 0).to(device)
@@ -305,7 +333,13 @@ def angular_directions(S: int, dtype=_F64, device=None) -> tuple[Tensor, Tensor]
 
 def angular_solid_angles(S: int, dtype=_F64, device=None) -> Tensor:
     """Exact solid angles ``(S, S)`` of angular-map pixels (∫ π² sinc(r) du dv over pixel ∩
-    disk; module docstring); 0 outside the disk; they sum to 4π. A copy."""
+    disk; module docstring); 0 outside the disk; they sum to 4π. A copy.
+
+    Example:
+        >>> w = angular_solid_angles(8)
+        >>> round(float(w.sum() / math.pi), 12), float(w[0, 0])  # 4π; a corner: no light
+        (4.0, 0.0)
+    """
     return _angular_geometry(_check_size(S, "S"))[1].to(dtype=dtype, device=device, copy=True)
 
 
@@ -433,6 +467,19 @@ def project_latlong(env: Tensor, l_max: int, *, precise: bool = False) -> Tensor
     the sky-only (m < 0) coefficients 1.1e-5 of their size (3.5e-8 with ``precise``; a
     plain float32 pixel×table matmul: 2.5e-5), on all coefficients 8e-8 of the largest
     (3.7e-8; matmul 1.4e-5).
+
+    Example: a uniform sky of radiance 1 has ``c_00 = √(4π) = 3.5449`` and no band-1
+    terms; rendering band-limited coefficients and projecting them back errs by O(H⁻²),
+    the midpoint rule in θ (max error 0.018 at 16×32, 0.0044 at 32×64):
+
+        >>> from torch_sh.scenes import random_bandlimited
+        >>> c = project_latlong(torch.ones(3, 16, 32, dtype=torch.float64), l_max=2)  # (3, 9)
+        >>> round(float(c[0, 0]), 4), float(c[:, 1:4].abs().max()) < 1e-12
+        (3.5449, True)
+        >>> c = random_bandlimited(2)  # (3, 9)
+        >>> [round(float((project_latlong(render_latlong(c, H, 2 * H), 2) - c).abs().max()), 4)
+        ...  for H in (16, 32)]
+        [0.0179, 0.0044]
     """
     _check_latlong(env)
     L = check_l_max(l_max)
@@ -451,7 +498,7 @@ def _pixels_apply(vals: Tensor, layout: str, S: int, l_max: int, table: Tensor |
     if table is not None:
         return v @ table.to(vals.device)
     K = (l_max + 1) ** 2
-    n = max(256, _CHUNK_ELEMENTS // K)
+    n = max(256, CHUNK_ELEMENTS // K)
     out = torch.zeros(v.shape[0], K, dtype=_F64, device=vals.device)
     for p0 in range(0, d.shape[0], n):
         Y = sh_basis(d[p0:p0 + n], l_max) * om[p0:p0 + n, None]
@@ -484,7 +531,7 @@ def _cube_apply(env: Tensor, l_max: int, table) -> Tensor:
 def _check_pixels(layout: str, S: int, L: int, N: int) -> None:
     """Budget (blocks of ``ω Y`` rows and the float64 results) and resolution checks."""
     K = (L + 1) ** 2
-    block = max(256, _CHUNK_ELEMENTS // K)
+    block = max(256, CHUNK_ELEMENTS // K)
     _check_budget(8 * K * (3 * block + 2 * N), f"a {layout} projection at l_max = {L}",
                   "lower l_max")
     l_res = 3 * S // 2 if layout == "cube" else 7 * S // 16
@@ -497,6 +544,17 @@ def project_cubemap(env: Tensor, l_max: int) -> Tensor:
 
     Convention: faces +X, −X, +Y, −Y, +Z, −Z with the orientation of the module docstring;
     exact texel solid angles. Accumulates in float64. Differentiable w.r.t. ``env``.
+
+    Example: a uniform cube map of radiance 1 gives ``c_00 = √(4π)``; the render →
+    project round trip of band-limited coefficients errs by < 1e-2 at S = 8:
+
+        >>> from torch_sh.scenes import random_bandlimited
+        >>> c = project_cubemap(torch.ones(6, 3, 4, 4, dtype=torch.float64), l_max=2)  # (3, 9)
+        >>> round(float(c[0, 0]), 4), float(c[:, 1:].abs().max()) < 1e-12
+        (3.5449, True)
+        >>> c = random_bandlimited(2)
+        >>> float((project_cubemap(render_cubemap(c, 8), 2) - c).abs().max()) < 1e-2
+        True
     """
     _check_map(env, "env", 4)
     L = check_l_max(l_max)
@@ -520,6 +578,14 @@ def project_angular(env: Tensor, l_max: int) -> Tensor:
     Convention: module docstring (centre = +z, ``θ = π r``, ``φ = atan2(v, u)``); exact
     per-pixel solid angles of the map's Jacobian ``π sin(πr)/r``; pixels outside the unit
     disk carry no light. Accumulates in float64. Differentiable w.r.t. ``env``.
+
+    Example: a uniform probe of radiance 1 gives ``c_00 = √(4π)`` exactly (the solid
+    angles sum to 4π); the higher terms, 0 in theory, are the midpoint rule's O(S⁻²)
+    error, largest near the rim where the whole circle r = 1 is the one direction −z:
+
+        >>> c = project_angular(torch.ones(3, 32, 32, dtype=torch.float64), l_max=2)
+        >>> round(float(c[0, 0]), 4), float(c[:, 1:].abs().max()) < 1e-2
+        (3.5449, True)
     """
     _check_map(env, "env", 3)
     L = check_l_max(l_max)
@@ -536,7 +602,13 @@ _METHODS = ("quadrature", "lstsq")
 def project_envmap(env: Tensor, layout: str, l_max: int) -> Tensor:
     """Project a map in any layout (as :func:`torch_sh.io.load_envmap` returns it):
     ``"latlong"`` → :func:`project_latlong`, ``"angular"`` → :func:`project_angular`,
-    ``"cube"`` → :func:`project_cubemap`."""
+    ``"cube"`` → :func:`project_cubemap`.
+
+    Example:
+        >>> env = torch.rand(6, 3, 4, 4, dtype=torch.float64)  # a cube map
+        >>> bool(torch.equal(project_envmap(env, "cube", 2), project_cubemap(env, 2)))
+        True
+    """
     fn = {"latlong": project_latlong, "angular": project_angular, "cube": project_cubemap}
     check_choice(layout, tuple(fn), "layout")
     return fn[layout](env, l_max)
@@ -570,6 +642,17 @@ def project_samples(dirs: Tensor, values: Tensor, l_max: int, weights: Tensor | 
     gives an empty ``(*batch, C, K)`` result; zero samples (N = 0) give zeros with
     ``"quadrature"`` (an empty sum). Differentiable w.r.t. ``values``, ``dirs``,
     ``weights``.
+
+    Example: from 200 random samples of a band-limited function least squares recovers
+    its 9 coefficients to rounding (the default quadrature, weights 4π/N, would be only a
+    Monte Carlo estimate here):
+
+        >>> from torch_sh.scenes import random_bandlimited
+        >>> c = random_bandlimited(2)  # (3, 9)
+        >>> dirs = torch.randn(200, 3, dtype=torch.float64)
+        >>> values = sh_basis(dirs, 2) @ c.T  # (200, 3)
+        >>> float((project_samples(dirs, values, 2, method="lstsq") - c).abs().max()) < 1e-12
+        True
     """
     check_dirs(dirs)
     check_float_tensor(values, "values")
@@ -598,7 +681,7 @@ def project_samples(dirs: Tensor, values: Tensor, l_max: int, weights: Tensor | 
                          f"the last 2, 2 and 1) do not broadcast") from None
     B = math.prod(batch)
     shared = dirs.ndim == 2  # one set of directions for the whole batch
-    n = max(64, _CHUNK_ELEMENTS // (K * (1 if shared else max(B, 1))))
+    n = max(64, CHUNK_ELEMENTS // (K * (1 if shared else max(B, 1))))
     _check_budget(8 * K * (2 * n * (1 if shared else B) + 2 * B * C),
                   f"project_samples at l_max = {L}", "lower l_max")
     if method == "lstsq":
@@ -665,6 +748,11 @@ def project_function(fn, l_max: int, n: int | None = None, *, dtype=_F64, device
     (Stroud 1971; Driscoll & Healy 1994). Exact (up to rounding) when ``fn`` is
     band-limited to degree ``B`` with ``B + l_max < 2n``. ``n`` defaults to ``l_max + 17``
     (exact for ``B ≤ l_max + 33``). Returns ``(K,)`` for a scalar ``fn``, else ``(C, K)``.
+
+    Example: ``z = √(4π/3) Y_10``, so its only coefficient is ``c_10 = 2.0467``:
+        >>> c = project_function(lambda d: d[:, 2], l_max=1)  # (K,) = (4,)
+        >>> [round(float(x), 4) for x in c]
+        [0.0, 0.0, 2.0467, 0.0]
     """
     L = check_l_max(l_max)
     n = L + 17 if n is None else _check_size(n, "n")
@@ -690,6 +778,13 @@ def render_latlong(coeffs: Tensor, H: int, W: int) -> Tensor:
 
     Pixel centres ``θ = π(i+½)/H``, ``φ = 2π(j+½)/W`` (module docstring); a Legendre
     matmul per ``m`` then a cos/sin synthesis along longitude. Differentiable.
+
+    Example: ``c_00 = √(4π)`` alone is the uniform map of radiance 1:
+        >>> c = torch.zeros(3, 9, dtype=torch.float64)
+        >>> c[:, 0] = math.sqrt(4 * math.pi)
+        >>> img = render_latlong(c, 8, 16)  # (C, H, W)
+        >>> img.shape, bool(torch.allclose(img, torch.ones(3, 8, 16, dtype=torch.float64)))
+        (torch.Size([3, 8, 16]), True)
     """
     L = check_coeffs(coeffs)
     H, W = _check_size(H, "H"), _check_size(W, "W")
@@ -721,14 +816,21 @@ def _render_dirs(coeffs: Tensor, dirs: Tensor) -> Tensor:
     K = (L + 1) ** 2
     cdt = compute_dtype(coeffs.dtype)
     c = coeffs.reshape(-1, K).to(cdt)
-    n = max(256, _CHUNK_ELEMENTS // K)
+    n = max(256, CHUNK_ELEMENTS // K)
     out = [c @ sh_basis(dirs[p0:p0 + n], L).to(cdt).T for p0 in range(0, dirs.shape[0], n)]
     out = torch.cat(out, 1).to(coeffs.dtype)
     return out.reshape(*coeffs.shape[:-1], dirs.shape[0])
 
 
 def render_cubemap(coeffs: Tensor, S: int) -> Tensor:
-    """Evaluate SH at cube-map texel centres: ``(*, C, K) → (*, 6, C, S, S)``."""
+    """Evaluate SH at cube-map texel centres: ``(*, C, K) → (*, 6, C, S, S)``.
+
+    Example: ``c_10`` alone (∝ z) is positive on the +Z face (4), negative on −Z (5):
+        >>> c = torch.tensor([[0.0, 0.0, 1.0, 0.0]], dtype=torch.float64)  # (C=1, K=4)
+        >>> img = render_cubemap(c, 4)
+        >>> img.shape, bool((img[4] > 0).all()), bool((img[5] < 0).all())
+        (torch.Size([6, 1, 4, 4]), True, True)
+    """
     check_coeffs(coeffs)
     if coeffs.ndim < 2:
         raise ValueError(f"coeffs must have shape (*, C, K), got {tuple(coeffs.shape)}")
@@ -740,7 +842,16 @@ def render_cubemap(coeffs: Tensor, S: int) -> Tensor:
 
 def render_angular(coeffs: Tensor, S: int) -> Tensor:
     """Evaluate SH on an angular map: ``(*, C, K) → (*, C, S, S)``; 0 on pixels outside
-    the disk (the pixels :func:`angular_directions`' mask marks False)."""
+    the disk (the pixels :func:`angular_directions`' mask marks False).
+
+    Example: a uniform map of radiance 1 fills the disk; the 4 corner pixels of an 8×8
+    probe lie outside it and stay 0:
+
+        >>> c = torch.tensor([[math.sqrt(4 * math.pi)]], dtype=torch.float64)  # (C=1, K=1)
+        >>> img = render_angular(c, 8)
+        >>> img.shape, int((img == 0).sum()), round(float(img.max()), 12)
+        (torch.Size([1, 8, 8]), 4, 1.0)
+    """
     check_coeffs(coeffs)
     S = _check_size(S, "S")
     d, om = _angular_geometry(S)
@@ -758,9 +869,24 @@ class Projector(nn.Module):
     ``Projector("angular", l_max, S)``; ``forward(env)`` as the matching function (same
     shapes, convention and numbers; ``precise`` as in :func:`project_latlong`). Tables
     above ``_TABLE_BUDGET`` elements are not stored (the function's blocked path runs).
+
+    Args:
+        layout: ``"latlong"``, ``"cube"`` or ``"angular"``.
+        l_max: highest band.
+        size: ``(H, W)`` for a lat-long map, the face or probe side ``S`` otherwise.
+        precise: lat-long only: run the FFT in float64 (see :func:`project_latlong`).
+
+    Example:
+        >>> P = Projector("latlong", 2, (16, 32))
+        >>> P
+        Projector(layout='latlong', l_max=2, size=(16, 32))
+        >>> env = torch.rand(2, 3, 16, 32, dtype=torch.float64)  # (B, C, H, W)
+        >>> P(env).shape, bool(torch.equal(P(env), project_latlong(env, 2)))
+        (torch.Size([2, 3, 9]), True)
     """
 
     def __init__(self, layout: str, l_max: int, size, *, precise: bool = False):
+        """Build the tables for one layout, order and size (arguments: class docstring)."""
         super().__init__()
         self.precise = bool(precise)
         self.layout = check_choice(layout, LAYOUTS, "layout")
@@ -784,6 +910,8 @@ class Projector(nn.Module):
                                  persistent=False)
 
     def forward(self, env: Tensor) -> Tensor:
+        """Project ``env`` onto SH: ``(*, C, H, W)`` (lat-long), ``(*, 6, C, S, S)`` (cube)
+        or ``(*, C, S, S)`` (angular) → ``(*, C, K)``; the size must match the module's."""
         if self.layout == "latlong":
             _check_latlong(env)
         else:
