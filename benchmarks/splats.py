@@ -9,8 +9,8 @@ in Gaussians per second at N = 1e5 and 1e6 (1e7 with ``--big``), next to
   einsums for everything, in float32, the way one would write it by hand,
 
 all timed interleaved in the same run (median of ≥ 9 rounds, 1 thread). Peak memory is
-``ru_maxrss`` of a fresh subprocess per size (after a warm-up), less its resident memory
-with the inputs built. Results go to
+measured in a fresh subprocess per size (after a warm-up): its peak RSS during the transform
+less its resident memory with the inputs built. Results go to
 ``benchmarks/results/splats.md``.
 
     python benchmarks/splats.py [--big] [--repeats 9] [--no-file]
@@ -99,7 +99,9 @@ def interleaved(fns: dict, reps: int) -> dict:
 
 def peak_memory(N: int) -> dict:
     """Run one transform of N Gaussians in a fresh process: its resident memory (MB) once the
-    inputs are built, and its peak (ru_maxrss) at the end."""
+    inputs are built, and its peak during the transform: ``VmHWM`` reset after the inputs
+    (``/proc/self/clear_refs``; a forked child's ``ru_maxrss`` starts at its parent's RSS),
+    else ``ru_maxrss``."""
     code = f"""
 import json, resource, sys, torch
 sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
@@ -111,9 +113,18 @@ def rss():
 transform(scene(10), *similarity())          # imports and one-time set-up
 s = scene({N})
 r0 = rss()
+try:
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")                         # reset the peak RSS to the current one
+    hwm = True
+except OSError:
+    hwm = False
 out = transform(s, *similarity())
-r1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-print(json.dumps({{"inputs": r0, "peak": r1}}))
+if hwm:
+    r1 = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0]
+else:
+    r1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({{"inputs": r0, "peak": r1 / 1024, "how": "VmHWM" if hwm else "ru_maxrss"}}))
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return json.loads(r.stdout)
@@ -131,7 +142,10 @@ def main():
     sizes = [100_000, 1_000_000] + ([10_000_000] if args.big else [])
     R, t, scale = similarity()
     ref = e3nn_transform()
-    rows, mem_rows, notes = [], [], []
+    rows, notes = [], []
+    mem = {N: peak_memory(N) for N in sizes}          # before this process holds big tensors
+    mem_rows = [[f"{N:.0e}", m["inputs"], m["peak"], m["peak"] - m["inputs"],
+                 N * 58 * 4 / 2**20, m["how"]] for N, m in mem.items()]
     for N in sizes:
         s = scene(N)
         fns = {"transform": lambda: transform(s, R, t, scale),
@@ -154,8 +168,6 @@ def main():
                      med["transform f32c"] / med["floor"], e3, e3 / med["transform"], out_mb])
         print(f"N={N:.0e}: " + ", ".join(f"{k} {v:.4g} ms" for k, v in med.items()), flush=True)
         s = fns = None  # free the inputs before the next size
-        m = peak_memory(N)
-        mem_rows.append([f"{N:.0e}", m["inputs"], m["peak"], m["peak"] - m["inputs"], out_mb])
     file_rows = []
     if not args.no_file:
         from plyfile import PlyData, PlyElement
@@ -195,16 +207,16 @@ def main():
     table = markdown_table(["N", "transform ms", "M Gaussians/s", "floor ms",
                             "transform/floor", "f32 compute ms", "f32 compute/floor", "e3nn ms",
                             "e3nn/transform", "output MB"], rows)
-    mem = markdown_table(["N", "RSS with inputs MB", "peak RSS MB", "peak − inputs MB",
-                          "outputs MB"], mem_rows)
+    mem_table = markdown_table(["N", "RSS with inputs MB", "peak RSS MB", "peak − inputs MB",
+                                "outputs MB", "peak from"], mem_rows)
     text = [f"# Gaussian-splat transform benchmark (`benchmarks/splats.py`)\n\n{head}\n",
             "`transform(splats, R, t, scale)` changes means, log-scales, quaternions, normals and "
-            "the 45 f_rest coefficients (55 floats per Gaussian); the floor writes those 55 "
+            "the 45 f_rest coefficients (58 floats per Gaussian); the floor writes those 58 "
             "floats once (fresh tensors, copied). e3nn: `Irreps.D_from_matrix` + `einsum`, "
-            "float32.\n", table, "\n## Peak memory (fresh process per size, ru_maxrss)\n",
+            "float32.\n", table, "\n## Peak memory (fresh process per size; peak RSS from VmHWM)\n",
             "The transform's own memory is its outputs plus one chunk of float64 scratch "
             f"(2 × {CHUNK} values × 8 B = {2 * CHUNK * 8 / 2**20:.1f} MB), whatever N.\n",
-            mem]
+            mem_table]
     if file_rows:
         text += ["\n## Files: `transform_file` (mmap read, chunked, validated, atomic write) "
                  "against reading and writing the same file with plyfile (no change), and "
