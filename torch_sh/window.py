@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -49,6 +48,7 @@ from ._checks import (
     check_same_dtype,
     compute_dtype,
 )
+from ._numerics import gauss_legendre
 from .basis import sh_basis
 from .convolution import clamped_cosine
 
@@ -70,7 +70,14 @@ def window_factors(kind: str, l_max: int, *, width=None, lam=None, dtype=torch.f
                    device=None) -> Tensor:
     """Band factors ``σ_l``, ``l = 0 … l_max``: ``(L+1,)``, or ``(*, L+1)`` for a ``lam``
     tensor ``(*)``. ``kind`` is one of ``"hann"``, ``"lanczos"``, ``"sinc4"`` (with
-    ``width``) or ``"laplacian"`` (with ``lam``); formulas in the module docstring."""
+    ``width``) or ``"laplacian"`` (with ``lam``); formulas in the module docstring.
+
+    Example: Hann of width 4 is ``(1 + cos(πl/4))/2``; the Laplacian ``1/(1 + λ l²(l+1)²)``:
+        >>> window_factors("hann", 3)
+        tensor([1.0000, 0.8536, 0.5000, 0.1464], dtype=torch.float64)
+        >>> window_factors("laplacian", 2, lam=0.01)
+        tensor([1.0000, 0.9615, 0.7353], dtype=torch.float64)
+    """
     check_choice(kind, WINDOWS[:-1], "kind")
     L = check_l_max(l_max)
     check_float_dtype(dtype)
@@ -118,8 +125,7 @@ def _apply(coeffs: Tensor, factors: Tensor, L: int) -> Tensor:
 def _check_grid(L: int, n: int) -> tuple[Tensor, Tensor]:
     """float64 directions ``(P, 3)`` of a Gauss–Legendre (n) × uniform (2n) grid plus the
     poles, and the basis ``(K, P)`` on them."""
-    x, _ = np.polynomial.legendre.leggauss(n)
-    t = torch.from_numpy(x)
+    t = torch.tensor(gauss_legendre(n)[0])
     phi = 2 * math.pi * (torch.arange(2 * n, dtype=torch.float64) + 0.5) / (2 * n)
     st = torch.sqrt(1 - t * t)[:, None]
     d = torch.stack(torch.broadcast_tensors(st * torch.cos(phi), st * torch.sin(phi),
@@ -181,6 +187,13 @@ def dering_lambda(coeffs: Tensor, target: str = "irradiance", n_check: int | Non
     ValueError at once for NaN or inf coefficients, and for a map with a channel whose
     mean ``c_00`` is < 0, or = 0 while the channel is not identically zero (of the
     target): it is negative somewhere for every λ, so no window fixes it.
+
+    Example: a point light at +z truncated at ``l_max = 4`` rings negative; ``λ ≈ 0.32``
+    is the weakest Laplacian window that removes it:
+
+        >>> c = sh_basis(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 4)[None]  # (1, 25)
+        >>> round(float(dering_lambda(c, target="radiance")), 2)
+        0.32
     """
     return _dering_lambda(coeffs, target, n_check, iters).to(coeffs.dtype)
 
@@ -258,6 +271,15 @@ def window(coeffs: Tensor, kind: str, *, width=None, lam=None, target: str = "ir
     a ``(*)`` tensor, one per map), ``target`` / ``n_check`` (auto: see
     :func:`dering_lambda`). Differentiable w.r.t. ``coeffs`` (and a tensor ``lam``); for
     ``"auto"`` the found ``λ`` is held constant.
+
+    Example: the point light at +z truncated at ``l_max = 4`` dips to −0.30 (its peak is
+    ``25/(4π) = 1.99``); Hann leaves −0.03 and ``"auto"`` nothing below 0 (3 decimals):
+
+        >>> from torch_sh.projection import render_latlong
+        >>> c = sh_basis(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 4)[None]  # (1, 25)
+        >>> def lowest(c): return round(float(render_latlong(c, 32, 64).min()), 3)
+        >>> lowest(c), lowest(window(c, "hann")), lowest(window(c, "auto", target="radiance"))
+        (-0.302, -0.031, 0.0)
     """
     L = check_coeffs(coeffs)
     check_choice(kind, WINDOWS, "kind")
