@@ -524,3 +524,23 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, capsys, args, match):
     err = capsys.readouterr().err
     assert code == 2 and match in err and len(err.strip().splitlines()) == 1, err
     assert out.read_bytes() == b"keep" if "--overwrite" in match else not out.exists()
+
+
+@pytest.mark.parametrize("fmt", ["binary_big_endian", "ascii"])
+def test_other_formats_are_kept(tmp_path, fmt):
+    """Big-endian and ASCII files: the format is kept and both paths agree."""
+    data = graphdeco_table(30, 1, seed=60)
+    el = plyfile.PlyElement.describe(data, "vertex")
+    src = tmp_path / "a.ply"
+    plyfile.PlyData([el], text=fmt == "ascii", byte_order=">").write(str(src))
+    R = random_rotation(61)
+    transform_file(src, tmp_path / "f.ply", R, scale=2.0)
+    write_ply(tmp_path / "m.ply", transform(read_ply(src), R, scale=2.0))
+    assert (tmp_path / "f.ply").read_bytes() == (tmp_path / "m.ply").read_bytes()
+    assert f"format {fmt} 1.0" in (tmp_path / "f.ply").read_bytes()[:200].decode("latin-1")
+    out = _table(tmp_path / "f.ply")
+    expected = 2.0 * np.stack([data["x"], data["y"], data["z"]], 1).astype(np.float64) @ \
+        R.numpy().T
+    np.testing.assert_allclose(np.stack([out["x"], out["y"], out["z"]], 1), expected, rtol=0,
+                               atol=1e-5)
+    assert out["opacity"].tobytes() == data["opacity"].astype(out["opacity"].dtype).tobytes()

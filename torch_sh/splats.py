@@ -17,8 +17,8 @@ world-space direction ``d`` from the camera centre to the mean, which the transf
 into ``R d``, so every band is rotated by the real Wigner-D block of the same ``R``
 (:func:`torch_sh.rotation.rotation_matrices`, sign-conjugated to the 3DGS Condon–Shortley
 basis, see :func:`torch_sh.conventions.from_3dgs`): ``colour'(R d) = colour(d)``. The DC
-term and opacities do not change. Everything is computed in float64 and rounded once to the
-stored dtype.
+term and opacities do not change. Everything is computed in float64 (by default) and
+rounded once to the stored dtype.
 """
 
 from __future__ import annotations
@@ -187,7 +187,9 @@ def _put(out: np.ndarray, fields: tuple[str, ...], values: np.ndarray) -> None:
 
 
 def read_ply(path) -> Splats:
-    """Read a 3DGS PLY into :class:`Splats` (tensors in the file's float dtype, CPU).
+    """Read a 3DGS PLY into :class:`Splats` (tensors in the file's float dtype, CPU, stored
+    batch last: each ``(N, k)`` tensor is a transposed ``(k, N)`` buffer, the layout
+    :func:`transform` reads fastest).
 
     The file is memory-mapped where plyfile can (binary, no list properties in ``vertex``);
     ``Splats.ply`` keeps it for :func:`write_ply`. ValueError for a file without means or SH
