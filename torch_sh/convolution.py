@@ -73,6 +73,7 @@ from ._checks import (
     compute_dtype,
     l_max_of,
 )
+from ._numerics import gauss_legendre
 
 __all__ = ["clamped_cosine", "phong_lobe", "vmf_lobe", "zonal_convolve", "irradiance",
            "irradiance_matrix", "IRRADIANCE_WINDOWS", "RH_CONSTANTS"]
@@ -122,6 +123,10 @@ def clamped_cosine(l_max: int, dtype: torch.dtype = torch.float64, device=None) 
     odd ``l > 1`` and, for even ``l ≥ 2``,
     ``A_l = 2π (−1)^{l/2−1} / ((l+2)(l−1)) · l! / (2^l ((l/2)!)²)``
     (``A_2 = π/4``, ``A_4 = −π/24``, ``A_6 = π/64``).
+
+    Example: ``π, 2π/3, π/4, 0, −π/24``:
+        >>> clamped_cosine(4)
+        tensor([ 3.1416,  2.0944,  0.7854,  0.0000, -0.1309], dtype=torch.float64)
     """
     return _out(_clamped_cosine_table(check_l_max(l_max)), dtype, device)
 
@@ -148,6 +153,14 @@ def phong_lobe(exponent: float, l_max: int, dtype: torch.dtype = torch.float64,
 
     Convention: ``λ_l`` normalisation (module docstring). The lobe is the prefilter of
     the normalised Phong BRDF ``(s+2)/(2π) cosˢ`` without its ``cos θ_i`` factor.
+
+    Example: ``λ_0 = 1`` (the mean is kept) and the bands fall off slowly for ``s = 20``;
+    ``s = 1`` is the clamped cosine over π:
+
+        >>> phong_lobe(20.0, 3)
+        tensor([1.0000, 0.9545, 0.8696, 0.7557], dtype=torch.float64)
+        >>> bool(torch.allclose(phong_lobe(1.0, 4), clamped_cosine(4) / math.pi))
+        True
     """
     return _out(_phong_table(check_real(exponent, "exponent"), check_l_max(l_max)), dtype, device)
 
@@ -209,6 +222,14 @@ def vmf_lobe(kappa: float, l_max: int, dtype: torch.dtype = torch.float64,
     half-integer Bessel functions (a few terms each); otherwise the backward recurrence of
     the ratios (``l_max + 30 + 10√κ`` steps, so at most ``≈ 8 l_max`` there). Both agree
     to ~1e-15 where both apply (tested).
+
+    Example: at ``κ = 100`` the bands are close to ``exp(−l(l+1)/200) = 1, 0.990, 0.970,
+    0.942``; ``κ = 0`` keeps only the mean:
+
+        >>> vmf_lobe(100.0, 3)
+        tensor([1.0000, 0.9900, 0.9703, 0.9415], dtype=torch.float64)
+        >>> vmf_lobe(0.0, 2)
+        tensor([1., 0., 0.], dtype=torch.float64)
     """
     return _out(_vmf_table(check_real(kappa, "kappa"), check_l_max(l_max)), dtype, device)
 
@@ -239,6 +260,13 @@ def zonal_convolve(coeffs: Tensor, kernel: Tensor, normalization: str = "eigenva
 
     ``coeffs`` and ``kernel`` share one dtype (TypeError otherwise); float16 / bfloat16
     are computed in float32. Differentiable w.r.t. both ``coeffs`` and ``kernel``.
+
+    Example: a normalised lobe (``λ_0 = 1``) blurs the lighting and keeps its mean ``c_00``:
+        >>> from torch_sh.scenes import random_bandlimited
+        >>> c = random_bandlimited(2)  # (C=3, K=9)
+        >>> blurred = zonal_convolve(c, vmf_lobe(10.0, 2))
+        >>> blurred.shape, bool(torch.equal(blurred[:, 0], c[:, 0]))
+        (torch.Size([3, 9]), True)
     """
     L = check_coeffs(coeffs)
     check_float_tensor(kernel, "kernel")
@@ -270,10 +298,9 @@ def _scale_bands(coeffs: Tensor, k: Tensor, L: int) -> Tensor:
 @lru_cache(maxsize=64)
 def _nonnegative_table(l_max: int) -> tuple:
     """λ_l of the kernel ∝ (1 + t)^L scaled to λ_0 = π, by exact Gauss–Legendre."""
-    import numpy as np
-    t, w = np.polynomial.legendre.leggauss(l_max + 2)
+    t, w = gauss_legendre(l_max + 2)
     h = (1.0 + t) ** l_max
-    P = [np.ones_like(t), t]
+    P = [t * 0 + 1, t]
     for l in range(1, l_max):
         P.append(((2 * l + 1) * t * P[l] - l * P[l - 1]) / (l + 1))
     lam = [float((w * h * P[l]).sum()) for l in range(l_max + 1)]
@@ -312,6 +339,14 @@ def irradiance(coeffs: Tensor, l_max: int | None = 2, window=None) -> Tensor:
             response to any non-negative radiance is non-negative (a sum of non-negative
             lobes), at the price of more blur than the clamped cosine: the cure for the
             negative ring of an HDR sun, where clamping only hides it.
+
+    Example: a uniform sky of radiance 1 (``c_00 = √(4π)``) gives ``E = π`` at every normal:
+        >>> from torch_sh.basis import sh_eval
+        >>> L = torch.zeros(1, 9, dtype=torch.float64)
+        >>> L[0, 0] = math.sqrt(4 * math.pi)
+        >>> E = irradiance(L)  # (C=1, 9)
+        >>> sh_eval(E, torch.randn(4, 3, dtype=torch.float64)).flatten()
+        tensor([3.1416, 3.1416, 3.1416, 3.1416], dtype=torch.float64)
     """
     L_in = check_coeffs(coeffs)
     L = L_in if l_max is None else check_l_max(l_max)
@@ -351,6 +386,17 @@ def irradiance_matrix(coeffs9: Tensor, window=None) -> Tensor:
     ``M`` is symmetric. ``K = 1`` or ``4`` is accepted (the missing bands are zero);
     ``window`` as in :func:`irradiance`. Higher orders have no 4×4 form: use
     :func:`irradiance` and :func:`torch_sh.basis.sh_eval`.
+
+    Example: ``nᵀ M n`` at unit normals equals the 9-term irradiance evaluated there:
+        >>> from torch_sh.basis import sh_eval
+        >>> from torch_sh.scenes import random_bandlimited
+        >>> c = random_bandlimited(2)  # (C=3, 9) radiance SH
+        >>> M = irradiance_matrix(c)  # (3, 4, 4)
+        >>> n = torch.nn.functional.normalize(torch.randn(5, 3, dtype=torch.float64), dim=-1)
+        >>> nh = torch.cat([n, torch.ones(5, 1, dtype=torch.float64)], -1)  # (x, y, z, 1)
+        >>> E = torch.einsum("pi,cij,pj->pc", nh, M, nh)  # (5, 3)
+        >>> bool(torch.allclose(E, sh_eval(irradiance(c), n)))
+        True
     """
     check_coeffs(coeffs9, "coeffs9")
     K = coeffs9.shape[-1]
