@@ -48,14 +48,15 @@ def test_docstring_examples(name, tmp_path, monkeypatch):
     torch.manual_seed(0)
     result = doctest.testmod(mod, optionflags=FLAGS, report=False)
     assert result.failed == 0, f"{result.failed} of {result.attempted} examples of {name} failed"
+    if PENDING.get(name, set()) is not None and _own_public(mod):
+        assert result.attempted > 0, f"{name} has public names but no example ran"
 
 
 def _own_public(mod):
     """(name, object) of the functions and classes in ``mod.__all__`` defined in ``mod``."""
-    for n in getattr(mod, "__all__", []):
-        obj = getattr(mod, n)
-        if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == mod.__name__:
-            yield n, obj
+    objs = [(n, getattr(mod, n)) for n in getattr(mod, "__all__", [])]
+    return [(n, obj) for n, obj in objs
+            if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == mod.__name__]
 
 
 @pytest.mark.parametrize("name", [m for m in MODULES if PENDING.get(m, set()) is not None])

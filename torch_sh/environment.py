@@ -71,7 +71,13 @@ def _guess_layout(image: Tensor) -> str:
 
 def latlong_coords(dirs: Tensor) -> tuple[Tensor, Tensor]:
     """``(*, 3) → θ, φ`` ``(*)`` with ``φ ∈ [0, 2π)``; finite gradients everywhere (at the
-    poles, where φ is undefined, its gradient is 0)."""
+    poles, where φ is undefined, its gradient is 0).
+
+    Example: +z is θ = 0, −y is θ = π/2, φ = 3π/2 (angles printed in units of π):
+        >>> theta, phi = latlong_coords(torch.tensor([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]))
+        >>> theta / math.pi, phi / math.pi
+        (tensor([0.0000, 0.5000]), tensor([0.0000, 1.5000]))
+    """
     x, y, z = dirs.unbind(-1)
     rho2 = x * x + y * y
     ok = rho2 > 1e-30
@@ -141,7 +147,14 @@ def _sample_layout(image: Tensor, layout: str, dirs: Tensor) -> Tensor:
 
 def to_latlong(image: Tensor, layout: str, H: int) -> Tensor:
     """Resample a map of any layout onto a lat-long grid ``(B, C, H, 2H)`` (bilinear at
-    the lat-long texel centres; the identity for a lat-long map of that size)."""
+    the lat-long texel centres; the identity for a lat-long map of that size).
+
+    Example: a uniform 8×8 angular probe becomes a uniform 4×8 lat-long map:
+        >>> probe = torch.ones(1, 3, 8, 8, dtype=torch.float64)  # (B, C, S, S)
+        >>> ll = to_latlong(probe, "angular", 4)
+        >>> ll.shape, bool(torch.allclose(ll, torch.ones_like(ll)))
+        (torch.Size([1, 3, 4, 8]), True)
+    """
     if layout == "latlong" and image.shape[-2] == H:
         return image
     d = latlong_directions(H, 2 * H, dtype=image.dtype, device=image.device).reshape(-1, 3)
@@ -152,7 +165,12 @@ def to_latlong(image: Tensor, layout: str, H: int) -> Tensor:
 # ----------------------------------------------------------------------------- prefilter
 def ggx_prefilter_weight(cos_rl: Tensor, alpha: float) -> Tensor:
     """Karis's ``n = v = r`` prefilter weight ``D(h) max(r·l, 0)`` as a function of
-    ``cos_rl = r·l``: ``r·h = √((1 + r·l)/2)``, ``D = α²/(π ((r·h)²(α² − 1) + 1)²)``."""
+    ``cos_rl = r·l``: ``r·h = √((1 + r·l)/2)``, ``D = α²/(π ((r·h)²(α² − 1) + 1)²)``.
+
+    Example: the peak at ``l = r`` is ``1/(π α²) = 1.2732`` for ``α = 0.5``; 0 behind:
+        >>> ggx_prefilter_weight(torch.tensor([1.0, 0.5, 0.0, -0.5], dtype=torch.float64), 0.5)
+        tensor([1.2732, 0.2079, 0.0000, 0.0000], dtype=torch.float64)
+    """
     a2 = alpha * alpha
     c2 = (1 + cos_rl) / 2  # (r·h)²
     return a2 / (math.pi * (c2 * (a2 - 1) + 1) ** 2) * cos_rl.clamp_min(0)
@@ -263,6 +281,22 @@ class PrefilteredChain:
     levels linearly in ``α`` below ``α_1`` and in ``log α`` above (one-sided at the ends,
     so the gradient w.r.t. roughness is the end segment's slope). ``alphas`` ``(n,)``
     float64; ``levels`` a list of ``(B, C, H_j, W_j + 2)`` φ-padded maps.
+
+    Args:
+        latlong: ``(B, C, H, 2H)`` lat-long map, linear radiance.
+        kernel: ``"ggx"`` (Karis's lobe) or ``"phong"`` (a compact lobe of equal width).
+
+    Example: a sky of radiance 1 above the horizon, 0 below; the weight is clamped to the
+    lobe's hemisphere, so at +z every roughness sees sky only, and at the horizon (+x) half:
+
+        >>> sky = torch.zeros(1, 1, 16, 32, dtype=torch.float64)
+        >>> sky[..., :8, :] = 1
+        >>> chain = PrefilteredChain(sky)
+        >>> d = torch.tensor([[0.0, 0.0, 1.0], [1, 0, 0], [1, 0, 0]], dtype=torch.float64)
+        >>> chain.sample(d, torch.tensor([1.0, 0.0, 1.0], dtype=torch.float64))  # (B, N, C)
+        tensor([[[1.0000],
+                 [0.5000],
+                 [0.5000]]], dtype=torch.float64)
     """
 
     def __init__(self, latlong: Tensor, kernel: str = "ggx"):
@@ -352,14 +386,16 @@ class Environment:
             map's own — lat-long ``H``, angular ``S/2``, cube ``2S`` — rounded down to a
             multiple of 8, at most 512).
 
-    Example:
+    Example: a uniform sky of radiance 1 has ``c_00 = √(4π) = 3.5449``, and every
+    prefiltered level (a normalised lobe) still reads 1:
+
         >>> import torch, torch_sh
-        >>> env = torch_sh.Environment(torch.ones(3, 16, 32))
-        >>> env.sh(2).shape
-        torch.Size([1, 3, 9])
-        >>> round(float(env.chain().sample(torch.tensor([[0., 0., 1.]]),
-        ...                                torch.tensor([0.3]))[0, 0, 0]), 6)
-        1.0
+        >>> env = torch_sh.Environment(torch.ones(3, 16, 32, dtype=torch.float64))
+        >>> env.sh(2).shape, round(float(env.sh(2)[0, 0, 0]), 4)  # (B, C, K)
+        (torch.Size([1, 3, 9]), 3.5449)
+        >>> up = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+        >>> env.chain().sample(up, torch.tensor([0.3], dtype=torch.float64))  # (B, N, C)
+        tensor([[[1., 1., 1.]]], dtype=torch.float64)
     """
 
     def __init__(self, image: Tensor, layout: str | None = None, *,
