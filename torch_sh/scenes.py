@@ -30,6 +30,14 @@ def sky_radiance(dirs: Tensor, sun_dir=SKY_SUN_DIR, sun_intensity: float = 2e4,
     A blue sky brightening toward the horizon, a brown ground below it (z < 0, blended over
     a few degrees) and a sun: a von Mises–Fisher lobe ``I·exp(κ(ω·s − 1))`` (κ = 4000,
     about 1.3° wide) whose peak is ``sun_intensity`` — 10⁴…10⁵ × the sky, the HDR hard case.
+
+    Example: the sun's centre (RGB ``2e4 · (1, 0.9, 0.75)`` plus the sky) and the ground
+    straight down:
+
+        >>> d = torch.tensor([SKY_SUN_DIR, (0.0, 0.0, -1.0)], dtype=torch.float64)
+        >>> sky_radiance(d)
+        tensor([[2.0000e+04, 1.8001e+04, 1.5001e+04],
+                [1.8000e-01, 1.4000e-01, 1.0000e-01]], dtype=torch.float64)
     """
     z = dirs[..., 2:3]
     sky = torch.tensor([0.25, 0.45, 0.9], dtype=dirs.dtype, device=dirs.device)
@@ -47,7 +55,15 @@ def sky_radiance(dirs: Tensor, sun_dir=SKY_SUN_DIR, sun_intensity: float = 2e4,
 
 
 def procedural_sky(H: int = 64, W: int = 128, dtype=torch.float32, **kwargs) -> Tensor:
-    """The procedural sky as a lat-long map ``(3, H, W)`` (see :func:`sky_radiance`)."""
+    """The procedural sky as a lat-long map ``(3, H, W)`` (see :func:`sky_radiance`).
+
+    Example: all radiance is positive; a 22°-pixel map misses the ~1° sun (peak 2·10⁴),
+    so its brightest pixel, the sun's tail, is only 23:
+
+        >>> sky = procedural_sky(8, 16, dtype=torch.float64)
+        >>> sky.shape, bool((sky > 0).all()), round(float(sky.max()))
+        (torch.Size([3, 8, 16]), True, 23)
+    """
     if H < 1 or W != 2 * H:
         raise ValueError(f"a lat-long map needs W == 2H >= 2, got H={H}, W={W}")
     d = latlong_directions(H, W, torch.float64)
@@ -57,7 +73,13 @@ def procedural_sky(H: int = 64, W: int = 128, dtype=torch.float32, **kwargs) -> 
 def random_bandlimited(l_max: int, channels: int = 3, seed: int = 0,
                        dtype=torch.float64) -> Tensor:
     """Random SH coefficients ``(channels, K)`` with a decaying spectrum (band l scaled by
-    1/(1+l)) and a positive DC term — a band-limited test environment."""
+    1/(1+l)) and a positive DC term — a band-limited test environment.
+
+    Example: the same seed gives the same coefficients; ``c_00 ≥ 3`` in every channel:
+        >>> c = random_bandlimited(2)
+        >>> c.shape, bool(torch.equal(c, random_bandlimited(2))), bool((c[:, 0] >= 3).all())
+        (torch.Size([3, 9]), True, True)
+    """
     g = torch.Generator().manual_seed(seed)
     ls = torch.tensor([l for l in range(l_max + 1) for _ in range(2 * l + 1)],
                       dtype=torch.float64)
@@ -82,6 +104,13 @@ def sphere_scene(H: int = 96, W: int = 160, dtype=torch.float32) -> dict[str, Te
     Returns ``(1, C, H, W)`` tensors: ``normal`` (3, unit, analytic), ``albedo`` (3),
     ``specular`` (3), ``roughness`` (1), ``material`` (1, int64 ids of :data:`MATERIALS`),
     ``view`` (3, from the surface toward the eye), ``position`` (3) and ``mask`` (1, bool).
+
+    Example (material −1 marks the background, where ``mask`` is False):
+        >>> s = sphere_scene(12, 20)
+        >>> sorted(s)
+        ['albedo', 'mask', 'material', 'normal', 'position', 'roughness', 'specular', 'view']
+        >>> s["normal"].shape, torch.unique(s["material"]).tolist()
+        (torch.Size([1, 3, 12, 20]), [-1, 0, 1, 2, 3])
     """
     f64 = torch.float64
     eye = torch.tensor([0.0, -6.0, 1.6], dtype=f64)
