@@ -31,6 +31,17 @@ class GBuffer:
     ``position`` ``(B, 3, H, W)``; ``tangent`` ``(B, 3 or 4, H, W)``. A missing field means
     "this effect is absent" (no albedo → no diffuse term), not zeros to be computed.
     All present fields share B, H and W.
+
+    Example: a 2×4 patch facing up with a grey albedo; fields must agree in (B, H, W):
+        >>> n = torch.zeros(1, 3, 2, 4, dtype=torch.float64)
+        >>> n[:, 2] = 1
+        >>> g = GBuffer(normal=n, albedo=torch.full((1, 3, 2, 4), 0.5, dtype=torch.float64))
+        >>> g.batch, g.size
+        (1, (2, 4))
+        >>> GBuffer(normal=n, albedo=torch.ones(1, 3, 2, 5, dtype=torch.float64))
+        Traceback (most recent call last):
+        ...
+        ValueError: GBuffer fields must share (B, H, W): normal has (1, 2, 4), albedo has (1, 2, 5)
     """
 
     normal: Tensor | None = None
@@ -113,6 +124,13 @@ def normals_from_depth(depth: Tensor, camera_matrix: Tensor, cam_to_light: Tenso
     columns are the camera's x (right), y (down), z (forward) axes in the lighting frame
     (``None``: the lighting frame is the camera frame). Zero-depth pixels are not masked:
     give the G-buffer a mask.
+
+    Example: a wall at constant depth 2 faces the camera, ``n = (0, 0, −1)`` in camera axes:
+        >>> depth = torch.full((1, 1, 4, 4), 2.0, dtype=torch.float64)
+        >>> K = torch.tensor([[[2.0, 0, 2], [0, 2.0, 2], [0, 0, 1]]], dtype=torch.float64)
+        >>> n = normals_from_depth(depth, K)  # (B, 3, H, W)
+        >>> n.shape, n[0, 2].unique().tolist()
+        (torch.Size([1, 3, 4, 4]), [-1.0])
     """
     from kornia.geometry.depth import depth_to_normals
 
