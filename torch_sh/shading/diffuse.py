@@ -316,6 +316,16 @@ def shade_diffuse(normals: Tensor, albedo: Tensor, coeffs: Tensor, mask: Tensor 
     ``normals``, ``albedo`` and ``coeffs`` share one dtype; float16/bfloat16 are computed
     in float32 and returned in their dtype. Differentiable w.r.t. ``normals``, ``albedo``
     and ``coeffs`` (first and second order).
+
+    Example: under a uniform sky of radiance 1 (``c_00 = √(4π)``) every normal receives
+    ``E = π``, so the outgoing radiance ``albedo/π · E`` is the albedo itself:
+
+        >>> L = torch.zeros(1, 3, 9, dtype=torch.float64)  # (B_light, C, K)
+        >>> L[..., 0] = math.sqrt(4 * math.pi)
+        >>> n = torch.randn(2, 3, 4, 4, dtype=torch.float64)  # any normals, (B, 3, H, W)
+        >>> out = shade_diffuse(n, torch.full((2, 3, 4, 4), 0.5, dtype=torch.float64), L)
+        >>> out.shape, bool(torch.allclose(out, torch.full_like(out, 0.5)))
+        (torch.Size([2, 3, 4, 4]), True)
     """
     _check_image(normals, "normals", 3)
     _check_image(albedo, "albedo")
