@@ -115,7 +115,7 @@ def test_fast_path_equals_reference(L, dtype):
 def test_chunking_boundaries(monkeypatch):
     import torch_sh.basis as basis
 
-    monkeypatch.setattr(basis, "_CHUNK_ELEMENTS", 16 * 256)  # many small chunks
+    monkeypatch.setattr(basis, "CHUNK_ELEMENTS", 16 * 256)  # many small chunks
     d = random_dirs(1234, seed=6)
     torch.testing.assert_close(sh_basis(d, 3), _solid_reference(d, 3), rtol=0, atol=1e-14)
 
@@ -156,7 +156,7 @@ def test_analytic_chunked_backward_equals_autograd_of_reference(monkeypatch, L):
     import torch_sh.basis as basis
 
     K = (L + 1) ** 2
-    monkeypatch.setattr(basis, "_CHUNK_ELEMENTS", K * 300)
+    monkeypatch.setattr(basis, "CHUNK_ELEMENTS", K * 300)
     d = (random_dirs(1000, seed=9) * 1.1).requires_grad_()
     g = torch.randn(1000, K, dtype=torch.float64)
     (fast,) = torch.autograd.grad(sh_basis(d, L, normalize=False), d, g)
@@ -422,3 +422,18 @@ def test_float32_beyond_its_range_is_computed_in_float64():
     torch.testing.assert_close(Y, sh_basis(d.float().double(), 200).float(), rtol=0, atol=0)
     Y[:, -401:].sum().backward()
     assert torch.isfinite(x.grad).all()
+
+
+def test_band_index_values_and_cache_bounded_by_bytes(monkeypatch):
+    """One home for the band of each flat index (window, convolution, conventions use it);
+    its (K,) tensors are held in a byte-bounded cache (issue 11 items 15, 25)."""
+    from torch_sh.basis import _band_index, band_index, index_lm
+
+    assert band_index(5).tolist() == [index_lm(i)[0] for i in range(36)]
+    monkeypatch.setattr(_band_index, "max_bytes", 64 << 10)
+    _band_index.cache_clear()
+    for L in range(0, 80, 4):
+        assert band_index(L).shape == ((L + 1) ** 2,)
+        assert _band_index.nbytes() <= 64 << 10
+    assert 0 < _band_index.cache_info().entries < 20
+    _band_index.cache_clear()

@@ -419,16 +419,3 @@ def test_irradiance_window_type_message():
     """Item 23: a list window was reported as 'must be a torch.Tensor' only."""
     with pytest.raises(TypeError, match=r"window must be None, one of \['nonnegative'\] or"):
         irradiance(torch.randn(3, 9, dtype=F64), window=[1.0, 1.0, 1.0])
-
-
-def test_band_index_cache_bounded_by_bytes(monkeypatch):
-    """Item 15: the (K,) band-index tensors are held in a byte-bounded cache."""
-    from torch_sh.convolution import _band_index
-
-    monkeypatch.setattr(_band_index, "max_bytes", 64 << 10)
-    _band_index.cache_clear()
-    for L in range(0, 80, 4):
-        assert _band_index(L).shape == ((L + 1) ** 2,)
-        assert _band_index.nbytes() <= 64 << 10
-    assert 0 < _band_index.cache_info().entries < 20
-    _band_index.cache_clear()

@@ -158,7 +158,7 @@ def test_chunked_paths_equal_cached(monkeypatch):
     ref = (project_latlong(env, 5), project_cubemap(cube, 5), project_angular(ang, 5))
     monkeypatch.setattr(P, "_FFT_CHUNK", 20 * 3 * 3)       # 3 rows per FFT block
     monkeypatch.setattr(P, "_TABLE_BUDGET", 0)             # no cached table
-    monkeypatch.setattr(P, "_CHUNK_ELEMENTS", 7 * 36)      # 256-pixel blocks
+    monkeypatch.setattr(P, "CHUNK_ELEMENTS", 7 * 36)      # 256-pixel blocks
     P._pixel_table.cache_clear()
     try:
         got = (project_latlong(env, 5), project_cubemap(cube, 5), project_angular(ang, 5))

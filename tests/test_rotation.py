@@ -247,7 +247,7 @@ def test_million_rotations_at_l4():
 def test_chunk_boundaries(monkeypatch):
     import torch_sh.rotation as rotation
 
-    monkeypatch.setitem(rotation._CHUNK_ELEMENTS, "cpu", 3 * 9 * 11 * 70)   # ~70 per chunk
+    monkeypatch.setitem(rotation._BLOCK_ELEMENTS, "cpu", 3 * 9 * 11 * 70)   # ~70 per chunk
     R = random_rotations(333, seed=22)
     c = torch.randn(1, 2, 36, dtype=F64)
     small = rotation_matrices(R, 5)
@@ -255,7 +255,7 @@ def test_chunk_boundaries(monkeypatch):
     ref = rotation_matrices(R, 5)
     for a, b in zip(small, ref):
         assert torch.equal(a, b)
-    monkeypatch.setitem(rotation._CHUNK_ELEMENTS, "cpu", 3 * 9 * 11 * 70)
+    monkeypatch.setitem(rotation._BLOCK_ELEMENTS, "cpu", 3 * 9 * 11 * 70)
     torch.testing.assert_close(rotate(c, R), apply_blocks(c, ref), rtol=0, atol=1e-14)
 
 

@@ -46,15 +46,15 @@ from ._checks import (
     compute_dtype,
     flatten_batch,
 )
+from ._numerics import CHUNK_ELEMENTS
 
-__all__ = ["num_coeffs", "lm_index", "index_lm", "normalize_dirs", "sh_basis", "sh_eval",
-           "SphericalHarmonics"]
+__all__ = ["num_coeffs", "lm_index", "index_lm", "band_index", "normalize_dirs", "sh_basis",
+           "sh_eval", "SphericalHarmonics"]
 
 Y00 = 0.5 / math.sqrt(math.pi)
 # Scratch of the chunked kernels: a (K, n) block of this many elements (~8 MB in float32)
 # stays cache-friendly; n is at least _MIN_CHUNK directions (rows of a high band are
 # long anyway) and never more than the call has.
-_CHUNK_ELEMENTS = 1 << 21
 _MIN_CHUNK = 64
 #: Bytes one :func:`sh_basis` call may allocate (result, scratch and, with autograd, the
 #: backward's scratch), checked before anything is allocated: above it, MemoryError.
@@ -106,6 +106,24 @@ def index_lm(i: int) -> tuple[int, int]:
     i = check_l_max(i, "i")
     l = math.isqrt(i)
     return l, i - l * (l + 1)
+
+
+@byte_lru_cache(16 << 20)
+def _band_index(l_max: int, device: torch.device) -> Tensor:
+    return torch.repeat_interleave(torch.arange(l_max + 1, device=device),
+                                   2 * torch.arange(l_max + 1, device=device) + 1)
+
+
+def band_index(l_max: int, device=None) -> Tensor:
+    """The band ``l`` of every flat coefficient index ``(K,)`` int64, ``K = (l_max+1)²``:
+    per-band factors ``f (L+1,)`` apply as ``coeffs * f[band_index(L)]``. Cached; the
+    returned tensor is shared, do not modify it in place.
+
+    Example:
+        >>> band_index(2).tolist()
+        [0, 1, 1, 1, 2, 2, 2, 2, 2]
+    """
+    return _band_index(check_l_max(l_max), torch.device("cpu" if device is None else device))
 
 
 # ----------------------------------------------------------------------------- tables
@@ -270,7 +288,7 @@ def _legendre_rows(z: Tensor, r2: Tensor, L: int, buf: Tensor, phase: Tensor | N
 
 
 def _chunks(N: int, K: int):
-    chunk = min(N, max(_MIN_CHUNK, _CHUNK_ELEMENTS // K))
+    chunk = min(N, max(_MIN_CHUNK, CHUNK_ELEMENTS // K))
     return chunk, [(i0, min(chunk, N - i0)) for i0 in range(0, N, chunk)]
 
 

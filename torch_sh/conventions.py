@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_choice, check_coeffs, check_dirs, check_float_tensor, l_max_of
+from .basis import band_index
 
 __all__ = ["condon_shortley_sign", "to_condon_shortley", "from_condon_shortley",
            "E3NN_FROM_TORCH_SH", "dirs_to_e3nn", "dirs_from_e3nn", "rotation_to_e3nn",
@@ -39,9 +40,8 @@ E3NN_FROM_TORCH_SH = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 
 
 
 def _band_m(l_max: int) -> tuple[list[int], list[int]]:
-    ls = [l for l in range(l_max + 1) for _ in range(2 * l + 1)]
-    ms = [m for l in range(l_max + 1) for m in range(-l, l + 1)]
-    return ls, ms
+    ls = band_index(l_max).tolist()
+    return ls, [i - l * l - l for i, l in enumerate(ls)]
 
 
 def condon_shortley_sign(l_max: int, dtype=torch.float64, device=None) -> Tensor:

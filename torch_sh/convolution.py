@@ -61,7 +61,6 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from ._cache import byte_lru_cache
 from ._checks import (
     check_choice,
     check_coeffs,
@@ -74,6 +73,7 @@ from ._checks import (
     l_max_of,
 )
 from ._numerics import gauss_legendre
+from .basis import band_index
 
 __all__ = ["clamped_cosine", "phong_lobe", "vmf_lobe", "zonal_convolve", "irradiance",
            "irradiance_matrix", "IRRADIANCE_WINDOWS", "RH_CONSTANTS"]
@@ -234,11 +234,6 @@ def vmf_lobe(kappa: float, l_max: int, dtype: torch.dtype = torch.float64,
     return _out(_vmf_table(check_real(kappa, "kappa"), check_l_max(l_max)), dtype, device)
 
 
-@byte_lru_cache(64 << 20)
-def _band_index(l_max: int) -> Tensor:
-    return torch.tensor([l for l in range(l_max + 1) for _ in range(2 * l + 1)])
-
-
 @lru_cache(maxsize=64)
 def _zonal_scale(l_max: int) -> tuple:
     return tuple(math.sqrt(4.0 * math.pi / (2 * l + 1)) for l in range(l_max + 1))
@@ -290,7 +285,7 @@ def zonal_convolve(coeffs: Tensor, kernel: Tensor, normalization: str = "eigenva
 def _scale_bands(coeffs: Tensor, k: Tensor, L: int) -> Tensor:
     """``coeffs (*, K) · k[..., l(i)]`` in the compute dtype, returned in coeffs' dtype."""
     cdt = compute_dtype(coeffs.dtype)
-    out = coeffs.to(cdt) * k[..., _band_index(L).to(k.device)].to(cdt)
+    out = coeffs.to(cdt) * k[..., band_index(L, k.device)].to(cdt)
     return out.to(coeffs.dtype)
 
 

@@ -69,6 +69,7 @@ from torch import Tensor, nn
 
 from ._cache import byte_lru_cache
 from ._checks import check_coeffs, check_dirs, check_float_tensor, check_l_max, l_max_of
+from ._numerics import CHUNK_ELEMENTS
 from .basis import sh_basis
 
 __all__ = ["rotation_matrices", "rotate", "apply_blocks", "blocks_to_dense", "rotate_z",
@@ -80,8 +81,8 @@ __all__ = ["rotation_matrices", "rotate", "apply_blocks", "blocks_to_dense", "ro
 ROTATION_ATOL = 1e-5
 # Scratch budget of one chunk of the recursion (elements of Q_l at l = l_max): large enough
 # that per-op overhead is small, small enough to stay in cache and bound temporary memory.
-_CHUNK_ELEMENTS = {"cpu": 1 << 19}
-_CHUNK_ELEMENTS_DEFAULT = 1 << 24   # accelerators: few, large launches
+_BLOCK_ELEMENTS = {"cpu": CHUNK_ELEMENTS // 4}   # blocks of rotation matrices, by device
+_BLOCK_ELEMENTS_DEFAULT = 8 * CHUNK_ELEMENTS       # accelerators: few, large launches
 # Permutation (x, y, z) → (y, z, x) of band 1: D_1[i, j] = R[p[i], p[j]].
 _P = (1, 2, 0)
 # Bands up to _IR_MAX_L[path] come from the Ivanic–Ruedenberg recursion, higher ones from the
@@ -561,7 +562,7 @@ def _blocks_high(D1: Tensor, l0: int, l_max: int) -> list[Tensor]:
     are row mixings (of the transpose for ``Z(γ)``). Differentiable."""
     alpha, beta, gamma, polar = _euler(D1)
     n, dt, dev = D1.shape[-1], D1.dtype, D1.device
-    budget = _CHUNK_ELEMENTS.get(dev.type, _CHUNK_ELEMENTS_DEFAULT)
+    budget = _BLOCK_ELEMENTS.get(dev.type, _BLOCK_ELEMENTS_DEFAULT)
     grad = _needs_grad(D1)
     out = []
     for l in range(l0, l_max + 1):
@@ -686,7 +687,7 @@ def _chunks(l_max: int, N: int, dtype: torch.dtype, device: torch.device):
     """Yield ``(start, size, work)`` over ``N`` rotations, ``work`` a scratch for
     :func:`_recursion` reused by every chunk."""
     per = max(1, 3 * (2 * l_max - 1) * (2 * l_max + 1))
-    budget = _CHUNK_ELEMENTS.get(torch.device(device).type, _CHUNK_ELEMENTS_DEFAULT)
+    budget = _BLOCK_ELEMENTS.get(torch.device(device).type, _BLOCK_ELEMENTS_DEFAULT)
     chunk = max(64, min(N, budget // per))
     work = torch.empty(_work_size(l_max, chunk), dtype=dtype, device=device)
     for i0 in range(0, N, chunk):

@@ -49,7 +49,7 @@ from ._checks import (
     compute_dtype,
 )
 from ._numerics import gauss_legendre
-from .basis import sh_basis
+from .basis import band_index, sh_basis
 from .convolution import clamped_cosine
 
 __all__ = ["WINDOWS", "window_factors", "window", "dering_lambda"]
@@ -108,14 +108,9 @@ def window_factors(kind: str, l_max: int, *, width=None, lam=None, dtype=torch.f
     return torch.where(x < 1, s, torch.zeros_like(s)).to(dtype)
 
 
-def _band_index(L: int, device) -> Tensor:
-    return torch.repeat_interleave(torch.arange(L + 1, device=device),
-                                   torch.arange(L + 1, device=device) * 2 + 1)
-
-
 def _apply(coeffs: Tensor, factors: Tensor, L: int) -> Tensor:
     cdt = compute_dtype(coeffs.dtype)
-    f = factors.to(cdt)[..., _band_index(L, coeffs.device)]
+    f = factors.to(cdt)[..., band_index(L, coeffs.device)]
     if f.ndim > 1:  # per-map factors (*, K) → (*, 1, K) against (*, C, K)
         f = f[..., None, :]
     return (coeffs.to(cdt) * f).to(coeffs.dtype)
@@ -212,7 +207,7 @@ def _dering_lambda(coeffs: Tensor, target: str, n_check, iters: int) -> Tensor:
     batch = coeffs.shape[:-2]
     c = coeffs.detach().to(torch.float64).reshape(-1, *coeffs.shape[-2:])
     if target == "irradiance":
-        c = c * clamped_cosine(L, device=c.device)[_band_index(L, c.device)]
+        c = c * clamped_cosine(L, device=c.device)[band_index(L, c.device)]
     c00 = c[..., 0]
     hopeless = (c00 < 0) | ((c00 == 0) & (c[..., 1:] != 0).any(-1))      # (B, C)
     if bool(hopeless.any()):
@@ -222,7 +217,7 @@ def _dering_lambda(coeffs: Tensor, target: str, n_check, iters: int) -> Tensor:
                          f"and is not identically zero ({target}): it is negative somewhere "
                          "for every λ, so no window makes it non-negative")
     ll = torch.arange(L + 1, dtype=torch.float64, device=c.device)
-    ll = (ll * (ll + 1))[_band_index(L, c.device)] ** 2
+    ll = (ll * (ll + 1))[band_index(L, c.device)] ** 2
 
     def scaled(lam: Tensor) -> Tensor:
         return c / (1 + lam[:, None, None] * ll)

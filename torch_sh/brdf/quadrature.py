@@ -34,24 +34,18 @@ from __future__ import annotations
 
 import math
 import numbers
-from functools import lru_cache
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
 from .._checks import check_dirs, check_l_max, flatten_batch
+from .._numerics import CHUNK_ELEMENTS, gauss_legendre
 from ..basis import sh_basis
 
 __all__ = ["project_brdf", "default_quadrature"]
 
-_CHUNK_ELEMENTS = 1 << 22  # M·N·K elements per build chunk (32 MB in float64)
 
 
-@lru_cache(maxsize=None)
-def _gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss–Legendre nodes and weights on [−1, 1]."""
-    return np.polynomial.legendre.leggauss(n)
 
 
 
@@ -63,7 +57,7 @@ def _gl_segment(a: Tensor, b: Tensor, n: int, graded: bool = False) -> tuple[Ten
     ends), which turns endpoint singularities ``(y − a)^β`` into ``τ^{2β}``: the ring
     integrals of cut rings behave like ``(y − y*)^{3/2}`` at the horizon breaks.
     """
-    x, w = _gauss_legendre(n)
+    x, w = gauss_legendre(n)
     x = torch.as_tensor(x, dtype=a.dtype, device=a.device)
     w = torch.as_tensor(w, dtype=a.dtype, device=a.device)
     if graded:
@@ -96,7 +90,7 @@ def _power_lobe_segment(a: Tensor, b: Tensor, s: float, n: int, l_max: int,
 
 
 def _polar_legendre01(n: int, dtype, device) -> tuple[Tensor, Tensor]:
-    x, w = _gauss_legendre(n)
+    x, w = gauss_legendre(n)
     return (torch.as_tensor((x + 1) / 2, dtype=dtype, device=device),
             torch.as_tensor(w / 2, dtype=dtype, device=device))
 
@@ -119,7 +113,7 @@ def _rings(e1: Tensor, e2: Tensor, axis: Tensor, c: Tensor, wc: Tensor, q: Tenso
     Gauss–Legendre on the arc. Returns ``d (M, A, B, 3)``, weights ``(M, A, B)`` (``dω``).
     """
     dt, dev = c.dtype, c.device
-    xg, wg = _gauss_legendre(n_az)
+    xg, wg = gauss_legendre(n_az)
     xg, wg = torch.as_tensor(xg, dtype=dt, device=dev), torch.as_tensor(wg, dtype=dt, device=dev)
     xm = (2 * torch.arange(n_az, dtype=dt, device=dev) + 1 - n_az) / n_az
     full = (q <= -1)[..., None]
@@ -222,7 +216,7 @@ def project_brdf(brdf, wo: Tensor, l_max: int, quadrature=None) -> Tensor:
     out = torch.zeros(M, P, K, dtype=torch.float64, device=wo.device)
     up = w64[:, 2] > 0
     idx = up.nonzero().squeeze(1)
-    step = max(1, _CHUNK_ELEMENTS // (N * max(K, 8)))
+    step = max(1, 2 * CHUNK_ELEMENTS // (N * max(K, 8)))  # M·N·K ≤ 32 MB in float64
     for i0 in range(0, idx.numel(), step):
         sel = idx[i0:i0 + step]
         o = w64[sel]

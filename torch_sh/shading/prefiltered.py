@@ -37,6 +37,7 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
+from ..basis import normalize_dirs
 from ..brdf import GGX, BlinnPhong, Phong, project_brdf
 from .sh_specular import local_frames
 
@@ -209,7 +210,7 @@ def _reflect_inputs(normal: Tensor, view: Tensor):
     """Unit n, the view clamped to the horizon, its local frame, ``sin θo, cos θo``."""
     F = local_frames(normal, view)                       # rows t, b, n
     n, t = F[:, 2], F[:, 0]
-    v = view / view.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    v = normalize_dirs(view)
     nv = (n * v).sum(-1)
     cos_o = nv.clamp(_MIN_COS, 1.0)
     vt = v - nv[:, None] * n

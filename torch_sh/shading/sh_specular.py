@@ -30,17 +30,13 @@ import torch
 from torch import Tensor
 
 from .._checks import check_float_tensor
+from ..basis import normalize_dirs
 from ..rotation import rotate_about_z, rotation_matrices
 
 __all__ = ["orthonormal_basis", "local_frames", "rotate_to_world", "specular_coefficients",
            "shade_specular"]
 
 _PARALLEL_EPS = 1e-6  # |tangential part| below this (relative): the frame's x axis is free
-
-
-def _unit(v: Tensor) -> Tensor:
-    n2 = (v * v).sum(-1, keepdim=True)
-    return v / torch.where(n2 > 0, n2, 1).sqrt()
 
 
 def orthonormal_basis(n: Tensor) -> tuple[Tensor, Tensor]:
@@ -72,7 +68,7 @@ def local_frames(normal: Tensor, view: Tensor | None = None, tangent: Tensor | N
     ``b = n × t``. Finite for every input, including ``n = ±z`` and zero vectors.
     """
     check_float_tensor(normal, "normal")
-    n = _unit(normal)
+    n = normalize_dirs(normal)
     t0, _ = orthonormal_basis(n)
     guide = tangent if tangent is not None else view
     if guide is not None:
@@ -193,9 +189,9 @@ def _specular_in_charts(texture, normal: Tensor, view: Tensor, roughness: Tensor
     K = (L + 1) ** 2
     if not texture.reduced:
         F = local_frames(normal, view, tangent)
-        wo = (F @ _unit(view)[..., None])[..., 0]
+        wo = (F @ normalize_dirs(view)[..., None])[..., 0]
         cz = wo[..., 2].clamp(min=0)  # a view below the surface is clamped to the horizon
-        wo = _unit(torch.cat([wo[..., :2], cz[..., None]], -1))
+        wo = normalize_dirs(torch.cat([wo[..., :2], cz[..., None]], -1))
         b_local = texture.sample(wo, roughness)[..., :K]
         if L == 0:
             return b_local, torch.zeros_like(cz, dtype=torch.bool), cz
@@ -209,7 +205,7 @@ def _specular_in_charts(texture, normal: Tensor, view: Tensor, roughness: Tensor
     # tangential part of the view, unnormalised (texture.sample_factors). No view-aligned
     # tangent: nothing is singular at ωo ∥ n, where the result is smooth.
     check_float_tensor(normal, "normal")
-    n, v = _unit(normal), _unit(view)
+    n, v = normalize_dirs(normal), normalize_dirs(view)
     polar = _polar(n)
     n, v = _to_chart(n, polar), _to_chart(v, polar)
     ca, sa, cb, sb, e1, e2 = _euler(n)
