@@ -33,6 +33,19 @@ class ShadingPlan:
     Pixels of empty tiles, and masked pixels of partly covered ones, are never evaluated:
     ``pixels_shaded`` (= the number of True mask pixels) is exactly the work done per
     paired lighting. ``terms`` lists the effects present (``("diffuse",)`` or ``()``).
+
+    Example: a 4×4 G-buffer whose mask covers its top half: 8 of 16 pixels are shaded,
+    gathered from the one partly covered tile:
+
+        >>> import torch_sh
+        >>> n = torch.zeros(1, 3, 4, 4, dtype=torch.float64)
+        >>> mask = torch.zeros(1, 1, 4, 4, dtype=torch.bool)
+        >>> mask[..., :2, :] = True
+        >>> g = torch_sh.GBuffer(normal=n + torch.tensor([0.0, 0, 1])[:, None, None],
+        ...                      albedo=torch.ones_like(n), mask=mask)
+        >>> torch_sh.DeferredShader().plan(g)
+        ShadingPlan(batch=1, size=(4, 4), terms=('diffuse',), pixels_shaded=8/16, gathered=8,
+                    dense=False)
     """
 
     batch: int
@@ -117,7 +130,12 @@ def _make_plan(normal: Tensor | None, albedo: Tensor | None, mask: Tensor | None
 
 @dataclass(frozen=True, eq=False)
 class SpecularGroup:
-    """Glossy pixels of one G-buffer element sharing a BRDF texture and an SH order."""
+    """Glossy pixels of one G-buffer element sharing a BRDF texture and an SH order.
+
+    Example (a group as a :class:`SpecularPlan` lists it; index: flat pixel indices):
+        >>> SpecularGroup(batch_index=0, material=2, l_max=6, index=torch.arange(16))
+        (b=0, material=2, l_max=6, pixels=16)
+    """
 
     batch_index: int
     material: int | None
@@ -141,6 +159,21 @@ class SpecularPlan:
     horizon); ``textures`` maps material → the :class:`torch_sh.brdf.BRDFTexture` used;
     ``saturated`` lists the materials whose band limit reached the texture's own ``l_max``
     (the lobe may need more bands than it holds: raise ``texture_l_max``).
+
+    Example: the demo scene's plastic sphere (material 2) with a Phong lobe under order-6
+    SH lighting. Its 16 glossy pixels are grouped at the order of the texture's band limit
+    (6; ``saturated``: that is the texture's own ``l_max``), and the planner then picks
+    order 4, the cheapest whose predicted error (0.39 %) is within the 2 % tolerance:
+
+        >>> import torch_sh
+        >>> s = torch_sh.scenes.sphere_scene(12, 16, dtype=torch.float64)
+        >>> g = torch_sh.GBuffer(**{k: s[k] for k in ("normal", "view", "specular", "material")})
+        >>> shader = torch_sh.DeferredShader(brdf={2: torch_sh.Phong(4.0)}, texture_l_max=6,
+        ...                                  texture_resolution=8)
+        >>> shader.plan(g, torch_sh.scenes.random_bandlimited(6)[None]).specular
+        SpecularPlan(pixels=16, orders={2: 6}, grazing=0,
+                     groups=[(b=0, material=2, l_max=6, pixels=16)], saturated=[2])
+            (material=2: sh(l_max=4, window=None), predicted error 0.39%, ~655 madds/pixel)
     """
 
     groups: tuple
@@ -241,6 +274,10 @@ class MaterialPlan:
     reference: SH coefficients as lighting, see :func:`choose_method`).
     ``cost``: estimated multiply–adds per pixel (:func:`method_cost`).
     ``candidates``: every ``(name, predicted error, cost)`` the planner scored.
+
+    Example (as ``print(plan)`` shows it: split-sum, 1 % mean error, 84 multiply–adds):
+        >>> MaterialPlan(2, "split_sum", predicted_error=0.01, cost=method_cost("split_sum"))
+        (material=2: split_sum, predicted error 1.00%, ~84 madds/pixel)
     """
 
     material: int | None
@@ -271,7 +308,14 @@ def method_cost(method: str, *, l_max: int = 0, samples: int = 0, parts: int = 1
     part (``2 Σ(2l+1)² + 6K``), ``K`` per part and channel, a texture read (``4 P K``).
     Split-sum: a trilinear chain read (``8 C``), the DFG read and frame (~60). FIS: per
     sample, lobe sampling and weights (~80) and a trilinear read (``8 C``); with
-    ``lights`` point lights, per light a frame change and BRDF evaluation (~40 + P C)."""
+    ``lights`` point lights, per light a frame change and BRDF evaluation (~40 + P C).
+
+    Example: split-sum ``60 + 8·3``; SH at order 2 ``2·(1+9+25) + 6·9 + 9·3 + 4·9``;
+    16 importance samples ``60 + 16·(80 + 8·3)``:
+
+        >>> method_cost("split_sum"), method_cost("sh", l_max=2), method_cost("fis", samples=16)
+        (84.0, 187.0, 1724.0)
+    """
     if method == "sh":
         K = (l_max + 1) ** 2
         rot = 2 * sum((2 * l + 1) ** 2 for l in range(l_max + 1)) + 6 * K
@@ -284,7 +328,13 @@ def method_cost(method: str, *, l_max: int = 0, samples: int = 0, parts: int = 1
 def mean_relative_error(pred: Tensor, ref: Tensor) -> float:
     """Mean over pixels of ``|Σ_c pred − Σ_c ref| / Σ_c ref`` (``(…, N, C)`` tensors; pixels
     whose reference is non-finite (a NaN input) or below 1e-9 of the largest are skipped;
-    a non-finite prediction where the reference is finite counts as an infinite error)."""
+    a non-finite prediction where the reference is finite counts as an infinite error).
+
+    Example: 10 % too bright everywhere:
+        >>> ref = torch.ones(4, 3, dtype=torch.float64)
+        >>> round(mean_relative_error(1.1 * ref, ref), 12)
+        0.1
+    """
     p, r = pred.detach().sum(-1).reshape(-1), ref.detach().sum(-1).reshape(-1)
     finite = torch.isfinite(r)
     top = torch.where(finite, r.abs(), 0).max() if r.numel() else r.new_zeros(())
@@ -298,7 +348,18 @@ def mean_relative_error(pred: Tensor, ref: Tensor) -> float:
 def choose_method(candidates: list, tolerance: float, material) -> MaterialPlan:
     """The cheapest candidate whose predicted error meets ``tolerance``; else the most
     accurate (flagged ``meets_tolerance=False``). ``candidates``: ``(MaterialPlan, …)``
-    with errors and costs filled."""
+    with errors and costs filled.
+
+    Example: SH at order 4 (5 %) misses a 2 % tolerance, split-sum (1 %) meets it; at
+    0.1 % nothing does and the most accurate is flagged:
+
+        >>> c = [MaterialPlan(2, "sh", l_max=4, predicted_error=0.05, cost=655.0),
+        ...      MaterialPlan(2, "split_sum", predicted_error=0.01, cost=84.0)]
+        >>> choose_method(c, 0.02, 2)
+        (material=2: split_sum, predicted error 1.00%, ~84 madds/pixel)
+        >>> choose_method(c, 0.001, 2).meets_tolerance
+        False
+    """
     ok = [c for c in candidates if c.predicted_error is not None
           and c.predicted_error <= tolerance]
     table = tuple((_name(c), c.predicted_error, c.cost) for c in candidates)
