@@ -108,14 +108,20 @@ class DeferredShader(nn.Module):
     prefiltered terms are non-negative by construction, and the SH glossy term is clamped
     at 0 (the planner only picks SH where its measured error is within the tolerance).
 
-    Example:
+    Example: the demo's spheres, diffuse plus a GGX lobe, under the procedural sky; the
+    plan shades the 128 covered pixels' diffuse term and the 35 glossy ones' specular term,
+    and the image ``(B, C, H, W)`` is never negative:
+
         >>> import torch, torch_sh
-        >>> from torch_sh.brdf import GGX
-        >>> s = torch_sh.scenes.sphere_scene(12, 16)
-        >>> g = torch_sh.GBuffer(normal=s["normal"], mask=s["mask"], view=s["view"],
-        ...                      specular=s["specular"])
-        >>> env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32))
-        >>> img = torch_sh.DeferredShader(brdf=GGX(0.5, 1.0), tolerance=0.2)(g, env)
+        >>> s = torch_sh.scenes.sphere_scene(12, 16, dtype=torch.float64)
+        >>> g = torch_sh.GBuffer(**{k: s[k] for k in ("normal", "albedo", "mask", "view",
+        ...                                           "specular")})
+        >>> env = torch_sh.Environment(torch_sh.scenes.procedural_sky(32, 64, dtype=torch.float64))
+        >>> shader = torch_sh.DeferredShader(brdf=torch_sh.GGX(0.5, 1.0), tolerance=0.2)
+        >>> plan = shader.plan(g, env)
+        >>> plan.terms, plan.pixels_shaded, plan.specular.pixels
+        (('diffuse', 'specular'), 128, 35)
+        >>> img = shader(g, env, plan=plan)
         >>> tuple(img.shape), bool(img.min() >= 0)
         ((1, 3, 12, 16), True)
 
@@ -149,6 +155,8 @@ class DeferredShader(nn.Module):
                  texture_l_max: int = _plan.SH_ORDER_CAP,
                  texture_resolution: int = 32, camera_origin=None,
                  diffuse_l_max: int | None = None):
+        """Validate and store the configuration (arguments: the class docstring); BRDF
+        textures are built on first use, not here."""
         super().__init__()
         self.brdf = brdf
         self.l_max = None if l_max is None else check_l_max(l_max)
@@ -339,7 +347,10 @@ class DeferredShader(nn.Module):
         :class:`~torch_sh.environment.Environment` (every method) or radiance SH
         ``(B or 1, C, K)`` (SH methods only) → ``(max(B, B_light), C, H, W)``. The
         G-buffer's float fields and the lighting share one dtype (else TypeError);
-        float16/bfloat16 are shaded in float32 and returned in their dtype."""
+        float16/bfloat16 are shaded in float32 and returned in their dtype.
+
+        ``plan``: a :class:`ShadingPlan` from :meth:`plan` of this G-buffer (reused for many
+        lightings); None plans first, against ``lighting``."""
 
         if not isinstance(gbuffer, GBuffer):
             raise TypeError(f"gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
