@@ -131,6 +131,9 @@ class DeferredShader(nn.Module):
             other ids get no specular term). BRDFs are tabulated on first use at
             ``texture_l_max`` and ``texture_resolution``.
         l_max: cap of the SH order (diffuse: bands used; specular: per-material cap).
+        clamp, window, backend: of the diffuse term, as in :func:`shade_diffuse` (``clamp``
+            negative irradiance to 0; a band ``window`` of the irradiance kernel, default
+            ``"nonnegative"`` for an Environment; ``backend`` ``"eager"`` or ``"compile"``).
         tolerance: the predicted mean relative error allowed per material (default 2 %).
             With an :class:`~torch_sh.environment.Environment` the planner picks, per
             material, the cheapest of SH at an order (plain or Hann-windowed), split-sum,
@@ -142,6 +145,7 @@ class DeferredShader(nn.Module):
             nothing meets it, ``forward`` warns once with the best predicted error.
         texture_l_max: order of the BRDF textures built from BRDFs, the cap of the SH
             orders the planner may pick (:data:`~torch_sh.shading.plan.SH_ORDER_CAP`).
+        texture_resolution: texels per side of the BRDF textures built from BRDFs (≥ 2).
         camera_origin: ``(3,)`` or ``(B, 3)`` eye position, for G-buffers with positions.
         diffuse_l_max: bands of the diffuse term (default ``l_max``, else every band of the
             lighting); 2 is R&H's 9-coefficient irradiance, whatever the specular order.
