@@ -46,6 +46,16 @@ def orthonormal_basis(n: Tensor) -> tuple[Tensor, Tensor]:
     0), ``a = −1/(s + n_z)``, ``b = n_x n_y a``: ``t = (1 + s n_x² a, s b, −s n_x)``,
     ``b = (b, s + n_y² a, −n_y)``. No division by zero anywhere (``|s + n_z| ≥ 1``), so
     ``n = −z`` is an ordinary point; continuous on each hemisphere ``n_z > 0``, ``n_z < 0``.
+
+    Example: ``(t, b, n)`` is a right-handed orthonormal frame (determinant 1), ``n = −z``
+    included:
+
+        >>> n = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.6, 0.0, 0.8]],
+        ...                  dtype=torch.float64)
+        >>> t, b = orthonormal_basis(n)
+        >>> F = torch.stack([t, b, n], -2)  # (3, 3, 3), rows t, b, n
+        >>> bool(torch.allclose(F @ F.mT, torch.eye(3, dtype=torch.float64))), torch.linalg.det(F)
+        (True, tensor([1., 1., 1.], dtype=torch.float64))
     """
     x, y, z = n.unbind(-1)
     s = torch.where(z >= 0, 1.0, -1.0).to(n.dtype)
@@ -66,6 +76,14 @@ def local_frames(normal: Tensor, view: Tensor | None = None, tangent: Tensor | N
     frame of the reduced 1-D isotropic BRDF texture); else, and wherever that part vanishes
     (``ωo ∥ n``, where an isotropic lobe is symmetric about ``n``), Duff et al.'s basis.
     ``b = n × t``. Finite for every input, including ``n = ±z`` and zero vectors.
+
+    Example: in its frame the view has no y component and a positive x component:
+        >>> n = torch.nn.functional.normalize(torch.randn(5, 3, dtype=torch.float64), dim=-1)
+        >>> view = n + 0.3  # toward the eye, any length
+        >>> F = local_frames(n, view)  # (5, 3, 3)
+        >>> wo = (F @ view[..., None])[..., 0]  # the view in local coordinates
+        >>> bool(wo[:, 1].abs().max() < 1e-12), bool((wo[:, 0] > 0).all())
+        (True, True)
     """
     check_float_tensor(normal, "normal")
     n = normalize_dirs(normal)
@@ -167,6 +185,16 @@ def rotate_to_world(b_local: Tensor, F: Tensor) -> Tensor:
     with ``|n_z| > |n_y|`` are decomposed in a second chart (``Fᵀ = Rx(−90°) R'``, one more
     constant GEMM), so that no angle is singular: values and gradients w.r.t. ``F`` are
     right everywhere, ``n = ±z`` included.
+
+    Example: the SH of a point at local +z (the normal), turned to the world, are those of
+    a point at ``n``:
+
+        >>> from torch_sh.basis import sh_basis
+        >>> n = torch.nn.functional.normalize(torch.randn(5, 3, dtype=torch.float64), dim=-1)
+        >>> b_local = sh_basis(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 3)
+        >>> b_world = rotate_to_world(b_local.expand(5, 1, 16), local_frames(n))  # (N, P, K)
+        >>> bool(torch.allclose(b_world[:, 0], sh_basis(n, 3)))
+        True
     """
     L = math.isqrt(b_local.shape[-1]) - 1
     if L == 0:
@@ -241,6 +269,18 @@ def specular_coefficients(texture, normal: Tensor, view: Tensor, roughness: Tens
     :func:`local_frames` (``tangent``, else the view's tangential part, else Duff's basis);
     their gradients are finite everywhere, and the frame jumps where ``view ∥ normal``
     without a tangent (an anisotropic lobe's orientation is undefined there).
+
+    Example: Lambert's vector is the clamped cosine about ``n`` at any view,
+    ``b_lm = A_l/π · Y_lm(n)`` (:func:`torch_sh.convolution.clamped_cosine`):
+
+        >>> from torch_sh import Lambert, BRDFTexture, clamped_cosine, sh_basis
+        >>> from torch_sh.basis import band_index
+        >>> tex = BRDFTexture(Lambert(), 2, resolution=4, dtype=torch.float64)
+        >>> n = torch.nn.functional.normalize(torch.randn(5, 3, dtype=torch.float64), dim=-1)
+        >>> b, cos_o = specular_coefficients(tex, n, n + 0.3)  # (N, P, K), (N,)
+        >>> A = clamped_cosine(2)[band_index(2)] / math.pi
+        >>> bool(torch.allclose(b[:, 0], A * sh_basis(n, 2)))
+        True
     """
     b, polar, cz = _specular_in_charts(texture, normal, view, roughness, tangent, l_max)
     return _from_chart(b, polar, math.isqrt(b.shape[-1]) - 1), cz
@@ -256,6 +296,19 @@ def shade_specular(texture, brdf, normal: Tensor, view: Tensor, specular: Tensor
     ``= Σ_p W_cp(specular) Σ_k b_world[p, k] L[c, k]`` with ``W`` from
     ``brdf.part_weights``. One rotation per pixel serves all ``B_l`` lightings; the polar
     chart's constant turn is applied to the lighting once instead of to every pixel.
+
+    Example (the white furnace): a white Lambertian surface under uniform radiance 1
+    (``c_00 = √(4π)``) reflects radiance 1 at any normal and view:
+
+        >>> from torch_sh import Lambert, BRDFTexture
+        >>> tex = BRDFTexture(Lambert(), 2, resolution=4, dtype=torch.float64)
+        >>> L = torch.zeros(1, 3, 9, dtype=torch.float64)  # (B_l, C, K)
+        >>> L[..., 0] = math.sqrt(4 * math.pi)
+        >>> n = torch.nn.functional.normalize(torch.randn(5, 3, dtype=torch.float64), dim=-1)
+        >>> white = torch.ones(5, 3, dtype=torch.float64)  # the specular colour
+        >>> out = shade_specular(tex, Lambert(), n, n + 0.3, white, L)
+        >>> out.shape, bool(torch.allclose(out, torch.ones_like(out)))
+        (torch.Size([1, 5, 3]), True)
     """
     Bl, C, KL = lighting.shape
     L = min(texture.l_max if l_max is None else l_max, math.isqrt(KL) - 1)
