@@ -49,7 +49,9 @@ _TEXELS_PER_FWHM = 8.0
 _SOURCE_TEXELS_PER_FWHM = 32.0
 #: The prefilter sum runs over source rows within this many α (l-space) of the output row:
 #: GGX's D(h)/D(0) < 4e-6 beyond it (its tails are heavy).
-_TAIL_ALPHAS = 48.0
+#: Reach of each prefilter kernel in θ, in units of α: beyond it the weight is below
+#: 4e-6 of the peak (GGX's heavy tail), resp. 3e-7 (the compact cosˢ lobe: exp(−0.42 k²)).
+_TAIL_ALPHAS = {"ggx": 48.0, "phong": 6.0}
 #: Rows of the map the prefiltered levels are computed from (level 0 keeps the base's own).
 _FILTER_ROWS = 256
 _PREFILTER_ELEMENTS = 1 << 22
@@ -206,7 +208,7 @@ def _prefilter_level(src: Tensor, alpha: float, out_rows: int, kernel: str = "gg
     The weight depends on ``φ_t − φ_r`` only through ``cos``, so for each output row the
     sum over a source row is a circular convolution along φ: real FFTs, the output columns
     read off at their centres by a phase shift. Source rows farther than
-    ``_TAIL_ALPHAS · α`` in θ are skipped (weight < 4e-6 of the peak there).
+    ``_TAIL_ALPHAS[kernel] · α`` in θ are skipped (weight < 4e-6 of the peak there).
     Computed in the map's dtype (float64 for float64 maps, else float32).
     """
     B, C, H, W = src.shape
@@ -219,7 +221,7 @@ def _prefilter_level(src: Tensor, alpha: float, out_rows: int, kernel: str = "gg
     # Δφ = 2π(k − s)/W, and out[j] = Σ_k L[f·j + k] K[k] is a circular correlation
     dphi = 2 * math.pi * (torch.arange(W, dtype=dt, device=dev) - (f - 1) / 2) / W
     cos_dphi = torch.cos(dphi)
-    reach = _TAIL_ALPHAS * alpha + 2 * math.pi / H
+    reach = _TAIL_ALPHAS[kernel] * alpha + 2 * math.pi / H
     spec = torch.fft.rfft(src.to(dt), dim=-1)                                  # (B, C, H, F)
     out = torch.empty(B, C, out_rows, W // f, dtype=dt, device=dev)
     st, ct = torch.sin(th_src), torch.cos(th_src)
@@ -236,7 +238,9 @@ def _prefilter_level(src: Tensor, alpha: float, out_rows: int, kernel: str = "gg
         # bmm has no fast CPU kernel: ~100× slower here)
         a = spec[:, :, rows].permute(3, 0, 1, 2).reshape(spec.shape[-1], B * C, -1)
         k = kf.permute(2, 1, 0)
-        ar, ai, kr, ki = a.real, a.imag, k.real.contiguous(), k.imag.contiguous()
+        # contiguous operands: bmm copies strided ones matrix by matrix (F copies each)
+        ar, ai = a.real.contiguous(), a.imag.contiguous()
+        kr, ki = k.real.contiguous(), k.imag.contiguous()
         acc = torch.complex(torch.bmm(ar, kr) - torch.bmm(ai, ki),
                             torch.bmm(ar, ki) + torch.bmm(ai, kr))
         acc = acc.reshape(-1, B, C, kf.shape[0]).permute(1, 2, 3, 0)            # (B, C, o, F)
