@@ -58,14 +58,28 @@ FOOTPRINT_BIAS = 1.0
 
 
 def supports(brdf) -> bool:
-    """Whether the prefiltered path knows this BRDF (GGX, Blinn–Phong, Phong)."""
+    """Whether the prefiltered path knows this BRDF (GGX, Blinn–Phong, Phong).
+
+    Example (Lambert's lobe is SH's job: its irradiance is exact at order 2):
+        >>> from torch_sh.brdf import GGX, Lambert
+        >>> supports(GGX(0.3)), supports(Lambert())
+        (True, False)
+    """
     return isinstance(brdf, (GGX, BlinnPhong, Phong))
 
 
 def equivalent_alpha(brdf, roughness: Tensor | None = None) -> Tensor | float:
     """GGX ``α`` of the chain lookup: ``roughness²`` (GGX; per pixel when given, clamped
     to :data:`DFG_ROUGHNESS`), else
-    the half-maximum match ``1.83/√s`` (Blinn–Phong) or ``0.915/√s`` (Phong), ≤ 1."""
+    the half-maximum match ``1.83/√s`` (Blinn–Phong) or ``0.915/√s`` (Phong), ≤ 1.
+
+    Example: GGX roughness 0.5 is ``α = 0.25``; exponent 100 is ``0.0915`` (Phong) and
+    ``0.1829`` (Blinn–Phong, whose half-vector lobe is twice as wide):
+
+        >>> from torch_sh.brdf import GGX, BlinnPhong, Phong
+        >>> [equivalent_alpha(b) for b in (GGX(0.5), Phong(100.0), BlinnPhong(100.0))]
+        [0.25, 0.0915, 0.1829]
+    """
     if isinstance(brdf, GGX):
         if roughness is None:
             return brdf.roughness ** 2
@@ -96,7 +110,16 @@ def dfg_table(brdf) -> tuple[Tensor, Tensor | None]:
     """Directional albedo ``∫ f_p(l, v) cos θl dl`` per part: ``(R, T, P)`` float64 over
     roughness nodes ``(R,)`` (GGX; ``R = 1`` and None otherwise) × ``θo`` uniform on
     ``[0, π/2]`` (T nodes; ``cos θo ≥ 1e-4``), by the lobe-aligned quadrature of
-    :func:`torch_sh.brdf.project_brdf` (band 0). Cached per BRDF."""
+    :func:`torch_sh.brdf.project_brdf` (band 0). Cached per BRDF.
+
+    Example: the normalised Phong lobe reflects all light at normal view (1.0) and 8.8 %
+    at grazing, where the horizon cuts most of the lobe:
+
+        >>> from torch_sh.brdf import Phong
+        >>> tab, roughness = dfg_table(Phong(20.0))  # (R, T, P): 1 roughness, 49 angles, 1 part
+        >>> tab.shape, roughness, round(float(tab[0, 0, 0]), 4), round(float(tab[0, -1, 0]), 4)
+        (torch.Size([1, 49, 1]), None, 1.0, 0.0881)
+    """
     key = "GGX" if isinstance(brdf, GGX) else repr(brdf)  # GGX: every roughness, any f0
     if key not in _DFG_CACHE:
         if len(_DFG_CACHE) >= 32:
@@ -115,7 +138,15 @@ def _lerp_axis(tab: Tensor, x: Tensor, lo: float, hi: float, dim_size: int):
 
 def dfg_lookup(brdf, cos_o: Tensor, roughness: Tensor | None = None) -> Tensor:
     """``(N,)`` view cosines (and GGX roughness ``(N,)``) → DFG ``(N, P)``, bilinear in
-    ``(θo, roughness)``; differentiable in both."""
+    ``(θo, roughness)``; differentiable in both.
+
+    Example (Phong, exponent 20, at ``cos θo`` = 1, 0.5, 0.1):
+        >>> from torch_sh.brdf import Phong
+        >>> dfg_lookup(Phong(20.0), torch.tensor([1.0, 0.5, 0.1], dtype=torch.float64))
+        tensor([[1.0000],
+                [0.5005],
+                [0.1468]], dtype=torch.float64)
+    """
     tab, rs = dfg_table(brdf)
     tab = tab.to(dtype=cos_o.dtype, device=cos_o.device)
     theta = torch.acos(cos_o.clamp(_MIN_COS, 1 - 1e-12))
@@ -231,7 +262,12 @@ def lights_resolve(alpha: Tensor, map_rows: int = _LIGHT_ROWS_MAX) -> bool:
     """Whether the light grid (at most 256 rows, and never finer than the map's
     ``map_rows``) puts two cells across lobes as sharp as ``α`` ``(N,)``: only then are
     lights worth separating (a sharper lobe would alias: a point light stands for a whole
-    cell, and a lobe narrower than the cell sees all of it or none)."""
+    cell, and a lobe narrower than the cell sees all of it or none).
+
+    Example: a lobe of ``α = 0.3`` is resolved, one of ``α = 0.001`` is not:
+        >>> lights_resolve(torch.tensor([0.3])), lights_resolve(torch.tensor([0.001]))
+        (True, False)
+    """
     a = float(alpha.detach().min()) if alpha.numel() else 1.0
     rows = min(_LIGHT_ROWS_MAX, int(map_rows))
     return _LIGHT_CELLS_MIN * math.pi / (2.57 * max(a, 1e-6)) <= rows
@@ -240,7 +276,13 @@ def lights_resolve(alpha: Tensor, map_rows: int = _LIGHT_ROWS_MAX) -> bool:
 def light_rows(brdf, alpha: Tensor) -> int:
     """Rows of the light grid for lobes as sharp as the sharpest ``α`` ``(N,)``: six cells
     across the lobe's half-maximum width, between 16 and 256 rows (and at most the map's:
-    :meth:`~torch_sh.environment.Environment.lights` caps it)."""
+    :meth:`~torch_sh.environment.Environment.lights` caps it).
+
+    Example: ``α = 0.09`` needs 82 rows; sharper lobes stop at 256, wide ones at 16:
+        >>> from torch_sh.brdf import GGX
+        >>> [light_rows(GGX(0.3), torch.tensor([a])) for a in (0.09, 0.001, 1.0)]
+        [82, 256, 16]
+    """
     a = float(alpha.detach().min()) if alpha.numel() else 1.0
     rows = math.ceil(_LIGHT_CELLS * math.pi / (2.57 * max(a, 1e-6)))
     return int(min(_LIGHT_ROWS_MAX, max(16, rows)))
@@ -291,6 +333,18 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     whose dynamic range is then small: what makes FIS converge under studio lights and
     suns (a lobe narrower than a light cell would alias: keep ``lights`` for lobes the
     grid resolves, as the planner does).
+
+    Example (the white furnace): under uniform radiance 1, split-sum and FIS both return
+    the directional albedo, here 1 for a white Phong lobe seen along the normal:
+
+        >>> import torch_sh
+        >>> env = torch_sh.Environment(torch.ones(3, 16, 32, dtype=torch.float64))
+        >>> n = torch.nn.functional.normalize(torch.randn(4, 3, dtype=torch.float64), dim=-1)
+        >>> white = torch.ones(4, 3, dtype=torch.float64)
+        >>> phong = torch_sh.Phong(20.0)
+        >>> out = [shade_prefiltered(env, phong, n, n, white, samples=k) for k in (0, 16)]
+        >>> out[0].shape, [bool(torch.allclose(o, torch.ones_like(o))) for o in out]
+        (torch.Size([1, 4, 3]), [True, True])
     """
     if not supports(brdf):
         raise TypeError(f"the prefiltered path supports GGX, BlinnPhong and Phong, got {brdf!r}")
