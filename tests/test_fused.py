@@ -49,7 +49,7 @@ def eager(d, L, normalize=True):
 
 def fused_basis(d, L, normalize=True):
     out = d.new_empty(d.shape[0], (L + 1) ** 2)
-    return _fused.fill(d, L, normalize, out)
+    return _fused.fill(d, L, out, normalize)
 
 
 def band_rel_error(Y, ref, L):
@@ -154,16 +154,16 @@ def test_subnormal_and_huge_rows_scale_exactly(fused, L, dtype):
 def test_out_fills_in_place_and_checks(fused):
     d = hard_rows(torch.float64)
     buf = torch.full((d.shape[0], 25), float("nan"), dtype=torch.float64)
-    assert _fused.fill(d, 4, True, buf) is buf
+    assert _fused.fill(d, 4, buf, True) is buf
     torch.testing.assert_close(buf, eager(d, 4), rtol=0, atol=1e-14, equal_nan=True)
     with torch.no_grad():
         assert sh_basis(d, 4, out=buf) is buf
     with pytest.raises(RuntimeError, match=r"expected out to be a contiguous"):
-        _fused.fill(d, 4, True, torch.empty(25, d.shape[0], dtype=torch.float64).T)
+        _fused.fill(d, 4, torch.empty(25, d.shape[0], dtype=torch.float64).T, True)
     with pytest.raises(RuntimeError, match=r"expected out to be a contiguous"):
-        _fused.fill(d, 4, True, torch.empty(d.shape[0], 16, dtype=torch.float64))
+        _fused.fill(d, 4, torch.empty(d.shape[0], 16, dtype=torch.float64), True)
     with pytest.raises(RuntimeError, match=r"expected xyz of shape \(N, 3\)"):
-        _fused.fill(torch.zeros(4, 2), 1, True, torch.empty(4, 4))
+        _fused.fill(torch.zeros(4, 2), 1, torch.empty(4, 4), True)
 
 
 def test_tails_threads_noncontiguous_and_empty(fused):

@@ -120,8 +120,9 @@ def _ops():
     return torch.ops.torch_sh
 
 
-def fill(xyz: Tensor, l_max: int, normalize: bool, out: Tensor) -> Tensor:
-    """Write the SH of ``xyz`` ``(N, 3)`` into contiguous ``out`` ``(N, K)`` (no autograd)."""
+def fill(xyz: Tensor, l_max: int, out: Tensor, normalize: bool = False) -> Tensor:
+    """Write the SH of ``xyz`` ``(N, 3)`` into contiguous ``out`` ``(N, K)`` (no autograd);
+    the arguments of ``basis._solid_fast``, whose drop-in it is."""
     _ops().sh_forward(xyz, l_max, normalize, out)
     return out
 

@@ -16,8 +16,8 @@
 //     ∂x C_m = m C_{m-1}, ∂y C_m = −m S_{m-1}, ∂x S_m = m S_{m-1}, ∂y S_m = m C_{m-1};
 //     with normalisation ∂/∂v = (I − u uᵀ) ∂/∂u / |v| (0 for a zero vector).
 // Points are processed in blocks of P lanes (structure of arrays, so every step is a
-// vector operation over lanes); each band is then transposed into the row-major (N, K)
-// output. One at::parallel_for over blocks per call: one fork/join per call.
+// vector operation over lanes); each block is then transposed into the row-major (N, K)
+// output. One at::parallel_for per call (one fork/join), its threads sharing the blocks.
 // Loaded by torch_sh/_fused.py (torch.utils.cpp_extension.load).
 
 #include <ATen/ATen.h>
@@ -26,6 +26,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -610,9 +611,25 @@ bool use_fma() {
   return fma;
 }
 
-// Blocks per task: about 2^16 output values each, so small inputs stay on one thread.
+// Blocks per chunk of work: about 2^16 output values each, so small inputs stay on one
+// thread and a chunk is worth taking.
 int64_t grain_for(int64_t values_per_point) {
   return std::max<int64_t>(1, (int64_t(1) << 16) / (P * values_per_point));
+}
+
+// One fork/join per call: as many tasks as threads (fewer for small inputs), each taking
+// chunks of blocks from a shared counter until none is left, so that a thread slowed by a
+// competing process takes fewer chunks instead of holding the others at the join.
+template <typename Fn>
+void parallel_blocks(int64_t nblocks, int64_t grain, const Fn& fn) {
+  const int64_t tasks = std::min<int64_t>(at::get_num_threads(), nblocks / grain);
+  if (tasks <= 1) return fn(0, nblocks);
+  const int64_t chunk = std::max<int64_t>(grain, nblocks / (16 * tasks));
+  std::atomic<int64_t> next{0};
+  at::parallel_for(0, tasks, 1, [&](int64_t, int64_t) {
+    for (int64_t b0; (b0 = next.fetch_add(chunk)) < nblocks;)
+      fn(b0, std::min(nblocks, b0 + chunk));
+  });
 }
 
 void check_xyz(const at::Tensor& xyz, int64_t L) {
@@ -641,7 +658,7 @@ void sh_forward(const at::Tensor& xyz_in, int64_t l_max, bool normalize, at::Ten
     const scalar_t* v = xyz.data_ptr<scalar_t>();
     scalar_t* o = out.data_ptr<scalar_t>();
     const bool fma = use_fma();
-    at::parallel_for(0, (N + P - 1) / P, grain_for(K), [&](int64_t b0, int64_t b1) {
+    parallel_blocks((N + P - 1) / P, grain_for(K), [&](int64_t b0, int64_t b1) {
 #ifdef SH_AVX2_VARIANT
       if (fma) return forward_fma<scalar_t>(*t, v, N, normalize, o, b0, b1);
 #endif
@@ -671,7 +688,7 @@ at::Tensor sh_backward(const at::Tensor& xyz_in, int64_t l_max, bool normalize,
     const int64_t g0 = grad.stride(0), g1 = grad.stride(1);
     scalar_t* r = res.data_ptr<scalar_t>();
     const bool fma = use_fma();
-    at::parallel_for(0, (N + P - 1) / P, grain_for(4 * K), [&](int64_t b0, int64_t b1) {
+    parallel_blocks((N + P - 1) / P, grain_for(4 * K), [&](int64_t b0, int64_t b1) {
 #ifdef SH_AVX2_VARIANT
       if (fma) return backward_fma<scalar_t>(*t, v, N, normalize, g, g0, g1, r, b0, b1);
 #endif
