@@ -1,8 +1,10 @@
 """The ``torch-sh`` command line (also ``python -m torch_sh``).
 
 Subcommands: ``demo`` (built-in sky and scene, no files needed), ``project MAP``,
-``irradiance MAP``, ``relight GBUFFER... --envmap MAP...``, ``bench``,
-``splat-transform PLY`` (Gaussian-splat scenes, :mod:`torch_sh.splats`).
+``irradiance MAP``, ``relight GBUFFER... --envmap MAP...`` (dataset scale: folders,
+globs, ``--manifest`` job lists, ``--workers``, resumable, ``torchrun``; :mod:`torch_sh.jobs`),
+``estimate IMAGE... --gbuffer G...``, ``bench``, ``splat-transform PLY`` (Gaussian-splat
+scenes, :mod:`torch_sh.splats`).
 
 Contract (tested in ``tests/test_cli.py``):
 
@@ -578,104 +580,133 @@ def _parse_materials(items: list[str] | None) -> dict:
     return table
 
 
-def _load_gbuffer(path: str, channels, camera):
-    """A G-buffer through :func:`torch_sh.data.read_gbuffer`; no albedo → 0.8 grey (so
-    that a normals-only buffer shows its shape), half types → float32."""
-    from .data import read_gbuffer
-    from .shading import GBuffer
+def _gbuffer_reading(args) -> tuple[str, object]:
+    """``--channels`` (joined; checked now, not in a worker) and ``--camera`` of a command
+    that reads G-buffers."""
+    from .data import _spec, read_camera
+
+    channels = " ".join(args.channels or ["torch_sh"])
+    try:
+        _spec(channels)
+    except (ValueError, TypeError) as e:
+        raise UserError(f"--channels: {_first_line(e)}") from None
+    camera = None
+    if args.camera is not None:
+        try:
+            camera = read_camera(args.camera)
+        except (ValueError, TypeError, OSError) as e:
+            raise UserError(f"--camera {args.camera}: {_first_line(e)}") from None
+    return channels, camera
+
+
+def _relight_inputs(args) -> tuple[list, list, list | None]:
+    """(G-buffer paths, map texts, jobs or None: every G-buffer under every map) from the
+    positional G-buffers and ``--envmap`` (files, folders, globs) or a ``--manifest``."""
+    from .jobs import GBUFFER_SUFFIXES, MAP_SUFFIXES, expand_inputs, read_job_list
 
     try:
-        gb = read_gbuffer(path, channels, camera)
-    except (ValueError, TypeError, OSError) as e:
+        gbuffers = expand_inputs(args.gbuffer, GBUFFER_SUFFIXES, "G-buffer")
+        if args.manifest is not None:
+            if args.envmap:
+                raise UserError("give either --envmap (every G-buffer under every map) or "
+                                "--manifest (a job list), not both")
+            return read_job_list(args.manifest, gbuffers)
+        if not args.envmap:
+            raise UserError("give the maps (--envmap MAP...) or a --manifest job list")
+        if not gbuffers:
+            raise UserError("give the G-buffers (files, folders or quoted globs) or a "
+                            "--manifest job list")
+        return gbuffers, expand_inputs(args.envmap, MAP_SUFFIXES, "map"), None
+    except (ValueError, OSError) as e:
         raise UserError(_first_line(e)) from None
-    data = {k: getattr(gb, k) for k in ("normal", "albedo", "mask", "specular", "roughness",
-                                        "view", "position", "tangent", "material")}
-    for k, v in data.items():
-        if v is not None and v.is_floating_point() and v.dtype not in (torch.float32,
-                                                                       torch.float64):
-            data[k] = v.float()  # half / bfloat16 files shade in float32
-    if data["albedo"] is None:
-        data["albedo"] = torch.full_like(data["normal"], 0.8)
-    try:
-        return GBuffer(**data)
-    except (TypeError, ValueError) as e:
-        raise UserError(f"{path}: {_first_line(e)}") from None
+
+
+def _rank0() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
 
 
 def cmd_relight(args) -> int:
-    from . import io
-    from .environment import Environment
-    from .shading import DeferredShader
+    """Relight through :func:`torch_sh.jobs.relight_dataset` (sharded under ``torchrun``,
+    resumable, ``OUT/manifest.json``). Exit 0, or 1 where some jobs failed (listed on
+    stderr and in the manifest); 2 for a user mistake or when every job failed."""
+    from .jobs import relight_dataset
 
     brdf = _parse_brdf(args.brdf)
     materials = _parse_materials(args.material)
     if materials and brdf is not None:
         raise UserError("give either --brdf (one BRDF for every glossy pixel) or --material "
                         "ID=BRDF (per material id), not both")
-    channels = " ".join(args.channels or ["torch_sh"])
-    camera = None
-    if args.camera is not None:
-        from .data import read_camera
-        try:
-            camera = read_camera(args.camera)
-        except (ValueError, TypeError, OSError) as e:
-            raise UserError(f"--camera {args.camera}: {_first_line(e)}") from None
+    channels, camera = _gbuffer_reading(args)
     brdf = materials or brdf
-    shader = DeferredShader(brdf=brdf, l_max=args.l_max, diffuse_l_max=2,
-                            tolerance=args.tolerance)
-    # each map is an Environment: SH for rough lobes and diffuse, prefiltered chains for
-    # sharp ones, as the shader's planner decides per material (built once per map, dtype)
-    maps = [_load_map(m, args.layout) for m in args.envmap]
-    envs = {}
-    for i, (px, layout, path) in enumerate(maps):
-        try:
-            envs[(i, px.dtype)] = Environment(px, layout)
-        except ValueError as e:
-            msg = _first_line(e)
-            if "chain_height" in msg:  # the prefiltered chain needs >= 8 rows
-                msg = (f"a {px.shape[-1]}x{px.shape[-2]} {layout} map is too small to relight "
-                       f"(lat-long needs H >= 8, angular S >= 16, cube faces S >= 4)")
-            raise UserError(f"{path}: {msg}") from None
-    gbuffers = [_load_gbuffer(g, channels, camera) for g in args.gbuffer]
     flag = "--material" if materials else "--brdf"
-    if brdf is not None:
-        for path, gb in zip(args.gbuffer, gbuffers):
-            if gb.specular is None or gb.view is None:
-                raise UserError(f"{path}: {flag} needs specular (specular.R/G/B) and view "
-                                f"(V.x/V.y/V.z, or depth and --camera) channels")
-            if materials and gb.material is None:
-                raise UserError(f"{path}: --material needs a material id channel (material; "
-                                f"IndexMA with --channels blender)")
-    # names: one folder per map, one file per G-buffer batch item (stem, stem_bK),
-    # made distinct where inputs share a stem
-    m_names = _unique_names([Path(p).stem for _, _, p in maps])
-    g_names = _unique_names([Path(p).stem for p in args.gbuffer])
-    items = [(gi, k) for gi, gb in enumerate(gbuffers) for k in range(gb.batch)]
-    i_names = _unique_names([g_names[gi] if gbuffers[gi].batch == 1 else f"{g_names[gi]}_b{k}"
-                             for gi, k in items])
-    name_of = dict(zip(items, i_names))
-    out = Path(args.out)
-    files = [out / m / f"{n}.{ext}" for m in m_names for n in i_names for ext in ("exr", "png")]
-    outputs = _plan_outputs(files, args.overwrite)
-    jobs = [(gi, mi) for mi in range(len(maps)) for gi in range(len(gbuffers))]
-    n, t0 = len(items) * len(maps), time.perf_counter()
-    with outputs, _progress(None, "relight", args.quiet, total=n) as bar:
-        for gi, mi in jobs:
-            gb = gbuffers[gi]
-            key = (mi, gb.normal.dtype)
-            if key not in envs:
-                envs[key] = Environment(maps[mi][0].to(gb.normal.dtype), maps[mi][1])
-            for k, img in enumerate(shader(gb, envs[key])):
-                stem = out / m_names[mi] / name_of[(gi, k)]
-                io.write_exr(f"{stem}.exr", img)
-                io.write_png(f"{stem}.png", img, exposure=_auto_exposure(img))
-                bar.update(1)
-    dt = time.perf_counter() - t0
-    folders = m_names[0] if len(m_names) == 1 else "{" + ",".join(m_names) + "}"
-    print(f"relight: wrote {n} render(s) (EXR + PNG) of {len(items)} G-buffer item(s) x "
-          f"{len(maps)} map(s) to {out}/{folders}/ in {dt:.2f} s "
-          f"({1e3 * dt / n:.0f} ms per render)")
-    return 0
+
+    def validate(path, gb):
+        if brdf is not None and (gb.specular is None or gb.view is None):
+            raise ValueError(f"{path}: {flag} needs specular (specular.R/G/B) and view "
+                             f"(V.x/V.y/V.z, or depth and --camera) channels")
+        if materials and gb.material is None:
+            raise ValueError(f"{path}: --material needs a material id channel (material; "
+                             f"IndexMA with --channels blender)")
+
+    gbuffers, maps, jobs = _relight_inputs(args)
+    params = {"brdf": args.brdf, "material": sorted(args.material or []),
+              "tolerance": args.tolerance, "l_max": args.l_max, "channels": channels,
+              "layout": args.layout, "camera": None if camera is None else
+              [camera.K.tolist(), camera.cam_to_world.tolist(), camera.depth]}
+    s = relight_dataset(
+        gbuffers, maps, args.out, brdf=brdf, l_max=args.l_max, tolerance=args.tolerance,
+        jobs=jobs, load_map=lambda text: _load_map(text, args.layout), validate=validate,
+        channels=channels, camera=camera, parameters=params, workers=args.workers,
+        batch_size=args.batch_size, maps_per_pass=args.maps_per_pass,
+        overwrite=args.overwrite, png=not args.no_png, device=args.device,
+        progress=lambda total: _progress(None, "relight", args.quiet, total=total))
+    if not _rank0():
+        return s.exit_code
+    for f in s.failed:
+        where = "" if f["map"] is None else f" under {f['map']}"
+        print(f"torch-sh relight: failed{where}: {f['error']}", file=sys.stderr)
+    folders = s.maps[0] if len(s.maps) == 1 else "{" + ",".join(s.maps) + "}"
+    kinds = "EXR" if args.no_png else "EXR + PNG"
+    procs = f" on {s.world_size} processes" if s.world_size > 1 else ""
+    more = (f"; {s.skipped} already complete" if s.skipped else "") + (
+        f"; {len(s.failed)} job(s) failed (see {s.manifest})" if s.failed else "")
+    print(f"relight: wrote {s.written} render(s) ({kinds}) of {s.items} G-buffer item(s) x "
+          f"{len(s.maps)} map(s) to {s.out}/{folders}/ in {s.seconds:.2f} s{procs} "
+          f"({1e3 * s.seconds / max(s.written, 1):.0f} ms per render){more}")
+    return s.exit_code
+
+
+# ----------------------------------------------------------------------------- estimate
+def cmd_estimate(args) -> int:
+    """Fit SH lighting to linear images of known G-buffers
+    (:func:`torch_sh.jobs.estimate_lighting`)."""
+    from .jobs import GBUFFER_SUFFIXES, estimate_lighting, expand_inputs
+
+    channels, camera = _gbuffer_reading(args)
+    try:
+        images = expand_inputs(args.image, (".exr",), "image")
+        gbuffers = expand_inputs(args.gbuffer, GBUFFER_SUFFIXES, "G-buffer")
+    except ValueError as e:
+        raise UserError(_first_line(e)) from None
+    if len(gbuffers) not in (1, len(images)):
+        raise UserError(f"--gbuffer: give one G-buffer per image (in the same order) or one "
+                        f"for all; got {len(images)} image(s) and {len(gbuffers)} G-buffer(s)")
+    out = args.out
+    s = estimate_lighting(images, gbuffers, out, l_max=args.l_max, shared=args.shared,
+                          kernel=args.kernel, channels=channels, camera=camera,
+                          workers=args.workers, overwrite=args.overwrite, name=args.name,
+                          progress=lambda total: _progress(None, "estimate", args.quiet,
+                                                           total=total))
+    if not _rank0():
+        return s.exit_code
+    for f in s.failed:
+        print(f"torch-sh estimate: failed: {f['error']}", file=sys.stderr)
+    what = f"one shared lighting ({args.name}.sh.pt)" if args.shared else \
+        f"{len(s.fits)} lighting(s) (NAME.sh.pt)"
+    more = f"; {len(s.failed)} image(s) failed" if s.failed else ""
+    print(f"estimate: fitted {what} at l_max={args.l_max} ({args.kernel} kernel) from "
+          f"{s.images - len(s.failed)} image(s) -> {s.out}/ in {s.seconds:.2f} s{more}")
+    return s.exit_code
 
 
 # ----------------------------------------------------------------------------- bench
@@ -854,30 +885,46 @@ def build_parser() -> argparse.ArgumentParser:
                    "exr, .png) or folder (ends in / or exists) (default: beside the map)")
     overwrite(p)
 
-    p = command("relight", "relight G-buffers (EXR or .pt) under environment maps",
-                cmd_relight)
-    p.add_argument("gbuffer", nargs="+", help="EXR or .pt G-buffers; each batch item is "
-                   "rendered to its own file. EXR channels by --channels; .pt: a dict of "
-                   "(B, C, H, W) or (C, H, W) tensors keyed normal, albedo, specular, view "
-                   "(3 channels, z-up world frame, view toward the eye), roughness, mask, "
-                   "material (1 channel), depth, position. Without albedo: 0.8 grey")
-    p.add_argument("--channels", action="append", default=None, metavar="PRESET|FIELD=CH,..",
-                   help="EXR channel names: a preset (torch_sh: N.x N.y N.z, albedo.R/G/B, "
-                   "specular.R/G/B, V.x/y/z, roughness, material, Z; blender: Cycles passes "
-                   "Normal, DiffCol, GlossCol, IndexMA, Depth, Roughness AOV under any view "
-                   "layer, blender:LAYER for one; Blender is z-up like torch_sh), or a "
-                   "mapping, one --channels per field, e.g. --channels normal=Normal.X,Normal.Y,"
-                   "Normal.Z --channels albedo=DiffCol.R,DiffCol.G,DiffCol.B (default: "
-                   "torch_sh)")
-    p.add_argument("--camera", default=None, metavar="JSON",
-                   help="camera JSON (fx fy cx cy, cam_to_world or R t, depth z|distance; "
-                   "OpenCV axes) to derive normals and views from a depth channel (default: the "
-                   "G-buffer's own normals and views)")
+    def gbuffer_options(p):
+        p.add_argument("--channels", action="append", default=None,
+                       metavar="PRESET|FIELD=CH,..",
+                       help="EXR channel names: a preset (torch_sh: N.x N.y N.z, albedo.R/G/B, "
+                       "specular.R/G/B, V.x/y/z, roughness, material, Z; blender: Cycles "
+                       "passes Normal, DiffCol, GlossCol, IndexMA, Depth, Roughness AOV under "
+                       "any view layer, blender:LAYER for one; Blender is z-up like torch_sh), "
+                       "or a mapping, one --channels per field, e.g. --channels normal="
+                       "Normal.X,Normal.Y,Normal.Z --channels albedo=DiffCol.R,DiffCol.G,"
+                       "DiffCol.B (default: torch_sh)")
+        p.add_argument("--camera", default=None, metavar="JSON",
+                       help="camera JSON (fx fy cx cy, cam_to_world or R t, depth z|distance; "
+                       "OpenCV axes) to derive normals and views from a depth channel "
+                       "(default: the G-buffer's own normals and views)")
+        p.add_argument("--workers", type=_int_arg(0), default=0,
+                       help="DataLoader worker processes decoding the inputs (0: the main "
+                       "process)")
+
+    p = command("relight", "relight G-buffers (EXR or .pt) under environment maps, from one "
+                "file to a dataset (resumable; shards itself under torchrun)", cmd_relight)
+    p.add_argument("gbuffer", nargs="*", help="EXR or .pt G-buffers, folders of them or quoted "
+                   "globs ('shots/*.exr'); each batch item is rendered to its own file. EXR "
+                   "channels by --channels; .pt: a dict of (B, C, H, W) or (C, H, W) tensors "
+                   "keyed normal, albedo, specular, view (3 channels, z-up world frame, view "
+                   "toward the eye), roughness, mask, material (1 channel), depth, position. "
+                   "Without albedo: 0.8 grey")
+    gbuffer_options(p)
     p.add_argument("--material", action="append", default=None, metavar="ID=BRDF",
                    help="per material id, e.g. --material 2=ggx:0.3 --material 3=phong:60 "
                    "(pixels of other ids: diffuse only; GGX reads a roughness channel per "
                    "pixel where the G-buffer has one) (default: --brdf for every glossy pixel)")
-    p.add_argument("--envmap", nargs="+", required=True, help=_MAP_HELP)
+    p.add_argument("--envmap", nargs="+", default=None,
+                   help=f"maps, each {_MAP_HELP}, or folders / quoted globs of them (a :LAYOUT "
+                   "suffix applies to every file it expands to); every G-buffer is rendered "
+                   "under every map (default: the maps of --manifest)")
+    p.add_argument("--manifest", default=None, metavar="CSV",
+                   help="job list instead of every pair: rows gbuffer,map,rotation (gbuffer a "
+                   "path or an index into the positional G-buffers; rotation an axis-angle "
+                   "'ax ay az' turning the map, the render named NAME_rROW) (default: every "
+                   "G-buffer under every --envmap)")
     p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
     p.add_argument("--brdf", default=None, help="glossy term where the G-buffer has specular "
                    "and view channels: phong:EXPONENT, blinn:EXPONENT or ggx:ROUGHNESS "
@@ -887,9 +934,42 @@ def build_parser() -> argparse.ArgumentParser:
                         "picks SH, split-sum or importance samples to meet it")
     p.add_argument("--l-max", type=_int_arg(0), default=None,
                    help="cap of the SH orders the planner may pick (default: 16)")
+    p.add_argument("--batch-size", type=_int_arg(1), default=4,
+                   help="G-buffer items of one size shaded together")
+    p.add_argument("--maps-per-pass", type=_int_arg(1), default=16,
+                   help="maps (Environments) held in memory at once; each G-buffer is read "
+                   "once per pass")
+    p.add_argument("--device", default="cpu", help="device to shade on (cuda: one GPU per "
+                   "torchrun process, LOCAL_RANK)")
+    p.add_argument("--no-png", action="store_true", help="write EXR only (default: EXR and "
+                   "an auto-exposed PNG preview)")
     p.add_argument("--out", default="out/relight",
                    help="output folder: OUT/MAP/GBUFFER.exr and .png (GBUFFER_bK for batch "
-                        "item K; -N appended where inputs share a name)")
+                        "item K; -N appended where inputs share a name) and OUT/manifest.json; "
+                        "a rerun skips what is complete")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    overwrite(p)
+
+    p = command("estimate", "fit SH lighting to linear images of known G-buffers (diffuse "
+                "least squares), per image or shared", cmd_estimate)
+    p.add_argument("image", nargs="+", help="linear EXR images (R, G, B; A > 0 where the "
+                   "surface is), files, folders or quoted globs")
+    p.add_argument("--gbuffer", nargs="+", required=True, help="the G-buffer of each image, in "
+                   "the same order (or one for every image): files, folders or quoted globs; "
+                   "its albedo, normals and mask define the fit")
+    gbuffer_options(p)
+    p.add_argument("--l-max", type=_int_arg(0), default=2,
+                   help="SH order of the fitted lighting (a diffuse image shows l <= 2 well; "
+                   "odd l >= 3 not at all with --kernel exact)")
+    p.add_argument("--shared", action="store_true",
+                   help="one lighting for every image (default: one per image)")
+    p.add_argument("--kernel", choices=["exact", "nonnegative"], default="exact",
+                   help="irradiance kernel the images were shaded with: exact (shade_diffuse, "
+                   "the shader under SH coefficients) or nonnegative (torch-sh relight "
+                   "under a map)")
+    p.add_argument("--name", default="shared", help="stem of the shared fit's files")
+    p.add_argument("--out", default="out/estimate", help="output folder: OUT/NAME.sh.pt, "
+                   ".sh.json per image (or OUT/shared.sh.*), OUT/NAME.residual.exr")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     overwrite(p)
 

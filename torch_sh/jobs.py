@@ -1,0 +1,1299 @@
+"""Dataset-scale jobs: relight G-buffer sets under map sets, estimate lighting from images.
+
+* :func:`relight_dataset` renders every ``(G-buffer, map)`` job of a set (all pairs, or a
+  job list from :func:`read_job_list`) to ``OUT/MAP/NAME.exr`` (and ``.png``): sharded,
+  resumable, with a manifest.
+* :func:`estimate_lighting` fits diffuse SH lighting to linear images rendered from known
+  G-buffers, per image or shared by all of them (:func:`normal_equations`,
+  :func:`solve_lighting`).
+* :func:`expand_inputs` (folders, globs, files) and :func:`unique_names` build the inputs
+  and the output names.
+
+Distribution. Under ``torchrun`` (``WORLD_SIZE > 1`` in the environment) the process group
+is initialised here — gloo, or nccl when ``device`` is CUDA — unless the caller already did;
+nothing is initialised otherwise. Relighting shards its sorted list of *units* (one G-buffer
+under one pass of at most ``maps_per_pass`` maps) into contiguous blocks balanced by output
+count, so every output is rendered by exactly one rank, each G-buffer is read once per pass
+and each rank builds the Environments of only the maps it meets. Estimation shards pairs by
+``index % world_size``; a shared fit all-reduces the normal equations ``AᵀA``, ``Aᵀb``
+(float64 sums: the same solution as one process up to summation order).
+
+Determinism. A render depends on its inputs and parameters only, never on the rank, the
+batch it was shaded in or the order of the run: G-buffers of one size are shaded as a batch
+(bitwise the same as one by one), and the shader's per-material methods — the costly part
+of :meth:`~torch_sh.shading.DeferredShader.plan` (1–5 s per material and map), and the only
+part of a plan that is valid for another G-buffer (its tiles and pixel groups are not) —
+are planned once per ``(map, material)`` on the first of the first ``plan_sample`` inputs
+(in input order) that holds the material, on every rank alike; a material found in none of
+them is planned on each G-buffer that holds it.
+
+Resumability. Outputs are written atomically (temporary name, then ``os.replace``); each
+rank appends a record per output (paths, sizes, mtimes, sha256 of the EXR, parameters) to
+``OUT/.torch_sh/rank-R.jsonl``, and rank 0 merges them into ``OUT/manifest.json`` once every
+rank is done. A restarted run skips every output whose record matches its job, parameters
+and file (size, mtime) and renders the rest; an existing file without such a record is
+replaced only when a run with the same parameters wrote into ``OUT`` before, or with
+``overwrite``. Inputs that cannot be read or shaded are failures of their jobs: recorded,
+reported, the rest completed (exit status 1). Set ``TORCH_SH_FAIL_AFTER=k`` to stop a
+process after ``k`` outputs as if it had been killed (tests).
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import hashlib
+import json
+import math
+import os
+import re
+import resource
+import secrets
+import stat
+import time
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field, fields, replace
+from datetime import timedelta
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ._checks import check_choice, check_l_max
+
+__all__ = ["expand_inputs", "unique_names", "read_job_list", "relight_dataset",
+           "RelightSummary", "estimate_lighting", "EstimateSummary", "diffuse_design",
+           "normal_equations", "solve_lighting", "SimulatedKill", "FAIL_AFTER_ENV",
+           "MANIFEST", "KERNELS"]
+
+LAYOUTS = ("latlong", "angular", "cube")
+GBUFFER_SUFFIXES = (".exr", ".pt")
+MAP_SUFFIXES = (".exr", ".hdr")
+#: Environment variable of the test hook: stop after this many outputs, as if killed.
+FAIL_AFTER_ENV = "TORCH_SH_FAIL_AFTER"
+#: The merged manifest, in the output folder; per-rank journals live in ``.torch_sh/``.
+MANIFEST = "manifest.json"
+_STATE = ".torch_sh"
+_TMP = re.compile(r"^\..+\.[0-9a-f]{12}\.tmp(\.png)?$")  # io.write_exr's and ours
+#: Irradiance kernels of :func:`estimate_lighting`: ``"exact"`` (the clamped cosine, as
+#: ``shade_diffuse`` and the shader with SH coefficients) or ``"nonnegative"`` (as the
+#: shader's diffuse term under an Environment, i.e. ``torch-sh relight``).
+KERNELS = ("exact", "nonnegative")
+
+
+class SimulatedKill(BaseException):
+    """Raised by the ``TORCH_SH_FAIL_AFTER`` hook: like a kill, it is no ``Exception``, so
+    nothing written is cleaned up."""
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+# ----------------------------------------------------------------------------- inputs
+def _split_layout(text: str) -> tuple[str, str | None]:
+    """``PATH:LAYOUT`` → (PATH, LAYOUT) where LAYOUT is a layout name and the whole text is
+    not an existing file (``C:\\maps\\a.hdr`` stays a path)."""
+    head, sep, tail = text.rpartition(":")
+    if sep and tail in LAYOUTS and not Path(text).is_file():
+        return head, tail
+    return text, None
+
+
+def expand_inputs(items, suffixes=GBUFFER_SUFFIXES, what: str = "input") -> list[str]:
+    """Paths of ``items``, in order: an existing file as given; a folder → its files whose
+    suffix is in ``suffixes`` (sorted); a text with ``*``, ``?`` or ``[`` → its sorted glob
+    matches; anything else as given (a missing file is its jobs' failure, not the run's).
+    A ``:LAYOUT`` suffix (maps) is kept on every path it expands to. Raises ValueError for
+    a folder or pattern that yields no file."""
+    paths = []
+    for item in items:
+        text = str(item)
+        head, layout = _split_layout(text)
+        tail = f":{layout}" if layout else ""
+        p = Path(head)
+        if p.is_file():
+            found = [head]
+        elif p.is_dir():
+            found = sorted(str(q) for q in p.iterdir()
+                           if q.is_file() and q.suffix.lower() in suffixes)
+            if not found:
+                raise ValueError(f"{what} folder {head} holds no {'/'.join(suffixes)} files")
+        elif any(c in head for c in "*?["):
+            found = sorted(q for q in _glob.glob(head) if Path(q).is_file())
+            if not found:
+                raise ValueError(f"{what} pattern {head!r} matches no file")
+        else:
+            found = [head]
+        paths += [q + tail for q in found]
+    return paths
+
+
+def unique_names(names: list[str]) -> list[str]:
+    """Names made distinct (case folded): every name shared by several entries gets
+    ``-N``, N its 1-based position, repeated until none is shared."""
+    names = list(names)
+    for _ in range(len(names) + 1):
+        keys = [n.casefold() for n in names]
+        counts: dict = {}
+        for k in keys:
+            counts[k] = counts.get(k, 0) + 1
+        if all(c == 1 for c in counts.values()):
+            return names
+        names = [f"{n}-{i + 1}" if counts[k] > 1 else n for i, (n, k) in enumerate(zip(names,
+                                                                                      keys))]
+    return [str(i + 1) for i in range(len(names))]  # unreachable in practice
+
+
+def read_job_list(csv_path, gbuffers=()) -> tuple[list[str], list[str], list[tuple]]:
+    """A job list CSV (:func:`torch_sh.data.read_manifest`: rows ``gbuffer,map,rotation``)
+    → ``(gbuffers, maps, jobs)``: the G-buffer paths (``gbuffers`` first, then the CSV's
+    paths in order of appearance), the distinct maps in order of appearance, and
+    ``(g, m, rotation or None, row)`` per job (indices into those lists; ``row`` its
+    1-based position). Integer G-buffer entries index ``gbuffers``. Raises ValueError for
+    an index out of range or a job listed twice."""
+    from .data import read_manifest
+
+    gbs, maps = [str(g) for g in gbuffers], []
+    g_of = {g: i for i, g in reversed(list(enumerate(gbs)))}
+    m_of: dict = {}
+    jobs, seen = [], {}
+    for row, (g, m, rot) in enumerate(read_manifest(csv_path), 1):
+        if isinstance(g, int):
+            if g >= len(gbuffers):
+                raise ValueError(f"{csv_path}: job {row} names G-buffer {g}, but "
+                                 f"{len(gbuffers)} G-buffer(s) are given")
+        else:
+            if g not in g_of:
+                g_of[g] = len(gbs)
+                gbs.append(g)
+            g = g_of[g]
+        if m not in m_of:
+            m_of[m] = len(maps)
+            maps.append(m)
+        key = (g, m_of[m], None if rot is None else tuple(rot.tolist()))
+        if key in seen:
+            raise ValueError(f"{csv_path}: jobs {seen[key]} and {row} are the same "
+                             f"(G-buffer, map, rotation)")
+        seen[key] = row
+        jobs.append((g, m_of[m], rot, row))
+    return gbs, maps, jobs
+
+
+# ----------------------------------------------------------------------------- reading
+def prepare_gbuffer(fields_: dict, default_albedo: float | None) -> dict:
+    """G-buffer fields as shaded: half types → float32; no albedo → ``default_albedo``
+    grey (None: left absent)."""
+    out = {}
+    for k, v in fields_.items():
+        if v.is_floating_point() and v.dtype not in (torch.float32, torch.float64):
+            v = v.float()
+        out[k] = v
+    if out.get("albedo") is None and default_albedo is not None and "normal" in out:
+        out["albedo"] = torch.full_like(out["normal"], default_albedo)
+    return out
+
+
+def _read_fields(path: str, channels, camera, default_albedo) -> dict:
+    from .data import read_gbuffer
+
+    gb = read_gbuffer(path, channels, camera(path) if callable(camera) else camera)
+    return prepare_gbuffer({f.name: getattr(gb, f.name) for f in fields(gb)
+                            if getattr(gb, f.name) is not None}, default_albedo)
+
+
+class _Reader(torch.utils.data.Dataset):
+    """``(index, path)`` entries → ``{"index", "path", "gbuffer"}`` or ``{"index", "path",
+    "error"}``: a file that cannot be read is an item, not an exception, so that a
+    DataLoader worker never stops the run."""
+
+    def __init__(self, entries, channels, camera, default_albedo=0.8, images=None):
+        self.entries, self.channels, self.camera = list(entries), channels, camera
+        self.default_albedo, self.images = default_albedo, images
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __getitem__(self, i: int) -> dict:
+        index, path = self.entries[i]
+        item = {"index": index, "path": path}
+        try:
+            item["gbuffer"] = _read_fields(path, self.channels, self.camera,
+                                           self.default_albedo)
+            if self.images is not None:
+                item["image"], item["alpha"] = _read_image(self.images[index])
+        except Exception as e:  # an unreadable input is its job's failure
+            item["error"] = _first_line(e)
+        return item
+
+
+def _identity(x):
+    return x
+
+
+def _loader(dataset, workers: int):
+    return torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=workers,
+                                       collate_fn=_identity)
+
+
+def _batch_size(path: str) -> int:
+    """Items in a G-buffer file (a ``.pt`` may hold a batch; EXR holds one), read from the
+    ``.pt``'s tensor metadata only (memory-mapped); 1 where unreadable (the read fails
+    later, as the job's failure)."""
+    if Path(path).suffix != ".pt" or not Path(path).is_file():
+        return 1
+    for mmap in (True, False):
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+        except Exception:
+            continue
+        if isinstance(data, dict):
+            t = data.get("normal", next((v for v in data.values() if isinstance(v, Tensor)),
+                                        None))
+            if isinstance(t, Tensor):
+                return int(t.shape[0]) if t.ndim == 4 else 1
+        return 1
+    return 1
+
+
+# ----------------------------------------------------------------------------- distribution
+class _Group:
+    """This process's place in a ``torchrun`` job: rank, world size and the few
+    collectives the jobs need (on Python objects; gloo, or nccl for CUDA devices)."""
+
+    def __init__(self, device="cpu"):
+        import torch.distributed as dist
+
+        self.dist, self.owned = dist, False
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        active = dist.is_available() and dist.is_initialized()
+        if not active and world > 1:
+            cuda = torch.device(device).type == "cuda"
+            if cuda:
+                torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+            # ranks finish their shards hours apart: the barriers wait that long
+            dist.init_process_group("nccl" if cuda else "gloo", timeout=timedelta(days=7))
+            self.owned = active = True
+        self.active = active
+        self.rank = dist.get_rank() if active else 0
+        self.world = dist.get_world_size() if active else 1
+
+    def gather(self, obj) -> list:
+        if not self.active:
+            return [obj]
+        out = [None] * self.world
+        self.dist.all_gather_object(out, obj)
+        return out
+
+    def barrier(self) -> None:
+        if self.active:
+            self.gather(None)  # an all-gather: gloo and nccl alike, no device needed
+
+    def sum(self, t: Tensor) -> Tensor:
+        """Element-wise sum over ranks of a float64 CPU tensor (exact in order per rank)."""
+        if not self.active:
+            return t
+        parts = self.gather(t.cpu())
+        total = parts[0].clone()
+        for p in parts[1:]:
+            total += p
+        return total
+
+    def close(self) -> None:
+        if self.owned:
+            self.dist.destroy_process_group()
+
+
+def _fail_after() -> int | None:
+    v = os.environ.get(FAIL_AFTER_ENV)
+    return int(v) if v else None
+
+
+# ----------------------------------------------------------------------------- outputs
+def _check_target(f: Path, replaceable) -> str | None:
+    """Why ``f`` cannot be written (None: it can). ``replaceable(f)``: may an existing file
+    be replaced."""
+    try:
+        st = os.stat(f)
+    except FileNotFoundError:
+        return None
+    except NotADirectoryError:
+        return f"{f.parent}: not a folder, so {f} cannot be written"
+    if stat.S_ISDIR(st.st_mode):
+        return f"{f}: a folder is in the way of this output file; remove it or choose " \
+               f"another --out"
+    return None if replaceable(f) else f"{f} exists; pass --overwrite to replace it"
+
+
+def _check_folder(d: Path, example: Path) -> str | None:
+    """Why files cannot be written in ``d`` or the folders to be made above it."""
+    while not d.exists() and not d.is_symlink() and d != d.parent:
+        d = d.parent
+    if not d.is_dir():
+        return f"{d}: not a folder, so {example} cannot be written"
+    if not os.access(d, os.W_OK | os.X_OK):
+        return f"{d}: not writable, so {example} cannot be written"
+    return None
+
+
+def _makedirs(d: Path, made: list) -> None:
+    """``mkdir -p d``, appending each folder it creates to ``made`` (parents first)."""
+    missing = []
+    while not d.exists() and d != d.parent:
+        missing.append(d)
+        d = d.parent
+    for m in reversed(missing):
+        try:
+            m.mkdir()
+            made.append(m)
+        except FileExistsError:
+            pass
+
+
+def _remove(files, folders) -> None:
+    for f in files:
+        try:
+            os.unlink(f)
+        except OSError:
+            pass
+    for d in reversed(folders):
+        try:
+            os.rmdir(d)
+        except OSError:
+            pass
+
+
+def _auto_exposure(img: Tensor) -> float:
+    """Exposure putting the median of the lit pixels at about 0.18 (mid grey)."""
+    lum = img.mean(0)
+    lit = lum[lum > 0]
+    return 0.18 / max(float(lit.median()) if lit.numel() else 1.0, 1e-8)
+
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _write_png(path: Path, img: Tensor) -> None:
+    """``io.write_png`` made atomic: a temporary ``.png`` beside it, then ``os.replace``."""
+    from . import io
+
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp.png"
+    try:
+        io.write_png(tmp, img, exposure=_auto_exposure(img))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+class _Timer(dict):
+    @contextmanager
+    def __call__(self, key: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self[key] = self.get(key, 0.0) + time.perf_counter() - t0
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+
+
+def _params_hash(params: dict) -> str:
+    return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------- relight
+@dataclass
+class RelightSummary:
+    """What a :func:`relight_dataset` run did, over all ranks. ``failed``: one dict per
+    failed job (``gbuffer``, ``map``, ``outputs``, ``error``); ``per_rank``: timings
+    (seconds: ``read``, ``maps``, ``plan``, ``shade``, ``write``; ``wall``), outputs and
+    peak memory (``peak_rss_mib``) of each rank."""
+
+    out: Path
+    outputs: int
+    written: int
+    skipped: int
+    failed: list
+    items: int
+    maps: list
+    seconds: float
+    per_rank: list = field(default_factory=list)
+    world_size: int = 1
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failed else 0
+
+    @property
+    def manifest(self) -> Path:
+        return self.out / MANIFEST
+
+
+@dataclass
+class _Unit:
+    """One G-buffer under the maps of one pass: its jobs ``(m, rotation, row, [stems])``."""
+
+    chunk: int
+    g: int
+    jobs: list
+    pending: list = field(default_factory=list)  # per job: [item k, ...] to render
+
+
+def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
+                    tolerance: float = 0.02, jobs=None, load_map=None, validate=None,
+                    channels="torch_sh", camera=None, parameters: dict | None = None,
+                    workers: int = 0, batch_size: int = 4, maps_per_pass: int = 16,
+                    overwrite: bool = False, png: bool = True, device="cpu",
+                    progress=None, plan_sample: int = 8) -> RelightSummary:
+    """Render every job of a G-buffer set under a map set: ``OUT/MAP/NAME.exr`` (and
+    ``.png``), one file per G-buffer batch item, and ``OUT/manifest.json``.
+
+    Args:
+        gbuffers: G-buffer paths (:func:`expand_inputs`); read by
+            :func:`torch_sh.data.read_gbuffer` with ``channels`` and ``camera`` (a camera,
+            or a picklable callable ``path -> camera``); no albedo → 0.8 grey.
+        maps: map texts ``PATH[:LAYOUT]``.
+        jobs: None (every G-buffer under every map) or ``(g, m, rotation, row)`` tuples
+            (:func:`read_job_list`); a rotation (axis-angle ``(3,)``, library frame) turns
+            the map, and the render gets ``_rROW`` in its name.
+        brdf, l_max, tolerance: the :class:`~torch_sh.shading.DeferredShader`'s (diffuse
+            at R&H's order 2).
+        load_map: ``text -> (pixels, layout, path)`` (default
+            :func:`torch_sh.io.load_envmap`); its exceptions are the map's jobs' failures.
+        validate: ``(path, GBuffer) -> None``, raising for a G-buffer these jobs cannot
+            shade (its jobs fail).
+        parameters: what else defines the renders (recorded, compared on resume).
+        workers: DataLoader worker processes decoding G-buffers (0: this process).
+        batch_size: G-buffer items of one size shaded together.
+        maps_per_pass: Environments held at once (each G-buffer is read once per pass).
+        overwrite: replace existing files that no matching record accounts for.
+        progress: ``total -> context manager with .update(n)`` (rank 0 only).
+        plan_sample: inputs searched for each material's planning G-buffer.
+
+    Names: map folders and output names are the stems made distinct by
+    :func:`unique_names` (``NAME_bK`` for item K of a batched ``.pt``). Raises ValueError
+    (nothing written) for unsafe outputs or when every job failed; returns the summary
+    otherwise (``exit_code`` 1 where some jobs failed).
+    """
+    from .shading import DeferredShader
+
+    for name, v, lo in (("workers", workers, 0), ("batch_size", batch_size, 1),
+                        ("maps_per_pass", maps_per_pass, 1), ("plan_sample", plan_sample, 0)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+    if not gbuffers or not maps:
+        raise ValueError(f"nothing to relight: {len(gbuffers)} G-buffer(s), {len(maps)} map(s)")
+    shader = DeferredShader(brdf=brdf, l_max=l_max, diffuse_l_max=2, tolerance=tolerance)
+    group = _Group(device)
+    try:
+        run = _Relight(group, [str(g) for g in gbuffers], [str(m) for m in maps], Path(out),
+                       shader, jobs, load_map, validate, channels, camera, parameters or {},
+                       workers, batch_size, maps_per_pass, overwrite, png,
+                       torch.device(device), progress, plan_sample, brdf)
+        return run.run()
+    finally:
+        group.close()
+
+
+class _Relight:
+    def __init__(self, group, gbuffers, maps, out, shader, jobs, load_map, validate, channels,
+                 camera, parameters, workers, batch_size, maps_per_pass, overwrite, png,
+                 device, progress, plan_sample, brdf):
+        self.g, self.gbuffers, self.maps, self.out = group, gbuffers, maps, out
+        self.shader = shader.to(device)
+        self.load_map = load_map or _default_load_map
+        self.validate, self.channels, self.camera = validate, channels, camera
+        self.workers, self.batch_size, self.per_pass = workers, batch_size, maps_per_pass
+        self.overwrite, self.png, self.device = overwrite, png, device
+        self.progress, self.plan_sample = progress, plan_sample
+        self.keys = [] if brdf is None else list(brdf) if isinstance(brdf, dict) else [None]
+        self.params = {**parameters, "png": png}
+        self.phash = _params_hash(self.params)
+        self.jobs = jobs if jobs is not None else [
+            (gi, mi, None, None) for gi in range(len(gbuffers)) for mi in range(len(maps))]
+        self.timer = _Timer()
+        self.written, self.failures, self.new_files = 0, [], []
+        self.maps_cache: dict = {}
+        self.fail_after = _fail_after()
+
+    # -- planning the outputs
+    def _names(self):
+        G, P, r = len(self.gbuffers), self.g.world, self.g.rank
+        mine = {i: _batch_size(self.gbuffers[i]) for i in range(r, G, P)}
+        self.B = [1] * G
+        for part in self.g.gather(mine):
+            for i, b in part.items():
+                self.B[i] = b
+        g_names = unique_names([Path(p).stem for p in self.gbuffers])
+        self.m_names = unique_names([Path(_split_layout(m)[0]).stem for m in self.maps])
+        items = [(gi, k) for gi in range(G) for k in range(self.B[gi])]
+        names = unique_names([g_names[gi] if self.B[gi] == 1 else f"{g_names[gi]}_b{k}"
+                              for gi, k in items])
+        self.item_names = {}
+        for (gi, _), n in zip(items, names):
+            self.item_names.setdefault(gi, []).append(n)
+
+    def _units(self) -> list:
+        units: dict = {}
+        seen: dict = {}
+        for gi, mi, rot, row in self.jobs:
+            stems = [f"{self.m_names[mi]}/{n}" + ("" if rot is None else f"_r{row}")
+                     for n in self.item_names[gi]]
+            for s in stems:
+                key = s.casefold()
+                if key in seen:
+                    raise ValueError(f"two outputs would both be written to "
+                                     f"{self.out / s}.exr ({seen[key]} and {s})")
+                seen[key] = s
+            c = mi // self.per_pass
+            units.setdefault((c, gi), _Unit(c, gi, [])).jobs.append((mi, rot, row, stems))
+        return [units[k] for k in sorted(units)]
+
+    def _shard(self, units: list) -> list:
+        """Contiguous blocks of the sorted units, balanced by output count."""
+        w = [sum(len(j[3]) for j in u.jobs) for u in units]
+        total, start, mine = max(sum(w), 1), 0, []
+        for u, wu in zip(units, w):
+            if min(int((start + wu / 2) * self.g.world / total), self.g.world - 1) == self.g.rank:
+                mine.append(u)
+            start += wu
+        return mine
+
+    def _read_state(self) -> tuple[dict, bool]:
+        """Records of earlier runs by output stem, and whether a run with these parameters
+        wrote into OUT before."""
+        records, same = {}, False
+        man = self.out / MANIFEST
+        if man.is_file():
+            try:
+                data = json.loads(man.read_text())
+                runs, written = data["runs"], data["written"]
+            except (ValueError, KeyError, TypeError):
+                raise ValueError(f"{man} is not a torch_sh relight manifest; remove it or "
+                                 f"choose another --out") from None
+            same = any(r.get("params") == self.phash for r in runs)
+            for rec in written:
+                records[rec["stem"]] = rec
+        state = self.out / _STATE
+        for j in sorted(state.glob("rank-*.jsonl")) if state.is_dir() else []:
+            for line in j.read_text().splitlines():
+                try:
+                    entry = json.loads(line)
+                except ValueError:
+                    continue  # a line cut by a kill
+                if "start" in entry:
+                    same |= entry["start"].get("params") == self.phash
+                elif "written" in entry:
+                    rec = entry["written"]
+                    old = records.get(rec["stem"])
+                    if old is None or old.get("mtime_ns", 0) <= rec.get("mtime_ns", 0):
+                        records[rec["stem"]] = rec
+        return records, same
+
+    def _done(self, rec, gi: int, k: int, mi: int, rot) -> bool:
+        if rec is None or rec.get("params") != self.phash:
+            return False
+        want = (self.gbuffers[gi], k, self.maps[mi], None if rot is None else rot.tolist())
+        if (rec["gbuffer"], rec["item"], rec["map"], rec["rotation"]) != want:
+            return False
+        for key in ("exr", "png") if self.png else ("exr",):
+            try:
+                st = os.stat(self.out / rec[key])
+            except (OSError, KeyError, TypeError):
+                return False
+            if (st.st_size, st.st_mtime_ns) != (rec[f"{key}_bytes"], rec[f"{key}_mtime_ns"]):
+                return False
+        return True
+
+    def _plan(self, units: list) -> tuple[int, str | None]:
+        """Mark pending items; the first reason this rank's outputs cannot be written."""
+        records, resumed = self._read_state()
+        self.resumed = resumed
+        exts = ("exr", "png") if self.png else ("exr",)
+
+        # a file written by a run with these parameters and not recorded (killed between
+        # the write and the record) is ours to replace; a recorded one changed since is not
+        recorded = {rec.get(k) for rec in records.values() for k in ("exr", "png")}
+
+        def replaceable(f):
+            return self.overwrite or (resumed and f.relative_to(self.out).as_posix()
+                                      not in recorded)
+
+        error = _check_folder(self.out, self.out / MANIFEST)
+        skipped = 0
+        for u in units:
+            u.pending = []
+            for mi, rot, _, stems in u.jobs:
+                todo = []
+                for k, s in enumerate(stems):
+                    if self._done(records.get(s), u.g, k, mi, rot):
+                        skipped += 1
+                        continue
+                    todo.append(k)
+                    for ext in exts:
+                        error = error or _check_target(self.out / f"{s}.{ext}", replaceable)
+                u.pending.append(todo)
+        return skipped, error
+
+    # -- the run
+    def run(self) -> RelightSummary:
+        t0 = time.perf_counter()
+        self._names()
+        units = self._units()
+        mine = self._shard(units)
+        skipped, error = self._plan(mine)
+        todo = sum(len(p) for u in mine for p in u.pending)
+        folders = sorted({s.split("/")[0] for u in mine for (_, _, _, st), p in
+                          zip(u.jobs, u.pending) for s in (st[k] for k in p)})
+        info = self.g.gather({"error": error, "folders": folders, "run": secrets.token_hex(4)
+                              + time.strftime("-%Y%m%dT%H%M%S")})
+        errors = [i["error"] for i in info if i["error"]]
+        if errors:
+            raise ValueError(errors[0])
+        self.run_id = info[0]["run"]
+        made: list = []
+        if self.g.rank == 0:  # one rank makes the folders, the others wait for them
+            _makedirs(self.out / _STATE, made)
+            for name in sorted({f for i in info for f in i["folders"]}):
+                d = self.out / name
+                if d.is_dir():
+                    for q in os.scandir(d):  # temporary files of a killed run
+                        if _TMP.match(q.name) and q.is_file():
+                            os.unlink(q.path)
+                _makedirs(d, made)
+        self.g.barrier()
+        journal = self.out / _STATE / f"rank-{self.g.rank}.jsonl"
+        new_journal = not journal.exists()
+        try:
+            with open(journal, "a") as self.log:
+                self._log({"start": {"run": self.run_id, "rank": self.g.rank,
+                                     "world": self.g.world, "params": self.phash,
+                                     "parameters": self.params}})
+                bar = self.progress(todo) if self.progress and self.g.rank == 0 else \
+                    nullcontext()
+                with bar as self.bar:
+                    for chunk in sorted({u.chunk for u in mine}):
+                        self._pass([u for u in mine if u.chunk == chunk
+                                    and any(u.pending)])
+        except Exception:
+            _remove(self.new_files + ([journal] if new_journal else []),
+                    made if self.g.rank == 0 else [])
+            raise
+        stats = {"rank": self.g.rank, "outputs": self.written, "wall": time.perf_counter() - t0,
+                 "peak_rss_mib": round(_peak_rss_mib(), 1),
+                 **{k: round(v, 4) for k, v in self.timer.items()}}
+        parts = self.g.gather({"written": self.written, "skipped": skipped,
+                               "failed": self.failures, "stats": stats})
+        written = sum(p["written"] for p in parts)
+        skipped = sum(p["skipped"] for p in parts)
+        failed = sorted((f for p in parts for f in p["failed"]), key=lambda f: f["order"])
+        if failed and not written and not skipped:  # nothing could be done: a failed run
+            self.g.barrier()
+            if self.g.rank == 0:
+                _remove(list((self.out / _STATE).glob("rank-*.jsonl")) if new_journal or
+                        not self.resumed else [], made)
+            raise ValueError(failed[0]["error"])
+        summary = RelightSummary(self.out, written + skipped + sum(len(f["outputs"])
+                                                                  for f in failed),
+                                 written, skipped, failed, sum(self.B), self.m_names,
+                                 time.perf_counter() - t0, [p["stats"] for p in parts],
+                                 self.g.world)
+        if self.g.rank == 0:
+            self._merge(summary)
+        self.g.barrier()
+        return summary
+
+    def _merge(self, s: RelightSummary) -> None:
+        """Rank 0: earlier manifest + every journal → ``OUT/manifest.json``; journals
+        removed once merged."""
+        man = self.out / MANIFEST
+        runs, records = [], {}
+        if man.is_file():
+            old = json.loads(man.read_text())
+            runs = old["runs"]
+            records = {r["stem"]: r for r in old["written"]}
+        journals = sorted((self.out / _STATE).glob("rank-*.jsonl"))
+        for j in journals:
+            for line in j.read_text().splitlines():
+                try:
+                    entry = json.loads(line)
+                except ValueError:
+                    continue
+                if "written" in entry:
+                    rec = entry["written"]
+                    old = records.get(rec["stem"])
+                    if old is None or old.get("mtime_ns", 0) <= rec.get("mtime_ns", 0):
+                        records[rec["stem"]] = rec
+        runs = [r for r in runs if r["id"] != self.run_id] + [{
+            "id": self.run_id, "params": self.phash, "parameters": self.params,
+            "world_size": s.world_size, "written": s.written, "skipped": s.skipped,
+            "failed": len(s.failed), "seconds": round(s.seconds, 3), "per_rank": s.per_rank}]
+        failed = [{k: v for k, v in f.items() if k != "order"} for f in s.failed]
+        data = {"version": 1, "command": "relight", "outputs": s.outputs,
+                "complete": not s.failed, "parameters": self.params, "runs": runs,
+                "failed": failed, "written": [records[k] for k in sorted(records)]}
+        _atomic_text(man, json.dumps(data, indent=1))
+        for j in journals:
+            j.unlink()
+        try:
+            (self.out / _STATE).rmdir()
+        except OSError:
+            pass
+
+    def _log(self, entry: dict) -> None:
+        self.log.write(json.dumps(entry) + "\n")
+        self.log.flush()
+
+    def _fail(self, u: _Unit, jobs: list, error: str) -> None:
+        for mi, rot, row, stems, todo in jobs:
+            f = {"gbuffer": self.gbuffers[u.g], "map": None if mi is None else self.maps[mi],
+                 "rotation": None if rot is None else rot.tolist(),
+                 "outputs": [f"{stems[k]}.exr" for k in todo], "error": error,
+                 "order": (u.chunk, u.g, -1 if mi is None else mi, row or 0)}
+            self.failures.append(f)
+            self._log({"failed": {k: v for k, v in f.items() if k != "order"},
+                       "run": self.run_id})
+            self.bar.update(len(todo)) if hasattr(self.bar, "update") else None
+
+    # -- one pass: the maps of one chunk
+    def _pass(self, units: list) -> None:
+        self.envs: dict = {}
+        self.methods: dict = {}
+        entries = [(i, self.gbuffers[u.g]) for i, u in enumerate(units)]
+        buffered: dict = {}
+        it = iter(_loader(_Reader(entries, self.channels, self.camera), self.workers))
+        while True:
+            with self.timer("read"):
+                item = next(it, None)
+            if item is None:
+                break
+            u = units[item["index"]]
+            jobs = [(mi, rot, row, stems, todo) for (mi, rot, row, stems), todo
+                    in zip(u.jobs, u.pending) if todo]
+            error = item.get("error") or self._check(u, item["gbuffer"])
+            if error:
+                self._fail(u, jobs, error)
+                continue
+            sig = tuple((k, tuple(v.shape[1:]), v.dtype) for k, v in
+                        sorted(item["gbuffer"].items()))
+            buffered.setdefault(sig, []).append((u, jobs, item["gbuffer"]))
+            if sum(v["normal"].shape[0] for _, _, v in buffered[sig]) >= self.batch_size:
+                self._shade_batch(buffered.pop(sig))
+        for batch in buffered.values():
+            self._shade_batch(batch)
+
+    def _check(self, u: _Unit, data: dict) -> str | None:
+        from .shading import GBuffer
+
+        b = data["normal"].shape[0] if "normal" in data else 0
+        if b != self.B[u.g]:
+            return (f"{self.gbuffers[u.g]}: holds {b} item(s), {self.B[u.g]} when the run "
+                    f"was planned (the file changed)")
+        if self.validate is not None:
+            try:
+                self.validate(self.gbuffers[u.g], GBuffer(**data))
+            except Exception as e:
+                return _first_line(e)
+        return None
+
+    def _environment(self, mi: int, dtype):
+        """The Environment of map ``mi`` in ``dtype`` (one per map, dtype and pass), or the
+        error text of its map."""
+        from .environment import Environment
+
+        key = (mi, dtype)
+        if key not in self.envs:
+            with self.timer("maps"):
+                try:
+                    if mi not in self.maps_cache:
+                        self.maps_cache.clear()  # one map's pixels held at a time
+                        self.maps_cache[mi] = self.load_map(self.maps[mi])
+                    px, layout, path = self.maps_cache[mi]
+                    try:
+                        self.envs[key] = Environment(px.to(self.device, dtype), layout)
+                    except ValueError as e:
+                        msg = _first_line(e)
+                        if "chain_height" in msg:  # the prefiltered chain needs >= 8 rows
+                            msg = (f"a {px.shape[-1]}x{px.shape[-2]} {layout} map is too small"
+                                   f" to relight (lat-long needs H >= 8, angular S >= 16, "
+                                   f"cube faces S >= 4)")
+                        raise ValueError(f"{path}: {msg}") from None
+                except Exception as e:
+                    self.envs[key] = _first_line(e)
+        return self.envs[key]
+
+    # -- per-material methods, planned once per (map, material) on a canonical G-buffer
+    def _planner(self, key):
+        """The planning G-buffer of material ``key``: the first of the first
+        ``plan_sample`` inputs with glossy pixels of it (its other glossy pixels turned
+        off), or None."""
+        from .shading import GBuffer
+
+        if not hasattr(self, "_sample"):
+            self._sample, self._planners = [], {}
+        if key in self._planners:
+            return self._planners[key]
+        found = None
+        for i in range(min(self.plan_sample, len(self.gbuffers))):
+            if i >= len(self._sample):
+                try:
+                    data = _read_fields(self.gbuffers[i], self.channels, self.camera, 0.8)
+                    gb = GBuffer(**data)
+                    if self.validate is not None:
+                        self.validate(self.gbuffers[i], gb)
+                    gb = GBuffer(**{k: v.to(self.device) for k, v in data.items()})
+                except Exception:
+                    gb = None
+                self._sample.append(gb)
+            gb = self._sample[i]
+            if gb is None or gb.specular is None:
+                continue
+            sel = (gb.specular != 0).any(1, keepdim=True) & (gb.normal != 0).any(1, keepdim=True)
+            if gb.mask is not None:
+                sel &= gb.mask
+            if key is not None:
+                if gb.material is None:
+                    continue
+                sel &= gb.material == key
+            if bool(sel.any()):
+                found = replace(gb, specular=torch.where(sel, gb.specular, 0))
+                break
+        self._planners[key] = found
+        return found
+
+    def _method(self, mi: int, key):
+        """The cached MaterialPlan of material ``key`` under map ``mi`` (None: no planning
+        G-buffer holds the material; plan it per G-buffer)."""
+        if (mi, key) not in self.methods:
+            pg = self._planner(key)
+            if pg is None:
+                self.methods[(mi, key)] = None
+            else:
+                env = self._environment(mi, pg.normal.dtype)
+                if isinstance(env, str):
+                    raise ValueError(env)
+                with self.timer("plan"):
+                    self.methods[(mi, key)] = self.shader.plan(pg, env).specular.methods[key]
+        return self.methods[(mi, key)]
+
+    def _with_methods(self, plan, mi: int, gb, env):
+        """``plan`` (tiles and groups of ``gb``) with the methods of its materials."""
+        if plan.specular is None:
+            return plan
+        methods = {}
+        for key in dict.fromkeys(g.material for g in plan.specular.groups):
+            mp = self._method(mi, key)
+            if mp is None:  # no canonical planning G-buffer: plan it on this one
+                own = gb if key is None else replace(
+                    gb, specular=torch.where(gb.material == key, gb.specular, 0))
+                with self.timer("plan"):
+                    mp = self.shader.plan(own, env).specular.methods[key]
+            methods[key] = mp
+        return replace(plan, specular=replace(plan.specular, methods=methods))
+
+    # -- shading and writing
+    def _shade_batch(self, batch: list) -> None:
+        from .data import collate_gbuffers
+        from .rotation import rotation_from_axis_angle
+        from .shading import GBuffer
+
+        fields_ = collate_gbuffers([{"gbuffer": d, "path": self.gbuffers[u.g], "name": ""}
+                                    for u, _, d in batch])["gbuffer"]
+        gb = GBuffer(**{k: v.to(self.device) for k, v in fields_.items()})
+        with self.timer("plan"):
+            plan = self.shader.plan(gb)
+        groups: dict = {}  # jobs by (map, rotation): the rows each needs
+        r0 = 0
+        for u, jobs, d in batch:
+            for job in jobs:
+                key = (job[0], None if job[1] is None else job[2])
+                groups.setdefault(key, []).append((u, job, r0))
+            r0 += d["normal"].shape[0]
+        for (mi, _), members in sorted(groups.items(), key=lambda kv: kv[0][0]):
+            env = self._environment(mi, gb.normal.dtype)
+            if isinstance(env, str):
+                for u, job, _ in members:
+                    self._fail(u, [job], env)
+                continue
+            rot = members[0][1][1]
+            R = None if rot is None else rotation_from_axis_angle(rot.double())
+            sel = [r0 + k for _, job, r0 in members for k in job[4]]
+            try:  # a material without a canonical plan is planned per G-buffer: row by row
+                per_row = self._method_missing(plan, mi)
+            except (ValueError, TypeError) as e:
+                for u, job, _ in members:
+                    self._fail(u, [job], _first_line(e))
+                continue
+            chunks, done = ([[r] for r in sel] if per_row else [sel]), {}
+            while chunks:
+                rs = chunks.pop(0)
+                try:
+                    done.update(zip(rs, self._shade(gb, plan, rs, mi, env, R)))
+                except (ValueError, TypeError) as e:  # a G-buffer that cannot be shaded
+                    if len(rs) > 1:  # find which: one row at a time
+                        chunks = [[r] for r in rs] + chunks
+                        continue
+                    for u, job, r0 in members:
+                        if r0 <= rs[0] < r0 + self.B[u.g]:
+                            self._fail(u, [job[:4] + ([rs[0] - r0],)], _first_line(e))
+            for u, job, r0 in members:
+                for k in job[4]:
+                    if r0 + k in done:
+                        self._write(u, job, k, done[r0 + k])
+
+    def _method_missing(self, plan, mi: int) -> bool:
+        if plan.specular is None:
+            return False
+        return any(self._method(mi, g.material) is None for g in plan.specular.groups)
+
+    def _shade(self, gb, plan, rows: list, mi: int, env, R) -> Tensor:
+        from .shading import GBuffer
+
+        if rows != list(range(gb.batch)) or R is not None:
+            idx = torch.tensor(rows, device=self.device)
+            sub = {f.name: getattr(gb, f.name).index_select(0, idx) for f in fields(gb)
+                   if getattr(gb, f.name) is not None}
+            if R is not None:  # the map turned by R = the G-buffer turned by Rᵀ
+                Rt = R.to(self.device, gb.normal.dtype)
+                for k in ("normal", "view", "position", "tangent"):
+                    if k in sub:
+                        v = sub[k]
+                        turned = torch.einsum("ji,bjhw->bihw", Rt, v[:, :3])
+                        sub[k] = torch.cat([turned, v[:, 3:]], 1)
+            gb = GBuffer(**sub)
+            with self.timer("plan"):
+                plan = self.shader.plan(gb)
+        plan = self._with_methods(plan, mi, gb, env)
+        with self.timer("shade"), torch.no_grad():
+            return self.shader(gb, env, plan=plan).cpu()
+
+    def _write(self, u: _Unit, job, k: int, img: Tensor) -> None:
+        from . import io
+
+        mi, rot, row, stems, _ = job
+        stem = self.out / stems[k]
+        exr, png = Path(f"{stem}.exr"), Path(f"{stem}.png")
+        with self.timer("write"):
+            for f in (exr, png) if self.png else (exr,):
+                if not f.exists():
+                    self.new_files.append(f)
+            io.write_exr(exr, img)
+            if self.png:
+                _write_png(png, img)
+            rec = {"stem": stems[k], "exr": f"{stems[k]}.exr", "gbuffer": self.gbuffers[u.g],
+                   "item": k, "map": self.maps[mi],
+                   "rotation": None if rot is None else rot.tolist(), "sha256": _sha256(exr),
+                   "params": self.phash, "rank": self.g.rank, "run": self.run_id}
+            for key, f in (("exr", exr), ("png", png)) if self.png else (("exr", exr),):
+                st = os.stat(f)
+                rec[key], rec[f"{key}_bytes"], rec[f"{key}_mtime_ns"] = \
+                    f"{stems[k]}.{key}", st.st_size, st.st_mtime_ns
+            self._log({"written": rec})
+        self.written += 1
+        if hasattr(self.bar, "update"):
+            self.bar.update(1)
+        if self.fail_after is not None and self.written >= self.fail_after:
+            raise SimulatedKill(f"{FAIL_AFTER_ENV}={self.fail_after}: stopped after "
+                                f"{self.written} output(s)")
+
+
+def _default_load_map(text: str):
+    from .io import load_envmap
+
+    path, layout = _split_layout(text)
+    env = load_envmap(path, layout)
+    return env.pixels, env.layout, path
+
+
+# ----------------------------------------------------------------------------- estimation
+def diffuse_design(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> Tensor:
+    """The diffuse image model's design matrix ``(N, 3) → (N, K)`` float64:
+    ``D[p, k] = k_l Y_k(n̂_p) / π``, so that a pixel of albedo ``a`` under radiance SH
+    ``c`` ``(C, K)`` shows ``a_c · D[p] @ c_c`` — exactly what
+    :func:`~torch_sh.shading.shade_diffuse` (``kernel="exact"``: ``k_l = A_l`` of the
+    clamped cosine, R&H 2001) and the shader's diffuse term under an Environment
+    (``"nonnegative"``: :func:`~torch_sh.convolution.irradiance`'s non-negative kernel)
+    compute. Normals are normalised; odd ``l >= 3`` have ``A_l = 0`` (invisible to a
+    diffuse image)."""
+    from .basis import sh_basis
+    from .convolution import irradiance
+
+    check_choice(kernel, KERNELS, "kernel")
+    L = check_l_max(l_max)
+    K = (L + 1) ** 2
+    n = torch.nn.functional.normalize(normal.double(), dim=-1)
+    factors = irradiance(torch.ones(K, dtype=torch.float64, device=n.device), L,
+                         None if kernel == "exact" else "nonnegative")
+    return sh_basis(n, L) * factors / math.pi
+
+
+def normal_equations(normal: Tensor, albedo: Tensor, radiance: Tensor, l_max: int = 2,
+                     kernel: str = "exact") -> tuple[Tensor, Tensor, Tensor]:
+    """Normal equations of the per-channel least-squares fit of ``radiance ≈ albedo ·
+    D @ c`` over ``N`` pixels: ``normal`` ``(N, 3)``, ``albedo``, ``radiance`` ``(N, C)``
+    → ``AᵀA`` ``(C, K, K)``, ``Aᵀb`` ``(C, K)`` and ``bᵀb`` ``(C,)``, float64, with
+    ``A_c = diag(albedo_c) D`` (:func:`diffuse_design`). Sums over images (and ranks) of
+    these are the normal equations of a fit shared by all of them."""
+    D = diffuse_design(normal, l_max, kernel)
+    a, b = albedo.double(), radiance.double()
+    if a.shape != b.shape or a.ndim != 2 or a.shape[0] != D.shape[0]:
+        raise ValueError(f"albedo and radiance must be (N, C) with N = {D.shape[0]} normals, "
+                         f"got {tuple(a.shape)} and {tuple(b.shape)}")
+    AtA = torch.stack([(D * (a[:, c:c + 1] ** 2)).T @ D for c in range(a.shape[1])])
+    Atb = torch.stack([D.T @ (a[:, c] * b[:, c]) for c in range(a.shape[1])])
+    return AtA, Atb, (b * b).sum(0)
+
+
+def solve_lighting(AtA: Tensor, Atb: Tensor) -> tuple[Tensor, list]:
+    """Radiance SH ``(C, K)`` from normal equations (:func:`normal_equations`), and the
+    rank of each channel's system: ``torch.linalg.lstsq`` (SVD driver ``gelsd``), so that
+    coefficients no pixel constrains (odd ``l >= 3``, normals seen from one side only)
+    come out at the minimum norm instead of blowing up."""
+    sol = torch.linalg.lstsq(AtA.cpu(), Atb.cpu()[..., None], driver="gelsd")
+    return sol.solution[..., 0], [int(r) for r in sol.rank.reshape(-1).tolist()]
+
+
+def _read_image(path: str) -> tuple[Tensor, Tensor | None]:
+    from .io import read_exr
+
+    img = read_exr(path, allow_nonfinite=True)
+    idx = {c: i for i, c in enumerate(img.channels)}
+    if not all(c in idx for c in "RGB"):
+        raise ValueError(f"{path}: expected an image with R, G, B channels, got "
+                         f"{img.channels}")
+    rgb = img.pixels[[idx["R"], idx["G"], idx["B"]]]
+    return rgb, (img.pixels[idx["A"]][None] if "A" in idx else None)
+
+
+def _pixels(item: dict, gb_path: str, img_path: str):
+    """The fit's pixels of one pair: normals ``(N, 3)``, albedo, radiance ``(N, C)``, and
+    their mask ``(H, W)``."""
+    g, img, alpha = item["gbuffer"], item["image"], item["alpha"]
+    if "albedo" not in g:
+        raise ValueError(f"{gb_path}: no albedo; the diffuse model needs it (albedo.R/G/B)")
+    if g["normal"].shape[0] != 1:
+        raise ValueError(f"{gb_path}: holds {g['normal'].shape[0]} items; pair each image "
+                         f"with a single G-buffer")
+    H, W = g["normal"].shape[-2:]
+    if tuple(img.shape[-2:]) != (H, W) or g["albedo"].shape[1] != img.shape[0]:
+        raise ValueError(f"{img_path}: {img.shape[-1]}x{img.shape[-2]} with {img.shape[0]} "
+                         f"channels, its G-buffer {gb_path} is {W}x{H} with albedo of "
+                         f"{g['albedo'].shape[1]}")
+    mask = (g["normal"][0] != 0).any(0) & torch.isfinite(img).all(0)
+    if "mask" in g:
+        mask &= g["mask"][0, 0]
+    if alpha is not None:
+        mask &= alpha[0] > 0
+    if not bool(mask.any()):
+        raise ValueError(f"{img_path}: no pixel to fit (mask, background, alpha)")
+    return g["normal"][0][:, mask].T, g["albedo"][0][:, mask].T, img[:, mask].T, mask
+
+
+@dataclass
+class EstimateSummary:
+    """What an :func:`estimate_lighting` run did, over all ranks: per fit the output stem,
+    coefficients ``(C, K)`` and relative residual; ``failed``: ``(image, error)``."""
+
+    out: Path
+    fits: dict
+    failed: list
+    images: int
+    seconds: float
+    world_size: int = 1
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failed else 0
+
+
+def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = False,
+                      kernel: str = "exact", channels="torch_sh", camera=None,
+                      workers: int = 0, overwrite: bool = False, name: str = "shared",
+                      progress=None) -> EstimateSummary:
+    """Fit diffuse SH lighting to linear images of known G-buffers.
+
+    ``images[i]`` (linear EXR with R, G, B; as a renderer writes them) shows
+    ``gbuffers[i]`` (or ``gbuffers[0]`` for every image); covered pixels (G-buffer mask,
+    non-zero normal, alpha > 0 where the image has A, finite) obey ``I = albedo ·
+    D(n) @ c`` (:func:`diffuse_design`), linear in the radiance SH ``c`` ``(C, K)``,
+    solved by least squares on the normal equations in float64.
+
+    Writes, for each image NAME (its stem, made distinct): ``OUT/NAME.residual.exr`` (image
+    − model on the fitted pixels, 0 elsewhere) and, per image, ``OUT/NAME.sh.pt`` (dict:
+    ``coeffs`` ``(C, K)`` float32 in the library convention, ``residual`` (RMS),
+    ``relative_residual`` (‖r‖/‖I‖), ``pixels``, ``rank``, ``l_max``, ``kernel``) and
+    ``OUT/NAME.sh.json``; with ``shared``, one fit of every image: ``OUT/{name}.sh.pt`` and
+    ``.sh.json``. ``kernel``: ``"exact"`` inverts :func:`~torch_sh.shading.shade_diffuse`,
+    ``"nonnegative"`` the diffuse renders of :func:`relight_dataset`.
+
+    Distributed: pairs sharded by ``index % world_size``; a shared fit sums ``AᵀA``,
+    ``Aᵀb`` over ranks (exact, no gradient descent). Raises ValueError (nothing written)
+    for unsafe outputs or when every pair failed; failed pairs are reported in the summary.
+    """
+    check_choice(kernel, KERNELS, "kernel")
+    L = check_l_max(l_max)
+    images, gbuffers = [str(p) for p in images], [str(p) for p in gbuffers]
+    if not images:
+        raise ValueError("no images to fit")
+    if len(gbuffers) not in (1, len(images)):
+        raise ValueError(f"give one G-buffer per image, or one for all: {len(images)} "
+                         f"image(s), {len(gbuffers)} G-buffer(s)")
+    pair_gb = gbuffers * len(images) if len(gbuffers) == 1 else gbuffers
+    out = Path(out)
+    names = unique_names([Path(p).stem for p in images])
+    files = [out / f"{n}.residual.exr" for n in names]
+    if shared:
+        files += [out / f"{name}.sh.pt", out / f"{name}.sh.json"]
+    else:
+        files += [out / f"{n}.sh.{e}" for n in names for e in ("pt", "json")]
+    error = _check_folder(out, files[0]) or next(
+        (e for e in (_check_target(f, lambda f: overwrite) for f in files) if e), None)
+    if error:
+        raise ValueError(error)
+    t0 = time.perf_counter()
+    group = _Group("cpu")
+    made: list = []
+    written: list = []
+    try:
+        if group.rank == 0:
+            _makedirs(out, made)
+        group.barrier()
+        mine = list(range(group.rank, len(images), group.world))
+        fits, failed = {}, []
+        K = (L + 1) ** 2
+        AtA, Atb = torch.zeros(3, K, K, dtype=torch.float64), torch.zeros(3, K,
+                                                                          dtype=torch.float64)
+        sums = torch.zeros(3, dtype=torch.float64)  # Σ r², Σ I², pixels (shared)
+        ok = []
+
+        def pairs(indices):
+            ds = _Reader([(i, pair_gb[i]) for i in indices], channels, camera, None, images)
+            return _loader(ds, workers)
+
+        bar = progress(len(mine) * (2 if shared else 1)) if progress and group.rank == 0 \
+            else nullcontext()
+        with bar:
+            for item in pairs(mine):
+                i = item["index"]
+                try:
+                    if "error" in item:
+                        raise ValueError(item["error"])
+                    n, a, b, mask = _pixels(item, pair_gb[i], images[i])
+                    G, h, bb = normal_equations(n, a, b, L, kernel)
+                except ValueError as e:
+                    failed.append({"image": images[i], "gbuffer": pair_gb[i],
+                                   "error": _first_line(e), "order": i})
+                    continue
+                finally:
+                    if hasattr(bar, "update"):
+                        bar.update(1)
+                if shared:
+                    if G.shape[0] != 3:
+                        failed.append({"image": images[i], "gbuffer": pair_gb[i], "order": i,
+                                       "error": f"{images[i]}: a shared fit needs 3 channels"})
+                        continue
+                    AtA += G
+                    Atb += h
+                    ok.append(i)
+                    continue
+                c, rank = solve_lighting(G, h)
+                written += _write_fit(out, names[i], c, L, kernel, n, a, b, mask, rank,
+                                      {"image": images[i], "gbuffer": pair_gb[i]})
+                fits[names[i]] = c
+            if shared:
+                AtA, Atb = group.sum(AtA), group.sum(Atb)
+                c, rank = solve_lighting(AtA, Atb)
+                for item in pairs(ok):
+                    i = item["index"]
+                    n, a, b, mask = _pixels(item, pair_gb[i], images[i])
+                    written += _write_fit(out, names[i], c, L, kernel, n, a, b, mask, rank,
+                                          None)
+                    r = b.double() - a.double() * (diffuse_design(n, L, kernel) @ c.T)
+                    sums += torch.tensor([float((r * r).sum()), float((b.double() ** 2).sum()),
+                                          float(n.shape[0])], dtype=torch.float64)
+                    if hasattr(bar, "update"):
+                        bar.update(1)
+                sums = group.sum(sums)
+        parts = group.gather({"failed": failed, "fits": {k: v.tolist() for k, v in
+                                                         fits.items()}})
+        failed = sorted((f for p in parts for f in p["failed"]), key=lambda f: f["order"])
+        fits = {k: torch.tensor(v, dtype=torch.float64) for p in parts
+                for k, v in p["fits"].items()}
+        if len(failed) == len(images):
+            raise ValueError(failed[0]["error"])
+        if shared:
+            fits[name] = c
+            if group.rank == 0:
+                px = max(float(sums[2]), 1.0)
+                info = {"images": [images[i] for i in range(len(images))
+                                   if images[i] not in {f["image"] for f in failed}],
+                        "gbuffers": sorted(set(pair_gb)),
+                        "residual": math.sqrt(float(sums[0]) / (3 * px)),
+                        "relative_residual": math.sqrt(float(sums[0]) / max(float(sums[1]),
+                                                                             1e-300)),
+                        "pixels": int(sums[2])}
+                written += _write_coeffs(out / name, c, L, kernel, rank, info)
+        group.barrier()
+    except Exception:
+        _remove(written, made)
+        raise
+    finally:
+        group.close()
+    return EstimateSummary(out, fits, [{k: v for k, v in f.items() if k != "order"}
+                                       for f in failed], len(images),
+                           time.perf_counter() - t0, group.world)
+
+
+def _write_coeffs(stem: Path, c: Tensor, L: int, kernel: str, rank: list, info: dict) -> list:
+    files = [Path(f"{stem}.sh.pt"), Path(f"{stem}.sh.json")]
+    meta = {"l_max": L, "kernel": kernel, "rank": rank, **info}
+    tmp = files[0].parent / f".{files[0].name}.{secrets.token_hex(6)}.tmp"
+    try:
+        torch.save({"coeffs": c.float(), **meta}, tmp)
+        os.replace(tmp, files[0])
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    _atomic_text(files[1], json.dumps({
+        **meta, "convention": "real orthonormal SH, no Condon-Shortley phase, z up, "
+                              "i = l(l+1)+m; radiance",
+        "coeffs": [[round(v, 9) for v in ch] for ch in c.tolist()]}, indent=1))
+    return files
+
+
+def _write_fit(out: Path, name: str, c: Tensor, L: int, kernel: str, n, a, b, mask, rank,
+               info: dict | None) -> list:
+    """The residual image of one pair and, with ``info`` (a per-image fit), its
+    coefficients."""
+    from . import io
+
+    pred = a.double() * (diffuse_design(n, L, kernel) @ c.T)
+    r = b.double() - pred
+    img = torch.zeros(b.shape[1], *mask.shape, dtype=torch.float32)
+    img[:, mask] = r.T.float()
+    files = [out / f"{name}.residual.exr"]
+    io.write_exr(files[0], img)
+    if info is not None:
+        info = {**info, "residual": math.sqrt(float((r * r).mean())),
+                "relative_residual": float(r.norm() / b.double().norm().clamp_min(1e-300)),
+                "pixels": int(n.shape[0])}
+        files += _write_coeffs(out / name, c, L, kernel, rank, info)
+    return files
