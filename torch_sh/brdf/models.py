@@ -59,6 +59,17 @@ class BRDF:
     both above the horizon handled by the caller) and ``_nodes`` (the quadrature of
     :func:`project_brdf`). The shaded BRDF is ``f = Σ_p w_p f_p`` with the per-pixel
     weights of :meth:`part_weights`.
+
+    Example: a minimal subclass (a constant half-Lambert); the base class zeroes it below
+    the horizon:
+
+        >>> class Flat(BRDF):
+        ...     def _eval(self, wi, wo):
+        ...         return torch.full_like(wi[..., :1], 0.5 / math.pi)
+        >>> wi = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]], dtype=torch.float64)
+        >>> Flat()(wi, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))  # (*, P)
+        tensor([[0.1592],
+                [0.0000]], dtype=torch.float64)
     """
 
     parts: int = 1
@@ -101,7 +112,19 @@ class BRDF:
 class Lambert(BRDF):
     """Lambertian BRDF ``f = 1/π`` (albedo is applied by the shader through
     :meth:`part_weights`). P = 1, isotropic. Its texture is exact: the clamped cosine
-    ``b_l0 = A_l/π · √((2l+1)/(4π))``, ``b_lm = 0`` for m ≠ 0 (Ramamoorthi & Hanrahan 2001)."""
+    ``b_l0 = A_l/π · √((2l+1)/(4π))``, ``b_lm = 0`` for m ≠ 0 (Ramamoorthi & Hanrahan 2001).
+
+    Example: ``1/π = 0.3183`` above the horizon, 0 below; its texture at normal view is
+    ``b_00, b_10, b_20 = 0.2821, 0.3257, 0.1577`` (``A_l/π · √((2l+1)/4π)``):
+
+        >>> from torch_sh.brdf import project_brdf
+        >>> up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        >>> Lambert()(torch.tensor([[0.6, 0.0, 0.8], [0.6, 0.0, -0.8]], dtype=torch.float64), up)
+        tensor([[0.3183],
+                [0.0000]], dtype=torch.float64)
+        >>> [round(float(project_brdf(Lambert(), up, 2)[0, i]), 4) for i in (0, 2, 6)]
+        [0.2821, 0.3257, 0.1577]
+    """
 
     def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
         return torch.full_like(wi[..., :1], _INV_PI)
@@ -111,7 +134,16 @@ class Phong(BRDF):
     """Normalised Phong BRDF ``f = (s + 2)/(2π) · max(cos α, 0)^s``, ``α`` the angle between
     ``wi`` and the mirror direction of ``wo``, ``r = (−wo_x, −wo_y, wo_z)`` in the local
     frame (Phong 1975; energy-normalised as in Lafortune & Willems 1994: ``∫ f cos θi dωi
-    = 1`` at normal view, less elsewhere). P = 1, isotropic; ``exponent`` s ≥ 0."""
+    = 1`` at normal view, less elsewhere). P = 1, isotropic; ``exponent`` s ≥ 0.
+
+    Example: the peak, at the mirror direction, is ``(s+2)/(2π) = 3.5014`` for s = 20; the
+    directional albedo ``∫ f cos θi dωi = √(4π) b_00`` is 1 at normal view:
+
+        >>> from torch_sh.brdf import project_brdf
+        >>> up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        >>> Phong(20.0)(up, up), project_brdf(Phong(20.0), up, 0) * math.sqrt(4 * math.pi)
+        (tensor([3.5014], dtype=torch.float64), tensor([[1.0000]], dtype=torch.float64))
+    """
 
     def __init__(self, exponent: float):
         self.exponent = check_real(exponent, "exponent", 0.0)
@@ -147,7 +179,16 @@ class Phong(BRDF):
 class BlinnPhong(BRDF):
     """Normalised Blinn–Phong BRDF ``f = (s + 8)/(8π) · max(n·h, 0)^s``,
     ``h = normalize(wi + wo)`` (Blinn 1977; normalisation of Akenine-Möller et al.,
-    "Real-Time Rendering"). P = 1, isotropic; ``exponent`` s ≥ 0."""
+    "Real-Time Rendering"). P = 1, isotropic; ``exponent`` s ≥ 0.
+
+    Example: that normalisation is approximate: at normal view the directional albedo
+    ``√(4π) b_00`` of s = 20 is 1.06, not 1:
+
+        >>> from torch_sh.brdf import project_brdf
+        >>> up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        >>> project_brdf(BlinnPhong(20.0), up, 0) * math.sqrt(4 * math.pi)
+        tensor([[1.0607]], dtype=torch.float64)
+    """
 
     def __init__(self, exponent: float):
         self.exponent = check_real(exponent, "exponent", 0.0)
@@ -205,6 +246,16 @@ class GGX(BRDF):
     while float64 cannot place the half vectors of much sharper lobes (at roughness 1e-4,
     ``cos θh`` rounds to 1 and the projection is off by 2×; at 3e-5 it was NaN). At 0.02
     the projection agrees with a 6× finer rule to ≤ 1e-6.
+
+    Example: the two parts at a mirror pair of directions, combined with ``f0 = 0.04``
+    (``f = 0.04 · part0 + part1``); a too-small roughness is raised to 0.02:
+
+        >>> g = GGX(0.5)
+        >>> wi, wo = torch.tensor([0.6, 0.0, 0.8]), torch.tensor([-0.6, 0.0, 0.8])
+        >>> g(wi, wo), g.combine(g(wi, wo), torch.tensor([0.04, 0.04, 0.04]))
+        (tensor([1.9546e+00, 6.2567e-04]), tensor([0.0788, 0.0788, 0.0788]))
+        >>> GGX(1e-6).roughness, g.alpha
+        (0.02, 0.25)
     """
 
     parts = 2
@@ -274,6 +325,15 @@ class CustomBRDF(BRDF):
     channels (``C = P``), each scaled by its channel. Quadrature: Gauss–Legendre in
     ``cos θi`` × midpoint in φ over the hemisphere; pass ``quadrature=`` large enough for
     sharp lobes. A lambda cannot be pickled (``torch.save`` of a texture): use a function.
+
+    Example: Lambert written by hand; its directional albedo ``√(4π) b_00`` is 1:
+        >>> from torch_sh.brdf import project_brdf
+        >>> def flat(wi, wo):
+        ...     return torch.full(wi.shape[:-1], 1 / math.pi, dtype=wi.dtype)
+        >>> b = CustomBRDF(flat, isotropic=True)
+        >>> up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        >>> b, project_brdf(b, up, 0) * math.sqrt(4 * math.pi)
+        (CustomBRDF(flat, parts=1, isotropic=True), tensor([[1.0000]], dtype=torch.float64))
     """
 
     def __init__(self, fn, parts: int = 1, isotropic: bool = False):
@@ -312,7 +372,14 @@ class CustomBRDF(BRDF):
 
 def as_brdf(brdf) -> BRDF:
     """A :class:`BRDF` as is; a plain callable wrapped as ``CustomBRDF(fn)`` (P = 1,
-    anisotropic)."""
+    anisotropic).
+
+    Example:
+        >>> def flat(wi, wo):
+        ...     return torch.full(wi.shape[:-1], 1 / math.pi, dtype=wi.dtype)
+        >>> as_brdf(flat), as_brdf(Lambert())
+        (CustomBRDF(flat, parts=1, isotropic=False), Lambert())
+    """
     if isinstance(brdf, BRDF):
         return brdf
     if callable(brdf):
