@@ -62,6 +62,16 @@ def dir_to_parabolic(d: Tensor) -> Tensor:
     the rim). Directions below the horizon map to the rim point of their azimuth
     (``(x, y)/|(x, y)|``): the denominator is ``max(1 + z, |(x, y)|)``, which equals
     ``1 + z`` exactly when ``z ≥ 0``.
+
+    Example: the normal is the centre, ``(0.6, 0, 0.8)`` is at ``u = 0.6/1.8``, the
+    horizon and anything below it on the rim:
+
+        >>> d = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, -0.8]],
+        ...                  dtype=torch.float64)
+        >>> dir_to_parabolic(d)
+        tensor([[0.0000, 0.0000],
+                [0.3333, 0.0000],
+                [0.0000, 1.0000]], dtype=torch.float64)
     """
     check_dirs(d, "d")
     xy = d[..., :2]
@@ -77,6 +87,11 @@ def parabolic_to_dir(uv: Tensor, min_cos: float = 0.0) -> Tensor:
     ``z = (1 − r²)/(1 + r²)``, ``(x, y) = 2 (u, v)/(1 + r²)``; points outside the disk
     (``r > 1``) are clamped to the rim ``(u, v)/r``; ``z`` is raised to ``min_cos`` (with
     ``(x, y)`` rescaled to keep unit length).
+
+    Example: back from the map, and a point outside the disk to the rim:
+        >>> parabolic_to_dir(torch.tensor([[1 / 3, 0.0], [2.0, 0.0]], dtype=torch.float64))
+        tensor([[0.6000, 0.0000, 0.8000],
+                [1.0000, 0.0000, 0.0000]], dtype=torch.float64)
     """
     check_float_tensor(uv, "uv")
     if uv.ndim == 0 or uv.shape[-1] != 2:
@@ -222,6 +237,17 @@ def reduced_factors(table: Tensor, cos_theta: Tensor, wx: Tensor, wy: Tensor,
     is a smooth function of ``(wx, wy)`` at ``wo ∥ n`` (a piecewise-linear cell would put a
     cone there). Differentiable, with finite gradients at ``wo = n``. NaN in any input
     gives NaN entries for that direction.
+
+    Example: turned by ``(cw, sw)`` the factors give :meth:`BRDFTexture.sample_any`; a view
+    along +y has the unit azimuth ``(0, 1)``:
+
+        >>> from torch_sh.brdf import BRDFTexture, Phong
+        >>> from torch_sh.rotation import rotate_about_z
+        >>> tex = BRDFTexture(Phong(20.0), 4, resolution=8, dtype=torch.float64)
+        >>> wo = torch.tensor([[0.0, 0.6, 0.8]], dtype=torch.float64)
+        >>> A, cw, sw = reduced_factors(tex.table, wo[:, 2], wo[:, 0], wo[:, 1])
+        >>> (cw, sw), bool(torch.allclose(rotate_about_z(A, cw, sw), tex.sample_any(wo)))
+        ((tensor([0.], dtype=torch.float64), tensor([1.], dtype=torch.float64)), True)
     """
     R = table.shape[-1]
     dt = cos_theta.dtype
@@ -280,6 +306,14 @@ def sample_brdf_texture(table: Tensor, wo: Tensor, *, reduced: bool,
     outside the range → ValueError. Differentiable w.r.t. ``table``, ``wo`` and
     ``roughness``. A NaN in ``wo`` gives NaN coefficients for that direction (the border
     padding alone would read a finite texel). The result may be a non-contiguous view.
+
+    Example (what :meth:`BRDFTexture.sample` does with the module's own table):
+        >>> from torch_sh.brdf import BRDFTexture, Phong
+        >>> tex = BRDFTexture(Phong(20.0), 4, resolution=8, dtype=torch.float64)
+        >>> wo = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> b = sample_brdf_texture(tex.table, wo, reduced=True)  # (N, P, K)
+        >>> b.shape, bool(torch.equal(b, tex.sample(wo)))
+        (torch.Size([2, 1, 25]), True)
     """
     check_dirs(wo, "wo_local")
     has_r = roughness_values is not None
@@ -343,11 +377,25 @@ class BRDFTexture(nn.Module):
     ``torch.save(texture)`` both round-trip; ``torch.load(..., weights_only=False)`` for the
     whole object). The configuration travels in the state dict as extra state and is
     checked on load.
+
+    Example: an isotropic lobe gets the reduced 1-D table ``(P, K, R)``; at its nodes it
+    holds :func:`project_brdf` (to rounding), and its band limit says how many bands the
+    lobe needs for < 1 % of its energy above them (all 4 here: raise ``l_max``):
+
+        >>> from torch_sh.brdf import Phong, project_brdf
+        >>> tex = BRDFTexture(Phong(20.0), 4, resolution=8, dtype=torch.float64)
+        >>> tex.table.shape, tex.band_limit(0.01)
+        (torch.Size([1, 25, 8]), 4)
+        >>> wo = tex.texel_dirs()[:-1]  # the nodes but the grazing rim
+        >>> bool(torch.allclose(tex(wo), project_brdf(Phong(20.0), wo, 4), atol=1e-12))
+        True
     """
 
     def __init__(self, brdf, l_max: int, resolution: int = 32, roughness=None,
                  reduced: bool | None = None, quadrature=None, dtype: torch.dtype = torch.float32,
                  build: bool = True):
+        """Tabulate ``brdf`` (arguments: the class docstring); ``build=False`` only
+        allocates the table."""
         super().__init__()
         self.brdf = as_brdf(brdf)
         self.l_max = check_l_max(l_max)
@@ -448,6 +496,8 @@ class BRDFTexture(nn.Module):
         return reduced_factors(self.table, cos_theta, wx, wy, roughness, self.roughness_values)
 
     def forward(self, wo_local: Tensor, roughness: Tensor | None = None) -> Tensor:
+        """:meth:`sample`: local outgoing directions ``(*, 3)`` (and roughness ``(*,)``
+        for a texture with a roughness axis) → BRDF SH vectors ``(*, P, K)``."""
         return self.sample(wo_local, roughness)
 
     # -- orders
