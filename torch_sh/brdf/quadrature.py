@@ -171,7 +171,12 @@ def _half_vector_nodes(wo: Tensor, c: Tensor, wc: Tensor, n_az: int) -> tuple[Te
 
 def default_quadrature(l_max: int) -> tuple[int, int]:
     """Default ``(n_polar, n_azimuth) = (max(32, l_max + 24), 2 l_max + 16)`` of
-    :func:`project_brdf` (``n_polar`` per polar segment)."""
+    :func:`project_brdf` (``n_polar`` per polar segment).
+
+    Example:
+        >>> default_quadrature(4), default_quadrature(40)
+        ((32, 24), (64, 96))
+    """
     l_max = check_l_max(l_max)
     return max(32, l_max + 24), 2 * l_max + 16
 
@@ -202,6 +207,15 @@ def project_brdf(brdf, wo: Tensor, l_max: int, quadrature=None) -> Tensor:
     n for n × 2n, or ``(n_polar, n_azimuth)``). Computed in float64, returned in ``wo``'s
     dtype; not differentiable (it builds tables). ``wo`` is normalised; directions with
     ``cos θo ≤ 0`` give 0.
+
+    Example: Lambert's vector is the clamped cosine over π, ``b_l0 = A_l/π · √((2l+1)/4π)``
+    (0.2821, 0.3257, 0.1577, every ``m ≠ 0`` entry 0), at any view above the horizon:
+
+        >>> from torch_sh.brdf import Lambert
+        >>> wo = torch.tensor([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> b = project_brdf(Lambert(), wo, 2)  # (N, P, K)
+        >>> b.shape, [round(float(b[1, 0, i]), 4) for i in (0, 2, 6)]
+        (torch.Size([2, 1, 9]), [0.2821, 0.3257, 0.1577])
     """
     from .models import as_brdf  # models imports the node rules of this module
 
