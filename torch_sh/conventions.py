@@ -45,42 +45,82 @@ def _band_m(l_max: int) -> tuple[list[int], list[int]]:
 
 
 def condon_shortley_sign(l_max: int, dtype=torch.float64, device=None) -> Tensor:
-    """``(K,)`` signs ``(−1)^m`` with ``Y^CS = sign · Y`` (and ``c^CS = sign · c``)."""
+    """``(K,)`` signs ``(−1)^m`` with ``Y^CS = sign · Y`` (and ``c^CS = sign · c``).
+
+    Example (flat order (0,0), (1,-1), (1,0), (1,1), (2,-2), …: odd m flip):
+        >>> condon_shortley_sign(2).tolist()
+        [1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0]
+    """
     _, ms = _band_m(l_max)
     return torch.tensor([(-1.0) ** abs(m) for m in ms], dtype=dtype, device=device)
 
 
 def to_condon_shortley(coeffs: Tensor) -> Tensor:
-    """Coefficients ``(*, K)`` in torch_sh's basis → coefficients in the CS-phase real basis."""
+    """Coefficients ``(*, K)`` in torch_sh's basis → coefficients in the CS-phase real basis.
+
+    Example: the coefficients of odd m change sign (``x = √(4π/3) Y_11 = −√(4π/3) Y^CS_11``):
+        >>> to_condon_shortley(torch.tensor([1.0, 2.0, 3.0, 4.0]))  # (l, m) = (0,0) … (1,1)
+        tensor([ 1., -2.,  3., -4.])
+    """
     L = check_coeffs(coeffs)
     return coeffs * condon_shortley_sign(L, coeffs.dtype, coeffs.device)
 
 
 def from_condon_shortley(coeffs: Tensor) -> Tensor:
-    """Inverse of :func:`to_condon_shortley` (the same sign flip)."""
+    """Inverse of :func:`to_condon_shortley` (the same sign flip).
+
+    Example:
+        >>> c = torch.randn(3, 16, dtype=torch.float64)
+        >>> bool(torch.equal(from_condon_shortley(to_condon_shortley(c)), c))
+        True
+    """
     return to_condon_shortley(coeffs)
 
 
 def dirs_to_e3nn(dirs: Tensor) -> Tensor:
-    """torch_sh ``(x, y, z)`` → e3nn ``(y, z, x)``: ``(*, 3) → (*, 3)``."""
+    """torch_sh ``(x, y, z)`` → e3nn ``(y, z, x)``: ``(*, 3) → (*, 3)``.
+
+    Example: our polar axis +z is e3nn's +y:
+        >>> dirs_to_e3nn(torch.tensor([0.0, 0.0, 1.0]))
+        tensor([0., 1., 0.])
+    """
     check_dirs(dirs)
     return dirs[..., [1, 2, 0]]
 
 
 def dirs_from_e3nn(dirs: Tensor) -> Tensor:
-    """e3nn ``(x', y', z')`` → torch_sh ``(z', x', y')``."""
+    """e3nn ``(x', y', z')`` → torch_sh ``(z', x', y')``.
+
+    Example:
+        >>> d = torch.tensor([1.0, 2.0, 3.0])
+        >>> dirs_to_e3nn(d), dirs_from_e3nn(dirs_to_e3nn(d))
+        (tensor([2., 3., 1.]), tensor([1., 2., 3.]))
+    """
     check_dirs(dirs)
     return dirs[..., [2, 0, 1]]
 
 
 def rotation_to_e3nn(R: Tensor) -> Tensor:
-    """A rotation ``(*, 3, 3)`` acting on torch_sh vectors → the same rotation in e3nn's frame."""
+    """A rotation ``(*, 3, 3)`` acting on torch_sh vectors → the same rotation in e3nn's frame.
+
+    Example: turning then converting equals converting then turning:
+        >>> R = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90° about z
+        >>> v = torch.tensor([1.0, 2.0, 3.0])
+        >>> bool(torch.equal(rotation_to_e3nn(R) @ dirs_to_e3nn(v), dirs_to_e3nn(R @ v)))
+        True
+    """
     P = E3NN_FROM_TORCH_SH.to(R.dtype).to(R.device)
     return P @ R @ P.T
 
 
 def rotation_from_e3nn(R: Tensor) -> Tensor:
-    """Inverse of :func:`rotation_to_e3nn`."""
+    """Inverse of :func:`rotation_to_e3nn`.
+
+    Example:
+        >>> R = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        >>> bool(torch.equal(rotation_from_e3nn(rotation_to_e3nn(R)), R))
+        True
+    """
     P = E3NN_FROM_TORCH_SH.to(R.dtype).to(R.device)
     return P.T @ R @ P
 
@@ -102,13 +142,26 @@ def to_e3nn(coeffs: Tensor, normalization: str = "integral") -> Tensor:
     """Coefficients ``(*, K)`` of f in torch_sh's basis → e3nn coefficients of the same f.
 
     ``f(d) = Σ c_i Y_i(d) = Σ c'_i Y^e3nn_i(dirs_to_e3nn(d))`` with ``c' = c / s``.
+
+    Example: the constant 1 is ``c_00 = √(4π)`` here and 1 in e3nn's ``"component"``
+    normalisation (its ``Y_00 = 1``):
+
+        >>> c = torch.tensor([math.sqrt(4 * math.pi), 0.0, 0.0, 0.0], dtype=torch.float64)
+        >>> to_e3nn(c, "component")
+        tensor([1., 0., 0., 0.], dtype=torch.float64)
     """
     L = check_coeffs(coeffs)
     return coeffs / _e3nn_scale(L, normalization, coeffs.dtype, coeffs.device)
 
 
 def from_e3nn(coeffs: Tensor, normalization: str = "integral") -> Tensor:
-    """Inverse of :func:`to_e3nn`."""
+    """Inverse of :func:`to_e3nn`.
+
+    Example:
+        >>> c = torch.randn(3, 9, dtype=torch.float64)
+        >>> bool(torch.allclose(from_e3nn(to_e3nn(c, "norm"), "norm"), c))
+        True
+    """
     L = check_coeffs(coeffs)
     return coeffs * _e3nn_scale(L, normalization, coeffs.dtype, coeffs.device)
 
