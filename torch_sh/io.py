@@ -61,7 +61,14 @@ def _exr():
 
 class Image(NamedTuple):
     """An image as read from a file: ``pixels (C, H, W) float32``, ``channels`` (C names,
-    in tensor order) and the file's ``header`` attributes. Unpacks as a tuple."""
+    in tensor order) and the file's ``header`` attributes. Unpacks as a tuple.
+
+    Example:
+        >>> write_exr("rgb.exr", torch.zeros(3, 2, 4))
+        >>> pixels, channels, header = read_exr("rgb.exr")
+        >>> pixels.shape, channels, "displayWindow" in header
+        (torch.Size([3, 2, 4]), ['R', 'G', 'B'], True)
+    """
 
     pixels: Tensor
     channels: list[str]
@@ -70,7 +77,14 @@ class Image(NamedTuple):
 
 class EnvMap(NamedTuple):
     """An environment map: ``pixels`` ``(3, H, W)`` (latlong, angular) or ``(6, 3, S, S)``
-    (cube), RGB, and its ``layout``, one of :data:`LAYOUTS`. Unpacks as a tuple."""
+    (cube), RGB, and its ``layout``, one of :data:`LAYOUTS`. Unpacks as a tuple.
+
+    Example:
+        >>> write_exr("sky.exr", torch.ones(3, 4, 8), envmap="latlong")
+        >>> pixels, layout = load_envmap("sky.exr")
+        >>> pixels.shape, layout
+        (torch.Size([3, 4, 8]), 'latlong')
+    """
 
     pixels: Tensor
     layout: str
@@ -193,6 +207,13 @@ def read_exr(path, *, allow_nonfinite: bool = False, max_pixels: int | None = MA
     readable OpenEXR image, claims more pixels than the file can hold (or than
     ``max_pixels``), has subsampled channels, or holds NaN/inf values (unless
     ``allow_nonfinite``).
+
+    Example: float pixels round-trip exactly:
+        >>> img = torch.arange(24, dtype=torch.float32).reshape(3, 2, 4)
+        >>> write_exr("ramp.exr", img)
+        >>> r = read_exr("ramp.exr")
+        >>> r.channels, bool(torch.equal(r.pixels, img))
+        (['R', 'G', 'B'], True)
     """
     p = _existing_file(path)
     _check_max_pixels(max_pixels)
@@ -260,6 +281,15 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
     renamed over ``path`` only once complete, so a failure leaves no partial file. The
     file's mode is ``0o666`` less the process umask, applied by the kernel when the
     temporary file is created (the umask is never changed, so threads are safe).
+
+    Example: a lat-long map tagged as such, and a value half floats cannot hold:
+        >>> write_exr("sky.exr", torch.ones(3, 4, 8), envmap="latlong", header={"comment": "hi"})
+        >>> read_exr("sky.exr").header["comment"]
+        'hi'
+        >>> write_exr("sun.exr", torch.full((3, 2, 4), 1e5), pixel_type="half")
+        Traceback (most recent call last):
+        ...
+        ValueError: image has values up to 100000, beyond the HALF range (±65504); use ...
     """
     check_float_tensor(image, "image")
     if image.ndim == 2:
@@ -427,6 +457,15 @@ def read_hdr(path, *, allow_nonfinite: bool = False, max_pixels: int | None = MA
     exactly H rows of W pixels (flat data by its size, RLE scanlines by walking them),
     and ``W·H`` must not exceed ``max_pixels`` (default :data:`MAX_PIXELS`; None: no cap).
     A mismatch is a ValueError giving the claimed size and what the file holds.
+
+    Example: 1.0 is stored as mantissa 128 · 2^(129 − 136) and read back as the centre of
+    its bin, ``128.5/128 = 1.0039``:
+
+        >>> import cv2, numpy as np
+        >>> _ = cv2.imwrite("one.hdr", np.ones((2, 4, 3), np.float32))
+        >>> img = read_hdr("one.hdr")
+        >>> img.pixels[:, 0, 0], img.header["resolution"]
+        (tensor([1.0039, 1.0039, 1.0039]), '-Y 2 +X 4')
     """
     p = _existing_file(path)
     _check_max_pixels(max_pixels)
@@ -490,6 +529,14 @@ def load_envmap(path, layout: str | None = None, *, convention: str | None = Non
     OpenEXR/Radiance image, a header claiming more pixels than the file holds (or than
     ``max_pixels``), no R, G, B channels, unknown layout, wrong aspect for the layout,
     NaN/inf pixels (unless ``allow_nonfinite``).
+
+    Example: the EXR ``envmap`` attribute gives the layout; an untagged square map needs one:
+        >>> write_exr("sky.exr", torch.ones(3, 4, 8), envmap="latlong")
+        >>> load_envmap("sky.exr", convention="openexr").layout
+        'latlong'
+        >>> write_exr("probe.exr", torch.ones(3, 8, 8))
+        >>> load_envmap("probe.exr", layout="angular").pixels.shape
+        torch.Size([3, 8, 8])
     """
     p = _existing_file(path)
     if layout is not None:
@@ -561,6 +608,10 @@ def frame_change(name: str, dtype: torch.dtype = torch.float64, device=None) -> 
       ``R = [[1, 0, 0], [0, 0, −1], [0, 1, 0]]``, a +90° rotation about ``x``.
     - ``"openexr"``: OpenEXR's environment-map frame, which is y-up (ImfEnvmap.h), so the
       same matrix as ``"y_up"``.
+
+    Example: a y-up file's up (+y) is the library's up (+z):
+        >>> frame_change("y_up") @ torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+        tensor([0., 0., 1.], dtype=torch.float64)
     """
     _choice(name, FRAMES, "frame")
     return torch.tensor(_FRAMES[name], dtype=dtype, device=device)
@@ -596,6 +647,14 @@ def latlong_to_library(env: Tensor, convention: str) -> Tensor:
 
     The result is an exact permutation of pixels (a horizontal flip and a roll; no
     interpolation), and its own inverse: the same call converts a library map back.
+
+    Example: Blender's 8 columns, flipped and rolled by W/2; twice is the identity:
+        >>> env = torch.arange(8.0).reshape(1, 1, 8)  # (C, H, W)
+        >>> latlong_to_library(env, "blender")
+        tensor([[[3., 2., 1., 0., 7., 6., 5., 4.]]])
+        >>> back = latlong_to_library(latlong_to_library(env, "blender"), "blender")
+        >>> bool(torch.equal(back, env))
+        True
     """
     _choice(convention, LATLONG_CONVENTIONS, "convention")
     check_float_tensor(env, "env")
@@ -644,6 +703,11 @@ def cube_to_library(faces: Tensor, convention: str = "openexr") -> Tensor:
     ``(S−1)`` denominator), and read bilinearly within that face. Unlike the lat-long case
     this is an interpolation, not a permutation: the two layouts put texel centres at
     different places. Radiance per texel is kept (not re-weighted by solid angle).
+
+    Example: a uniform map stays uniform (the faces move, the radiance does not change):
+        >>> faces = cube_to_library(torch.ones(6, 3, 4, 4))
+        >>> faces.shape, bool(torch.allclose(faces, torch.ones_like(faces)))
+        (torch.Size([6, 3, 4, 4]), True)
     """
 
     _choice(convention, ("openexr",), "convention")
@@ -679,6 +743,10 @@ def tonemap(image: Tensor, exposure: float = 1.0, method: str = "reinhard") -> T
 
     ``method="reinhard"``: ``x / (1 + x)`` of the exposed value (Reinhard et al. 2002);
     ``"clip"``: clamp to [0, 1]. The only place in torch_sh that leaves linear units.
+
+    Example: Reinhard maps 1 to 0.5, which sRGB encodes as 0.7354; a sun of 10⁶ to ≈ 1:
+        >>> tonemap(torch.tensor([[[0.0, 1.0, 1e6]]]))
+        tensor([[[0.0000, 0.7354, 1.0000]]])
     """
     check_float_tensor(image, "image")
     _choice(method, _TONEMAPS, "method")
@@ -690,7 +758,14 @@ def tonemap(image: Tensor, exposure: float = 1.0, method: str = "reinhard") -> T
 
 def write_png(path, image: Tensor, exposure: float = 1.0, method: str = "reinhard") -> None:
     """Tonemap a linear ``(3, H, W)`` or ``(1, H, W)`` image and write an 8-bit sRGB PNG
-    to ``path``, which must end in ``.png`` (any case)."""
+    to ``path``, which must end in ``.png`` (any case).
+
+    Example (read back with OpenCV: rows, columns, BGR):
+        >>> import cv2
+        >>> write_png("grey.png", torch.ones(3, 4, 6))
+        >>> cv2.imread("grey.png").shape, int(cv2.imread("grey.png")[0, 0, 0])  # 0.7354 · 255
+        ((4, 6, 3), 188)
+    """
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise ValueError(f"{path}: expected a .png path, got "
