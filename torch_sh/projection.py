@@ -751,8 +751,8 @@ def project_function(fn, l_max: int, n: int | None = None, *, dtype=_F64, device
 
     Example: ``z = √(4π/3) Y_10``, so its only coefficient is ``c_10 = 2.0467``:
         >>> c = project_function(lambda d: d[:, 2], l_max=1)  # (K,) = (4,)
-        >>> [round(float(x), 4) for x in c]
-        [0.0, 0.0, 2.0467, 0.0]
+        >>> round(float(c[2]), 4), float(c[[0, 1, 3]].abs().max()) < 1e-12
+        (2.0467, True)
     """
     L = check_l_max(l_max)
     n = L + 17 if n is None else _check_size(n, "n")
