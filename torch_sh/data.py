@@ -113,6 +113,10 @@ def parse_channels(text: str) -> dict:
     Fields: :data:`FIELDS`; ``normal``, ``view``, ``position`` take 3 channels, ``tangent``
     3 or 4, ``mask``, ``roughness``, ``material``, ``depth`` 1. Raises ValueError naming
     the bad entry.
+
+    Example:
+        >>> parse_channels("normal=N.X,N.Y,N.Z albedo=C.R,C.G,C.B")
+        {'normal': ['N.X', 'N.Y', 'N.Z'], 'albedo': ['C.R', 'C.G', 'C.B']}
     """
     if not isinstance(text, str):
         raise TypeError(f"channels text must be a str, got {type(text).__name__}")
@@ -183,7 +187,18 @@ class Camera(NamedTuple):
     """A pinhole camera: intrinsics ``K`` ``(3, 3)`` and ``cam_to_world`` ``(4, 4)``, both
     float64, OpenCV camera axes (x right, y down, z forward); ``depth`` ``"z"`` (planar,
     along the optical axis, as Blender's Depth pass) or ``"distance"`` (along the ray);
-    optional ``size`` ``(H, W)`` the intrinsics belong to."""
+    optional ``size`` ``(H, W)`` the intrinsics belong to.
+
+    Example (what :func:`read_camera` returns):
+        >>> cam = read_camera({"fx": 2.0, "fy": 2.0, "cx": 1.5, "cy": 1.5,
+        ...                    "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [0, 0, 0]})
+        >>> cam.K
+        tensor([[2.0000, 0.0000, 1.5000],
+                [0.0000, 2.0000, 1.5000],
+                [0.0000, 0.0000, 1.0000]], dtype=torch.float64)
+        >>> cam.depth, cam.size
+        ('z', None)
+    """
 
     K: Tensor
     cam_to_world: Tensor
@@ -203,6 +218,16 @@ def read_camera(camera) -> Camera:
     camera centre (this is *not* OpenCV's world-to-camera ``[R|t]``); optional ``depth``
     (``"z"`` default, or ``"distance"``) and ``width``, ``height`` (checked against the
     depth map). Raises ValueError naming what is missing or wrong.
+
+    Example: a camera at (0, 0, 5) with OpenCV axes; a key missing is named:
+        >>> cam = read_camera({"fx": 100, "fy": 100, "cx": 31.5, "cy": 23.5, "t": [0, 0, 5],
+        ...                    "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "width": 64, "height": 48})
+        >>> cam.cam_to_world[:3, 3].tolist(), cam.size
+        ([0.0, 0.0, 5.0], (48, 64))
+        >>> read_camera({"fx": 100, "fy": 100, "cx": 31.5})
+        Traceback (most recent call last):
+        ...
+        ValueError: camera: missing ['cy']; a camera has keys ...
     """
     if isinstance(camera, Camera):
         return camera
@@ -278,6 +303,14 @@ def camera_from_blender(matrix_world, lens: float, sensor_width: float, width: i
     ``"HORIZONTAL"`` or ``"VERTICAL"`` (``sensor_height`` spans H), ``shift_x/y`` in units
     of the fitted side. Returns OpenCV axes: ``cam_to_world = matrix_world @
     diag(1, −1, −1, 1)``; ``depth="z"`` (Blender's Depth pass is planar).
+
+    Example: a 50 mm lens on a 36 mm sensor at 640 × 480 is ``f = 50/36 · 640 = 888.89``
+    pixels, centred at ``((W − 1)/2, (H − 1)/2)``; Blender's y and z axes flip:
+
+        >>> c = camera_from_blender(torch.eye(4), lens=50.0, sensor_width=36.0, width=640,
+        ...                         height=480)
+        >>> round(c["fx"], 2), c["cx"], c["cy"], torch.tensor(c["cam_to_world"]).diag().tolist()
+        (888.89, 319.5, 239.5, [1.0, -1.0, -1.0, 1.0])
     """
     check_choice(sensor_fit, ("AUTO", "HORIZONTAL", "VERTICAL"), "sensor_fit")
     if sensor_fit == "AUTO":
@@ -308,6 +341,16 @@ def geometry_from_depth(depth: Tensor, camera) -> dict:
     ``valid`` ``(B, 1, H, W)``: the pixel's depth is finite and in ``(0, FAR_DEPTH)``
     (``position`` and ``view`` are zero elsewhere); ``mask``: valid over the pixel's 3 x 3
     Sobel stencil (``normal`` is zero elsewhere). Differentiable w.r.t. ``depth``.
+
+    Example: a wall at depth 2 in front of a camera at the origin looking along +z: its
+    normal faces the camera, ``(0, 0, −1)``, and a pixel left of and above the centre sees
+    ``(−0.5, −0.5, 2)``:
+
+        >>> cam = {"fx": 2.0, "fy": 2.0, "cx": 1.5, "cy": 1.5, "t": [0, 0, 0],
+        ...        "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}
+        >>> g = geometry_from_depth(torch.full((1, 1, 4, 4), 2.0, dtype=torch.float64), cam)
+        >>> sorted(g), g["normal"][0, :, 1, 1].tolist(), g["position"][0, :, 1, 1].tolist()
+        (['mask', 'normal', 'position', 'valid', 'view'], [0.0, 0.0, -1.0], [-0.5, -0.5, 2.0])
     """
     from kornia.geometry.depth import depth_to_3d_v2
 
@@ -417,6 +460,16 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
 
     Raises FileNotFoundError, or ValueError naming the file: missing channels (with the
     file's channel list), an ambiguous view layer, bad shapes.
+
+    Example: a ``.pt`` G-buffer of one ``(C, H, W)`` frame gets its batch dim, and its mask
+    is where the normal is non-zero (the left column here has none):
+
+        >>> n = torch.zeros(3, 4, 6)
+        >>> n[2, :, 1:] = 1
+        >>> torch.save({"normal": n, "albedo": torch.full((3, 4, 6), 0.5)}, "frame.pt")
+        >>> gb = read_gbuffer("frame.pt")
+        >>> gb.normal.shape, int(gb.mask.sum()), gb.specular
+        (torch.Size([1, 3, 4, 6]), 20, None)
     """
     p = Path(path)
     if not p.is_file():
@@ -490,6 +543,20 @@ class GBufferDataset(torch.utils.data.Dataset):
     Items: ``{"name": stem, "path": str, "gbuffer": {field: tensor (B, C, H, W)}}`` with
     only the fields present. Batch them with ``collate_fn=collate_gbuffers``; build the
     shading input with ``GBuffer(**batch["gbuffer"])``.
+
+    Example: two frames in a folder, batched by a DataLoader into one ``(2, C, H, W)``
+    G-buffer:
+
+        >>> import os
+        >>> from torch.utils.data import DataLoader
+        >>> os.makedirs("frames", exist_ok=True)
+        >>> for k in range(2):
+        ...     torch.save({"normal": torch.ones(3, 4, 6), "albedo": torch.ones(3, 4, 6)},
+        ...                f"frames/f{k}.pt")
+        >>> ds = GBufferDataset("frames")
+        >>> batch = next(iter(DataLoader(ds, batch_size=2, collate_fn=collate_gbuffers)))
+        >>> len(ds), batch["name"], GBuffer(**batch["gbuffer"]).normal.shape
+        (2, ['f0', 'f1'], torch.Size([2, 3, 4, 6]))
     """
 
     def __init__(self, source, channels="torch_sh", camera=None):
@@ -513,7 +580,14 @@ def collate_gbuffers(items: list) -> dict:
     """Batch :class:`GBufferDataset` items: ``{"name": [...], "path": [...], "gbuffer":
     {field: cat over dim 0}}`` (each item's own batch B is kept, so a batch of N single
     G-buffers is ``(N, C, H, W)``). Items must share their fields, sizes and dtypes;
-    otherwise ValueError names the first item that differs."""
+    otherwise ValueError names the first item that differs.
+
+    Example (items as :class:`GBufferDataset` returns them):
+        >>> item = {"name": "a", "path": "a.pt", "gbuffer": {"normal": torch.ones(1, 3, 4, 6)}}
+        >>> batch = collate_gbuffers([item, {**item, "name": "b", "path": "b.pt"}])
+        >>> batch["name"], batch["gbuffer"]["normal"].shape
+        (['a', 'b'], torch.Size([2, 3, 4, 6]))
+    """
     first = items[0]["gbuffer"]
     ref = ({k: (v.shape[1:], v.dtype) for k, v in first.items()}, items[0]["path"])
     for it in items[1:]:
@@ -545,6 +619,16 @@ class EnvironmentDataset(torch.utils.data.Dataset):
     the main process: its SH projections and prefiltered chains are caches on the object,
     computed once per map (on the device the shading runs on) and reused for every
     G-buffer; built in a worker they would be computed there and thrown away.
+
+    Example: a lat-long map (told by its 2:1 shape) and a probe marked ``:angular``:
+        >>> import os
+        >>> from torch_sh.io import write_exr
+        >>> os.makedirs("maps", exist_ok=True)
+        >>> write_exr("maps/sky.exr", torch.ones(3, 4, 8))
+        >>> write_exr("maps/probe.exr", torch.ones(3, 8, 8))
+        >>> ds = EnvironmentDataset(["maps/sky.exr", "maps/probe.exr:angular"])
+        >>> [(item["name"], item["layout"], tuple(item["image"].shape)) for item in ds]
+        [('sky', 'latlong', (3, 4, 8)), ('probe', 'angular', (3, 8, 8))]
     """
 
     def __init__(self, source, layout: str | None = None, convention: str | None = None):
@@ -576,7 +660,14 @@ class EnvironmentDataset(torch.utils.data.Dataset):
 def pairs(n_gbuffers: int, n_maps: int, mode: str = "all") -> list:
     """``(gbuffer_index, map_index)`` jobs: ``"all"`` every G-buffer under every map
     (G-buffer-major, ``n_gbuffers * n_maps`` jobs), ``"zip"`` the i-th with the i-th
-    (equal counts)."""
+    (equal counts).
+
+    Example:
+        >>> pairs(2, 3)
+        [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
+        >>> pairs(2, 2, "zip")
+        [(0, 0), (1, 1)]
+    """
     check_choice(mode, ("all", "zip"), "mode")
     if mode == "zip":
         if n_gbuffers != n_maps:
@@ -596,6 +687,18 @@ def read_manifest(csv_path) -> list:
     × angle, library frame) of the rotation applied to the map. Returns a list of
     ``(int or str, str, Tensor (3,) float64 or None)``. Raises ValueError with the line
     number of a bad row.
+
+    Example: G-buffer 0 under the sky as it is, G-buffer 1 under the probe turned 90°
+    about z:
+
+        >>> rows = [["gbuffer", "map", "rotation"], [0, "sky.exr", ""],
+        ...         [1, "probe.exr:angular", "0 0 1.5708"]]
+        >>> with open("jobs.csv", "w", newline="") as f:
+        ...     csv.writer(f).writerows(rows)
+        >>> for job in read_manifest("jobs.csv"):
+        ...     print(job)
+        (0, 'sky.exr', None)
+        (1, 'probe.exr:angular', tensor([0.0000, 0.0000, 1.5708], dtype=torch.float64))
     """
     p = Path(csv_path)
     if not p.is_file():
