@@ -356,6 +356,7 @@ def test_table_caches_are_bounded_by_bytes(monkeypatch):
     import torch_sh.basis as basis
     from torch_sh._cache import tensor_nbytes
 
+    monkeypatch.setenv("TORCH_SH_NO_EXT", "1")  # the eager path's tables (not the fused kernel)
     caches = (basis._recurrence_tables, basis._derivative_tables, basis._tables_as)
     assert all(c.max_bytes <= 32 << 20 for c in caches)
     for c in caches:

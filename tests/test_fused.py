@@ -236,15 +236,32 @@ def test_nan_rows_give_nan_gradient_only_there(fused):
 
 
 # --------------------------------------------------------------------------- dispatch
-def test_sh_basis_takes_the_fused_path_for_cpu_float(fused, dtype):
+def graph(y):
+    """Names of the autograd nodes behind ``y``."""
+    names, todo = set(), [y.grad_fn]
+    while todo:
+        node = todo.pop()
+        if node is not None and type(node).__name__ not in names:
+            names.add(type(node).__name__)
+            todo += [f for f, _ in node.next_functions]
+    return names
+
+
+def test_sh_basis_takes_the_fused_path_for_cpu_float(fused, dtype, monkeypatch):
     d = random_dirs(50, dtype=dtype, seed=25).requires_grad_()
-    y = sh_basis(d, 3)
-    assert type(y.grad_fn).__name__ == "FusedSHBackward"
-    with torch.profiler.profile() as prof:
-        with torch.no_grad():
-            sh_basis(d, 8)
-    names = [e.name for e in prof.events()]
-    assert "torch_sh::sh_forward" in names and len(names) < 10, names
+    assert "FusedSHBackward" in graph(sh_basis(d, 3))
+    assert "FusedSHBackward" in graph(sh_basis(d.reshape(5, 10, 3), 3))
+
+    def ops(x, L):
+        with torch.profiler.profile() as prof, torch.no_grad():
+            sh_basis(x, L)
+        return [e.name for e in prof.events()]
+
+    # one kernel call, whatever N and l_max; the eager path issues ops per band and chunk
+    small, big = ops(d, 3), ops(random_dirs(20_000, dtype=dtype), 8)
+    assert big.count("torch_sh::sh_forward") == 1 and len(big) == len(small) <= 16, big
+    monkeypatch.setenv("TORCH_SH_NO_EXT", "1")
+    assert len(ops(random_dirs(20_000, dtype=dtype), 8)) > 10 * len(big)
 
 
 def test_fallbacks_give_the_same_values(fused, monkeypatch):
@@ -253,7 +270,7 @@ def test_fallbacks_give_the_same_values(fused, monkeypatch):
     monkeypatch.setenv("TORCH_SH_NO_EXT", "1")
     assert not _fused.available()
     y = sh_basis(d.clone().requires_grad_(), 6)
-    assert type(y.grad_fn).__name__ != "FusedSHBackward"
+    assert "FusedSHBackward" not in graph(y) and "_SolidHarmonicsBackward" in graph(y)
     torch.testing.assert_close(y.detach(), ref, rtol=0, atol=1e-13, equal_nan=True)
     monkeypatch.delenv("TORCH_SH_NO_EXT")
     monkeypatch.setattr(_fused, "load_extension", lambda: False)

@@ -37,6 +37,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from . import _fused
 from ._cache import byte_lru_cache
 from ._checks import (
     check_coeffs,
@@ -501,13 +502,16 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
         half = cdt != dirs.dtype  # half input or a high order: computed apart, then copied
         _check_memory(flat.shape[0], l_max, cdt, half, False, cdt)
         target = out.view(-1, K) if not half else flat.new_empty(flat.shape[0], K, dtype=cdt)
-        _solid_fast(flat.to(cdt), l_max, target, normalize)
+        x = flat.to(cdt)  # fused C++ kernel for CPU float32/float64 where it is built
+        (_fused.fill if _fused.usable(x) else _solid_fast)(x, l_max, target, normalize)
         if half:
             out.view(-1, K).copy_(target)
         return out
     _check_memory(flat.shape[0], l_max, cdt, True,
                   torch.is_grad_enabled() and flat.requires_grad, dirs.dtype)
-    return restore(_SolidHarmonics.apply(flat.to(cdt), l_max, normalize).to(dirs.dtype))
+    x = flat.to(cdt)
+    kernel = _fused.FusedSH if _fused.usable(x) else _SolidHarmonics
+    return restore(kernel.apply(x, l_max, normalize).to(dirs.dtype))
 
 
 def sh_eval(coeffs: Tensor, dirs: Tensor, normalize: bool = True) -> Tensor:
