@@ -64,19 +64,31 @@ def main(argv=None) -> dict:
     else:
         pixels = procedural_sky(64, 128, torch.float64, sun_intensity=2e2, sun_sharpness=50.0)
         layout, name = "latlong", "procedural_sky"
-    E = torch_sh.irradiance(torch_sh.project_envmap(pixels, layout, 2), 2)  # (3, 9)
+    L = torch_sh.project_envmap(pixels, layout, 8)                      # (3, 81)
+    E = torch_sh.irradiance(L, 2)                                        # (3, 9)
     H = args.height
     E_map = torch_sh.render_latlong(E, H, 2 * H)
     normals = latlong_directions(H, 2 * H).reshape(-1, 3)
     E_ref = brute_force_irradiance(*pixel_samples(pixels, layout), normals)
     E_ref = E_ref.T.reshape(3, H, 2 * H)
-    rel = (E_map - E_ref).abs() / E_ref.abs().clamp(min=1e-12)
+
+    def rel_error(E_sh):
+        return (E_sh - E_ref).abs() / E_ref.abs().clamp(min=1e-12)
+
+    rel = rel_error(E_map)
+    by_order = {l: rel_error(torch_sh.render_latlong(torch_sh.irradiance(L, l), H, 2 * H))
+                for l in (4, 8)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_exr(out / f"{name}_irradiance.exr", E_map.float(), envmap="latlong")
     write_png(out / f"{name}_irradiance.png", (E_map / math.pi).float(), exposure=1.0)
     print(f"{name}: 9-coefficient irradiance vs brute force over {normals.shape[0]} normals: "
           f"mean rel. error {rel.mean():.3%}, max {rel.max():.3%} -> {out}/")
+    print(f"  = |E_9 - E| / E per normal and colour (E: brute-force sum over the map's pixels);"
+          f" it peaks where E is small, on normals facing away from bright light; against the "
+          f"mean E it is {((E_map - E_ref).abs().mean() / E_ref.mean()):.1%}")
+    print("  with more bands it falls: " + ", ".join(
+        f"l_max {l}: mean {r.mean():.2%}, max {r.max():.2%}" for l, r in by_order.items()))
     return {"mean_error": rel.mean().item(), "max_error": rel.max().item()}
 
 
