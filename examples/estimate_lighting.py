@@ -99,6 +99,9 @@ def main(argv=None) -> dict:
     img_err = ((shader(gb, L, plan=plan) - target).abs().max() / target.max()).item()
     print(f"lighting (9 coeffs x 3): max coefficient error / max |L|: Adam {err_adam:.2e}, "
           f"least squares {err_ls:.2e}; image max error / max {img_err:.2e}")
+    print("  (errors relative to the largest coefficient: the image is linear in the 27 "
+          "coefficients, so Adam (whitened) and least squares both reach ~float32 rounding; "
+          "the image error is the Adam fit re-rendered, relative to the target's max)")
 
     # 2. unknown rotation of a known lighting
     axis_true = torch.tensor([0.3, -0.5, 0.8])
@@ -118,6 +121,8 @@ def main(argv=None) -> dict:
     rot_err = math.degrees(float(R_err.norm()) / math.sqrt(2))  # ≈ angle for small errors
     print(f"rotation: true axis-angle {axis_true.tolist()}, recovered "
           f"{[round(v, 4) for v in w.detach().tolist()]}, error ≈ {rot_err:.3f}°")
+    print("  (the error is the angle between the recovered and the true rotation, "
+          "|R_fit - R_true|_F / sqrt(2) for small angles)")
     return {"coeff_error_adam": err_adam, "coeff_error_lstsq": err_ls, "image_error": img_err,
             "rotation_error_deg": rot_err}
 
