@@ -51,6 +51,9 @@ def main(argv=None) -> dict:
     strip = torch.cat(list(images), 2)
     write_png(out / "relit_strip.png", strip, exposure=0.5)
     print(f"{plan}\nrelit 1 G-buffer under {len(lighting)} lightings -> {out / 'relit_strip.png'}")
+    print(f"  (the plan, made once for all {len(lighting)} lightings: {plan.pixels_shaded} of "
+          f"{plan.pixels_total} pixels are covered by the mask and shaded, diffuse only; "
+          "'gathered' counts those read from partly covered tiles)")
     return {"images": images, "plan": plan}
 
 
