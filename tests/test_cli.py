@@ -501,7 +501,7 @@ def test_relight_progress_bar_and_summary(sky_exr, tmp_path, capsys, monkeypatch
 def test_help_on_every_subcommand_shows_defaults(capsys):
     parser = cli.build_parser()
     subs = next(a for a in parser._actions if a.dest == "command").choices
-    assert set(subs) == {"demo", "project", "irradiance", "relight", "bench"}
+    assert {"demo", "project", "irradiance", "relight", "bench", "splat-transform"} <= set(subs)
     for name, sub in subs.items():
         with pytest.raises(SystemExit) as e:
             main([name, "--help"])

@@ -32,7 +32,12 @@ from torch.nn import functional as F
 
 from ._checks import check_choice, check_float_tensor, check_l_max
 from .io import load_envmap
-from .projection import latlong_directions, latlong_solid_angles, project_envmap
+from .projection import (
+    latlong_directions,
+    latlong_solid_angles,
+    project_envmap,
+    resolved_l_max,
+)
 from .window import window as apply_window
 
 __all__ = ["Environment", "PrefilteredChain", "LAYOUTS", "latlong_coords", "to_latlong",
@@ -478,6 +483,12 @@ class Environment:
         self._cache = {}
 
     # -- products
+    @property
+    def resolved_l_max(self) -> int:
+        """The highest SH band the map resolves
+        (:func:`torch_sh.projection.resolved_l_max`); the shader's planner stays below it."""
+        return resolved_l_max(self.layout, self.image.shape[-2:])
+
     def sh(self, l_max: int, window: str | None = None) -> Tensor:
         """Radiance SH ``(B, C, K)`` to ``l_max`` (exact texel solid angles of the layout),
         optionally windowed (:func:`torch_sh.window.window` kinds; ``"auto"`` deringing

@@ -89,7 +89,7 @@ from .basis import sh_basis
 __all__ = ["latlong_directions", "latlong_solid_angles", "cube_directions",
            "cube_solid_angles", "angular_directions", "angular_solid_angles",
            "project_latlong", "project_cubemap", "project_angular", "project_envmap",
-           "project_samples",
+           "project_samples", "resolved_l_max",
            "project_function", "render_latlong", "render_cubemap", "render_angular",
            "Projector", "MEMORY_BUDGET"]
 
@@ -113,6 +113,23 @@ def _check_budget(nbytes: float, what: str, way_out: str) -> None:
         raise ValueError(f"{what} needs about {nbytes / 2**30:.3g} GiB, over the "
                          f"{MEMORY_BUDGET / 2**30:.3g} GiB budget: {way_out}, or raise "
                          f"torch_sh.projection.MEMORY_BUDGET (bytes, now {MEMORY_BUDGET})")
+
+
+def resolved_l_max(layout: str, shape) -> int:
+    """The highest band a map of ``layout`` and trailing shape ``(H, W)`` (lat-long) or
+    ``(S, S)`` (cube face, angular) resolves: ``7/8 · min(H, W/2)`` lat-long, ``3S/2``
+    cube, ``7S/16`` angular (measured: beyond it the render → project round trip error
+    passes 1e-2). Higher orders warn in the projections.
+
+    Example:
+        >>> resolved_l_max("latlong", (64, 128)), resolved_l_max("cube", (16, 16))
+        (56, 24)
+    """
+    check_choice(layout, LAYOUTS, "layout")
+    H, W = int(shape[-2]), int(shape[-1])
+    if layout == "latlong":
+        return 7 * min(H, W // 2) // 8
+    return 3 * H // 2 if layout == "cube" else 7 * H // 16
 
 
 def _warn_resolution(l_max: int, l_res: int, what: str, stacklevel: int = 3) -> None:
@@ -486,7 +503,7 @@ def project_latlong(env: Tensor, l_max: int, *, precise: bool = False) -> Tensor
     H, W = int(env.shape[-2]), int(env.shape[-1])
     _check_budget(_latlong_bytes(H, L, math.prod(env.shape[:-2])),
                   f"a {H}×{W} lat-long projection at l_max = {L}", "lower l_max")
-    _warn_resolution(L, 7 * min(H, W // 2) // 8, f"this {H}×{W} lat-long map")
+    _warn_resolution(L, resolved_l_max("latlong", (H, W)), f"this {H}×{W} lat-long map")
     return _latlong_apply(env, L, _latlong_tables(H, W, L), precise)
 
 
@@ -534,7 +551,7 @@ def _check_pixels(layout: str, S: int, L: int, N: int) -> None:
     block = max(256, CHUNK_ELEMENTS // K)
     _check_budget(8 * K * (3 * block + 2 * N), f"a {layout} projection at l_max = {L}",
                   "lower l_max")
-    l_res = 3 * S // 2 if layout == "cube" else 7 * S // 16
+    l_res = resolved_l_max(layout, (S, S))
     what = f"this {S}×{S} angular map" if layout == "angular" else f"this {S}×{S}-face cube map"
     _warn_resolution(L, l_res, what, stacklevel=4)
 
@@ -898,7 +915,8 @@ class Projector(nn.Module):
             H, W = self.size
             _check_budget(_latlong_bytes(H, self.l_max, 0),
                           f"a {H}×{W} lat-long Projector at l_max = {self.l_max}", "lower l_max")
-            _warn_resolution(self.l_max, 7 * min(H, W // 2) // 8, f"this {H}×{W} lat-long map")
+            _warn_resolution(self.l_max, resolved_l_max("latlong", (H, W)),
+                             f"this {H}×{W} lat-long map")
             names = ("leg", "w", "mode", "conj", "cs", "sn", "gather")
             for name, t in zip(names, _latlong_tables(*self.size, self.l_max)):
                 self.register_buffer(name, t.clone(), persistent=False)

@@ -58,8 +58,8 @@ def _gl_segment(a: Tensor, b: Tensor, n: int, graded: bool = False) -> tuple[Ten
     integrals of cut rings behave like ``(y − y*)^{3/2}`` at the horizon breaks.
     """
     x, w = gauss_legendre(n)
-    x = torch.as_tensor(x, dtype=a.dtype, device=a.device)
-    w = torch.as_tensor(w, dtype=a.dtype, device=a.device)
+    x = torch.tensor(x, dtype=a.dtype, device=a.device)
+    w = torch.tensor(w, dtype=a.dtype, device=a.device)
     if graded:
         tau = (x + 1) / 2
         x, w = 2 * tau * tau * (3 - 2 * tau) - 1, w * 6 * tau * (1 - tau)
@@ -91,8 +91,8 @@ def _power_lobe_segment(a: Tensor, b: Tensor, s: float, n: int, l_max: int,
 
 def _polar_legendre01(n: int, dtype, device) -> tuple[Tensor, Tensor]:
     x, w = gauss_legendre(n)
-    return (torch.as_tensor((x + 1) / 2, dtype=dtype, device=device),
-            torch.as_tensor(w / 2, dtype=dtype, device=device))
+    return (torch.tensor((x + 1) / 2, dtype=dtype, device=device),
+            torch.tensor(w / 2, dtype=dtype, device=device))
 
 
 def _half_vector_breaks(wo: Tensor) -> tuple[Tensor, Tensor]:
@@ -114,7 +114,7 @@ def _rings(e1: Tensor, e2: Tensor, axis: Tensor, c: Tensor, wc: Tensor, q: Tenso
     """
     dt, dev = c.dtype, c.device
     xg, wg = gauss_legendre(n_az)
-    xg, wg = torch.as_tensor(xg, dtype=dt, device=dev), torch.as_tensor(wg, dtype=dt, device=dev)
+    xg, wg = torch.tensor(xg, dtype=dt, device=dev), torch.tensor(wg, dtype=dt, device=dev)
     xm = (2 * torch.arange(n_az, dtype=dt, device=dev) + 1 - n_az) / n_az
     full = (q <= -1)[..., None]
     half = torch.arccos(q.clamp(-1, 1))[..., None]

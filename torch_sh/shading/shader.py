@@ -260,6 +260,8 @@ class DeferredShader(nn.Module):
             brdf = tex.brdf
             C = sp.shape[1]
             cap = tex.l_max if self.l_max is None else min(tex.l_max, self.l_max)
+            if env is not None:  # no SH order the map cannot resolve (it would alias)
+                cap = min(cap, env.resolved_l_max)
             cands = []
             with torch.no_grad():
                 if env is not None and supports(brdf):
