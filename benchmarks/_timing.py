@@ -1,9 +1,17 @@
-"""Shared timing helpers: medians and interquartile ranges over repeats (STYLE.md §12)."""
+"""Shared timing helpers: medians and interquartile ranges over repeats (STYLE.md §12),
+and the JSON result files that ``torch_sh.report`` turns into the report page."""
 
 from __future__ import annotations
 
+import datetime
+import json
+import math
+import os
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 
 def measure(fn, repeats: int = 5, warmup: int = 1) -> tuple[float, float]:
@@ -28,3 +36,82 @@ def markdown_table(header: list[str], rows: list[list]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- JSON results
+#: Folder where every benchmark writes ``<script stem>.json`` when set (``torch-sh bench``
+#: sets it to ``OUT/results``); files a JSON refers to (figures, gallery PNGs) lie beside it.
+JSON_ENV = "TORCH_SH_BENCH_JSON"
+SCHEMA = "torch_sh.bench/1"
+
+
+def json_path(script: str, path: str | None = None) -> Path | None:
+    """Where ``script`` (its ``__file__``) writes its JSON: ``path`` (a ``--json PATH``
+    option) when given, else ``$TORCH_SH_BENCH_JSON/<stem>.json`` when that is set, else
+    None (no JSON)."""
+    if path:
+        return Path(path)
+    folder = os.environ.get(JSON_ENV)
+    return Path(folder) / f"{Path(script).stem}.json" if folder else None
+
+
+def run_info(quick: bool = False) -> dict:
+    """The run's context for a JSON result: command, time, torch, threads, CPUs, git."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, text=True,
+                              capture_output=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "torch_sh"], cwd=root,
+                               text=True, capture_output=True, check=True).stdout.strip()
+        git = head + (" with uncommitted changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        git = "unknown"
+    import torch
+
+    return {"command": " ".join(["python", *sys.argv]), "quick": bool(quick),
+            "date": datetime.datetime.now().isoformat(timespec="seconds"),
+            "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "cpus": os.cpu_count(), "git": git}
+
+
+def table(title: str, columns: list, rows: list, note: str = "") -> dict:
+    """A table entry of a result JSON: ``{"title", "columns", "rows", "note"}``."""
+    return {"title": title, "columns": list(columns), "rows": [list(r) for r in rows],
+            "note": note}
+
+
+def _plain(x):
+    """JSON-safe copy: NaN/inf → None, tuples → lists, numpy/torch values → Python, Path → str."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if hasattr(x, "tolist") and not isinstance(x, (str, bytes)):  # numpy / torch
+        return _plain(x.tolist())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if x is None or isinstance(x, (str, bool, int, float)):
+        return x
+    return str(x)
+
+
+def write_json(path, data: dict) -> Path:
+    """Write a result dict as JSON at ``path`` (parents created, written atomically).
+
+    Convention (``schema`` ``torch_sh.bench/1``, read by :mod:`torch_sh.report`): ``name``
+    (script stem), ``title``, ``run`` (:func:`run_info`), optional ``notes`` (list of
+    str), ``tables`` (:func:`table`), ``plots`` (``{"title", "x_label", "y_label",
+    "x_log", "y_log", "series": [{"label", "x", "y", "style", "point_labels"}]}``),
+    ``figures`` (``{"title", "file", "caption"}``, PNG paths relative to the JSON),
+    ``gallery`` (benchmarks/gallery.py) and free-form ``data``. NaN and infinities are
+    written as null."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    body = {"schema": SCHEMA, **_plain(data)}
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(body, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+                   + "\n")
+    os.replace(tmp, path)
+    return path

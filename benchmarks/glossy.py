@@ -37,6 +37,8 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import hashlib
+import json
+import math
 import multiprocessing
 import os
 import pickle
@@ -47,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import markdown_table, measure
+from _timing import json_path, markdown_table, measure, run_info, table, write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch_sh  # noqa: E402
@@ -237,6 +239,14 @@ def shade_mc(env, brdf, normal, view, specular, k: int, generator=None,
     return torch.cat(out, 1)
 
 
+def emit_table(emit, title: str, header: list, rows: list, note: str = "", end: str = "\n"):
+    """Print a table (Markdown, through ``emit``) and keep it for the JSON in
+    ``emit.tables`` (where ``emit`` has that list)."""
+    emit(markdown_table(header, rows) + end)
+    if hasattr(emit, "tables"):
+        emit.tables.append(table(title, header, rows, note))
+
+
 def ms(x: float) -> str:
     """Milliseconds for a table: whole numbers from 100 on, else 3 significant digits."""
     return f"{x:.0f}" if x >= 100 else f"{x:.3g}"
@@ -368,9 +378,10 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
         env.chain("ggx"), env.chain("phong"), env.chain("phong", residual=True)
         envs[mname] = env
     emit(f"### Per-map setup (ms, once per map; median of {repeats}, fresh Environment)\n")
-    emit(markdown_table(["map", "GGX chain", "compact chain (Phong, FIS)",
-                         "compact chain of the map less its lights", "SH l=16",
-                         "SH l=16 Hann"], rows) + "\n")
+    emit_table(emit, f"Per-map setup (ms, once per map; median of {repeats}, fresh "
+               "Environment)", ["map", "GGX chain", "compact chain (Phong, FIS)",
+                                "compact chain of the map less its lights", "SH l=16",
+                                "SH l=16 Hann"], rows)
 
     env0 = envs[m0]
     textures, fam, cell_t, light_t = {}, {}, {}, {}
@@ -414,12 +425,12 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
                         + [ms(f["fis", k] * scale) for k in (0,) + fis]
                         + [f"{ms(f['mc'] * scale)} (k={f['k_mc']}, "
                            f"{f['mc/fis64']:.2f}× FIS-64)"])
-        emit(markdown_table(["family", "timed on", *[f"SH l={L}" for L in SH_ORDERS],
-                             "split-sum", *[f"FIS {k}" for k in fis], "MC at FIS-64 time"],
-                            rows) + "\n")
+        emit_table(emit, f"Times per BRDF family (ms per 1080p frame; measured on {m0})",
+                   ["family", "timed on", *[f"SH l={L}" for L in SH_ORDERS], "split-sum",
+                    *[f"FIS {k}" for k in fis], "MC at FIS-64 time"], rows)
         rows = [[cell_name(k, p), ms(cell_t[k, p] * scale)] for k, p in cells]
         emit("FIS-16 per cell (same run; the family times above assume these agree):\n")
-        emit(markdown_table(["BRDF", "FIS-16 ms / 1080p frame"], rows) + "\n")
+        emit_table(emit, "FIS-16 per cell", ["BRDF", "FIS-16 ms / 1080p frame"], rows)
 
         # ---- errors per map and cell; the planner
         results, summary = {}, []
@@ -500,13 +511,15 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
                     rows.append([m[0] + (" *" if m is planned else ""), m[2],
                                  f"{ms(m[3])}{m[4]}", ", ".join(notes)])
                 emit(f"### {cell_name(kind, p)} — {mname}\n")
-                emit(markdown_table(["method", "mean rel. error", "ms / 1080p frame", ""],
-                                    rows))
-                emit(f"\nplanner: {pname}, predicted error {mp.predicted_error:.3g} (measured "
-                     f"{planned[2]:.3g}), cost {mp.cost:.0f} madds/pixel; planning "
-                     f"{t_plan:.0f} ms (first call {t_first:.0f} ms). "
-                     + (f"Lights: M = {n_lights}. " if sep else "")
-                     + f"BRDF texture build {tex_ms[kind, p]:.0f} ms (once per BRDF).\n")
+                line = (f"planner: {pname}, predicted error {mp.predicted_error:.3g} "
+                        f"(measured {planned[2]:.3g}), cost {mp.cost:.0f} madds/pixel; "
+                        f"planning {t_plan:.0f} ms (first call {t_first:.0f} ms). "
+                        + (f"Lights: M = {n_lights}. " if sep else "")
+                        + f"BRDF texture build {tex_ms[kind, p]:.0f} ms (once per BRDF).")
+                emit_table(emit, f"{cell_name(kind, p)} — {mname}",
+                           ["method", "mean rel. error", "ms / 1080p frame", ""], rows, line,
+                           end="")
+                emit(f"\n{line}\n")
                 summary.append([mname, cell_name(kind, p),
                                 f"{best[0]} ({best[2]:.3g}, {ms(best[3])} ms)",
                                 "—" if fastest is None else
@@ -519,9 +532,9 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
          f"{TOLERANCE:.0%}, and the planner's choice (error predicted by the planner on its "
          "64 probe pixels against its own FIS-4096 reference, error measured here against the "
          "exact integral, ms per 1080p frame), with its planning time (warm caches).\n")
-    emit(markdown_table(["map", "BRDF", "most accurate (error, ms)",
-                         f"fastest ≤ {TOLERANCE:.0%} (error, ms)", "planner's choice",
-                         "planning ms"], summary) + "\n")
+    emit_table(emit, "Summary", ["map", "BRDF", "most accurate (error, ms)",
+                                 f"fastest ≤ {TOLERANCE:.0%} (error, ms)", "planner's choice",
+                                 "planning ms"], summary)
     return results, [m for m, _ in maps], cells
 
 
@@ -549,7 +562,9 @@ def split_table(quick: bool, emit=print):
             rows.append([x, n_spec, t, iqr, t / t_diffuse])
     emit("## 2. Time follows the glossy pixel fraction\n")
     emit(f"\nshade_diffuse alone: {t_diffuse:.2f} ms (480x270, {covered.numel()} covered)")
-    emit(markdown_table(["glossy %", "glossy pixels", "ms", "IQR", "/ shade_diffuse"], rows))
+    emit_table(emit, "Time follows the glossy pixel fraction (480×270 sphere scene)",
+               ["glossy %", "glossy pixels", "ms", "IQR", "/ shade_diffuse"], rows,
+               f"shade_diffuse alone: {t_diffuse:.2f} ms", end="")
 
 
 # ----------------------------------------------------------------------------- plot
@@ -674,26 +689,90 @@ def _git_state() -> str:
     return f"torch_sh at {head}" + (" with uncommitted changes" if dirty else "")
 
 
+def results_to_json(results: dict, map_names: list, cells: list) -> dict:
+    """The plot's input as JSON-ready data (``--replot`` reads it back)."""
+    return {"maps": list(map_names), "cells": [list(c) for c in cells],
+            "method_fields": ["name", "family", "mean rel. error", "ms / 1080p frame", "note"],
+            "results": [{"map": m, "kind": k, "p": p, "cell": cell_name(k, p),
+                         "methods": [list(x) for x in r["methods"]],
+                         "planner": list(r["planner"])} for (m, k, p), r in results.items()]}
+
+
+def results_from_json(data: dict):
+    """``(results, map_names, cells)`` of :func:`results_to_json`'s data (null → inf)."""
+    def row(x):
+        return tuple(math.inf if v is None else v for v in x)
+    results = {(e["map"], e["kind"], e["p"]): {"methods": [row(x) for x in e["methods"]],
+                                               "planner": row(e["planner"])}
+               for e in data["results"]}
+    return results, data["maps"], [tuple(c) for c in data["cells"]]
+
+
+def derived_tables(results: dict) -> list:
+    """Per-cell method tables and the planner summary, from the saved results alone."""
+    out, summary = [], []
+    for (m, k, p), r in results.items():
+        planned = tuple(r["planner"])
+        rows = [[x[0] + (" *" if tuple(x) == planned else ""), x[2], f"{ms(x[3])}{x[4]}"]
+                for x in r["methods"]]
+        out.append(table(f"{cell_name(k, p)} — {m}",
+                         ["method", "mean rel. error", "ms / 1080p frame"], rows))
+        summary.append([m, cell_name(k, p), planned[0], planned[2], ms(planned[3])])
+    return [table("Summary: the planner's choice per map and BRDF",
+                  ["map", "BRDF", "planner's choice", "measured error", "ms / 1080p frame"],
+                  summary)] + out
+
+
+def _write_json(path: Path, plot_path, results, map_names, cells, tables, notes, quick):
+    fig = []
+    if plot_path is not None:
+        fig = [{"title": "error against time per method and BRDF",
+                "file": os.path.relpath(Path(plot_path).resolve(), path.parent.resolve()),
+                "caption": "drawn by benchmarks/glossy.py from this JSON's data; planner "
+                           "choices starred"}]
+    write_json(path, {"name": "glossy", "title": __doc__.splitlines()[0],
+                      "run": run_info(quick), "notes": notes, "tables": tables,
+                      "figures": fig, "data": results_to_json(results, map_names, cells)})
+    print(f"json: {path}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
                     help="one map, three BRDFs, 5 repeats, no FIS-256 (a smoke run)")
-    ap.add_argument("--plot", default=str(Path(__file__).parent / "out" / "glossy.png"))
+    ap.add_argument("--plot", default=None, help="the plot (default: glossy.png beside the "
+                    "JSON, else benchmarks/out/glossy.png)")
     ap.add_argument("--results", default=None, help="also write the tables to this file")
+    ap.add_argument("--json", default=None, help="write the results as JSON (default: "
+                    "$TORCH_SH_BENCH_JSON/glossy.json when that is set)")
     ap.add_argument("--maps", choices=("all", "latlong"), default="all",
                     help="all six maps, or the three lat-long ones")
     ap.add_argument("--jobs", type=int, default=2, help="processes for the references")
     ap.add_argument("--replot", default=None,
-                    help="only redraw the plot from the results a run saved (a .pkl)")
+                    help="only redraw the plot from the results a run saved (a .pkl, or a "
+                    "JSON this script wrote); with --json, also write them as JSON")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch threads for the timings (default: torch's)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    jpath = json_path(__file__, args.json)
+    plot_path = args.plot or (jpath.parent / "glossy.png" if jpath
+                              else Path(__file__).parent / "out" / "glossy.png")
     saved = Path(__file__).parent / "out" / ("glossy_quick.pkl" if args.quick else "glossy.pkl")
     if args.replot:
-        with open(args.replot, "rb") as fh:
-            print(f"plot: {plot(*pickle.load(fh), args.plot)}")
+        if args.replot.endswith(".json"):
+            with open(args.replot, encoding="utf-8") as fh:
+                res = results_from_json(json.load(fh)["data"])
+        else:
+            with open(args.replot, "rb") as fh:
+                res = pickle.load(fh)
+        print(f"plot: {plot(*res, plot_path)}")
+        if jpath:
+            _write_json(jpath, plot_path, *res, derived_tables(res[0]),
+                        [f"converted from {args.replot} (saved by a run that ended "
+                         f"{time.ctime(os.path.getmtime(args.replot))}): the tables are "
+                         "derived from its per-method results"], False)
         return
     lines = []
 
@@ -701,6 +780,7 @@ def main():
         print(text, flush=True)
         lines.append(text)
 
+    emit.tables = []
     t0, load0 = time.perf_counter(), os.getloadavg()
     emit("# Glossy shading benchmark (`benchmarks/glossy.py"
          + (" --quick" if args.quick else "") + "`)\n")
@@ -711,17 +791,23 @@ def main():
     with open(saved, "wb") as fh:  # for --replot
         pickle.dump((results, map_names, cells), fh)
     split_table(args.quick, emit)
-    emit(f"\ntotal run time {time.perf_counter() - t0:.0f} s; load average at the start "
-         f"{load0[0]:.1f}, at the end {os.getloadavg()[0]:.1f} (other jobs share the CPUs)")
+    end = (f"total run time {time.perf_counter() - t0:.0f} s; load average at the start "
+           f"{load0[0]:.1f}, at the end {os.getloadavg()[0]:.1f} (other jobs share the CPUs)")
+    emit("\n" + end)
     if args.results:
         Path(args.results).parent.mkdir(parents=True, exist_ok=True)
         Path(args.results).write_text("\n".join(lines) + "\n")
         print(f"results: {args.results}")
     try:
-        path = plot(results, map_names, cells, args.plot)
+        path = plot(results, map_names, cells, plot_path)
         print(f"plot: {path}")
     except ImportError:
+        path = None
         print("matplotlib not installed: no plot", file=sys.stderr)
+    if jpath:
+        notes = [ln.strip().replace("**", "") for ln in lines
+                 if ln.startswith(("**", "references:"))] + [end]
+        _write_json(jpath, path, results, map_names, cells, emit.tables, notes, args.quick)
 
 
 if __name__ == "__main__":

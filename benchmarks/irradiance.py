@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import measure
+from _timing import json_path, measure, run_info, table, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -204,7 +204,25 @@ def main():
     ap.add_argument("--cpu-time", action="store_true",
                     help="time the shade_diffuse table in process CPU time (steadier than wall "
                          "time on a loaded machine; use with --threads 1)")
+    ap.add_argument("--json", default=None, help="write the tables as JSON (default: "
+                    "$TORCH_SH_BENCH_JSON/irradiance.json when that is set)")
     args = ap.parse_args()
+    result = {"name": "irradiance", "title": __doc__.splitlines()[0],
+              "run": run_info(args.quick), "notes": [], "tables": [], "plots": []}
+    try:
+        run(args, result)
+    except BaseException as e:
+        result["notes"].append(f"the run stopped early: {type(e).__name__}: {e}")
+        raise
+    finally:
+        path = json_path(__file__, args.json)
+        if path:
+            write_json(path, result)
+            print(f"json: {path}")
+
+
+def run(args, result: dict) -> None:
+    """The benchmark; tables, notes and plots are also collected into ``result``."""
     if args.threads:
         torch.set_num_threads(args.threads)
     global CLOCK
@@ -212,6 +230,7 @@ def main():
         CLOCK = time.process_time
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; projection: "
           f"{PROJECT_NAME}")
+    result["notes"].append(f"projection: {PROJECT_NAME}")
 
     clock = "process CPU time" if args.cpu_time else "wall time"
     print(f"\n## shade_diffuse at 1920x1080, float32, 9 coefficients (ms per frame, {clock}, "
@@ -224,11 +243,19 @@ def main():
         print(f"| {B} | {tc[0]:.2f} [{tc[1]:.2f}] | {te[0]:.2f} [{te[1]:.2f}] | "
               f"{te[0] / tc[0]:.1f}x | {tk[0]:.2f} [{tk[1]:.2f}] | {tk[0] / tc[0]:.1f}x | "
               f"{tt[0]:.2f} [{tt[1]:.2f}] | {tl[0]:.2f} [{tl[1]:.2f}] |")
+    result["tables"].append(table(
+        f"shade_diffuse at 1920x1080, float32, 9 coefficients (ms per frame, {clock}; "
+        "median, IQR)", ["B", "copy of normals", "IQR", "eager", "IQR", "eager / copy",
+                         "compile", "IQR", "compile / copy", "eager, top half masked",
+                         "eager, left half masked"],
+        [[B, *tc, *te, te[0] / tc[0], *tk, tk[0] / tc[0], tt[0], tl[0]]
+         for B, tc, te, tk, tt, tl in speed]))
 
     if args.speed_only:
         return
     if not ENVMAPS.is_dir():
         print(f"\nno real maps at {ENVMAPS}: accuracy table skipped")
+        result["notes"].append(f"no real maps at {ENVMAPS}: accuracy table skipped")
         return
     maps = sorted(p for p in ENVMAPS.iterdir() if p.suffix in (".hdr", ".exr"))
     if args.quick:
@@ -241,12 +268,32 @@ def main():
     for r in rows:
         print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]:.4f} | {r[4]:.3f} | {r[5]:.1f} [{r[6]:.1f}] "
               f"| {r[7]} |")
+    result["tables"].append(table(
+        "irradiance error vs brute force (64x128 map, 1e4 normals) and time per 1080p frame",
+        ["map", "method", "samples/coeffs", "mean rel. err", "max rel. err", "ms / frame",
+         "IQR", "note"], [list(r) for r in rows]))
     print("\n## speed-up of the 9-coefficient path over brute force at equal resolution (64x128)")
+    speedup = []
     for name in dict.fromkeys(r[0] for r in rows):
         sh = next(r for r in rows if r[0] == name and r[1] == "SH l_max=2")
         bf = next(r for r in rows if r[0] == name and r[1].startswith("brute 64x128"))
         print(f"  {name}: brute {bf[5]:.0f} ms / SH {sh[5]:.1f} ms = {bf[5] / sh[5]:.0f}x, "
               f"SH error mean {sh[3]:.4f} max {sh[4]:.3f}")
+        speedup.append([name, bf[5], sh[5], bf[5] / sh[5], sh[3], sh[4]])
+    result["tables"].append(table(
+        "speed-up of the 9-coefficient path over brute force at equal resolution (64x128)",
+        ["map", "brute ms", "SH l_max=2 ms", "speed-up", "SH mean rel. err",
+         "SH max rel. err"], speedup))
+    series = []
+    for name in dict.fromkeys(r[0] for r in rows):
+        for kind, style in (("SH", "o-"), ("brute", "s--")):
+            sel = [r for r in rows if r[0] == name and r[1].startswith(kind) and r[3] > 0]
+            series.append({"label": f"{name} {kind}", "style": style,
+                           "x": [r[5] for r in sel], "y": [r[3] for r in sel]})
+    result["plots"].append({"title": "SH l_max 1/2/4/8 (o) vs brute force 8x16…32x64 (s)",
+                            "x_label": "ms per 1920x1080 frame",
+                            "y_label": "mean relative irradiance error", "x_log": True,
+                            "y_log": True, "series": series})
 
     if args.plot:
         import matplotlib

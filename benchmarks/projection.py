@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import markdown_table, measure  # noqa: E402
+from _timing import json_path, markdown_table, measure, run_info, table, write_json  # noqa: E402
 
 from torch_sh.io import load_envmap  # noqa: E402
 from torch_sh.projection import (  # noqa: E402
@@ -292,9 +292,17 @@ def plot(points, th_points, path):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer maps, sizes and l_max")
+    ap.add_argument("--json", default=None, help="write the tables as JSON (default: "
+                    "$TORCH_SH_BENCH_JSON/projection.json when that is set)")
     args = ap.parse_args(argv)
+    jpath = json_path(__file__, args.json)
+    result = {"name": "projection", "title": __doc__.splitlines()[0],
+              "run": run_info(args.quick), "notes": [], "tables": [], "plots": []}
     if not ENVMAPS.is_dir():
         print(f"no environment maps at {ENVMAPS}; set TORCH_SH_ENVMAPS")
+        if jpath:
+            result["notes"].append(f"no environment maps at {ENVMAPS}: nothing measured")
+            write_json(jpath, result)
         return
     torch.manual_seed(0)
     t0 = time.perf_counter()
@@ -322,6 +330,53 @@ def main(argv=None):
                              trows))
     plot(points, th_points, OUT / "projection.png")
     print(f"total {time.perf_counter() - t0:.0f} s")
+    if jpath:
+        result["notes"] += [f"maps: {ENVMAPS}", f"total {time.perf_counter() - t0:.0f} s"]
+        result["tables"] += [
+            table("Resolution sweep (error vs float64 full resolution; Projector tables built "
+                  "outside the timing)", ["map", "layout", "H x W", "dtype", "l_max",
+                                          "rel. error", "median ms", "IQR ms"], rows),
+            table("Random samples (uniform directions, nearest-pixel values): quadrature "
+                  "(weights 4π/N) vs least squares", ["map", "N", "l_max", "method",
+                                                      "rel. error", "median ms", "IQR ms"],
+                  srows)]
+        if trows:
+            result["tables"].append(table(
+                "torch-harmonics RealSHT (equiangular, float32) vs project_latlong (float32), "
+                "grace_latlong.exr 512x1024, same run, interleaved",
+                ["l_max", "RealSHT ms", "ours ms", "ours / RealSHT", "RealSHT rel. err",
+                 "ours rel. err", "|Δ| between them"], trows))
+        result["plots"] = plot_specs(points, th_points)
+        write_json(jpath, result)
+        print(f"json: {jpath}")
+
+
+def plot_specs(points, th_points) -> list:
+    """The error-vs-time plots as JSON specs (``_timing.write_json``): per layout, one
+    curve per l_max and dtype over the resolutions of its first map."""
+    specs = []
+    for layout in ("latlong", "angular"):
+        names = sorted({p[0] for p in points if p[1] == layout})
+        if not names:
+            continue
+        series = []
+        for L in L_ALL:
+            for dtype, style in ((torch.float32, "o-"), (torch.float64, "o:")):
+                q = sorted((p for p in points if p[0] == names[0] and p[4] == L
+                            and p[3] == dtype), key=lambda p: p[2])
+                if q:
+                    series.append({"label": f"l_max={L} {str(dtype)[6:]}", "style": style,
+                                   "x": [p[6] for p in q], "y": [max(p[5], 1e-17) for p in q],
+                                   "point_labels": [str(p[2]) for p in q]})
+        if layout == "latlong" and th_points:
+            series.append({"label": "torch-harmonics RealSHT (full res)", "style": "k*",
+                           "x": [t for _, _, t in th_points],
+                           "y": [e for _, e, _ in th_points]})
+        specs.append({"title": f"{names[0]}: resolution sweep (labels: rows)",
+                      "x_label": "time per map [ms] (median)",
+                      "y_label": "relative coefficient error", "x_log": True, "y_log": True,
+                      "series": series})
+    return specs
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ import argparse
 import gc
 
 import torch
-from _timing import markdown_table, measure
+from _timing import json_path, markdown_table, measure, run_info, table, write_json
 
 from torch_sh.conventions import rotation_to_e3nn
 from torch_sh.rotation import rotate, rotation_from_quaternion, rotation_matrices
@@ -99,7 +99,7 @@ def speed_table(ns, lmaxes, reps):
     header = ["l_max", "N", "blocks ms", "blocks f32c ms", "rotate ms", "rotate f32c ms",
               "e3nn build ms", "e3nn build+apply ms", "e3nn/ours build", "e3nn/ours apply",
               "blocks/floor", "rotate/floor", "rotate f32c/floor"]
-    return markdown_table(header, rows), notes
+    return header, rows, notes
 
 
 def accuracy_table(lmaxes, reps, n=1000):
@@ -134,8 +134,7 @@ def accuracy_table(lmaxes, reps, n=1000):
             t, _ = measure(fn, max(1, reps - 2))
         rows.append([name, *errs, t])
         print(name, ", ".join(f"{e:.2g}" for e in errs), f"{t:.3g} ms", flush=True)
-    return markdown_table(["variant", *[f"l={l}" for l in lmaxes], f"ms (N={n}, l_max={L})"],
-                          rows)
+    return ["variant", *[f"l={l}" for l in lmaxes], f"ms (N={n}, l_max={L})"], rows
 
 
 def main():
@@ -143,6 +142,8 @@ def main():
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="N ≤ 1e5, l_max ≤ 16, 3 repeats")
+    ap.add_argument("--json", default=None, help="write the tables as JSON (default: "
+                    "$TORCH_SH_BENCH_JSON/rotation.json when that is set)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -151,13 +152,43 @@ def main():
         ns, lmaxes, reps = [1, 1_000, 100_000], [2, 4, 8, 16], 3
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32 input, "
           f"times in ms (median of {reps})")
-    speed, notes = speed_table(ns, lmaxes, reps)
-    acc = accuracy_table(lmaxes, reps)
-    print("\n" + speed)
+    s_head, s_rows, notes = speed_table(ns, lmaxes, reps)
+    a_head, a_rows = accuracy_table(lmaxes, reps)
+    print("\n" + markdown_table(s_head, s_rows))
     for note in notes:
         print("-", note)
-    print("\nOrthogonality error max|D Dᵀ − I| per band (1000 random rotations) and build time\n")
-    print(acc)
+    acc_title = "Orthogonality error max|D Dᵀ − I| per band (1000 random rotations) and build time"
+    print(f"\n{acc_title}\n")
+    print(markdown_table(a_head, a_rows))
+    path = json_path(__file__, args.json)
+    if path:
+        write_json(path, json_result(args.quick, reps, s_head, s_rows, notes, acc_title, a_head,
+                                     a_rows, lmaxes))
+        print(f"json: {path}")
+
+
+def json_result(quick, reps, s_head, s_rows, notes, acc_title, a_head, a_rows, lmaxes) -> dict:
+    """The run as a result JSON (``_timing.write_json``): both tables and two plots."""
+    col = {h: i for i, h in enumerate(s_head)}
+    ns = sorted({r[1] for r in s_rows})
+    N = 1000 if 1000 in ns else ns[len(ns) // 2] if ns else 0
+    rs = [r for r in s_rows if r[1] == N]
+    speed_series = [{"label": label, "style": style, "x": [r[0] for r in rs],
+                     "y": [r[col[key]] for r in rs]}
+                    for key, label, style in (("blocks ms", "torch_sh blocks", "o-"),
+                                              ("e3nn build ms", "e3nn D_from_matrix", "s--"),
+                                              ("rotate ms", "torch_sh rotate (C = 3)", "o-"),
+                                              ("e3nn build+apply ms", "e3nn build+apply", "s--"))]
+    orth = [{"label": r[0], "style": "o-", "x": list(lmaxes),
+             "y": [max(e, 1e-17) for e in r[1:1 + len(lmaxes)]]} for r in a_rows]
+    return {"name": "rotation", "title": __doc__.splitlines()[0], "run": run_info(quick),
+            "notes": [f"float32 input, times in ms (median of {reps})", *notes],
+            "tables": [table("Build and apply times (ms) against e3nn and the memory floor",
+                             s_head, s_rows), table(acc_title, a_head, a_rows)],
+            "plots": [{"title": f"build / rotate time, N = {N} rotations", "x_label": "l_max",
+                       "y_label": "ms", "y_log": True, "series": speed_series},
+                      {"title": "orthogonality error per band", "x_label": "l",
+                       "y_label": "max |D Dᵀ − I|", "y_log": True, "series": orth}]}
 
 
 if __name__ == "__main__":

@@ -711,6 +711,10 @@ def cmd_estimate(args) -> int:
 
 # ----------------------------------------------------------------------------- bench
 def cmd_bench(args) -> int:
+    """Run the benchmark scripts: ``OUT/REPORT.md`` (what they printed), ``OUT/results/``
+    (each script's printed text ``STEM.txt`` and, written by the script itself through
+    ``$TORCH_SH_BENCH_JSON``, its JSON ``STEM.json`` and the files it refers to) and,
+    with ``--report``, the page ``OUT/index.html`` built from them (:mod:`torch_sh.report`)."""
     root = Path(args.dir) if args.dir else Path(__file__).resolve().parents[1] / "benchmarks"
     if not root.is_dir():
         raise UserError(f"benchmarks folder not found at {root} (run from a source checkout)")
@@ -720,26 +724,39 @@ def cmd_bench(args) -> int:
         scripts = [p for p in scripts if p.stem in args.only]
     if not scripts:
         raise UserError(f"no benchmark scripts to run in {root} (--only {args.only})")
-    report = Path(args.out) / "REPORT.md"
-    outputs = _plan_outputs([report], args.overwrite)
+    out = Path(args.out)
+    report, results, page = out / "REPORT.md", out / "results", out / "index.html"
+    per_script = [(results / f"{p.stem}.txt", results / f"{p.stem}.json") for p in scripts]
+    outputs = _plan_outputs([report, *(f for pair in per_script for f in pair)]
+                            + ([page] if args.report else []), args.overwrite)
+    env = {**os.environ, "TORCH_SH_BENCH_JSON": str(results.resolve())}
     sections, failed, t0 = [], [], time.perf_counter()
-    with _progress(scripts, "bench", args.quiet) as bar:
-        for p in bar:
-            cmd = [sys.executable, str(p)] + (["--quick"] if args.quick else [])
-            bar.write(f"== {p.name}", file=sys.stdout)
-            r = subprocess.run(cmd, cwd=root, capture_output=True, text=True)
-            bar.write(r.stdout[-4000:], file=sys.stdout)
-            if r.returncode != 0:
-                failed.append(p.name)
-                bar.write(r.stderr[-2000:], file=sys.stderr)
-            sections.append(f"## {p.stem}\n\n```\n{r.stdout.strip()}\n```\n")
     with outputs:
+        results.mkdir(exist_ok=True)
+        with _progress(list(zip(scripts, per_script)), "bench", args.quiet) as bar:
+            for p, (text, js) in bar:
+                js.unlink(missing_ok=True)  # a stale JSON would pass for this run's
+                cmd = [sys.executable, str(p)] + (["--quick"] if args.quick else [])
+                bar.write(f"== {p.name}", file=sys.stdout)
+                r = subprocess.run(cmd, cwd=root, capture_output=True, text=True, env=env)
+                bar.write(r.stdout[-4000:], file=sys.stdout)
+                if r.returncode != 0:
+                    failed.append(p.name)
+                    bar.write(r.stderr[-2000:], file=sys.stderr)
+                text.write_text(r.stdout + ("" if r.returncode == 0 else
+                                            f"\n[exit code {r.returncode}]\n{r.stderr[-2000:]}"))
+                sections.append(f"## {p.stem}\n\n```\n{r.stdout.strip()}\n```\n")
         report.write_text("# torch_sh accuracy/time report\n\n" + "\n".join(sections))
+        if args.report:
+            from .report import build_report
+
+            build_report(results, page)
     dt = time.perf_counter() - t0
+    wrote = f"{report}" + (f" and {page}" if args.report else "")
     if failed:
-        raise UserError(f"benchmark(s) failed: {', '.join(failed)} (report written to {report})")
+        raise UserError(f"benchmark(s) failed: {', '.join(failed)} (report written to {wrote})")
     print(f"bench: ran {len(scripts)} script(s) in {dt:.1f} s ({dt / len(scripts):.1f} s per "
-          f"script); wrote {report}")
+          f"script); wrote {wrote}")
     return 0
 
 
@@ -977,7 +994,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="pass --quick to every script")
     p.add_argument("--only", nargs="*", help="benchmark names, e.g. basis rotation "
                    "(default: all)")
-    p.add_argument("--out", default="out/report", help="folder of REPORT.md")
+    p.add_argument("--out", default="out/report", help="folder of REPORT.md, results/ (each "
+                   "script's printed text and JSON) and index.html")
+    p.add_argument("--report", action="store_true", help="also write OUT/index.html: one "
+                   "self-contained page (gallery, tables and plots generated from the "
+                   "scripts' JSON in OUT/results; a script's printed text where it wrote none)")
     p.add_argument("--dir", default=None, help="folder of benchmark scripts (default: "
                    "the checkout's benchmarks/)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -1,0 +1,399 @@
+"""The benchmark report page, built from the benchmarks' JSON results.
+
+``torch-sh bench --report`` runs ``benchmarks/*.py`` with ``$TORCH_SH_BENCH_JSON`` set to
+``OUT/results``; every script that knows the convention writes ``<stem>.json`` there
+(``benchmarks/_timing.write_json``: ``schema`` ``torch_sh.bench/1``, with ``tables``,
+``plots``, ``figures``, ``notes``, ``gallery``), and the command saves what each script
+printed as ``<stem>.txt``. :func:`build_report` turns that folder into one
+self-contained ``index.html``: every table generated from the JSON, plots drawn from the
+JSON with matplotlib (if installed; else the tables alone) and embedded as base64 PNG,
+the gallery's pictures and error heatmaps embedded likewise, and a script's printed text
+where it wrote no JSON. :func:`readme_tables` prints the README's tables from the same
+JSON, so that none is transcribed by hand.
+
+    python -m torch_sh.report RESULTS [--out RESULTS/../index.html]
+    python -m torch_sh.report RESULTS --readme
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import html
+import io
+import json
+import math
+import sys
+from pathlib import Path
+
+__all__ = ["SCHEMA", "load_results", "build_report", "render_html", "readme_tables", "main"]
+
+SCHEMA = "torch_sh.bench/1"
+_OPEN_ROWS = 30  # longer tables start folded
+
+
+# ----------------------------------------------------------------------------- input
+def load_results(folder) -> list[dict]:
+    """The results in ``folder``: each ``*.json`` with ``schema`` ``torch_sh.bench/1``
+    (``"_dir"`` added: where its files lie), then ``{"name": stem, "text": ...}`` for each
+    ``*.txt`` without a JSON of the same stem. The gallery comes first, the rest by name.
+    A JSON that cannot be read becomes an entry with an ``"error"`` line."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"results folder not found: {folder}")
+    out, seen = [], set()
+    for p in sorted(folder.glob("*.json")):
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:
+            out.append({"name": p.stem, "error": f"{p.name}: {e}"})
+            seen.add(p.stem)
+            continue
+        if not isinstance(data, dict) or data.get("schema") != SCHEMA:
+            continue
+        data.setdefault("name", p.stem)
+        data["_dir"] = str(p.parent)
+        out.append(data)
+        seen.add(p.stem)
+    for p in sorted(folder.glob("*.txt")):
+        if p.stem not in seen:
+            out.append({"name": p.stem, "text": p.read_text(encoding="utf-8", errors="replace")})
+    out.sort(key=lambda r: (r["name"] != "gallery", r["name"]))
+    return out
+
+
+# ----------------------------------------------------------------------------- formatting
+def _fmt(v) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return "—"
+        return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.3g}"
+    return str(v)
+
+
+def _pct(v) -> str:
+    if v is None or not math.isfinite(v):
+        return "—"
+    return f"{100 * v:.2g} %" if v < 0.1 else f"{100 * v:.0f} %"
+
+
+def _ms(v) -> str:
+    if v is None or not math.isfinite(v):
+        return "—"
+    if v >= 1000:
+        return f"{v / 1000:.3g} s"
+    return f"{v:.3g} ms"
+
+
+def _esc(x) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def _data_uri(path: Path) -> str | None:
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    kind = "image/svg+xml" if path.suffix.lower() == ".svg" else "image/png"
+    return f"data:{kind};base64," + base64.b64encode(data).decode("ascii")
+
+
+def _img(path: Path, alt: str, cls: str = "") -> str:
+    uri = _data_uri(path)
+    if uri is None:
+        return f'<div class="missing {cls}">missing: {_esc(path.name)}</div>'
+    return f'<img class="{cls}" src="{uri}" alt="{_esc(alt)}" title="{_esc(alt)}">'
+
+
+# ----------------------------------------------------------------------------- parts
+def _table_html(t: dict) -> str:
+    cols, rows = t.get("columns", []), t.get("rows", [])
+    head = "".join(f"<th>{_esc(c)}</th>" for c in cols)
+    body = "".join("<tr>" + "".join(f"<td>{_esc(_fmt(v))}</td>" for v in r) + "</tr>"
+                   for r in rows)
+    title = _esc(t.get("title") or "table")
+    note = f'<p class="note">{_esc(t["note"])}</p>' if t.get("note") else ""
+    opened = " open" if len(rows) <= _OPEN_ROWS else ""
+    return (f'<details class="table"{opened}><summary>{title} <span class="count">'
+            f'({len(rows)} rows)</span></summary>{note}<div class="scroll"><table>'
+            f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div></details>")
+
+
+def _plot_png(p: dict) -> str | None:
+    """A plot spec drawn by matplotlib as a base64 PNG data URI (None without matplotlib)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(5.6, 3.7))
+    for s in p.get("series", []):
+        pts = [(x, y) for x, y in zip(s.get("x", []), s.get("y", []))
+               if x is not None and y is not None]
+        if not pts:
+            continue
+        xs, ys = zip(*pts)
+        ax.plot(xs, ys, s.get("style", "o-"), ms=4, lw=1.2, label=s.get("label"))
+        labels = s.get("point_labels") or []
+        for (x, y), lab in zip(pts, labels):
+            ax.annotate(str(lab), (x, y), fontsize=5.5, xytext=(2, 2),
+                        textcoords="offset points", alpha=0.8)
+    if p.get("hline") is not None:
+        ax.axhline(p["hline"], color="0.4", lw=0.8, ls=":")
+    if p.get("x_log"):
+        ax.set_xscale("log")
+    if p.get("y_log"):
+        ax.set_yscale("log")
+    ax.set_xlabel(p.get("x_label", ""), fontsize=8)
+    ax.set_ylabel(p.get("y_label", ""), fontsize=8)
+    ax.set_title(p.get("title", ""), fontsize=9)
+    ax.tick_params(labelsize=7)
+    ax.grid(True, which="major", lw=0.3, alpha=0.5)
+    if any(s.get("label") for s in p.get("series", [])):
+        ax.legend(fontsize=6.5, frameon=False)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _gallery_html(g: dict, folder: Path) -> str:
+    heat = g.get("heat", {})
+    stops = heat.get("stops") or ["#000", "#fff"]
+    lo, hi = heat.get("min", 1e-3), heat.get("max", 1.0)
+    ticks = []
+    if lo > 0 and hi > lo:
+        k = math.log10(lo)
+        while k <= math.log10(hi) + 1e-9:
+            pos = (k - math.log10(lo)) / (math.log10(hi) - math.log10(lo)) * 100
+            ticks.append(f'<span style="left:{pos:.1f}%">{_pct(10 ** k)}</span>')
+            k += 1
+    tol = g.get("tolerance")
+    legend = (f'<div class="legend"><div>per-pixel relative error |Σc pred − Σc ref| / Σc ref '
+              f'(log scale)</div><div class="bar" style="background:linear-gradient(to right,'
+              f'{",".join(stops)})"></div><div class="ticks">{"".join(ticks)}</div></div>')
+    parts = [legend, '<p class="note">Each card: the picture (the row\'s exposure), its error '
+             "heatmap, the mean relative error"
+             + (f" (green: within the planner's tolerance {_pct(tol)})" if tol else "")
+             + " and the time per 1920×1080 frame; the planner's pick is framed in gold.</p>"]
+    for row in g.get("rows", []):
+        pl = row.get("planner", {})
+        pred = pl.get("predicted_error")
+        head = (f'<h3>{_esc(row["map"])} · {_esc(row["material"])} '
+                f'<span class="brdf">{_esc(row.get("brdf", ""))}</span></h3>'
+                f'<p class="planner">planner: <b>{_esc(pl.get("method", "—"))}</b>'
+                + (f", predicted {_pct(pred)}" if pred is not None else "")
+                + (f", planning {_ms(pl.get('plan_ms'))}" if pl.get("plan_ms") else "")
+                + ("" if pl.get("meets_tolerance", True) else " — tolerance not met")
+                + "</p>")
+        cards = [f'<figure class="card ref">{_img(folder / row["reference"], "reference", "px")}'
+                 f'<div class="px blank">exact</div><figcaption><b>reference</b><br>'
+                 f'NumPy oracle</figcaption></figure>']
+        for c in row.get("cells", []):
+            err = c.get("mean_error")
+            ok = tol is not None and err is not None and err <= tol
+            cls = "card" + (" chosen" if c.get("planner") else "")
+            neg = c.get("negative_pixels") or 0
+            cards.append(
+                f'<figure class="{cls}">{_img(folder / c["image"], c["method"], "px")}'
+                f'{_img(folder / c["heatmap"], c["method"] + " error", "px")}'
+                f'<figcaption><b>{_esc(c["method"])}</b>'
+                + (' <span class="badge">planner</span>' if c.get("planner") else "")
+                + f'<br><span class="{"ok" if ok else "bad"}">{_pct(err)}</span>'
+                f' · {_ms(c.get("ms_per_frame"))}'
+                + (f"<br>{neg} px &lt; 0" if neg else "") + "</figcaption></figure>")
+        parts.append(f'<div class="grow">{head}<div class="cards">{"".join(cards)}</div></div>')
+    return '<div class="gallery">' + "".join(parts) + "</div>"
+
+
+def _run_line(r: dict) -> str:
+    run = r.get("run") or {}
+    bits = [f"<code>{_esc(run['command'])}</code>"] if run.get("command") else []
+    for k, label in (("date", ""), ("torch", "torch "), ("threads", "threads "),
+                     ("cpus", "CPUs "), ("git", "")):
+        if run.get(k) is not None:
+            bits.append(_esc(f"{label}{run[k]}"))
+    if run.get("quick"):
+        bits.append("<b>--quick</b>")
+    return f'<p class="run">{" · ".join(bits)}</p>' if bits else ""
+
+
+def _section_html(r: dict, plots: bool) -> str:
+    name = r["name"]
+    out = [f'<section id="{_esc(name)}"><h2>{_esc(r.get("title") or name)} '
+           f'<span class="stem">{_esc(name)}</span></h2>']
+    if "error" in r:
+        return out[0] + f'<p class="bad">{_esc(r["error"])}</p></section>'
+    if "text" in r and "schema" not in r:
+        return (out[0] + '<p class="note">This script wrote no JSON: what it printed.</p>'
+                f'<pre>{_esc(r["text"])}</pre></section>')
+    out.append(_run_line(r))
+    folder = Path(r.get("_dir", "."))
+    if r.get("notes"):
+        out.append("<ul class='notes'>" + "".join(f"<li>{_esc(n)}</li>" for n in r["notes"])
+                   + "</ul>")
+    if r.get("gallery"):
+        out.append(_gallery_html(r["gallery"], folder))
+    figs = [f'<figure class="fig">{_img(folder / f["file"], f.get("title", ""), "figure")}'
+            f'<figcaption>{_esc(f.get("caption") or f.get("title", ""))}</figcaption></figure>'
+            for f in r.get("figures", [])]
+    if r.get("plots"):
+        if plots:
+            for p in r["plots"]:
+                uri = _plot_png(p)
+                if uri is None:
+                    figs.append('<p class="note">matplotlib is not installed: plots omitted '
+                                "(the tables hold the same numbers).</p>")
+                    break
+                figs.append(f'<figure class="plot"><img src="{uri}" alt="{_esc(p.get("title"))}">'
+                            "</figure>")
+    if figs:
+        out.append('<div class="figs">' + "".join(figs) + "</div>")
+    out += [_table_html(t) for t in r.get("tables", [])]
+    return "".join(out) + "</section>"
+
+
+_CSS = """
+body{font:14px/1.45 system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0;color:#1d2129;
+background:#f6f7f9}
+header{background:#1d2129;color:#fff;padding:18px 28px}header h1{margin:0;font-size:22px}
+header p{margin:4px 0 0;color:#b8c0cc}nav{padding:8px 28px;background:#e9ecf1}
+nav a{margin-right:14px;color:#1f5fbf;text-decoration:none}
+main{padding:8px 28px 40px}section{background:#fff;border:1px solid #dde1e7;border-radius:8px;
+padding:6px 18px 14px;margin:16px 0}h2{font-size:18px;margin:10px 0 4px}
+h2 .stem{font:12px monospace;color:#778;margin-left:8px}h3{font-size:14px;margin:14px 0 2px}
+.brdf{font-weight:normal;color:#667;font-size:12px}.run{color:#667;font-size:12px;margin:2px 0}
+.note{color:#555;font-size:12px}.notes{font-size:12.5px;color:#333;padding-left:18px}
+table{border-collapse:collapse;font-size:12px;margin:4px 0}
+th,td{border:1px solid #dde1e7;padding:2px 7px;text-align:right;white-space:nowrap}
+th{background:#eef1f5}td:first-child,th:first-child{text-align:left}
+details.table{margin:8px 0}summary{cursor:pointer;font-weight:600;font-size:13px}
+.count{color:#889;font-weight:normal}.scroll{overflow-x:auto}
+pre{background:#f1f3f6;padding:10px;overflow-x:auto;font-size:11.5px;max-height:600px}
+.figs{display:flex;flex-wrap:wrap;gap:12px}.figs img{max-width:100%}
+.figure{max-width:1100px}.plot img{width:560px}
+.gallery .grow{border-top:1px solid #e3e6eb;padding-top:2px}
+.planner{margin:0 0 4px;font-size:12.5px}.cards{display:flex;flex-wrap:wrap;gap:8px}
+.card{margin:0;padding:4px;border:2px solid #e3e6eb;border-radius:6px;width:116px;
+box-sizing:border-box;background:#fafbfc}.card.chosen{border-color:#e0a800;background:#fff8e1}
+.card.ref{border-color:#5b6b80}
+.px{width:104px;height:104px;image-rendering:pixelated;display:block;background:#000;
+margin-bottom:3px}.px.blank{background:#404040;color:#ddd;display:flex;align-items:center;
+justify-content:center;font-size:12px}
+figcaption{font-size:11px;line-height:1.3}.badge{background:#e0a800;color:#fff;
+border-radius:3px;padding:0 4px;font-size:10px}.ok{color:#137333;font-weight:600}
+.bad{color:#b3261e;font-weight:600}.missing{color:#b3261e;font-size:11px;width:104px;
+height:104px;overflow:hidden}
+.legend{margin:6px 0 2px;font-size:12px;max-width:420px}.bar{height:12px;border-radius:2px}
+.ticks{position:relative;height:16px;font-size:11px}.ticks span{position:absolute;
+transform:translateX(-50%);white-space:nowrap}
+"""
+
+
+def render_html(results: list[dict], title: str = "torch_sh benchmark report",
+                plots: bool = True) -> str:
+    """The page (a str) of :func:`load_results`' entries."""
+    import datetime
+
+    nav = "".join(f'<a href="#{_esc(r["name"])}">{_esc(r["name"])}</a>' for r in results)
+    body = "".join(_section_html(r, plots) for r in results) or \
+        "<p>No results found: run <code>torch-sh bench --report</code>.</p>"
+    made = datetime.datetime.now().isoformat(timespec="seconds")
+    return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
+            f"<title>{_esc(title)}</title><style>{_CSS}</style></head><body>"
+            f"<header><h1>{_esc(title)}</h1><p>generated {made} from {len(results)} "
+            "result file(s); every table and plot below is generated from the benchmarks' "
+            f"JSON</p></header><nav>{nav}</nav><main>{body}</main></body></html>\n")
+
+
+def build_report(folder, out=None, plots: bool = True) -> Path:
+    """Write the report page of the results in ``folder`` to ``out`` (default: ``index.html``
+    in the folder's parent) and return its path."""
+    folder = Path(folder)
+    out = Path(out) if out is not None else folder.parent / "index.html"
+    page = render_html(load_results(folder), plots=plots)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page, encoding="utf-8")
+    return out
+
+
+# ----------------------------------------------------------------------------- README
+def _md_table(columns, rows) -> str:
+    lines = ["| " + " | ".join(map(str, columns)) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def readme_tables(folder) -> str:
+    """The README's tables (Markdown) from the JSON results in ``folder``: the glossy
+    planner table (``glossy.json``) and the gallery's summary (``gallery.json``), each with
+    a line naming its source. Missing results are skipped."""
+    by_name = {r["name"]: r for r in load_results(folder) if "schema" in r}
+    where = Path(folder).resolve()
+    try:  # name the folder as the README's readers see it: from the checkout's root
+        where = where.relative_to(Path(__file__).resolve().parents[1])
+    except ValueError:
+        pass
+    out = []
+    g = by_name.get("glossy", {}).get("data")
+    if g:
+        maps = g["maps"]
+        cells = {}
+        for e in g["results"]:
+            pl = e["planner"]
+            cells[e["map"], e["cell"]] = f"{100 * pl[2]:.1f} % {pl[0]}"
+        names = list(dict.fromkeys(e["cell"] for e in g["results"]))
+        rows = [[c] + [cells.get((m, c), "—") for m in maps] for c in names]
+        out.append(f"<!-- from {where.as_posix()}/glossy.json "
+                   f"({by_name['glossy'].get('run', {}).get('date', '?')}) -->\n"
+                   + _md_table(["BRDF", *maps], rows))
+    gal = by_name.get("gallery", {}).get("gallery")
+    if gal:
+        rows = []
+        for r in gal["rows"]:
+            chosen = next((c for c in r["cells"] if c.get("planner")), None)
+            best = min(r["cells"], key=lambda c: c["mean_error"])
+            rows.append([r["map"], r["material"],
+                         "—" if chosen is None else
+                         f"{chosen['method']}: {_pct(chosen['mean_error'])}, "
+                         f"{_ms(chosen['ms_per_frame'])}",
+                         f"{best['method']}: {_pct(best['mean_error'])}, "
+                         f"{_ms(best['ms_per_frame'])}"])
+        out.append(f"<!-- from {where.as_posix()}/gallery.json "
+                   f"({by_name['gallery'].get('run', {}).get('date', '?')}) -->\n"
+                   + _md_table(["map", "material", "planner's choice (error, time per 1080p "
+                                "frame)", "most accurate shown"], rows))
+    return "\n\n".join(out) + ("\n" if out else "")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m torch_sh.report",
+                                 description="build the benchmark report page from JSON results")
+    ap.add_argument("results", help="folder of the benchmarks' JSON (and .txt) results, e.g. "
+                    "out/report/results")
+    ap.add_argument("--out", default=None, help="the page (default: index.html beside the "
+                    "results folder)")
+    ap.add_argument("--readme", action="store_true",
+                    help="print the README's tables (Markdown) from the JSON instead")
+    ap.add_argument("--no-plots", action="store_true", help="tables only")
+    args = ap.parse_args(argv)
+    try:
+        if args.readme:
+            sys.stdout.write(readme_tables(args.results))
+        else:
+            print(build_report(args.results, args.out, plots=not args.no_plots))
+    except (OSError, ValueError) as e:
+        print(f"torch_sh.report: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
