@@ -40,6 +40,7 @@ process after ``k`` outputs as if it had been killed (tests).
 
 from __future__ import annotations
 
+import atexit
 import glob as _glob
 import hashlib
 import json
@@ -264,16 +265,19 @@ class _Group:
     def __init__(self, device="cpu"):
         import torch.distributed as dist
 
-        self.dist, self.owned = dist, False
+        self.dist = dist
         world = int(os.environ.get("WORLD_SIZE", "1"))
         active = dist.is_available() and dist.is_initialized()
         if not active and world > 1:
             cuda = torch.device(device).type == "cuda"
             if cuda:
                 torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-            # ranks finish their shards hours apart: the barriers wait that long
+            # ranks finish their shards hours apart: the barriers wait that long. The group
+            # lives as long as the process (a second init on torchrun's store races with
+            # ranks still leaving the first group), destroyed at exit.
             dist.init_process_group("nccl" if cuda else "gloo", timeout=timedelta(days=7))
-            self.owned = active = True
+            atexit.register(dist.destroy_process_group)
+            active = True
         self.active = active
         self.rank = dist.get_rank() if active else 0
         self.world = dist.get_world_size() if active else 1
@@ -298,10 +302,6 @@ class _Group:
         for p in parts[1:]:
             total += p
         return total
-
-    def close(self) -> None:
-        if self.owned:
-            self.dist.destroy_process_group()
 
 
 def _fail_after() -> int | None:
@@ -503,14 +503,11 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
         raise ValueError(f"nothing to relight: {len(gbuffers)} G-buffer(s), {len(maps)} map(s)")
     shader = DeferredShader(brdf=brdf, l_max=l_max, diffuse_l_max=2, tolerance=tolerance)
     group = _Group(device)
-    try:
-        run = _Relight(group, [str(g) for g in gbuffers], [str(m) for m in maps], Path(out),
-                       shader, jobs, load_map, validate, channels, camera, parameters or {},
-                       workers, batch_size, maps_per_pass, overwrite, png,
-                       torch.device(device), progress, plan_sample, brdf)
-        return run.run()
-    finally:
-        group.close()
+    run = _Relight(group, [str(g) for g in gbuffers], [str(m) for m in maps], Path(out),
+                   shader, jobs, load_map, validate, channels, camera, parameters or {},
+                   workers, batch_size, maps_per_pass, overwrite, png, torch.device(device),
+                   progress, plan_sample, brdf)
+    return run.run()
 
 
 class _Relight:
@@ -1255,8 +1252,6 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
     except Exception:
         _remove(written, made)
         raise
-    finally:
-        group.close()
     return EstimateSummary(out, fits, [{k: v for k, v in f.items() if k != "order"}
                                        for f in failed], len(images),
                            time.perf_counter() - t0, group.world)

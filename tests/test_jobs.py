@@ -1,0 +1,440 @@
+"""Dataset-scale jobs (torch_sh.jobs, ``torch-sh relight`` at scale, ``torch-sh estimate``).
+
+Tiny inputs (G-buffers 8 x 12, maps 8 x 16): two-process gloo runs under torchrun match one
+process bit for bit, killed runs resume without duplicates, bad inputs are reported and
+skipped, and estimation recovers known lighting.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from torch_sh import jobs
+from torch_sh.cli import main
+from torch_sh.environment import Environment
+from torch_sh.io import read_exr, write_exr
+from torch_sh.projection import project_envmap
+from torch_sh.rotation import rotate, rotation_from_axis_angle
+from torch_sh.scenes import procedural_sky, random_bandlimited, sphere_scene
+from torch_sh.shading import DeferredShader, GBuffer, shade_diffuse
+
+ROOT = Path(__file__).resolve().parents[1]
+NAMES = ["N.x", "N.y", "N.z", "albedo.R", "albedo.G", "albedo.B", "specular.R", "specular.G",
+         "specular.B", "V.x", "V.y", "V.z", "material"]
+
+
+def _gbuffer_exr(path, i, H=8, W=12):
+    """A sphere-scene G-buffer (material 2 glossy) turned by ``1.3 i`` about z, albedo and
+    specular varied by ``i``: the shader's planner picks other methods for some ``i``
+    (Phong 20: 64 importance samples for 0 and 4, 256 for 1, 2, 3)."""
+    s = sphere_scene(H, W)
+    R = rotation_from_axis_angle(torch.tensor([0.0, 0.0, 1.3 * i]))
+    ch = torch.cat([R @ s["normal"][0].flatten(1), s["albedo"][0].flatten(1) * (1 + 0.25 * i),
+                    s["specular"][0].flatten(1) * (1 - 0.1 * i) + 0.04,
+                    R @ s["view"][0].flatten(1), s["material"][0].flatten(1).float()]
+                   ).reshape(-1, H, W)
+    write_exr(path, ch, NAMES)
+
+
+def _dataset(root, n=5, corrupt=(3,), maps=2):
+    """``root/g/g{i}.exr`` (those in ``corrupt`` are garbage) and ``root/m/m{j}.exr``."""
+    (root / "g").mkdir(parents=True)
+    (root / "m").mkdir()
+    for i in range(n):
+        if i in corrupt:
+            (root / "g" / f"g{i}.exr").write_bytes(b"not an EXR" * 20)
+        else:
+            _gbuffer_exr(root / "g" / f"g{i}.exr", i)
+    for j in range(maps):
+        write_exr(root / "m" / f"m{j}.exr", procedural_sky(8, 16) * (1 + j), envmap="latlong")
+    return root
+
+
+def _files(out):
+    """Every file under ``out`` but the manifest: relative path → bytes."""
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in out.rglob("*")
+            if p.is_file() and p.name != jobs.MANIFEST}
+
+
+def _manifest(out):
+    return json.loads((out / jobs.MANIFEST).read_text())
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run(argv, capsys):
+    capsys.readouterr()
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+#: Run by torchrun in each of two ranks: a relight killed after 2 outputs per rank, its
+#: resume, and both estimations; exit codes to OUT/codes-RANK.json.
+_SCRIPT = """
+import json, os, sys
+from torch_sh import jobs
+from torch_sh.cli import main
+relight, estimate, shared, out = (json.loads(a) for a in sys.argv[1:])
+codes = {}
+os.environ[jobs.FAIL_AFTER_ENV] = "2"
+try:
+    main(relight)
+except jobs.SimulatedKill:
+    codes["killed"] = True
+del os.environ[jobs.FAIL_AFTER_ENV]
+codes["relight"] = main(relight)
+codes["estimate"] = main(estimate)
+codes["shared"] = main(shared)
+with open(os.path.join(out, "codes-%s.json" % os.environ["RANK"]), "w") as f:
+    json.dump(codes, f)
+"""
+
+
+def _torchrun(tmp_path, *argvs):
+    script = tmp_path / "ranks.py"
+    script.write_text(_SCRIPT)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+           f"--master_port={_free_port()}", str(script)] + [json.dumps(a) for a in argvs]
+    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return [json.loads((tmp_path / f"codes-{k}.json").read_text()) for k in range(2)], r
+
+
+def _estimation_set(root, n=4, H=16, W=24):
+    """Pairs rendered by shade_diffuse: G-buffer i (the sphere scene turned by a rotation i,
+    albedo varied) under lighting i (``root/per``) and under one shared lighting
+    (``root/shared``). Returns (per-image lightings, shared lighting) ``(3, 9)``."""
+    for d in ("gb", "per", "shared"):
+        (root / d).mkdir(parents=True)
+    s = sphere_scene(H, W)
+    shared = random_bandlimited(2, seed=99).float()
+    per = []
+    for i in range(n):
+        R = rotation_from_axis_angle(torch.tensor([0.7 * i, -0.4 * i, 0.3], dtype=torch.float64))
+        normal = torch.einsum("ij,bjhw->bihw", R.float(), s["normal"])
+        albedo = s["albedo"] * torch.tensor([1.0, 0.8 + 0.1 * i, 0.6])[None, :, None, None]
+        write_exr(root / "gb" / f"p{i}.exr", torch.cat([normal[0], albedo[0]]), NAMES[:6])
+        L = random_bandlimited(2, seed=i).float()
+        per.append(L)
+        for d, light in (("per", L), ("shared", shared)):
+            img = shade_diffuse(normal, albedo, light[None], s["mask"])
+            write_exr(root / d / f"p{i}.exr", img[0])
+    return per, shared
+
+
+def _coeffs(path):
+    return torch.load(path, weights_only=True)["coeffs"]
+
+
+def _close(c, truth):
+    return float((c - truth).abs().max() / truth.abs().max()) <= 1e-3
+
+
+# ----------------------------------------------------------------------------- two ranks
+def test_two_ranks_killed_and_resumed_match_one_process_bitwise(tmp_path, capsys):
+    """Under torchrun (2 gloo ranks): a run killed after 2 outputs per rank and restarted
+    writes exactly the files of a one-process run, byte for byte, each once; the corrupt
+    input of the set is reported by both and stops neither rank. The same launch
+    estimates per image and shared lighting."""
+    data = _dataset(tmp_path / "data")
+    per, shared = _estimation_set(tmp_path / "est")
+
+    def relight(out, *more):
+        return ["relight", str(data / "g"), "--envmap", str(data / "m" / "*.exr"),
+                "--material", "2=phong:20", "--out", str(out), "--quiet", *more]
+
+    est = tmp_path / "est"
+
+    def estimate(out):
+        return ["estimate", str(est / "per"), "--gbuffer", str(est / "gb"), "--out", str(out),
+                "--quiet"]
+
+    code, _, err = _run(relight(tmp_path / "one", "--workers", "2"), capsys)
+    assert code == 1 and "g3.exr" in err
+    shared_argv = ["estimate", str(est / "shared"), "--gbuffer", str(est / "gb"), "--shared",
+                   "--out", str(tmp_path / "s2"), "--quiet"]
+    codes, _ = _torchrun(tmp_path, relight(tmp_path / "two"), estimate(tmp_path / "e2"),
+                         shared_argv, str(tmp_path))
+    assert codes == [{"killed": True, "relight": 1, "estimate": 0, "shared": 0}] * 2
+    one, two = _files(tmp_path / "one"), _files(tmp_path / "two")
+    assert len(one) == 2 * 4 * 2 and one.keys() == two.keys() and one == two
+    m1, m2 = _manifest(tmp_path / "one"), _manifest(tmp_path / "two")
+    stems = [rec["stem"] for rec in m2["written"]]
+    assert len(stems) == len(set(stems)) == 8  # each render recorded once
+    assert {(r["stem"], r["sha256"]) for r in m1["written"]} == \
+        {(r["stem"], r["sha256"]) for r in m2["written"]}
+    # 2 renders per rank in the killed run, kept; the other 4 by the restart
+    assert m2["runs"][-1]["skipped"] == 4
+    assert len({r["run"] for r in m2["written"]}) == 2 and m2["runs"][-1]["world_size"] == 2
+    for m in (m1, m2):
+        assert [f["gbuffer"] for f in m["failed"]] == [str(data / "g" / "g3.exr")] * 2
+        assert not m["complete"]
+    assert not any(".tmp" in p for p in two) and not (tmp_path / "two" / ".torch_sh").exists()
+    # estimation with two ranks: per image and shared
+    for i, L in enumerate(per):
+        assert _close(_coeffs(tmp_path / "e2" / f"p{i}.sh.pt"), L), i
+        assert (tmp_path / "e2" / f"p{i}.residual.exr").is_file()
+    assert _close(_coeffs(tmp_path / "s2" / "shared.sh.pt"), shared)
+    assert sorted(p.name for p in (tmp_path / "s2").iterdir()) == sorted(
+        [f"p{i}.residual.exr" for i in range(4)] + ["shared.sh.json", "shared.sh.pt"])
+
+
+# ----------------------------------------------------------------------------- resume
+def test_killed_run_restarted_finishes_the_rest_without_rewriting(tmp_path, capsys,
+                                                                   monkeypatch):
+    data = _dataset(tmp_path / "data", n=4, corrupt=())
+    out = tmp_path / "o"
+    argv = ["relight", data / "g", "--envmap", data / "m", "--out", out, "--quiet"]
+    monkeypatch.setenv(jobs.FAIL_AFTER_ENV, "3")
+    with pytest.raises(jobs.SimulatedKill):
+        main([str(a) for a in argv])
+    monkeypatch.delenv(jobs.FAIL_AFTER_ENV)
+    first = {p: p.stat().st_mtime_ns for p in out.rglob("*.exr")}
+    assert len(first) == 3 and not (out / jobs.MANIFEST).exists()
+    journal = out / ".torch_sh" / "rank-0.jsonl"
+    lines = journal.read_text().splitlines()
+    # the third render was replaced but its record lost (killed in between), and a
+    # temporary file of a write in flight was left behind
+    journal.write_text("\n".join(lines[:-1]) + "\n")
+    unrecorded = out / json.loads(lines[-1])["written"]["exr"]
+    stale = unrecorded.parent / ".g9.exr.0123456789ab.tmp"
+    stale.write_bytes(b"half")
+    code, stdout, err = _run(argv, capsys)
+    assert code == 0, err
+    assert "2 already complete" in stdout and "wrote 6 render(s)" in stdout
+    m = _manifest(out)
+    assert m["complete"] and len(m["written"]) == 8 == len({r["stem"] for r in m["written"]})
+    for p, t in first.items():  # kept, not rendered twice; the unrecorded one re-rendered
+        assert (p.stat().st_mtime_ns == t) == (p != unrecorded)
+    assert not stale.exists() and not (out / ".torch_sh").exists()
+    for rec in m["written"]:
+        assert rec["sha256"] == jobs._sha256(out / rec["exr"])
+    # a third run has nothing to do; a changed parameter is refused, not mixed in
+    code, stdout, _ = _run(argv, capsys)
+    assert code == 0 and "wrote 0 render(s)" in stdout and "8 already complete" in stdout
+    code, _, err = _run(argv + ["--tolerance", "0.05"], capsys)
+    assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1
+
+
+# ----------------------------------------------------------------------------- bad inputs
+def test_corrupt_and_missing_inputs_are_reported_and_the_rest_completed(tmp_path, capsys):
+    data = _dataset(tmp_path / "data", n=4, corrupt=(1,), maps=2)
+    (data / "m" / "m1.exr").write_bytes(b"\x76\x2f\x31\x01garbage")
+    jobs_csv = tmp_path / "jobs.csv"
+    jobs_csv.write_text("gbuffer,map,rotation\n"
+                        "0,data/m/m0.exr,\n1,data/m/m0.exr,\n2,data/m/m1.exr,\n"
+                        "data/g/missing.exr,data/m/m0.exr,\n3,data/m/m0.exr,0 0 1.5\n")
+    out = tmp_path / "o"
+    argv = ["relight", *sorted((data / "g").glob("g*.exr")), "--manifest", jobs_csv,
+            "--out", out, "--quiet"]
+    code, stdout, err = _run(argv, capsys)
+    assert code == 1
+    failed = [line for line in err.splitlines() if "failed" in line]
+    assert len(failed) == 3
+    for needle in ("g1.exr", "missing.exr", "m1.exr"):
+        assert sum(needle in line for line in failed) == 1, (needle, failed)
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*.exr")) == \
+        ["m0/g0.exr", "m0/g3_r5.exr"]
+    m = _manifest(out)
+    assert len(m["failed"]) == 3 and not m["complete"] and "3 job(s) failed" in stdout
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name]
+    # fixed inputs: the rerun renders only what failed
+    _gbuffer_exr(data / "g" / "g1.exr", 1)
+    write_exr(data / "m" / "m1.exr", procedural_sky(8, 16), envmap="latlong")
+    code, stdout, err = _run(argv, capsys)
+    assert code == 1 and "2 already complete" in stdout and "wrote 2 render(s)" in stdout
+    assert [Path(f["gbuffer"]).name for f in _manifest(out)["failed"]] == ["missing.exr"]
+
+
+def test_every_job_failing_is_one_line_and_leaves_nothing(tmp_path, capsys):
+    data = _dataset(tmp_path / "data", n=2, corrupt=(0, 1), maps=1)
+    before = sorted(p for p in tmp_path.rglob("*"))
+    code, _, err = _run(["relight", data / "g", "--envmap", data / "m", "--out",
+                         tmp_path / "o" / "deep"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "g0.exr" in err
+    assert sorted(p for p in tmp_path.rglob("*")) == before
+
+
+# ----------------------------------------------------------------------------- planning
+def test_methods_planned_once_per_map_and_material(tmp_path, monkeypatch):
+    """One Environment and one method plan per (map, material): 4 G-buffers x 2 maps plan
+    twice, not 8 times; each render is the shader's output with its own G-buffer's tiles
+    and the planning G-buffer's (g0's) methods. Without a planning sample every G-buffer
+    is planned on its own, as a fresh ``shader(gb, env)``."""
+    data = _dataset(tmp_path / "data", n=4, corrupt=())
+    calls, envs = [], []
+    real_plan, real_init = DeferredShader._plan_methods, Environment.__init__
+    monkeypatch.setattr(DeferredShader, "_plan_methods",
+                        lambda self, *a: calls.append(1) or real_plan(self, *a))
+    monkeypatch.setattr(Environment, "__init__",
+                        lambda self, *a, **k: envs.append(1) or real_init(self, *a, **k))
+    from torch_sh.brdf import Phong
+    from torch_sh.data import read_gbuffer
+
+    brdf = {2: Phong(20.0)}
+    gbs = sorted(str(p) for p in (data / "g").iterdir())
+    maps = sorted(str(p) for p in (data / "m").iterdir())
+    s = jobs.relight_dataset(gbs, maps, tmp_path / "o", brdf=brdf, png=False, batch_size=3)
+    assert s.written == 8 and len(calls) == 2 and len(envs) == 2
+    shader = DeferredShader(brdf=brdf, diffuse_l_max=2)
+    env = Environment(read_exr(maps[1]).pixels)
+    g0, g2 = read_gbuffer(gbs[0]), read_gbuffer(gbs[2])
+    methods = shader.plan(g0, env).specular.methods
+    plan = shader.plan(g2)
+    want = shader(g2, env, plan=replace(plan, specular=replace(plan.specular, methods=methods)))
+    assert torch.equal(read_exr(tmp_path / "o" / "m1" / "g2.exr").pixels, want[0])
+    calls.clear()
+    jobs.relight_dataset(gbs, maps[1:], tmp_path / "p", brdf=brdf, png=False, plan_sample=0)
+    assert len(calls) == 4
+    for g in gbs:
+        want = shader(read_gbuffer(g), env)
+        assert torch.equal(read_exr(tmp_path / "p" / "m1" / f"{Path(g).stem}.exr").pixels,
+                           want[0])
+
+
+def test_rotation_jobs_turn_the_map(tmp_path):
+    """A job's rotation R renders the map turned by R: for diffuse light, the shader under
+    the rotated SH (non-negative kernel, as the shader uses under an Environment)."""
+    data = _dataset(tmp_path / "data", n=1, corrupt=(), maps=1)
+    csv = tmp_path / "jobs.csv"
+    csv.write_text("0,data/m/m0.exr,0.3 -1.1 0.5\n0,data/m/m0.exr,\n")
+    gbs, maps, job_list = jobs.read_job_list(csv, [str(data / "g" / "g0.exr")])
+    s = jobs.relight_dataset(gbs, maps, tmp_path / "o", jobs=job_list, png=False)
+    assert s.written == 2
+    R = rotation_from_axis_angle(torch.tensor([0.3, -1.1, 0.5], dtype=torch.float64))
+    from torch_sh.data import read_gbuffer
+
+    g = read_gbuffer(gbs[0])
+    L = Environment(read_exr(maps[0]).pixels).sh(2)
+    shader = DeferredShader(window="nonnegative")
+    gb = GBuffer(normal=g.normal, albedo=g.albedo, mask=g.mask)
+    turned = read_exr(tmp_path / "o" / "m0" / "g0_r1.exr").pixels
+    plain = read_exr(tmp_path / "o" / "m0" / "g0.exr").pixels
+    assert torch.allclose(turned, shader(gb, rotate(L.double(), R).float())[0], atol=1e-5)
+    assert torch.allclose(plain, shader(gb, L)[0], atol=1e-5)
+    assert (turned - plain).abs().max() > 1e-2
+
+
+# ----------------------------------------------------------------------------- estimation
+def test_estimate_recovers_known_lighting_per_image_and_shared(tmp_path, capsys):
+    per, shared = _estimation_set(tmp_path)
+    code, out, err = _run(["estimate", tmp_path / "per", "--gbuffer", tmp_path / "gb",
+                           "--out", tmp_path / "e", "--quiet"], capsys)
+    assert code == 0, err
+    for i, L in enumerate(per):
+        d = torch.load(tmp_path / "e" / f"p{i}.sh.pt", weights_only=True)
+        assert d["coeffs"].shape == (3, 9) and _close(d["coeffs"], L), i
+        assert d["relative_residual"] < 1e-5 and d["rank"] == [9, 9, 9]
+        j = json.loads((tmp_path / "e" / f"p{i}.sh.json").read_text())
+        assert torch.allclose(torch.tensor(j["coeffs"]), d["coeffs"], atol=1e-6)
+        res = read_exr(tmp_path / "e" / f"p{i}.residual.exr").pixels
+        assert res.abs().max() < 1e-4 * read_exr(tmp_path / "per" / f"p{i}.exr").pixels.max()
+    code, out, err = _run(["estimate", tmp_path / "shared" / "p*.exr", "--gbuffer",
+                           tmp_path / "gb", "--shared", "--out", tmp_path / "s", "--quiet"],
+                          capsys)
+    assert code == 0, err
+    assert _close(_coeffs(tmp_path / "s" / "shared.sh.pt"), shared)
+    assert "one shared lighting" in out and "4 image(s)" in out
+    # a shared fit of images lit differently cannot explain them all: a large residual
+    _run(["estimate", tmp_path / "per", "--gbuffer", tmp_path / "gb", "--shared", "--out",
+          tmp_path / "x", "--quiet"], capsys)
+    assert json.loads((tmp_path / "x" / "shared.sh.json").read_text())["relative_residual"] > 0.01
+
+
+def test_estimate_inverts_relight(tmp_path, capsys):
+    """``relight`` (diffuse, under a map) then ``estimate --kernel nonnegative`` gives back
+    the map's own order-2 SH."""
+    s = sphere_scene(16, 24)
+    write_exr(tmp_path / "g.exr", torch.cat([s["normal"][0], s["albedo"][0]]), NAMES[:6])
+    sky = procedural_sky(16, 32, sun_intensity=20.0, sun_sharpness=20.0)
+    write_exr(tmp_path / "sky.exr", sky, envmap="latlong")
+    assert _run(["relight", tmp_path / "g.exr", "--envmap", tmp_path / "sky.exr", "--out",
+                 tmp_path / "r", "--no-png", "--quiet"], capsys)[0] == 0
+    code, _, err = _run(["estimate", tmp_path / "r" / "sky" / "g.exr", "--gbuffer",
+                         tmp_path / "g.exr", "--kernel", "nonnegative", "--out", tmp_path / "e",
+                         "--quiet"], capsys)
+    assert code == 0, err
+    assert _close(_coeffs(tmp_path / "e" / "g.sh.pt"), project_envmap(sky.double(), "latlong", 2))
+
+
+def test_estimate_errors(tmp_path, capsys):
+    per, _ = _estimation_set(tmp_path, n=2)
+    code, _, err = _run(["estimate", tmp_path / "per", "--gbuffer", tmp_path / "gb" / "p0.exr",
+                         tmp_path / "gb" / "p1.exr", tmp_path / "gb" / "p1.exr", "--out",
+                         tmp_path / "e"], capsys)
+    assert code == 2 and "one G-buffer per image" in err and not (tmp_path / "e").exists()
+    # an image of another size is that pair's failure; the other pair is fitted
+    write_exr(tmp_path / "per" / "p1.exr", torch.ones(3, 4, 4))
+    code, _, err = _run(["estimate", tmp_path / "per", "--gbuffer", tmp_path / "gb",
+                         "--out", tmp_path / "e", "--quiet"], capsys)
+    assert code == 1 and "p1.exr" in err and (tmp_path / "e" / "p0.sh.pt").is_file()
+    assert not (tmp_path / "e" / "p1.sh.pt").exists()
+    code, _, err = _run(["estimate", tmp_path / "per", "--gbuffer", tmp_path / "gb",
+                         "--out", tmp_path / "e"], capsys)
+    assert code == 2 and "--overwrite" in err
+    before = sorted(tmp_path.rglob("*"))
+    code, _, err = _run(["estimate", tmp_path / "per" / "p1.exr", "--gbuffer",
+                         tmp_path / "gb" / "p1.exr", "--out", tmp_path / "f"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_diffuse_design_matches_the_shader():
+    """estimate ∘ shade is the identity because the design matrix is the shader's model:
+    at l_max 2 (exact and non-negative kernels) and 4 (odd bands invisible: A_3 = 0)."""
+    s = sphere_scene(16, 24, torch.float64)
+    m = s["mask"][0, 0]
+    n, a = s["normal"][0][:, m].T, s["albedo"][0][:, m].T
+    for L, kernel, window in ((2, "exact", None), (2, "nonnegative", "nonnegative"),
+                              (4, "exact", None)):
+        c = random_bandlimited(L)
+        img = shade_diffuse(s["normal"], s["albedo"], c[None], s["mask"], window=window)
+        model = a * (jobs.diffuse_design(n, L, kernel) @ c.T)
+        assert torch.allclose(model, img[0][:, m].T, atol=1e-12)
+    G, h, _ = jobs.normal_equations(n, a, model, 4, "exact")
+    fit, rank = jobs.solve_lighting(G, h)
+    odd3 = torch.arange(9, 16)
+    assert rank == [18] * 3 and fit[:, odd3].abs().max() < 1e-10 * fit.abs().max()
+
+
+# ----------------------------------------------------------------------------- inputs
+def test_expand_inputs_and_job_lists(tmp_path):
+    for name in ("b.exr", "a.pt", "c.txt", "d.hdr"):
+        (tmp_path / name).write_bytes(b"x")
+    assert jobs.expand_inputs([tmp_path]) == [str(tmp_path / "a.pt"), str(tmp_path / "b.exr")]
+    assert jobs.expand_inputs([f"{tmp_path}/*.hdr:angular", tmp_path / "missing.exr"],
+                              jobs.MAP_SUFFIXES) == [f"{tmp_path / 'd.hdr'}:angular",
+                                                    str(tmp_path / "missing.exr")]
+    with pytest.raises(ValueError, match="matches no file"):
+        jobs.expand_inputs([f"{tmp_path}/*.png"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds no"):
+        jobs.expand_inputs([tmp_path / "empty"])
+    assert jobs.unique_names(["a", "A", "b", "a-1"]) == ["a-1-1", "A-2", "b", "a-1-4"]
+    csv = tmp_path / "jobs.csv"
+    csv.write_text("1,sky.hdr:angular,\nx/g.pt,sky.hdr:angular,0 0 1\n0,s2.exr,\n")
+    gbs, maps, job_list = jobs.read_job_list(csv, ["g0.pt", "g1.pt"])
+    assert gbs == ["g0.pt", "g1.pt", str(tmp_path / "x" / "g.pt")]
+    assert maps == [f"{tmp_path / 'sky.hdr'}:angular", str(tmp_path / "s2.exr")]
+    assert [(g, m, r) for g, m, _, r in job_list] == [(1, 0, 1), (2, 0, 2), (0, 1, 3)]
+    with pytest.raises(ValueError, match="names G-buffer 1"):
+        jobs.read_job_list(csv, ["g0.pt"])
+    csv.write_text("0,sky.hdr,\n0,sky.hdr,\n")
+    with pytest.raises(ValueError, match="jobs 1 and 2 are the same"):
+        jobs.read_job_list(csv, ["g0.pt"])
