@@ -7,14 +7,22 @@
    least-squares solution (the image is linear in the lighting).
 3. Recover an unknown rotation of a known lighting: optimise an axis-angle vector through
    ``rotation_from_axis_angle`` (kornia) and ``rotate``.
+4. Over a dataset (``--dataset N``): N views of the scene (turned G-buffers), each rendered
+   under its own lighting and under one shared lighting, written as EXR files as a
+   renderer would; :func:`torch_sh.jobs.estimate_lighting` fits them back per image and
+   shared (the normal equations summed over images; under ``torchrun`` over ranks too),
+   as ``torch-sh estimate`` does.
 
     python examples/estimate_lighting.py [--envmap MAP --layout angular] [--steps 300]
+        [--dataset 4 --out DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import tempfile
+from pathlib import Path
 
 import torch
 
@@ -63,12 +71,57 @@ def whitening(X: torch.Tensor) -> torch.Tensor:
     return V @ torch.diag(ev.rsqrt()) @ V.T
 
 
+def dataset(root: Path, n: int, size: int, L_shared: torch.Tensor) -> list:
+    """``root/gbuffers/view{i}.exr`` (the scene turned about z and tilted, as a camera
+    circling it would see it in the scene's frame), ``root/own/view{i}.exr`` under lighting
+    ``i`` and ``root/shared/view{i}.exr`` under ``L_shared``, rendered by the library's
+    diffuse shader. Returns the per-image lightings ``(3, 9)``."""
+    s = sphere_scene(size, int(size * 1.6))
+    names = ["N.x", "N.y", "N.z", "albedo.R", "albedo.G", "albedo.B"]
+    lights = []
+    for d in ("gbuffers", "own", "shared"):
+        (root / d).mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        R = rotation_from_axis_angle(torch.tensor([0.4 * math.sin(i), 0.0, 2 * math.pi * i / n]))
+        normal = torch.einsum("ij,bjhw->bihw", R, s["normal"])
+        torch_sh.io.write_exr(root / "gbuffers" / f"view{i}.exr",
+                              torch.cat([normal[0], s["albedo"][0]]), names)
+        L = torch_sh.scenes.random_bandlimited(2, seed=i).float()
+        lights.append(L)
+        for d, light in (("own", L), ("shared", L_shared)):
+            img = torch_sh.shade_diffuse(normal, s["albedo"], light[None], s["mask"])
+            torch_sh.io.write_exr(root / d / f"view{i}.exr", img[0])
+    return lights
+
+
+def estimate_dataset(root: Path, n: int, size: int, L_true: torch.Tensor) -> dict:
+    """Section 4: fit the rendered dataset back, per image and shared."""
+    from torch_sh.jobs import estimate_lighting
+
+    lights = dataset(root, n, size, L_true[0])
+    gbs = sorted((root / "gbuffers").glob("*.exr"))
+    per = estimate_lighting(sorted((root / "own").glob("*.exr")), gbs, root / "fit_own")
+    shared = estimate_lighting(sorted((root / "shared").glob("*.exr")), gbs,
+                               root / "fit_shared", shared=True)
+    err_per = max(float((per.fits[f"view{i}"] - L).abs().max() / L.abs().max())
+                  for i, L in enumerate(lights))
+    err_shared = float((shared.fits["shared"] - L_true[0]).abs().max() / L_true.abs().max())
+    print(f"dataset of {n} views: per-image fits, max coefficient error / max |L| "
+          f"{err_per:.2e}; one shared fit {err_shared:.2e} (files in {root})")
+    print(f"   the same from the shell: torch-sh estimate {root}/shared --gbuffer "
+          f"{root}/gbuffers --shared --out {root}/fit_shared/ --overwrite")
+    return {"dataset_error_per_image": err_per, "dataset_error_shared": err_shared}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envmap", default=None)
     ap.add_argument("--layout", default=None, choices=["latlong", "angular", "cube"])
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--size", type=int, default=64, help="image height (width = 1.6 h)")
+    ap.add_argument("--dataset", type=int, default=4, help="views in section 4 (0: skip)")
+    ap.add_argument("--out", default=None, help="folder of section 4's files (default: a "
+                    "temporary folder)")
     args = ap.parse_args(argv)
     torch.manual_seed(0)
 
@@ -123,8 +176,15 @@ def main(argv=None) -> dict:
           f"{[round(v, 4) for v in w.detach().tolist()]}, error ≈ {rot_err:.3f}°")
     print("  (the error is the angle between the recovered and the true rotation, "
           "|R_fit - R_true|_F / sqrt(2) for small angles)")
-    return {"coeff_error_adam": err_adam, "coeff_error_lstsq": err_ls, "image_error": img_err,
-            "rotation_error_deg": rot_err}
+    result = {"coeff_error_adam": err_adam, "coeff_error_lstsq": err_ls,
+              "image_error": img_err, "rotation_error_deg": rot_err}
+    if args.dataset > 0:
+        if args.out is None:
+            with tempfile.TemporaryDirectory() as tmp:
+                result.update(estimate_dataset(Path(tmp), args.dataset, args.size, L_true))
+        else:
+            result.update(estimate_dataset(Path(args.out), args.dataset, args.size, L_true))
+    return result
 
 
 if __name__ == "__main__":

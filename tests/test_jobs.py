@@ -438,3 +438,15 @@ def test_expand_inputs_and_job_lists(tmp_path):
     csv.write_text("0,sky.hdr,\n0,sky.hdr,\n")
     with pytest.raises(ValueError, match="jobs 1 and 2 are the same"):
         jobs.read_job_list(csv, ["g0.pt"])
+
+
+def test_example_estimates_a_dataset(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("estimate_lighting",
+                                                  ROOT / "examples" / "estimate_lighting.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    r = mod.main(["--steps", "1", "--size", "24", "--dataset", "3", "--out", str(tmp_path)])
+    assert r["dataset_error_per_image"] < 1e-3 and r["dataset_error_shared"] < 1e-3
+    assert len(list((tmp_path / "fit_own").glob("*.sh.pt"))) == 3
