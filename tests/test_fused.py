@@ -292,6 +292,25 @@ def test_failed_build_warns_once_and_never_raises(fused, monkeypatch):
         assert sh_basis(d, 2).shape == (9, 9)
 
 
+def test_no_compiler_warns_and_computes_eagerly(tmp_path):
+    """A fresh extension cache and no working compiler: one RuntimeWarning, eager values."""
+    code = ("import warnings, torch\n"
+            "from torch_sh import sh_basis, _fused\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    y = sh_basis(torch.tensor([[0.0, 0.0, 2.0]]), 1)\n"
+            "    sh_basis(torch.tensor([[1.0, 0.0, 0.0]]), 1)\n"
+            "assert not _fused.available() and len(w) == 1, [str(x.message) for x in w]\n"
+            "assert 'fused CPU kernel unavailable' in str(w[0].message)\n"
+            "assert abs(y[0, 2].item() - (3 / (4 * 3.141592653589793)) ** 0.5) < 1e-6\n")
+    env = dict(os.environ, TORCH_EXTENSIONS_DIR=str(tmp_path), CXX=str(tmp_path / "no-cxx"),
+               OMP_NUM_THREADS="1")
+    env.pop("TORCH_SH_NO_EXT", None)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
 def test_other_devices_and_dtypes_take_the_eager_path(fused):
     meta = torch.empty(5, 3, device="meta")
     assert not _fused.usable(meta)

@@ -7,14 +7,21 @@ later processes load the cached library directly. Where that fails (no compiler,
 ninja, a build error) torch_sh warns once and keeps its eager path. ``TORCH_SH_NO_EXT=1``
 forces the eager path.
 
-Same values as the eager path (same recurrence, normalisation and rounding steps, to a
-few ulps): real orthonormal SH, no Condon–Shortley phase, flat index ``l(l+1) + m``.
-One ``at::parallel_for`` over points per call, so one fork/join per call, not per op.
+Convention and values as the eager path (real orthonormal SH, no Condon–Shortley phase,
+flat index ``l(l+1) + m``): the same recurrence and rounding steps, multiply-adds fused
+where torch's own kernels fuse them, so that on the same unit vectors float32 values are
+bit-identical. The length is the IEEE (correctly rounded) square root, which ``torch.sqrt``
+(MKL's vector sqrt) is not always: normalised values then differ from the eager ones by
+the rounding of one unit vector, within the float32 bound ``6e-8·(l+1)²`` of a band.
+One ``at::parallel_for`` per call (threads share blocks of 16 points): one fork/join per
+call, not per op.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import logging
 import os
 import sys
 import threading
@@ -69,11 +76,14 @@ def _load() -> dict:
         except (OSError, RuntimeError, ValueError):
             pass  # partial or stale file: let load() rebuild it under its lock
     cflags, ldflags = _flags()
+    logging.getLogger("torch_sh").info("compiling the fused CPU kernel into %s (first use, "
+                                       "about a minute)", build_dir)
     path = cpp_extension.load(name, [str(_SOURCE)], extra_cflags=cflags,
                               extra_ldflags=ldflags, build_directory=str(build_dir),
                               is_python_module=False, verbose=False)
     seconds = time.perf_counter() - t0
-    timing.write_text(f"{seconds:.3f}\n")
+    with contextlib.suppress(OSError):  # a record only: never a reason to fail
+        timing.write_text(f"{seconds:.3f}\n")
     return {"ok": True, "path": path, "built": True, "build_seconds": seconds,
             "load_seconds": seconds}
 
