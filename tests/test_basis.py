@@ -11,6 +11,17 @@ from torch_sh import SphericalHarmonics, index_lm, lm_index, num_coeffs, sh_basi
 from torch_sh.basis import _solid_fast, _solid_reference, normalize_dirs
 
 
+@pytest.fixture(autouse=True, params=["fused", "eager"])
+def backend(request, monkeypatch):
+    """Every test of this file on both CPU paths of sh_basis: the fused kernel (where it
+    builds) and the eager PyTorch one (TORCH_SH_NO_EXT=1)."""
+    if request.param == "eager":
+        monkeypatch.setenv("TORCH_SH_NO_EXT", "1")
+    else:
+        monkeypatch.delenv("TORCH_SH_NO_EXT", raising=False)
+    return request.param
+
+
 def band_scale(l):
     """Scale of band l: sqrt(Σ_m Y_lm²) = sqrt((2l+1)/(4π)) (addition theorem)."""
     return math.sqrt((2 * l + 1) / (4 * math.pi))
