@@ -708,6 +708,16 @@ def results_from_json(data: dict):
     return results, data["maps"], [tuple(c) for c in data["cells"]]
 
 
+def planner_matrix(results: dict, map_names: list, cells: list) -> dict:
+    """One table, BRDF × map: the planner's choice and its measured error per cell."""
+    rows = [[cell_name(k, p)] + [f"{100 * results[m, k, p]['planner'][2]:.1f} % "
+                                 f"{results[m, k, p]['planner'][0]}"
+                                 if (m, k, p) in results else "—" for m in map_names]
+            for k, p in cells]
+    return table("The planner's choice per BRDF and map: measured mean relative error, method",
+                 ["BRDF", *map_names], rows)
+
+
 def derived_tables(results: dict) -> list:
     """Per-cell method tables and the planner summary, from the saved results alone."""
     out, summary = [], []
@@ -769,7 +779,7 @@ def main():
                 res = pickle.load(fh)
         print(f"plot: {plot(*res, plot_path)}")
         if jpath:
-            _write_json(jpath, plot_path, *res, derived_tables(res[0]),
+            _write_json(jpath, plot_path, *res, [planner_matrix(*res)] + derived_tables(res[0]),
                         [f"converted from {args.replot} (saved by a run that ended "
                          f"{time.ctime(os.path.getmtime(args.replot))}): the tables are "
                          "derived from its per-method results"], False)
@@ -807,7 +817,8 @@ def main():
     if jpath:
         notes = [ln.strip().replace("**", "") for ln in lines
                  if ln.startswith(("**", "references:"))] + [end]
-        _write_json(jpath, path, results, map_names, cells, emit.tables, notes, args.quick)
+        tables = [planner_matrix(results, map_names, cells)] + emit.tables
+        _write_json(jpath, path, results, map_names, cells, tables, notes, args.quick)
 
 
 if __name__ == "__main__":

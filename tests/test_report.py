@@ -85,7 +85,8 @@ def test_report_page_is_generated_from_the_json(tmp_path):
     assert page == tmp_path / "index.html"
     text = page.read_text()
     # tables: every value from the JSON, formatted, never transcribed
-    for cell in ("<td>12.3</td>", "<td>98765</td>", "<th>l_max</th>", "<td>39</td>"):
+    for cell in ('<td class="n">12.3</td>', '<td class="n">98765</td>', "<th>l_max</th>",
+                 '<td class="n">39</td>'):
         assert cell in text
     assert "speed &lt;b&gt;" in text and "a &lt;note&gt; &amp; more" in text  # escaped
     assert re.search(r"<details class=\"table\"><summary>long", text)  # 40 rows: folded
@@ -104,7 +105,7 @@ def test_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch):
     _synthetic_results(res)
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib → ImportError
     text = report.render_html(report.load_results(res))
-    assert "matplotlib is not installed" in text and "<td>12.3</td>" in text
+    assert "matplotlib is not installed" in text and '<td class="n">12.3</td>' in text
     assert "data:image/png" not in text
 
 
@@ -115,6 +116,23 @@ def test_report_module_command(tmp_path, capsys):
     assert (tmp_path / "p" / "page.html").is_file()
     assert report.main([str(tmp_path / "nothing")]) == 2
     assert "results folder not found" in capsys.readouterr().err
+
+
+def test_glossy_results_survive_json(tmp_path):
+    """``glossy.py --replot X.json`` redraws the README figure from the JSON: the results
+    come back as they went in (an infinite error as null and back)."""
+    glossy = _bench_module("glossy")
+    results = {("m1", "GGX", 0.1): {"methods": [("SH l=2", "sh", 0.5, 10.0, ""),
+                                                ("FIS k=4", "fis", math.inf, 20.0, "†")],
+                                    "planner": ("SH l=2", "sh", 0.5, 10.0, "")},
+               ("m2", "GGX", 0.1): {"methods": [("split-sum", "fis", 0.01, 1.0, "")],
+                                    "planner": ("split-sum", "fis", 0.01, 1.0, "")}}
+    data = glossy.results_to_json(results, ["m1", "m2"], [("GGX", 0.1)])
+    p = timing.write_json(tmp_path / "g.json", {"name": "glossy", "data": data})
+    back = glossy.results_from_json(json.loads(p.read_text())["data"])
+    assert back == (results, ["m1", "m2"], [("GGX", 0.1)])
+    matrix = glossy.planner_matrix(*back)
+    assert matrix["rows"] == [["GGX r=0.1", "50.0 % SH l=2", "1.0 % split-sum"]]
 
 
 # ----------------------------------------------------------------------------- gallery
@@ -183,7 +201,7 @@ def test_bench_report_writes_the_page(tmp_path, capsys):
                  "--quiet"]) == 0
     assert "index.html" in capsys.readouterr().out.splitlines()[-1]
     page = (out / "index.html").read_text()
-    assert "<td>31416</td>" in page and "<td>yes</td>" in page  # from the JSON
+    assert '<td class="n">31416</td>' in page and "<td>yes</td>" in page  # from the JSON
     assert "TEXT ONLY 2718" in page and "printed by withjson" not in page
     assert (out / "results" / "textonly.txt").read_text() == "TEXT ONLY 2718\n"
     # existing outputs are kept without --overwrite (one line, exit 2)

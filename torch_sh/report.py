@@ -29,7 +29,8 @@ from pathlib import Path
 __all__ = ["SCHEMA", "load_results", "build_report", "render_html", "readme_tables", "main"]
 
 SCHEMA = "torch_sh.bench/1"
-_OPEN_ROWS = 30  # longer tables start folded
+_OPEN_ROWS = 30   # longer tables start folded (but a section's first)
+_OPEN_TABLES = 6  # sections with more tables show the first and fold the others together
 
 
 # ----------------------------------------------------------------------------- input
@@ -110,14 +111,18 @@ def _img(path: Path, alt: str, cls: str = "") -> str:
 
 
 # ----------------------------------------------------------------------------- parts
-def _table_html(t: dict) -> str:
+def _cell(v) -> str:
+    number = isinstance(v, (int, float)) and not isinstance(v, bool)
+    return f'<td class="n">{_esc(_fmt(v))}</td>' if number else f"<td>{_esc(_fmt(v))}</td>"
+
+
+def _table_html(t: dict, opened: bool) -> str:
     cols, rows = t.get("columns", []), t.get("rows", [])
     head = "".join(f"<th>{_esc(c)}</th>" for c in cols)
-    body = "".join("<tr>" + "".join(f"<td>{_esc(_fmt(v))}</td>" for v in r) + "</tr>"
-                   for r in rows)
+    body = "".join("<tr>" + "".join(_cell(v) for v in r) + "</tr>" for r in rows)
     title = _esc(t.get("title") or "table")
     note = f'<p class="note">{_esc(t["note"])}</p>' if t.get("note") else ""
-    opened = " open" if len(rows) <= _OPEN_ROWS else ""
+    opened = " open" if opened else ""
     return (f'<details class="table"{opened}><summary>{title} <span class="count">'
             f'({len(rows)} rows)</span></summary>{note}<div class="scroll"><table>'
             f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div></details>")
@@ -130,9 +135,10 @@ def _plot_png(p: dict) -> str | None:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
     except ImportError:
         return None
-    fig, ax = plt.subplots(figsize=(5.6, 3.7))
+    fig, ax = plt.subplots(figsize=(5.2, 3.5))
     for s in p.get("series", []):
         pts = [(x, y) for x, y in zip(s.get("x", []), s.get("y", []))
                if x is not None and y is not None]
@@ -154,6 +160,10 @@ def _plot_png(p: dict) -> str | None:
     ax.set_ylabel(p.get("y_label", ""), fontsize=8)
     ax.set_title(p.get("title", ""), fontsize=9)
     ax.tick_params(labelsize=7)
+    for axis, lim, log in ((ax.xaxis, ax.get_xlim(), p.get("x_log")),
+                           (ax.yaxis, ax.get_ylim(), p.get("y_log"))):
+        if log and lim[0] > 0 and lim[1] / lim[0] >= 10:  # decades labelled: minors crowd
+            axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.grid(True, which="major", lw=0.3, alpha=0.5)
     if any(s.get("label") for s in p.get("series", [])):
         ax.legend(fontsize=6.5, frameon=False)
@@ -256,7 +266,14 @@ def _section_html(r: dict, plots: bool) -> str:
                             "</figure>")
     if figs:
         out.append('<div class="figs">' + "".join(figs) + "</div>")
-    out += [_table_html(t) for t in r.get("tables", [])]
+    tables = r.get("tables", [])
+    if len(tables) <= _OPEN_TABLES:  # the first open, the others where short
+        out += [_table_html(t, i == 0 or len(t.get("rows", [])) <= _OPEN_ROWS)
+                for i, t in enumerate(tables)]
+    elif tables:  # the first open, the many others behind one fold
+        out.append(_table_html(tables[0], True))
+        out.append(f'<details class="more"><summary>{len(tables) - 1} more tables</summary>'
+                   + "".join(_table_html(t, False) for t in tables[1:]) + "</details>")
     return "".join(out) + "</section>"
 
 
@@ -272,13 +289,16 @@ h2 .stem{font:12px monospace;color:#778;margin-left:8px}h3{font-size:14px;margin
 .brdf{font-weight:normal;color:#667;font-size:12px}.run{color:#667;font-size:12px;margin:2px 0}
 .note{color:#555;font-size:12px}.notes{font-size:12.5px;color:#333;padding-left:18px}
 table{border-collapse:collapse;font-size:12px;margin:4px 0}
-th,td{border:1px solid #dde1e7;padding:2px 7px;text-align:right;white-space:nowrap}
-th{background:#eef1f5}td:first-child,th:first-child{text-align:left}
-details.table{margin:8px 0}summary{cursor:pointer;font-weight:600;font-size:13px}
+th,td{border:1px solid #dde1e7;padding:2px 7px;text-align:left;white-space:nowrap}
+th{background:#eef1f5}td.n{text-align:right;font-variant-numeric:tabular-nums}
+details.table{margin:8px 0}details.more{margin:8px 0 0 0}
+details.more>summary{color:#1f5fbf}details.more details.table{margin-left:14px}
+summary{cursor:pointer;font-weight:600;font-size:13px}
 .count{color:#889;font-weight:normal}.scroll{overflow-x:auto}
 pre{background:#f1f3f6;padding:10px;overflow-x:auto;font-size:11.5px;max-height:600px}
 .figs{display:flex;flex-wrap:wrap;gap:12px}.figs img{max-width:100%}
-.figure{max-width:1100px}.plot img{width:560px}
+.figs figure{margin:0}
+.figure{max-width:1100px}.plot img{width:520px}
 .gallery .grow{border-top:1px solid #e3e6eb;padding-top:2px}
 .planner{margin:0 0 4px;font-size:12.5px}.cards{display:flex;flex-wrap:wrap;gap:8px}
 .card{margin:0;padding:4px;border:2px solid #e3e6eb;border-radius:6px;width:116px;
