@@ -29,7 +29,7 @@ MODULES = ["torch_sh"] + sorted(
 # report: rewritten now). Remove an entry once its docstrings have examples.
 PENDING = {
     "torch_sh.cli": None, "torch_sh.jobs": None, "torch_sh.report": None,
-    "torch_sh.rotation": None, "torch_sh.splats": None,
+    "torch_sh.splats": None,
     "torch_sh.conventions": {"from_3dgs", "to_3dgs", "from_gsplat", "to_gsplat", "gs_degree"},
 }
 

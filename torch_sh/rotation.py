@@ -306,6 +306,15 @@ def check_rotation(R: Tensor, atol: float = ROTATION_ATOL, name: str = "R") -> T
 
     Returns ``R`` unchanged; raises ``ValueError`` naming the worst matrix otherwise (one
     host synchronisation). NaN or inf entries fail the check.
+
+    Example: a rotation passes through, a reflection is refused:
+        >>> R = rotation_from_axis_angle(torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64))
+        >>> check_rotation(R) is R
+        True
+        >>> check_rotation(torch.diag(torch.tensor([1.0, 1.0, -1.0])))
+        Traceback (most recent call last):
+            ...
+        ValueError: R must hold rotations (det R = +1), got det R = -1 ...
     """
     _check_matrices(R, name)
     if R.numel() == 0:
@@ -337,6 +346,15 @@ def nearest_rotation(M: Tensor, tol: float | None = None, max_iter: int = 50) ->
     batch. ``M`` must have ``det M > 0`` (a matrix with ``det M < 0`` is nearest to a
     reflection, and one with ``det M = 0`` has no unique polar factor): ``ValueError``
     otherwise.
+
+    Example: a scaled, noisy rotation is projected back onto SO(3); a rotation is kept:
+        >>> R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
+        >>> Q = nearest_rotation(1.1 * R + 1e-3 * torch.randn(3, 3, dtype=torch.float64))
+        >>> I = torch.eye(3, dtype=torch.float64)
+        >>> bool(torch.allclose(Q.mT @ Q, I)), round(float(Q.det()), 12)
+        (True, 1.0)
+        >>> bool(torch.allclose(nearest_rotation(R), R)), bool(torch.allclose(Q, R, atol=1e-2))
+        (True, True)
     """
     _check_matrices(M, "M")
     if M.numel() == 0:
@@ -629,6 +647,18 @@ def rotation_matrices(R: Tensor, l_max: int, *, orthonormalize: bool = False,
 
     Differentiable (first and second order) w.r.t. ``R``; never builds a ``(K, K)`` matrix
     (see :func:`blocks_to_dense`).
+
+    Example: the blocks are orthogonal, band 1 is ``R`` in the order (y, z, x), and
+    ``sh_basis(x @ Rᵀ) = sh_basis(x) @ Dᵀ`` band by band (here band 2, flat indices 4…8):
+        >>> R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
+        >>> D = rotation_matrices(R, 3)
+        >>> [tuple(b.shape) for b in D], all(bool(torch.allclose(b @ b.mT, torch.eye(
+        ...     len(b), dtype=torch.float64))) for b in D)
+        ([(1, 1), (3, 3), (5, 5), (7, 7)], True)
+        >>> x = torch.nn.functional.normalize(torch.randn(5, 3, dtype=torch.float64), dim=-1)
+        >>> bool(torch.allclose(D[1], R[[1, 2, 0]][:, [1, 2, 0]])), bool(torch.allclose(
+        ...     sh_basis(x @ R.T, 2)[:, 4:], sh_basis(x, 2)[:, 4:] @ D[2].T))
+        (True, True)
     """
     _check_matrices(R)
     l_max = check_l_max(l_max)
@@ -696,7 +726,17 @@ def _chunks(l_max: int, N: int, dtype: torch.dtype, device: torch.device):
 
 
 def blocks_to_dense(blocks: list[Tensor]) -> Tensor:
-    """Dense block-diagonal ``(*, K, K)`` matrix of band blocks (for inspection and tests)."""
+    """Dense block-diagonal ``(*, K, K)`` matrix of band blocks (for inspection and tests).
+
+    Example: an orthogonal ``(9, 9)`` matrix that rotates ``(C, K)`` coefficients as ``c @ Mᵀ``:
+        >>> R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
+        >>> M = blocks_to_dense(rotation_matrices(R, 2))
+        >>> c = torch.randn(3, 9, dtype=torch.float64)
+        >>> M.shape, bool(torch.allclose(M @ M.T, torch.eye(9, dtype=torch.float64)))
+        (torch.Size([9, 9]), True)
+        >>> bool(torch.allclose(c @ M.T, rotate(c, R)))
+        True
+    """
     L = len(blocks) - 1
     K = (L + 1) ** 2
     b0 = blocks[0]
@@ -748,6 +788,15 @@ def apply_blocks(coeffs: Tensor, blocks: list[Tensor]) -> Tensor:
 
     ``out[..., c, band l] = D_l @ coeffs[..., c, band l]``; batch dims of ``coeffs[..., :, :]``
     and of the blocks broadcast. Bands of ``coeffs`` above ``len(blocks) − 1`` are an error.
+
+    Example: blocks built once, applied to two lightings, equal :func:`rotate` (blocks of a
+    higher band than the coefficients need are fine):
+        >>> R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
+        >>> D = rotation_matrices(R, 4)
+        >>> c = torch.randn(2, 3, 9, dtype=torch.float64)  # (2 lightings, RGB, l_max = 2)
+        >>> out = apply_blocks(c, D)
+        >>> out.shape, bool(torch.allclose(out, rotate(c, R)))
+        (torch.Size([2, 3, 9]), True)
     """
     L = _check_channel_coeffs(coeffs)
     _check_blocks(blocks, L)
@@ -779,6 +828,16 @@ def rotate(coeffs: Tensor, R: Tensor, *, orthonormalize: bool = False,
     coefficients (≈ 2 l² multiply–adds per band and channel, no block built; orthogonal and
     norm-preserving to ≈ 1e-14 in float64 at any ``l``). Batch shapes that do not broadcast
     are a ``ValueError``. Differentiable (first and second order) w.r.t. both.
+
+    Example: the rotated function at ``R d`` is the original at ``d``, and ``Rᵀ`` undoes ``R``:
+        >>> from torch_sh import sh_eval
+        >>> R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
+        >>> c = torch.randn(3, 16, dtype=torch.float64)  # (C = 3, K = 16): l_max = 3
+        >>> d = torch.nn.functional.normalize(torch.randn(5, 3, dtype=torch.float64), dim=-1)
+        >>> bool(torch.allclose(sh_eval(rotate(c, R), d @ R.T), sh_eval(c, d)))
+        True
+        >>> bool(torch.allclose(rotate(rotate(c, R), R.T), c))
+        True
     """
     L = _check_channel_coeffs(coeffs)
     _check_matrices(R)
@@ -878,6 +937,13 @@ def rotate_about_z(coeffs: Tensor, cos_phi: Tensor, sin_phi: Tensor) -> Tensor:
     BRDF textures). It works on whole rows ``(l, ±m)`` of the K-major view of ``coeffs``, so
     the result is a view of a K-major tensor (call ``.contiguous()`` if needed).
     Differentiable w.r.t. all three.
+
+    Example: equal to :func:`rotate` by the matrix ``Rz(φ)``:
+        >>> phi = torch.tensor(0.7, dtype=torch.float64)
+        >>> Rz = rotation_from_axis_angle(torch.stack([0 * phi, 0 * phi, phi]))
+        >>> c = torch.randn(3, 16, dtype=torch.float64)
+        >>> bool(torch.allclose(rotate_about_z(c, phi.cos(), phi.sin()), rotate(c, Rz)))
+        True
     """
     L = _check_channel_coeffs(coeffs)
     dt, dev = coeffs.dtype, coeffs.device
@@ -906,6 +972,11 @@ def rotate_z(coeffs: Tensor, angle: Tensor) -> Tensor:
 
     :func:`rotate_about_z` with ``(cos angle, sin angle)``; ``angle``'s shape broadcasts
     with ``coeffs.shape[:-2]``. Differentiable.
+
+    Example: a quarter turn takes the function ``∝ x`` (``Y_11``) to ``∝ y`` (``Y_1,−1``):
+        >>> c = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)  # (C = 1, K = 4)
+        >>> rotate_z(c, torch.tensor(math.pi / 2, dtype=torch.float64)).round(decimals=6)
+        tensor([[0., 1., 0., 0.]], dtype=torch.float64)
     """
     _check_channel_coeffs(coeffs)
     angle = torch.as_tensor(angle, dtype=coeffs.dtype, device=coeffs.device)
@@ -931,6 +1002,18 @@ def rotate_zonal(zonal: Tensor, axis: Tensor) -> Tensor:
     ``zonal[..., l]`` is the coefficient ``z_l`` of ``Y_l0``; the result has
     ``c_lm = √(4π/(2l+1)) · z_l · Y_lm(axis)`` (``D_l[m, 0] = √(4π/(2l+1)) Y_lm(R e_z)``), with
     no rotation matrix built. ``axis`` is normalised; batch dims broadcast. Differentiable.
+
+    Example: ``Y_10 ∝ z`` turned to the axis ``+x`` is ``Y_11 ∝ x``; in general it equals
+    :func:`rotate` of the zonal coefficients by any ``R`` with ``R e_z = axis``:
+        >>> z = torch.tensor([[0.0, 1.0]], dtype=torch.float64)  # (C = 1, L+1 = 2): z_1 = 1
+        >>> rotate_zonal(z, torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)).round(decimals=6)
+        tensor([[0., 0., 0., 1.]], dtype=torch.float64)
+        >>> R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
+        >>> zonal = torch.tensor([[1.0, 0.5, -0.3]], dtype=torch.float64)  # z_0, z_1, z_2
+        >>> full = torch.zeros(1, 9, dtype=torch.float64)
+        >>> full[:, [0, 2, 6]] = zonal  # flat indices of (l, 0): l(l+1)
+        >>> bool(torch.allclose(rotate_zonal(zonal, R[:, 2]), rotate(full, R)))
+        True
     """
     check_float_tensor(zonal, "zonal")
     if zonal.ndim < 2 or zonal.shape[-1] == 0:
@@ -957,6 +1040,15 @@ def rotation_from_quaternion(q: Tensor) -> Tensor:
     :func:`kornia.geometry.conversions.quaternion_to_rotation_matrix`, which normalises ``q``;
     ``q`` and ``−q`` give the same matrix). A quaternion in (x, y, z, w) order is not
     detected and gives a wrong rotation. A zero, infinite or NaN norm is a ``ValueError``.
+
+    Example: ``(cos 45°, 0, 0, sin 45°)`` is a quarter turn about ``+z`` (x to y); ``−q`` and
+    ``2q`` give the same matrix:
+        >>> q = torch.tensor([math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)], dtype=torch.float64)
+        >>> R = rotation_from_quaternion(q)
+        >>> Rz90 = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
+        ...                     dtype=torch.float64)
+        >>> bool(torch.allclose(R, Rz90)), bool(torch.allclose(rotation_from_quaternion(-2 * q), R))
+        (True, True)
     """
     from kornia.geometry.conversions import quaternion_to_rotation_matrix
 
@@ -978,7 +1070,17 @@ def rotation_from_quaternion(q: Tensor) -> Tensor:
 def rotation_from_axis_angle(axis_angle: Tensor) -> Tensor:
     """Rotation matrices ``(*, 3, 3)`` from axis-angle vectors ``(*, 3)`` (direction = axis,
     length = angle in radians, right-hand rule), through kornia's
-    :func:`kornia.geometry.conversions.axis_angle_to_rotation_matrix`."""
+    :func:`kornia.geometry.conversions.axis_angle_to_rotation_matrix`.
+
+    Example: the axis is fixed and a quarter turn about ``+z`` takes x to y:
+        >>> a = torch.tensor([[0.3, -0.2, 0.9], [0.0, 0.0, math.pi / 2]], dtype=torch.float64)
+        >>> R = rotation_from_axis_angle(a)  # (2, 3, 3)
+        >>> bool(torch.allclose(R[0] @ a[0], a[0]))
+        True
+        >>> ex, ey = torch.eye(3, dtype=torch.float64)[:2]
+        >>> bool(torch.allclose(R[1] @ ex, ey))
+        True
+    """
     from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
     check_dirs(axis_angle, "axis_angle")
@@ -988,7 +1090,15 @@ def rotation_from_axis_angle(axis_angle: Tensor) -> Tensor:
 def rotation_from_euler(roll: Tensor, pitch: Tensor, yaw: Tensor) -> Tensor:
     """Rotation matrices ``R = Rz(yaw) Ry(pitch) Rx(roll)`` ``(*, 3, 3)`` from angles ``(*)``
     in radians (extrinsic x-y-z, as kornia's :func:`~kornia.geometry.conversions.
-    quaternion_from_euler`); the three shapes broadcast."""
+    quaternion_from_euler`); the three shapes broadcast.
+
+    Example: the product of the three axis rotations, x first:
+        >>> roll, pitch, yaw = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+        >>> turn = lambda i, a: rotation_from_axis_angle(a * torch.eye(3, dtype=torch.float64)[i])
+        >>> R = rotation_from_euler(roll, pitch, yaw)
+        >>> bool(torch.allclose(R, turn(2, yaw) @ turn(1, pitch) @ turn(0, roll)))
+        True
+    """
     from kornia.geometry.conversions import quaternion_from_euler
 
     for name, t in (("roll", roll), ("pitch", pitch), ("yaw", yaw)):
@@ -1010,10 +1120,30 @@ class SHRotation(nn.Module):
     :func:`rotate`. A rotation passed to ``forward`` overrides the stored one. Coefficients
     may have up to ``l_max`` bands. Construct from other parametrisations with
     :meth:`from_quaternion`, :meth:`from_axis_angle`, :meth:`from_euler`.
+
+    Example: a module and the one of ``Rᵀ`` undo each other; without a stored rotation the
+    module rotates by the ``R`` given at call time:
+        >>> R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
+        >>> rot, back = SHRotation(2, R), SHRotation(2, R.T)
+        >>> c = torch.randn(4, 3, 9, dtype=torch.float64)  # (4 lightings, RGB, l_max = 2)
+        >>> rot(c).shape, bool(torch.allclose(back(rot(c)), c))
+        (torch.Size([4, 3, 9]), True)
+        >>> bool(torch.allclose(SHRotation(2)(c, R), rot(c)))
+        True
     """
 
     def __init__(self, l_max: int, R: Tensor | None = None, *, orthonormalize: bool = False,
                  atol: float = ROTATION_ATOL, compute_dtype: torch.dtype | None = None):
+        """Configure the module and, with ``R``, build its band blocks once.
+
+        Args:
+            l_max: highest band the module rotates (coefficients may have fewer).
+            R: ``(*, 3, 3)`` fixed rotation(s), or None to pass ``R`` to :meth:`forward`. Stored
+                as the buffer ``R`` (detached; projected onto SO(3)); its float64 blocks
+                ``D0 … D{l_max}`` are non-persistent buffers (rebuilt, not saved).
+            orthonormalize, atol, compute_dtype: as in :func:`rotate` (``atol`` also checks
+                the stored ``R``: ``ValueError`` for a non-rotation).
+        """
         super().__init__()
         self.l_max = check_l_max(l_max)
         self.orthonormalize = orthonormalize
@@ -1052,6 +1182,13 @@ class SHRotation(nn.Module):
         return [getattr(self, f"D{l}").clone() for l in range(self._n_blocks)]
 
     def forward(self, coeffs: Tensor, R: Tensor | None = None) -> Tensor:
+        """Rotate ``coeffs`` ``(*, C, K)`` (``K ≤ (l_max+1)²``) → ``(*, C, K)``, same dtype.
+
+        With ``R`` ``(*, 3, 3)``: :func:`rotate` by it (batch dims broadcast). Without: the
+        stored blocks cast to ``coeffs``' dtype (:func:`apply_blocks`; batch dims of
+        ``coeffs`` and the stored ``R`` broadcast); ``ValueError`` if none is stored or
+        ``coeffs`` has more than ``l_max`` bands.
+        """
         L = check_coeffs(coeffs)
         if L > self.l_max:
             raise ValueError(f"coeffs has l_max = {L} > the module's l_max = {self.l_max}")
