@@ -30,7 +30,6 @@ MODULES = ["torch_sh"] + sorted(
 PENDING = {
     "torch_sh.cli": None, "torch_sh.jobs": None, "torch_sh.report": None,
     "torch_sh.splats": None,
-    "torch_sh.conventions": {"from_3dgs", "to_3dgs", "from_gsplat", "to_gsplat", "gs_degree"},
 }
 
 

@@ -175,7 +175,16 @@ GS_DC_OFFSET = 0.5
 
 def gs_degree(num_rest: int, name: str = "features_rest") -> int:
     """SH degree ``d`` of ``num_rest = 3·((d+1)² − 1)`` PLY ``f_rest_*`` columns (0, 9, 24, 45,
-    72, …), or a ValueError."""
+    72, …), or a ValueError.
+
+    Example:
+        >>> gs_degree(0), gs_degree(9), gs_degree(45)
+        (0, 1, 3)
+        >>> gs_degree(10)
+        Traceback (most recent call last):
+            ...
+        ValueError: features_rest must hold 3·((d+1)² − 1) coefficients ... got 10
+    """
     K = num_rest // 3 + 1
     d = int(round(K ** 0.5)) - 1
     if num_rest < 0 or num_rest % 3 or (d + 1) ** 2 != K:
@@ -199,6 +208,15 @@ def from_gsplat(sh: Tensor) -> Tensor:
     Condon–Shortley sign ``(−1)^m`` is applied to every coefficient and the ``+0.5`` is folded
     into the DC term, ``c_00 = sh[0] + 0.5 / SH_C0``. Inverse: :func:`to_gsplat`.
     Differentiable; degrees 0–4 and above alike.
+
+    Example: degree 1 against the rasteriser's own formula (``C1 = √(3/(4π))``):
+        >>> from torch_sh import sh_eval
+        >>> sh = torch.randn(4, 3, dtype=torch.float64)  # one Gaussian: (K = 4, RGB)
+        >>> x, y, z = d = torch.tensor([0.6, 0.0, 0.8], dtype=torch.float64)
+        >>> C1 = math.sqrt(3 / (4 * math.pi))
+        >>> colour = GS_SH_C0 * sh[0] - C1 * y * sh[1] + C1 * z * sh[2] - C1 * x * sh[3] + 0.5
+        >>> from_gsplat(sh).shape, bool(torch.allclose(sh_eval(from_gsplat(sh), d), colour))
+        (torch.Size([3, 4]), True)
     """
     check_float_tensor(sh, "sh")
     if sh.ndim < 2 or sh.shape[-1] != 3:
@@ -209,7 +227,16 @@ def from_gsplat(sh: Tensor) -> Tensor:
 
 
 def to_gsplat(coeffs: Tensor) -> Tensor:
-    """Inverse of :func:`from_gsplat`: ``(*, 3, K) → (*, K, 3)`` (``sh[0] = c_00 − 0.5/SH_C0``)."""
+    """Inverse of :func:`from_gsplat`: ``(*, 3, K) → (*, K, 3)`` (``sh[0] = c_00 − 0.5/SH_C0``).
+
+    Example: a round trip (5 Gaussians of degree 3), and a constant colour 0.5 is ``sh = 0``:
+        >>> sh = torch.randn(5, 16, 3, dtype=torch.float64)
+        >>> bool(torch.allclose(to_gsplat(from_gsplat(sh)), sh))
+        True
+        >>> grey = torch.zeros(3, 1, dtype=torch.float64) + 0.5 / GS_SH_C0  # (RGB, K = 1)
+        >>> to_gsplat(grey)  # (K = 1, RGB)
+        tensor([[0., 0., 0.]], dtype=torch.float64)
+    """
     check_coeffs(coeffs)
     if coeffs.ndim < 2 or coeffs.shape[-2] != 3:
         raise ValueError(f"coeffs must have shape (*, 3, K), got {tuple(coeffs.shape)}")
@@ -232,6 +259,17 @@ def from_3dgs(features_dc: Tensor, features_rest: Tensor, channels_last: bool = 
     per coefficient and ``c_00 = f_dc + 0.5/SH_C0``, so ``sh_eval(c, d)`` equals the
     rasteriser's colour before its clamp at 0, for every unit ``d`` in the scene's world frame.
     Inverse: :func:`to_3dgs`. Differentiable.
+
+    Example: two Gaussians of degree 1 from the PLY columns, and the same from the
+    channels-last layout:
+        >>> dc = torch.randn(2, 3, dtype=torch.float64)    # f_dc_0..2
+        >>> rest = torch.randn(2, 9, dtype=torch.float64)  # f_rest_0..8: R's 3, G's 3, B's 3
+        >>> c = from_3dgs(dc, rest)
+        >>> c.shape  # (N, RGB, K = (1+1)²)
+        torch.Size([2, 3, 4])
+        >>> dc_last, rest_last = dc[:, None], rest.unflatten(1, (3, 3)).mT  # (2, 1, 3), (2, 3, 3)
+        >>> bool(torch.equal(c, from_3dgs(dc_last, rest_last, channels_last=True)))
+        True
     """
     check_float_tensor(features_dc, "features_dc")
     check_float_tensor(features_rest, "features_rest")
@@ -263,7 +301,17 @@ def from_3dgs(features_dc: Tensor, features_rest: Tensor, channels_last: bool = 
 def to_3dgs(coeffs: Tensor, channels_last: bool = False) -> tuple[Tensor, Tensor]:
     """Inverse of :func:`from_3dgs`: ``(*, 3, K)`` → ``(features_dc, features_rest)``, shaped
     ``(*, 3)`` and ``(*, 3·(K−1))`` (PLY order), or ``(*, 1, 3)`` and ``(*, K−1, 3)`` with
-    ``channels_last``."""
+    ``channels_last``.
+
+    Example: ``from_3dgs`` then ``to_3dgs`` gives the PLY columns back:
+        >>> dc = torch.randn(2, 3, dtype=torch.float64)
+        >>> rest = torch.randn(2, 24, dtype=torch.float64)  # degree 2: 24 = 3·(9 − 1) columns
+        >>> dc2, rest2 = to_3dgs(from_3dgs(dc, rest))
+        >>> bool(torch.allclose(dc2, dc)), bool(torch.allclose(rest2, rest))
+        (True, True)
+        >>> [tuple(t.shape) for t in to_3dgs(from_3dgs(dc, rest), channels_last=True)]
+        [(2, 1, 3), (2, 8, 3)]
+    """
     sh = to_gsplat(coeffs)                                   # (*, K, 3)
     if channels_last:
         return sh[..., :1, :], sh[..., 1:, :]
