@@ -29,7 +29,6 @@ MODULES = ["torch_sh"] + sorted(
 # report: rewritten now). Remove an entry once its docstrings have examples.
 PENDING = {
     "torch_sh.cli": None, "torch_sh.jobs": None, "torch_sh.report": None,
-    "torch_sh.splats": None,
 }
 
 

@@ -73,6 +73,15 @@ class Splats:
         ply: the ``plyfile.PlyData`` read (every other attribute and element), or None.
 
     :meth:`coeffs` gives the SH in torch_sh's convention (:func:`~torch_sh.conventions.from_3dgs`).
+
+    Example: two Gaussians of degree 1 (9 = 3·(4 − 1) ``f_rest`` columns); with zero SH the
+    colour is the rasteriser's ``0.5``, i.e. ``c_00 = 0.5/SH_C0 ≈ 1.7725``:
+        >>> s = Splats(means=torch.zeros(2, 3), features_dc=torch.zeros(2, 3),
+        ...            features_rest=torch.zeros(2, 9))
+        >>> len(s), s.degree, s.coeffs().shape
+        (2, 1, torch.Size([2, 3, 4]))
+        >>> s.coeffs()[0, :, 0]
+        tensor([1.7725, 1.7725, 1.7725])
     """
 
     means: Tensor
@@ -195,6 +204,16 @@ def read_ply(path) -> Splats:
     ``Splats.ply`` keeps it for :func:`write_ply`. ValueError for a file without means or SH
     fields (``f_dc_0..2``), an ``f_rest`` count that is not ``3·((d+1)² − 1)``, or
     non-floating fields.
+
+    Example: a file written by :func:`write_ply` (float32, the graphdeco layout) reads back
+    bit for bit:
+        >>> s = Splats(torch.randn(3, 3), torch.randn(3, 3), torch.randn(3, 9),
+        ...            opacities=torch.zeros(3), log_scales=torch.zeros(3, 3),
+        ...            quats=torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(3, 1))
+        >>> _ = write_ply("scene.ply", s)
+        >>> r = read_ply("scene.ply")
+        >>> len(r), r.degree, r.means.dtype, bool(torch.equal(r.features_rest, s.features_rest))
+        (3, 1, torch.float32, True)
     """
     from plyfile import PlyData
 
@@ -235,6 +254,19 @@ def write_ply(path, splats: Splats) -> Path:
     field whose tensor was not changed is written back bit for bit) and a role that is None
     keeps the file's values. Without it, the graphdeco layout is written (binary little
     endian, float32; ``nx ny nz`` zero where ``normals`` is None). Returns the path.
+
+    Example: a fresh graphdeco file, then one written from it as a template with new
+    opacities: the changed role is written, every other field is the template's:
+        >>> s = Splats(torch.randn(2, 3), torch.randn(2, 3), torch.randn(2, 9),
+        ...            opacities=torch.zeros(2), log_scales=torch.zeros(2, 3),
+        ...            quats=torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(2, 1))
+        >>> str(write_ply("a.ply", s))
+        'a.ply'
+        >>> r = read_ply("a.ply")
+        >>> _ = write_ply("b.ply", dataclasses.replace(r, opacities=torch.ones(2)))
+        >>> b = read_ply("b.ply")
+        >>> b.opacities, bool(torch.equal(b.means, s.means))
+        (tensor([1., 1.]), True)
     """
     from plyfile import PlyData
 
@@ -446,6 +478,18 @@ def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int | None =
     the outputs plus a few MB of scratch; with a tensor that requires grad it is one
     differentiable pass. ValueError for non-finite inputs (naming the first
     Gaussian) or a non-rotation ``R``.
+
+    Example: a quarter turn about ``+z`` and a lift by 2 move the mean ``(1, 0, 0)`` to
+    ``(0, 1, 2)``; the colour seen along ``R d`` afterwards is the colour along ``d`` before:
+        >>> from torch_sh import sh_eval
+        >>> R = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        >>> s = Splats(torch.tensor([[1.0, 0.0, 0.0]]), torch.randn(1, 3), torch.randn(1, 24))
+        >>> u = transform(s, R, t=torch.tensor([0.0, 0.0, 2.0]))
+        >>> u.means
+        tensor([[0., 1., 2.]])
+        >>> d = torch.tensor([[0.6, 0.0, 0.8]])
+        >>> bool(torch.allclose(sh_eval(u.coeffs(), d @ R.T), sh_eval(s.coeffs(), d), atol=1e-6))
+        True
     """
     if not isinstance(splats, Splats):
         raise TypeError(f"splats must be a Splats (see read_ply), got {type(splats).__name__}")
@@ -485,6 +529,16 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
     beside it, then ``os.replace``), so a failure never leaves a partial file. An existing
     ``dst`` is refused (FileExistsError) unless ``overwrite``; ``dst`` may be ``src`` then.
     ``progress``: a tqdm bar on stderr (None: for files of ≥ 10⁶ Gaussians).
+
+    Example: scaling a file by 2 doubles the means and adds ``log 2 ≈ 0.6931`` to the
+    log-scales:
+        >>> s = Splats(torch.tensor([[1.0, 2.0, 3.0]]), torch.zeros(1, 3), torch.zeros(1, 9),
+        ...            opacities=torch.zeros(1), log_scales=torch.zeros(1, 3),
+        ...            quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]))
+        >>> _ = write_ply("in.ply", s)
+        >>> out = read_ply(transform_file("in.ply", "out.ply", scale=2.0))
+        >>> out.means, out.log_scales
+        (tensor([[2., 4., 6.]]), tensor([[0.6931, 0.6931, 0.6931]]))
     """
     from plyfile import PlyData
     from tqdm import tqdm
