@@ -450,3 +450,10 @@ def test_example_estimates_a_dataset(tmp_path):
     r = mod.main(["--steps", "1", "--size", "24", "--dataset", "3", "--out", str(tmp_path)])
     assert r["dataset_error_per_image"] < 1e-3 and r["dataset_error_shared"] < 1e-3
     assert len(list((tmp_path / "fit_own").glob("*.sh.pt"))) == 3
+
+
+def test_maps_per_pass_balances_rereads_against_duplicated_map_setup():
+    assert jobs.choose_maps_per_pass(64, 8, 1) == jobs.MAX_MAPS_PER_PASS  # one process
+    assert jobs.choose_maps_per_pass(64, 8, 2) == 4  # sqrt(64 * 8 / 32): half the maps each
+    assert jobs.choose_maps_per_pass(10 ** 5, 1000, 1280) == jobs.MAX_MAPS_PER_PASS
+    assert jobs.choose_maps_per_pass(2, 2, 8) == 1

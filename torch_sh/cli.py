@@ -312,19 +312,6 @@ def _out_stem(out: str | None, source: str) -> Path:
     return Path(out)
 
 
-def _unique_names(names: list[str]) -> list[str]:
-    """Names made distinct (case folded): every name shared by several entries gets
-    ``-N``, N its 1-based position, repeated until none is shared."""
-    names = list(names)
-    for _ in range(len(names) + 1):
-        keys = [n.casefold() for n in names]
-        shared = {i for i, k in enumerate(keys) if keys.count(k) > 1}
-        if not shared:
-            return names
-        names = [f"{n}-{i + 1}" if i in shared else n for i, n in enumerate(names)]
-    return [str(i + 1) for i in range(len(names))]  # unreachable in practice
-
-
 # ----------------------------------------------------------------------------- helpers
 def _timed(fn, repeats: int = 3):
     """(result, median ms) of ``fn()`` over ``repeats`` runs."""
@@ -953,9 +940,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cap of the SH orders the planner may pick (default: 16)")
     p.add_argument("--batch-size", type=_int_arg(1), default=4,
                    help="G-buffer items of one size shaded together")
-    p.add_argument("--maps-per-pass", type=_int_arg(1), default=16,
+    p.add_argument("--maps-per-pass", type=_int_arg(1), default=None,
                    help="maps (Environments) held in memory at once; each G-buffer is read "
-                   "once per pass")
+                   "once per pass (default: 16 on one process; under torchrun fewer where "
+                   "every rank would otherwise set up every map: "
+                   "torch_sh.jobs.choose_maps_per_pass)")
     p.add_argument("--device", default="cpu", help="device to shade on (cuda: one GPU per "
                    "torchrun process, LOCAL_RANK)")
     p.add_argument("--no-png", action="store_true", help="write EXR only (default: EXR and "

@@ -63,7 +63,8 @@ from ._checks import check_choice, check_l_max
 
 __all__ = ["expand_inputs", "unique_names", "read_job_list", "relight_dataset",
            "RelightSummary", "estimate_lighting", "EstimateSummary", "diffuse_design",
-           "normal_equations", "solve_lighting", "SimulatedKill", "FAIL_AFTER_ENV",
+           "normal_equations", "solve_lighting", "choose_maps_per_pass", "SimulatedKill",
+           "FAIL_AFTER_ENV",
            "MANIFEST", "KERNELS"]
 
 LAYOUTS = ("latlong", "angular", "cube")
@@ -460,7 +461,7 @@ class _Unit:
 def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
                     tolerance: float = 0.02, jobs=None, load_map=None, validate=None,
                     channels="torch_sh", camera=None, parameters: dict | None = None,
-                    workers: int = 0, batch_size: int = 4, maps_per_pass: int = 16,
+                    workers: int = 0, batch_size: int = 4, maps_per_pass: int | None = None,
                     overwrite: bool = False, png: bool = True, device="cpu",
                     progress=None, plan_sample: int = 8) -> RelightSummary:
     """Render every job of a G-buffer set under a map set: ``OUT/MAP/NAME.exr`` (and
@@ -483,7 +484,8 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
         parameters: what else defines the renders (recorded, compared on resume).
         workers: DataLoader worker processes decoding G-buffers (0: this process).
         batch_size: G-buffer items of one size shaded together.
-        maps_per_pass: Environments held at once (each G-buffer is read once per pass).
+        maps_per_pass: Environments held at once (each G-buffer is read once per pass);
+            None: :func:`choose_maps_per_pass` of the run's size.
         overwrite: replace existing files that no matching record accounts for.
         progress: ``total -> context manager with .update(n)`` (rank 0 only).
         plan_sample: inputs searched for each material's planning G-buffer.
@@ -496,18 +498,41 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
     from .shading import DeferredShader
 
     for name, v, lo in (("workers", workers, 0), ("batch_size", batch_size, 1),
-                        ("maps_per_pass", maps_per_pass, 1), ("plan_sample", plan_sample, 0)):
+                        ("maps_per_pass", 1 if maps_per_pass is None else maps_per_pass, 1),
+                        ("plan_sample", plan_sample, 0)):
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
             raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
     if not gbuffers or not maps:
         raise ValueError(f"nothing to relight: {len(gbuffers)} G-buffer(s), {len(maps)} map(s)")
     shader = DeferredShader(brdf=brdf, l_max=l_max, diffuse_l_max=2, tolerance=tolerance)
     group = _Group(device)
+    if maps_per_pass is None:
+        n_g = len(gbuffers) if jobs is None else len({j[0] for j in jobs})
+        maps_per_pass = choose_maps_per_pass(n_g, len(maps), group.world)
     run = _Relight(group, [str(g) for g in gbuffers], [str(m) for m in maps], Path(out),
                    shader, jobs, load_map, validate, channels, camera, parameters or {},
                    workers, batch_size, maps_per_pass, overwrite, png, torch.device(device),
                    progress, plan_sample, brdf)
     return run.run()
+
+
+#: Time to build a map's Environment and plan its materials, over the time to decode one
+#: G-buffer (measured: ~2 s vs ~0.06 s at 512 x 512, benchmarks/results/relight_scale.md).
+PLAN_OVER_READ = 32.0
+#: Most maps (Environments, prefiltered chains, plans) a pass holds.
+MAX_MAPS_PER_PASS = 16
+
+
+def choose_maps_per_pass(n_gbuffers: int, n_maps: int, world_size: int) -> int:
+    """Maps per pass of a run, ``k``: each G-buffer is decoded once per pass (``G·M/k``
+    reads) and each rank sets up the maps of the passes its block meets (about ``k`` more
+    than its share: ``(P − 1)·k`` duplicated map set-ups). Minimising ``G·M/k · t_read +
+    (P − 1)·k · t_plan`` gives ``k = sqrt(G·M / ((P − 1)·PLAN_OVER_READ))``, clamped to
+    ``[1, MAX_MAPS_PER_PASS]`` (one process: the cap)."""
+    if world_size <= 1:
+        return MAX_MAPS_PER_PASS
+    k = math.sqrt(n_gbuffers * n_maps / ((world_size - 1) * PLAN_OVER_READ))
+    return max(1, min(MAX_MAPS_PER_PASS, round(k)))
 
 
 class _Relight:
@@ -698,15 +723,14 @@ class _Relight:
                  "peak_rss_mib": round(_peak_rss_mib(), 1),
                  **{k: round(v, 4) for k, v in self.timer.items()}}
         parts = self.g.gather({"written": self.written, "skipped": skipped,
-                               "failed": self.failures, "stats": stats})
+                               "failed": self.failures, "stats": stats,
+                               "journal": str(journal) if new_journal else None})
         written = sum(p["written"] for p in parts)
         skipped = sum(p["skipped"] for p in parts)
         failed = sorted((f for p in parts for f in p["failed"]), key=lambda f: f["order"])
         if failed and not written and not skipped:  # nothing could be done: a failed run
-            self.g.barrier()
-            if self.g.rank == 0:
-                _remove(list((self.out / _STATE).glob("rank-*.jsonl")) if new_journal or
-                        not self.resumed else [], made)
+            if self.g.rank == 0:  # leaves OUT as it found it
+                _remove([p["journal"] for p in parts if p["journal"]], made)
             raise ValueError(failed[0]["error"])
         summary = RelightSummary(self.out, written + skipped + sum(len(f["outputs"])
                                                                   for f in failed),
@@ -1185,8 +1209,7 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
             ds = _Reader([(i, pair_gb[i]) for i in indices], channels, camera, None, images)
             return _loader(ds, workers)
 
-        bar = progress(len(mine) * (2 if shared else 1)) if progress and group.rank == 0 \
-            else nullcontext()
+        bar = progress(len(mine)) if progress and group.rank == 0 else nullcontext()
         with bar:
             for item in pairs(mine):
                 i = item["index"]
@@ -1194,7 +1217,7 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
                     if "error" in item:
                         raise ValueError(item["error"])
                     n, a, b, mask = _pixels(item, pair_gb[i], images[i])
-                    G, h, bb = normal_equations(n, a, b, L, kernel)
+                    G, h, _ = normal_equations(n, a, b, L, kernel)
                 except ValueError as e:
                     failed.append({"image": images[i], "gbuffer": pair_gb[i],
                                    "error": _first_line(e), "order": i})
@@ -1226,8 +1249,6 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
                     r = b.double() - a.double() * (diffuse_design(n, L, kernel) @ c.T)
                     sums += torch.tensor([float((r * r).sum()), float((b.double() ** 2).sum()),
                                           float(n.shape[0])], dtype=torch.float64)
-                    if hasattr(bar, "update"):
-                        bar.update(1)
                 sums = group.sum(sums)
         parts = group.gather({"failed": failed, "fits": {k: v.tolist() for k, v in
                                                          fits.items()}})
