@@ -13,6 +13,7 @@ JSON, so that none is transcribed by hand.
 
     python -m torch_sh.report RESULTS [--out RESULTS/../index.html]
     python -m torch_sh.report RESULTS --readme
+    python -m torch_sh.report RESULTS --gallery-figure docs/gallery.png [--map NAME]
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ import math
 import sys
 from pathlib import Path
 
-__all__ = ["SCHEMA", "load_results", "build_report", "render_html", "readme_tables", "main"]
+__all__ = ["SCHEMA", "load_results", "build_report", "render_html", "readme_tables",
+           "gallery_figure", "main"]
 
 SCHEMA = "torch_sh.bench/1"
 _OPEN_ROWS = 30   # longer tables start folded (but a section's first)
@@ -162,10 +164,13 @@ def _plot_png(p: dict) -> str | None:
     ax.tick_params(labelsize=7)
     for axis, lim, log in ((ax.xaxis, ax.get_xlim(), p.get("x_log")),
                            (ax.yaxis, ax.get_ylim(), p.get("y_log"))):
-        if log and lim[0] > 0 and lim[1] / lim[0] >= 10:  # decades labelled: minors crowd
+        if not log:
+            continue
+        axis.set_minor_locator(matplotlib.ticker.LogLocator(10, subs=(2.0, 5.0)))
+        if lim[0] > 0 and lim[1] / lim[0] >= 10:  # decades labelled: minor labels crowd
             axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.grid(True, which="major", lw=0.3, alpha=0.5)
-    if any(s.get("label") for s in p.get("series", [])):
+    if sum(bool(s.get("label")) for s in p.get("series", [])) > 1:
         ax.legend(fontsize=6.5, frameon=False)
     fig.tight_layout()
     buf = io.BytesIO()
@@ -393,6 +398,61 @@ def readme_tables(folder) -> str:
     return "\n\n".join(out) + ("\n" if out else "")
 
 
+def gallery_figure(folder, out, map_name: str | None = None) -> Path:
+    """A PNG sheet of one map's gallery rows (``gallery.json`` in ``folder``): per
+    material the reference and every method, each over its error heatmap, titled with
+    its mean error and time per 1080p frame; the planner's pick framed in gold. Needs
+    matplotlib. ``map_name``: default the first map."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+    import matplotlib.pyplot as plt
+
+    folder = Path(folder)
+    g = json.loads((folder / "gallery.json").read_text(encoding="utf-8"))["gallery"]
+    maps = list(dict.fromkeys(r["map"] for r in g["rows"]))
+    name = maps[0] if map_name is None else map_name
+    if name not in maps:
+        raise ValueError(f"map {name!r} is not in the gallery; it has {maps}")
+    rows = [r for r in g["rows"] if r["map"] == name]
+    ncol = 1 + max(len(r["cells"]) for r in rows)
+    fig, axes = plt.subplots(2 * len(rows), ncol, figsize=(1.25 * ncol, 2.75 * len(rows)),
+                             squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for i, r in enumerate(rows):
+        top, bottom = axes[2 * i], axes[2 * i + 1]
+        top[0].imshow(mpimg.imread(folder / r["reference"]), interpolation="nearest")
+        top[0].set_title(f"{r['material']}\nreference", fontsize=7, fontweight="bold")
+        for j, c in enumerate(r["cells"], start=1):
+            top[j].imshow(mpimg.imread(folder / c["image"]), interpolation="nearest")
+            bottom[j].imshow(mpimg.imread(folder / c["heatmap"]), interpolation="nearest")
+            method = c["method"].replace(", ", ",\n").replace(" (the shader's)", "")
+            top[j].set_title(method, fontsize=6)
+            bottom[j].set_title(f"{_pct(c['mean_error'])} · {_ms(c['ms_per_frame'])}",
+                                fontsize=6.5, color="#137333"
+                                if c["mean_error"] <= g.get("tolerance", 0) else "#b3261e")
+            if c.get("planner"):
+                for ax in (top[j], bottom[j]):
+                    ax.axis("on")
+                    ax.set_xticks([])
+                    ax.set_yticks([])
+                    for sp in ax.spines.values():
+                        sp.set_edgecolor("#e0a800")
+                        sp.set_linewidth(2.5)
+    lo, hi = g["heat"]["min"], g["heat"]["max"]
+    fig.suptitle(f"{name}: exact reference and each method (gold: the planner's pick); "
+                 f"heatmaps: per-pixel relative error, log {_pct(lo)} (black) … {_pct(hi)} "
+                 "(yellow); mean error · time per 1080p frame", fontsize=7.5)
+    fig.tight_layout(rect=(0, 0, 1, 0.97), h_pad=0.3, w_pad=0.2)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m torch_sh.report",
                                  description="build the benchmark report page from JSON results")
@@ -403,9 +463,15 @@ def main(argv=None) -> int:
     ap.add_argument("--readme", action="store_true",
                     help="print the README's tables (Markdown) from the JSON instead")
     ap.add_argument("--no-plots", action="store_true", help="tables only")
+    ap.add_argument("--gallery-figure", default=None, metavar="PNG",
+                    help="write a sheet of one map's gallery rows (gallery.json) to PNG instead")
+    ap.add_argument("--map", default=None, help="the map of --gallery-figure (default: the "
+                    "gallery's first)")
     args = ap.parse_args(argv)
     try:
-        if args.readme:
+        if args.gallery_figure:
+            print(gallery_figure(args.results, args.gallery_figure, args.map))
+        elif args.readme:
             sys.stdout.write(readme_tables(args.results))
         else:
             print(build_report(args.results, args.out, plots=not args.no_plots))
