@@ -544,3 +544,13 @@ def test_other_formats_are_kept(tmp_path, fmt):
     np.testing.assert_allclose(np.stack([out["x"], out["y"], out["z"]], 1), expected, rtol=0,
                                atol=1e-5)
     assert out["opacity"].tobytes() == data["opacity"].astype(out["opacity"].dtype).tobytes()
+
+
+def test_degree_zero_file_round_trips(tmp_path):
+    """A file without f_rest_* fields (degree 0) is written and read back (it crashed)."""
+    s = Splats(torch.randn(2, 3), torch.randn(2, 3), torch.zeros(2, 0),
+                      opacities=torch.zeros(2), log_scales=torch.zeros(2, 3),
+                      quats=torch.tensor([1.0, 0, 0, 0]).repeat(2, 1))
+    write_ply(tmp_path / "a.ply", s)
+    back = read_ply(tmp_path / "a.ply")
+    assert back.degree == 0 and torch.equal(back.means, s.means)

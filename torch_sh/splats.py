@@ -182,7 +182,7 @@ def _columns(data: np.ndarray, fields: tuple[str, ...]) -> np.ndarray:
 
 def _batch_last(data: np.ndarray, fields: tuple[str, ...]) -> Tensor:
     """``(n, k)`` tensor of the fields, stored batch last (a transposed ``(k, n)`` buffer)."""
-    dtype = np.result_type(*[data.dtype[f] for f in fields]) if fields else np.float32
+    dtype = np.result_type(*[data.dtype[f] for f in fields]) if fields else np.dtype(np.float32)
     buf = np.empty((len(fields), len(data)), dtype.newbyteorder("="))
     for j, f in enumerate(fields):
         buf[j] = data[f]
