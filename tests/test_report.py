@@ -180,6 +180,17 @@ def test_gallery_in_the_report(tiny_gallery):
     assert "linear-gradient" in text  # the heatmap legend
 
 
+def test_gallery_figure_sheet(tiny_gallery, tmp_path):
+    import cv2
+
+    out, result = tiny_gallery
+    png = report.gallery_figure(out.parent, tmp_path / "sheet.png")
+    img = cv2.imread(str(png))
+    assert img is not None and np.unique(img.reshape(-1, 3), axis=0).shape[0] > 64
+    with pytest.raises(ValueError, match="procedural_sky"):
+        report.gallery_figure(out.parent, tmp_path / "x.png", "no_such_map")
+
+
 # ----------------------------------------------------------------------------- CLI
 _JSON_SCRIPT = """import json, os, sys
 d = os.environ["TORCH_SH_BENCH_JSON"]
