@@ -1,6 +1,7 @@
-"""Fused CPU kernel of :func:`torch_sh.sh_basis`: loader and autograd wrapper.
+"""Fused CPU kernels of :func:`torch_sh.sh_basis` and of the 9-term forward of
+:func:`torch_sh.shade_diffuse` (``csrc/diffuse.cpp``): loader and autograd wrapper.
 
-The C++ source ships in the package (``torch_sh/csrc/sh_basis.cpp``) and is compiled on
+The C++ sources ship in the package (``torch_sh/csrc/*.cpp``) and are compiled on
 first use with ``torch.utils.cpp_extension.load`` into torch's extension cache
 (``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/torch_extensions``), which persists between runs;
 later processes load the cached library directly. Where that fails (no compiler, no
@@ -32,9 +33,9 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["available", "load_extension", "info", "usable", "FusedSH", "fill"]
+__all__ = ["available", "load_extension", "info", "usable", "FusedSH", "fill", "diffuse"]
 
-_SOURCE = Path(__file__).with_name("csrc") / "sh_basis.cpp"
+_SOURCES = tuple(Path(__file__).with_name("csrc") / f for f in ("sh_basis.cpp", "diffuse.cpp"))
 _lock = threading.Lock()
 _state: dict = {}  # set once: "ok", and "path", "built", "build_seconds", "load_seconds"
 
@@ -54,7 +55,7 @@ def _flags() -> tuple[list[str], list[str]]:
 def _name() -> str:
     """Extension name keyed by source, flags and torch version (one cache folder each)."""
     cflags, ldflags = _flags()
-    h = hashlib.sha256(_SOURCE.read_bytes())
+    h = hashlib.sha256(b"".join(f.read_bytes() for f in _SOURCES))
     h.update(repr((cflags, ldflags, torch.__version__)).encode())
     return f"torch_sh_sh_basis_{h.hexdigest()[:12]}"
 
@@ -78,7 +79,7 @@ def _load() -> dict:
     cflags, ldflags = _flags()
     logging.getLogger("torch_sh").info("compiling the fused CPU kernel into %s (first use, "
                                        "about a minute)", build_dir)
-    path = cpp_extension.load(name, [str(_SOURCE)], extra_cflags=cflags,
+    path = cpp_extension.load(name, [str(f) for f in _SOURCES], extra_cflags=cflags,
                               extra_ldflags=ldflags, build_directory=str(build_dir),
                               is_python_module=False, verbose=False)
     seconds = time.perf_counter() - t0
@@ -134,6 +135,14 @@ def fill(xyz: Tensor, l_max: int, out: Tensor, normalize: bool = False) -> Tenso
     """Write the SH of ``xyz`` ``(N, 3)`` into contiguous ``out`` ``(N, K)`` (no autograd);
     the arguments of ``basis._solid_fast``, whose drop-in it is."""
     _ops().sh_forward(xyz, l_max, normalize, out)
+    return out
+
+
+def diffuse(n: Tensor, alb: Tensor, w: Tensor, clamp: bool, out: Tensor) -> Tensor:
+    """Write the 9-term diffuse shading into ``out (max(G, B_l), C, N)`` (no autograd):
+    ``n (G, 3, N)``, ``alb (G, C, N)``, Horner weights ``w (B_l, C, 10)``, unit pixel
+    strides; the contract of ``shading.diffuse._quad_reference`` (``csrc/diffuse.cpp``)."""
+    _ops().diffuse_quad(n, alb, w, clamp, out)
     return out
 
 

@@ -7,11 +7,14 @@ Hanrahan 2001); lighting and G-buffer batches broadcast (equal, or one of them 1
 
 Algorithm: for ``l_max ≤ 2`` the irradiance is the quadratic form ``E = nᵀ M n`` of
 :func:`torch_sh.convolution.irradiance_matrix`, evaluated on ``(1, N)`` planes of x, y, z
-in channels-first layout (no ``(B, H, W, 4)`` gathers, no einsum). Without autograd it
-runs chunk by chunk in reused scratch buffers: 8 feature planes ``x, y, z, x², y², xy, xz,
-yz`` (``z² = 1 − x² − y²`` on unit normals) and one GEMM ``(B_light·C, 8) @ (8, n)``; with
-autograd, an out-of-place Horner form of the same 10 terms; ``backend="compile"`` runs the
-Horner form through ``torch.compile`` (fused into one loop). For ``l_max > 2``,
+in channels-first layout (no ``(B, H, W, 4)`` gathers, no einsum). Without autograd, on
+CPU float32/float64 with the fused extension available (:mod:`torch_sh._fused`), one C++
+pass (``csrc/diffuse.cpp``) reads normals and albedo and writes the output, with the
+rounding steps of the Horner form; otherwise it runs chunk by chunk in reused scratch
+buffers: 8 feature planes ``x, y, z, x², y², xy, xz, yz`` (``z² = 1 − x² − y²`` on unit
+normals) and one GEMM ``(B_light·C, 8) @ (8, n)``. With autograd, an out-of-place Horner
+form of the same 10 terms; ``backend="compile"`` runs the Horner form through
+``torch.compile`` (fused into one loop). For ``l_max > 2``,
 :func:`torch_sh.basis.sh_basis` on the normals. Masked pixels are gathered out before any
 arithmetic (:class:`~torch_sh.shading.ShadingPlan` records how many), so they cost
 nothing but the scatter.
@@ -24,6 +27,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from .. import _fused
 from .._checks import (
     check_choice,
     check_float_tensor,
@@ -172,6 +176,13 @@ def _quad_compiled(n, alb, w, clamp):
     return _COMPILED["fn"](n, alb, w, clamp)
 
 
+def _fusable(n: Tensor, alb: Tensor, out: Tensor) -> bool:
+    """The fused C++ kernel (:func:`torch_sh._fused.diffuse`) serves CPU float32/float64
+    planes with unit pixel stride when the extension is available."""
+    return (n.shape[2] > 1 and n.stride(2) == 1 and alb.stride(2) == 1 and out.stride(2) == 1
+            and alb.dtype == n.dtype and out.dtype == n.dtype and _fused.usable(n))
+
+
 def _evaluate(n: Tensor, alb: Tensor, weights: Tensor, method: str, clamp: bool,
               backend: str, out: Tensor | None) -> Tensor:
     """Shade the ``N`` pixels of ``n (G, 3, N)``; the one place where work is done
@@ -187,6 +198,8 @@ def _evaluate(n: Tensor, alb: Tensor, weights: Tensor, method: str, clamp: bool,
     else:
         if out is None:
             out = n.new_empty(_bcast(n.shape[0], weights.shape[0]), alb.shape[1], n.shape[2])
+        if _fusable(n, alb, out):
+            return _fused.diffuse(n, alb, weights.to(n.dtype).contiguous(), clamp, out)
         return _quad_fast(n, alb, weights, clamp, out)
     if out is not None and not grad:
         out.copy_(res)
