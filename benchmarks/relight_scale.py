@@ -11,7 +11,10 @@ map at the default 2 % tolerance), EXR + PNG outputs — once as one process and
 * the share of each process's time in I/O (decoding G-buffers; encoding, hashing and
   writing outputs) vs maps (loading, projecting), planning and shading, from the per-rank
   timings the run records in ``OUT/manifest.json``;
-* peak memory per process (``resource.getrusage``, ``ru_maxrss``);
+* peak memory per process (``resource.getrusage``, ``ru_maxrss``), and CPU seconds per
+  process: on a machine other jobs share, renders per CPU-second and the scaling the two
+  processes would reach with a core each (CPU time of one process / of the busier rank)
+  complete the wall-clock figures;
 * that both runs wrote the same files (the manifests' sha256).
 
 ``--quick``: 8 G-buffers at 64 x 64 x 2 maps. Results: ``benchmarks/results/relight_scale.md``
@@ -109,7 +112,7 @@ def summarise(r: dict) -> list:
             100 * (parts["read"] + parts["write"]) / busy, 100 * parts["read"] / busy,
             100 * parts["write"] / busy, 100 * parts["shade"] / busy,
             100 * (parts["plan"] + parts["maps"]) / busy,
-            max(p["peak_rss_mib"] for p in ranks), r["load"]]
+            max(p["peak_rss_mib"] for p in ranks), max(p["cpu"] for p in ranks), r["load"]]
 
 
 def main(argv=None) -> dict:
@@ -127,9 +130,10 @@ def main(argv=None) -> dict:
         {(x["stem"], x["sha256"]) for x in two["manifest"]["written"]}
     header = ["processes", "renders", "wall s", "renders/s", "slowest rank s", "I/O %",
               "read %", "write %", "shade %", "maps+plan %", "peak RSS MiB/proc",
-              "load avg (1 min) at start"]
+              "CPU s (busiest proc)", "load avg (1 min) at start"]
     rows = [summarise(one), summarise(two)]
     scaling = rows[1][3] / rows[0][3]
+    cpu_scaling = rows[0][-2] / rows[1][-2]
     per_render = sum(p["wall"] for p in one["ranks"]) / rows[0][1]
     mib = one["bytes"] / rows[0][1] / 2 ** 20
     title = (f"{n} G-buffers {size}x{size} x {maps} maps (128x256), diffuse + {MATERIAL}, "
@@ -137,7 +141,9 @@ def main(argv=None) -> dict:
     text = "\n".join([
         f"# relight at scale: {title}", "",
         markdown_table(header, rows), "",
-        f"Scaling 2 processes / 1: **{scaling:.2f}x** (renders/s, command wall time). "
+        f"Scaling 2 processes / 1: **{scaling:.2f}x** (renders/s, command wall time); "
+        f"**{cpu_scaling:.2f}x** with a free core per process (CPU s of one process / of "
+        f"the busier of two). "
         f"Both runs wrote the same files (sha256): {same}.",
         f"One process: {per_render:.3f} s per render (of its wall time), "
         f"{mib:.2f} MiB of output per render (EXR + PNG).",
@@ -152,8 +158,8 @@ def main(argv=None) -> dict:
         RESULTS.parent.mkdir(exist_ok=True)
         RESULTS.write_text(text + "\n")
     path = json_path(__file__, args.json)
-    result = {"scaling": scaling, "same_files": same, "seconds_per_render": per_render,
-              "mib_per_render": mib, "rows": rows}
+    result = {"scaling": scaling, "cpu_scaling": cpu_scaling, "same_files": same,
+              "seconds_per_render": per_render, "mib_per_render": mib, "rows": rows}
     if path:
         write_json(path, {"name": "relight_scale", "title": title, "run": run_info(args.quick),
                           "tables": [table("relight throughput", header, rows)],

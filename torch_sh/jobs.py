@@ -416,6 +416,12 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process so far (user + system; DataLoader workers not included)."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
 def _params_hash(params: dict) -> str:
     return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -720,7 +726,7 @@ class _Relight:
                     made if self.g.rank == 0 else [])
             raise
         stats = {"rank": self.g.rank, "outputs": self.written, "wall": time.perf_counter() - t0,
-                 "peak_rss_mib": round(_peak_rss_mib(), 1),
+                 "peak_rss_mib": round(_peak_rss_mib(), 1), "cpu": round(_cpu_seconds(), 3),
                  **{k: round(v, 4) for k, v in self.timer.items()}}
         parts = self.g.gather({"written": self.written, "skipped": skipped,
                                "failed": self.failures, "stats": stats,
