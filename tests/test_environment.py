@@ -153,3 +153,30 @@ def test_load_real_maps(envmaps):
         env = Environment.load(envmaps / name, layout)
         assert env.layout == (layout or "latlong") and env.channels == 3
         assert float(env.sh(0)[0, 1, 0]) > 0
+
+
+@pytest.mark.parametrize("sun", [3.0, 3e3])
+def test_default_diffuse_matches_brute_force_irradiance(sun):
+    """The shader's default diffuse term under an Environment (its irradiance map) against
+    brute-force texel sums of L·max(n·ω, 0)·Ω/π: within 1 % even under a bright sun, where
+    R&H's 9 terms with the non-negative kernel were 20–190 % off on real maps."""
+    img = torch_sh.scenes.procedural_sky(64, 128, torch.float64, sun_intensity=sun,
+                                         sun_sharpness=60.0)
+    s = torch_sh.scenes.sphere_scene(16, 16, torch.float64)
+    gb = torch_sh.GBuffer(normal=s["normal"], mask=s["mask"], albedo=s["albedo"])
+    out = torch_sh.DeferredShader()(gb, torch_sh.Environment(img))
+    d = torch_sh.projection.latlong_directions(64, 128).reshape(-1, 3)
+    om = torch_sh.projection.latlong_solid_angles(64, 128).reshape(-1)
+    m = s["mask"][0, 0]
+    n = s["normal"][0].permute(1, 2, 0)[m]                                # (N, 3)
+    E = ((n @ d.T).clamp_min(0) * om) @ img.reshape(3, -1).T             # (N, 3)
+    ref = s["albedo"][0].permute(1, 2, 0)[m] * E / math.pi
+    got = out[0].permute(1, 2, 0)[m]
+    lit = ref.sum(-1) > 1e-3 * ref.sum(-1).max()      # normals facing a black lower half
+    err = ((got - ref).abs().sum(-1)[lit] / ref.sum(-1)[lit]).mean()
+    assert float(err) < 0.01, float(err)
+    assert float((got - ref).abs().max()) < 0.01 * float(ref.max())
+    assert float(out.min()) >= 0 and (out[0][:, ~m] == 0).all()
+    g = torch_sh.GBuffer(normal=s["normal"], mask=s["mask"], albedo=s["albedo"])
+    old = torch_sh.DeferredShader(diffuse_l_max=2, window="nonnegative")(g, torch_sh.Environment(img))
+    assert not torch.allclose(old, out, rtol=1e-3)  # the caller's order/window still honoured

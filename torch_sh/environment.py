@@ -31,11 +31,13 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from ._checks import check_choice, check_float_tensor, check_l_max
+from .convolution import irradiance
 from .io import load_envmap
 from .projection import (
     latlong_directions,
     latlong_solid_angles,
     project_envmap,
+    render_latlong,
     resolved_l_max,
 )
 from .window import window as apply_window
@@ -57,6 +59,10 @@ _SOURCE_TEXELS_PER_FWHM = 32.0
 #: Reach of each prefilter kernel in θ, in units of α: beyond it the weight is below
 #: 4e-6 of the peak (GGX's heavy tail), resp. 3e-7 (the compact cosˢ lobe: exp(−0.42 k²)).
 _TAIL_ALPHAS = {"ggx": 48.0, "phong": 6.0}
+#: The irradiance map of :meth:`Environment.irradiance`: SH order of the exact
+#: clamped-cosine kernel, and rows of the lat-long grid it is rendered on (8 texels per
+#: wavelength of band 32).
+IRRADIANCE_L, IRRADIANCE_ROWS = 32, 128
 #: Rows of the map the prefiltered levels are computed from (level 0 keeps the base's own).
 _FILTER_ROWS = 256
 _PREFILTER_ELEMENTS = 1 << 22
@@ -488,6 +494,23 @@ class Environment:
         """The highest SH band the map resolves
         (:func:`torch_sh.projection.resolved_l_max`); the shader's planner stays below it."""
         return resolved_l_max(self.layout, self.image.shape[-2:])
+
+    def irradiance(self, normals: Tensor) -> Tensor:
+        """Irradiance ``E(n) = ∫ L(ω) max(n·ω, 0) dω`` at unit normals ``(N, 3)`` →
+        ``(B, N, C)``, read bilinearly from a cached irradiance map: the exact clamped-cosine
+        kernel (R&H 2001, ``E_lm = A_l L_lm``) to ``l = min(IRRADIANCE_L, resolved_l_max)``,
+        rendered on a ``IRRADIANCE_ROWS × 2·IRRADIANCE_ROWS`` lat-long grid and clamped at 0.
+        The kernel's tail is small (``A_32/A_0 ≈ 3e-4``): within 0.8 % of brute-force
+        integration on the six real maps at 64×128 (studio lights the worst), where order 2
+        (R&H's 9 terms) is 4–48 % off and its non-negative kernel 18–186 % (the benchmark
+        gallery); the shader's default diffuse term reads this map. Differentiable in the
+        normals and the map."""
+        def build():
+            L = max(2, min(IRRADIANCE_L, self.resolved_l_max))
+            E = render_latlong(irradiance(self.sh(L), L), IRRADIANCE_ROWS, 2 * IRRADIANCE_ROWS)
+            return E.clamp_min(0)
+        return _sample_layout(self._cached(("irradiance",), build), "latlong",
+                              normals.to(self.dtype))
 
     def sh(self, l_max: int, window: str | None = None) -> Tensor:
         """Radiance SH ``(B, C, K)`` to ``l_max`` (exact texel solid angles of the layout),

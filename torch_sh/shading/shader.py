@@ -23,6 +23,7 @@ from .._checks import (
     check_same_dtype,
     compute_dtype,
 )
+from ..basis import normalize_dirs
 from ..brdf import BRDF, GGX, BRDFTexture
 from ..convolution import irradiance
 from ..environment import Environment
@@ -104,7 +105,8 @@ class DeferredShader(nn.Module):
           (GGX); per-pixel ``roughness`` drives GGX (its texture gets a roughness axis).
 
     Never negative at defaults for non-negative light: the diffuse term of an
-    Environment uses R&H's order 2 with a non-negative kernel (``window="nonnegative"``),
+    Environment reads its irradiance map (the exact clamped-cosine kernel to band 32,
+    clamped at 0; R&H's 9 terms were 4–48 % off under real HDR maps),
     prefiltered terms are non-negative by construction, and the SH glossy term is clamped
     at 0 (the planner only picks SH where its measured error is within the tolerance).
 
@@ -379,15 +381,17 @@ class DeferredShader(nn.Module):
                                  f"(B or 1, C, K), got shape {tuple(lighting.shape)}")
         self.stats = {"diffuse_pixels": 0, "specular_pixels": 0, "texture_lookups": 0,
                       "rotated_pixels": 0, "prefiltered_pixels": 0, "fis_samples": 0}
-        if "diffuse" in plan.terms:
-            if env is not None:  # the R&H order; a non-negative kernel unless told otherwise
-                L = 2 if self.diffuse_l_max is None else self.diffuse_l_max
-                coeffs = env.sh(L).to(gbuffer.albedo.dtype)
-                window = "nonnegative" if self.window is None else self.window
+        if "diffuse" in plan.terms and env is not None and self.diffuse_l_max is None \
+                and self.window is None:
+            out = self._environment_diffuse(gbuffer, env)
+            self.stats["diffuse_pixels"] = plan.pixels_shaded
+        elif "diffuse" in plan.terms:
+            if env is not None:  # an order / window the caller chose, from the map's SH
+                coeffs = env.sh(self.diffuse_l_max or 2).to(gbuffer.albedo.dtype)
             else:
-                coeffs, window = lighting, self.window
+                coeffs = lighting
             out = _shade(plan, gbuffer.normal, gbuffer.albedo, coeffs, l_max=self.diffuse_l_max,
-                         clamp=self.clamp, window=window, backend=self.backend)
+                         clamp=self.clamp, window=self.window, backend=self.backend)
             self.stats["diffuse_pixels"] = plan.pixels_shaded
         else:
             Bl = env.batch if env is not None else lighting.shape[0]
@@ -407,6 +411,25 @@ class DeferredShader(nn.Module):
                                f"error {100 * mp.predicted_error:.2f}% ({mp.method})")
             out = self._add_specular(out, plan, sp, gbuffer, lighting)
         return out if dt is None else out.to(dt)
+
+    @staticmethod
+    def _environment_diffuse(gb: GBuffer, env: Environment) -> Tensor:
+        """``albedo/π · E(n)`` from the Environment's irradiance map (exact clamped-cosine
+        kernel to band 32, :meth:`~torch_sh.environment.Environment.irradiance`), 0 where
+        the mask is False or the normal is zero: ``(B_out, C, H, W)``."""
+        B, C, H, W = gb.albedo.shape
+        n = normalize_dirs(gb.normal.movedim(1, -1)).reshape(B, H * W, 3)
+        valid = (gb.normal != 0).any(1, keepdim=True)
+        if gb.mask is not None:
+            valid = valid & gb.mask
+        Be = env.batch
+        per = []
+        for b in range(B):
+            E = env.irradiance(n[b]).to(gb.albedo.dtype)               # (B_e, HW, C)
+            per.append(E[b:b + 1] if Be == B and B > 1 else E)
+        E = torch.cat(per, 0) if per else gb.albedo.new_zeros(_bcast(B, Be), H * W, C)
+        E = E.transpose(1, 2).reshape(E.shape[0], C, H, W)
+        return gb.albedo / math.pi * E * valid
 
     def _add_specular(self, out: Tensor, plan: ShadingPlan, sp, gb: GBuffer, lighting
                       ) -> Tensor:
