@@ -600,7 +600,8 @@ def test_caches_bounded_by_bytes(monkeypatch):
     from torch_sh._cache import tensor_nbytes
 
     caches = (P._latlong_tables, P._pixel_table, P._pixel_geometry, P._cube_geometry,
-              P._angular_geometry, P._latlong_geometry)
+              P._angular_geometry, P._latlong_geometry, P._angular_folded,
+              P._angular_fold_geometry)
     bound = 1 << 20
     for cache in caches:
         cache.cache_clear()
@@ -709,3 +710,54 @@ def test_channel_last_latlong_is_refused():
     with pytest.raises(ValueError, match="channels-last"):
         project_angular(torch.rand(32, 32, 3), 2)
     assert project_latlong(img.permute(2, 0, 1), 2).shape == (3, 9)
+
+
+# --------------------------------------------------------------------------- angular: D4 fold
+@pytest.mark.parametrize("S", [1, 2, 3, 4, 7, 8, 17, 32])
+def test_angular_folded_equals_unfolded(S):
+    """Issue 13: the D4-folded table (one pixel per orbit of the square's 8 reflections)
+    gives today's per-pixel sums, blocked and full-table, to 1e-12, odd S (axis and centre
+    pixels) included."""
+    env = torch.rand(2, 3, S, S, generator=torch.Generator().manual_seed(S), dtype=F64)
+    vals = env.reshape(-1, S * S)
+    for L in (0, 1, 2, 5, 8):
+        got = project_angular(env, L).reshape(-1, (L + 1) ** 2)
+        blocked = P._pixels_apply(vals, "angular", S, L, None)
+        full = P._pixels_apply(vals, "angular", S, L, sh_basis(
+            P._pixel_geometry("angular", S)[0], L) * P._pixel_geometry("angular", S)[1][:, None])
+        for ref in (blocked, full):
+            torch.testing.assert_close(got, ref, rtol=0, atol=1e-12 * float(ref.abs().max()))
+
+
+def test_angular_table_cached_above_the_old_table_budget(monkeypatch):
+    """Issue 13: a probe whose full table exceeds ``_TABLE_BUDGET`` (300² pixels at l_max 8:
+    5.7M elements) was re-tabulated on every call; the folded table is computed once."""
+    P._angular_folded.cache_clear()
+    env = torch.rand(3, 300, 300, dtype=F64)
+    first = project_angular(env, 8)
+    calls = []
+    real = P.sh_basis
+    monkeypatch.setattr(P, "sh_basis", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = project_angular(env, 8)
+    assert not calls
+    assert torch.equal(first, again)
+    assert P._angular_folded.nbytes() <= P._angular_folded.max_bytes
+
+
+def test_angular_folded_respects_its_cache_bound(monkeypatch):
+    """A folded table larger than the cache's ``max_bytes`` is not built: the blocked path
+    runs (same values), and nothing is stored beyond the bound."""
+    env = torch.rand(2, 24, 24, generator=torch.Generator().manual_seed(2), dtype=F64)
+    ref = project_angular(env, 6)
+    P._angular_folded.cache_clear()
+    n_t = P._angular_fold_geometry(24)[0].shape[1]                  # one pixel per orbit
+    monkeypatch.setattr(P._angular_folded, "max_bytes", 8 * n_t * 49 - 1)  # < n_T·K·8
+    try:
+        assert P._angular_folded(24, 6) is None
+        torch.testing.assert_close(project_angular(env, 6), ref, rtol=0,
+                                   atol=1e-12 * float(ref.abs().max()))
+        assert P._angular_folded.nbytes() <= P._angular_folded.max_bytes
+        mod = P.Projector("angular", 6, 24)
+        torch.testing.assert_close(mod(env), ref, rtol=0, atol=1e-12 * float(ref.abs().max()))
+    finally:
+        P._angular_folded.cache_clear()

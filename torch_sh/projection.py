@@ -31,9 +31,13 @@ Algorithms and exactness
     ``Σ_j f cos mφ_j`` and ``Σ_j f sin mφ_j`` of every ``m ≤ l_max`` (aliased modes folded
     exactly when ``W ≤ 2 l_max``), then a per-``m`` Legendre matmul over latitude with
     float64 tables ``w_i Λ_lm(θ_i)``. It equals the plain per-pixel sum up to rounding
-    (tested at ~1e-13 in float64); no ``(H·W × K)`` table exists. Cube and angular maps
-    multiply by a cached float64 ``(P × K)`` table of ``ω_p Y(d_p)`` when it holds at most
+    (tested at ~1e-13 in float64); no ``(H·W × K)`` table exists. Cube maps multiply by a
+    cached float64 ``(P × K)`` table of ``ω_p Y(d_p)`` when it holds at most
     ``_TABLE_BUDGET`` elements, else by blocks of at most ``CHUNK_ELEMENTS`` computed per call.
+    Angular maps fold the square's 8 reflections first (signed sums of each orbit's
+    values, :func:`_folded_apply`) and multiply by a cached table of one pixel per orbit
+    (⅛ of the ``(P × K)`` one; used while it fits its cache's ``max_bytes``, else blocks);
+    equal to the per-pixel sum to ~1e-13 (tested).
 
 Memory budget: scratch of at most ``_FFT_CHUNK`` input elements per FFT block (rows of
 a lat-long map are transformed in blocks), cached pixel tables ≤ ``_TABLE_BUDGET`` float64
@@ -417,6 +421,99 @@ def _pixel_table(layout: str, S: int, l_max: int) -> Tensor | None:
     return sh_basis(d, l_max) * om[:, None]
 
 
+@byte_lru_cache(_CACHE_BYTES)
+def _angular_fold_geometry(S: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The angular map's symmetry (the 8 reflections of the square, D4) folded away.
+
+    ``T``: the pixels with ``u ≥ v ≥ 0`` and non-zero solid angle, one per orbit. Returns
+    ``idx (8, n_T)``, the flat indices of the images ``q, σ_u q, σ_v q, σ_uσ_v q`` and of
+    the same four of ``τq`` (σ_u: u → −u, σ_v: v → −v, τ: u ↔ v); ``d (n_T, 3)``, the
+    directions of ``q``; ``w (n_T,)``, ``ω_q / |stabiliser of q|`` (1, ½ on the diagonal
+    or an axis, ⅛ at the centre: exact), so that ``Σ_T w Σ_g = Σ_all``."""
+    d, om = _angular_geometry(S)
+    i = torch.arange(S)[:, None].expand(S, S)
+    j = torch.arange(S)[None, :].expand(S, S)
+    a, b = 2 * j - (S - 1), (S - 1) - 2 * i                  # ∝ u and v, exact integers
+    keep = ((a >= b) & (b >= 0) & (om > 0)).reshape(-1).nonzero()[:, 0]
+    i, j, a, b = (t.reshape(-1)[keep] for t in (i, j, a, b))
+    stab = torch.where((a == b) | (b == 0), 2, 1) * torch.where((a == 0) & (b == 0), 4, 1)
+    r = S - 1
+    it, jt = r - j, r - i                                     # τq
+    idx = torch.stack([i * S + j, i * S + (r - j), (r - i) * S + j, (r - i) * S + (r - j),
+                       it * S + jt, it * S + (r - jt), (r - it) * S + jt,
+                       (r - it) * S + (r - jt)])
+    return idx, d.reshape(-1, 3)[keep], om.reshape(-1)[keep] / stab.to(_F64)
+
+
+def _fold_columns(l_max: int) -> tuple[Tensor, ...]:
+    """Flat SH columns by their behaviour under D4: ``m ≡ 0 (mod 4)`` cos and sin (m > 0),
+    ``m ≡ 2`` cos and sin, odd ``m`` cos and their sin partners ``(l, −m)``, the sign
+    ``β = ±1`` of odd ``m`` (``i^m = iβ``), and the inverse of their concatenation."""
+    cols: dict = {k: [] for k in ("0c", "0s", "2c", "2s", "oc", "os")}
+    sign = []
+    for l in range(l_max + 1):
+        for m in range(l + 1):
+            c, s = l * (l + 1) + m, l * (l + 1) - m
+            if m % 2:
+                cols["oc"].append(c)
+                cols["os"].append(s)
+                sign.append(1.0 if m % 4 == 1 else -1.0)
+            else:
+                cols[f"{m % 4}c"].append(c)
+                if m:
+                    cols[f"{m % 4}s"].append(s)
+    order = torch.tensor([k for v in cols.values() for k in v])
+    return (*(torch.tensor(v, dtype=torch.long) for v in cols.values()),
+            torch.tensor(sign, dtype=_F64), torch.argsort(order))
+
+
+#: ``_FOLD @ (f1, f2, f3, f4, g1, g2, g3, g4)``, the eight signed sums of an orbit's values
+#: (``f`` at ``q, σ_u q, σ_v q, σ_uσ_v q``, ``g`` at the same images of ``τq``) that the
+#: column groups of :func:`_fold_columns` take, in their order: ``m ≡ 0`` cos, sin,
+#: ``m ≡ 2`` cos, sin (one each); odd cos (at q, with ``τq``'s sin sum: ``f1 − f2 + f3 −
+#: f4``, ``g1 + g2 − g3 − g4``), odd sin (``f1 + f2 − f3 − f4``, ``g1 − g2 + g3 − g4``).
+_FOLD = ((1, 1, 1, 1, 1, 1, 1, 1), (1, -1, -1, 1, -1, 1, 1, -1),
+         (1, 1, 1, 1, -1, -1, -1, -1), (1, -1, -1, 1, 1, -1, -1, 1),
+         (1, -1, 1, -1, 0, 0, 0, 0), (0, 0, 0, 0, 1, 1, -1, -1),
+         (1, 1, -1, -1, 0, 0, 0, 0), (0, 0, 0, 0, 1, -1, 1, -1))
+
+
+@byte_lru_cache(_CACHE_BYTES)
+def _angular_folded(S: int, l_max: int):
+    """Cached D4-folded table of an angular map: ``idx (8 n_T,)`` (the images of
+    :func:`_angular_fold_geometry`, flattened), the float64 blocks ``(ω Y / |stab|)ᵀ``
+    ``(k, n_T)`` of the column groups of :func:`_fold_columns`, the odd signs ``(k_odd,
+    1)``, the inverse column order and :data:`_FOLD`; None when the blocks exceed the
+    cache's ``max_bytes``."""
+    idx, d, w = _angular_fold_geometry(S)
+    if 8 * d.shape[0] * (l_max + 1) ** 2 > _angular_folded.max_bytes:
+        return None
+    *groups, sign, inv = _fold_columns(l_max)
+    Y = (sh_basis(d, l_max) * w[:, None]).T
+    return (idx.reshape(-1), tuple(Y[g].contiguous() for g in groups), sign[:, None], inv,
+            torch.tensor(_FOLD, dtype=_F64))
+
+
+def _folded_apply(vals: Tensor, folded) -> Tensor:
+    """``vals (N, S·S)`` → ``(N, K)`` float64 ``Σ_p vals ω_p Y(d_p)`` from the D4 orbits.
+
+    Under σ_u ``(C_m, S_m) → (−1)^m (C_m, −S_m)``, under σ_v ``S_m → −S_m``, under τ
+    ``C_m + iS_m → i^m (C_m − iS_m)``: each cos / sin column takes one signed sum of the
+    orbit's eight values (even m), or two, against its own and its partner's column (odd
+    m, ``i^m = iβ``): :data:`_FOLD`."""
+    idx, tabs, sign, inv, fold = (x if isinstance(x, tuple) else x.to(vals.device)
+                                  for x in folded)
+    N = vals.shape[0]
+    f = torch.index_select(vals, 1, idx).to(_F64).reshape(N, 8, -1)
+    V = torch.matmul(fold, f)                                         # (N, 8, n_T)
+    t = [x.to(vals.device) for x in tabs]
+    even = [t[r] @ V[:, r].T for r in range(4)]                       # (k, N) each
+    a = (t[4] @ V[:, 4:6].reshape(2 * N, -1).T).reshape(-1, N, 2)     # odd cos block
+    b = (t[5] @ V[:, 6:8].reshape(2 * N, -1).T).reshape(-1, N, 2)     # odd sin block
+    odd = [a[..., 0] + sign * b[..., 1], b[..., 0] + sign * a[..., 1]]
+    return torch.cat(even + odd, 0)[inv].T
+
+
 # ============================================================================ projection
 def _check_map(env, name: str, trailing: int) -> Tensor:
     check_float_tensor(env, name)
@@ -581,11 +678,15 @@ def project_cubemap(env: Tensor, l_max: int) -> Tensor:
     return _cube_apply(env, L, _pixel_table("cube", S, L) if env.shape[-2] == S else None)
 
 
-def _angular_apply(env: Tensor, l_max: int, table) -> Tensor:
+def _angular_apply(env: Tensor, l_max: int, table=None) -> Tensor:
+    """The D4-folded table when it fits its cache, else ``table`` or blocks of rows."""
     _check_square(env)
     S = int(env.shape[-1])
     batch = env.shape[:-2]
-    out = _pixels_apply(env.reshape(-1, S * S), "angular", S, l_max, table)
+    vals = env.reshape(-1, S * S)
+    folded = _angular_folded(S, l_max) if table is None else None
+    out = (_folded_apply(vals, folded) if folded is not None
+           else _pixels_apply(vals, "angular", S, l_max, table))
     return out.to(env.dtype).reshape(*batch, (l_max + 1) ** 2)
 
 
@@ -609,7 +710,7 @@ def project_angular(env: Tensor, l_max: int) -> Tensor:
     _check_square(env)
     S = int(env.shape[-1])
     _check_pixels("angular", S, L, math.prod(env.shape[:-2]))
-    return _angular_apply(env, L, _pixel_table("angular", S, L) if env.shape[-2] == S else None)
+    return _angular_apply(env, L)
 
 
 # ============================================================================ samples
@@ -923,7 +1024,8 @@ class Projector(nn.Module):
         else:
             self.size = _check_size(size, "S")
             _check_pixels(layout, self.size, self.l_max, 0)
-            table = _pixel_table(layout, self.size, self.l_max)
+            # angular: the D4-folded cache (:func:`_angular_folded`) serves forward
+            table = _pixel_table(layout, self.size, self.l_max) if layout == "cube" else None
             self.register_buffer("table", None if table is None else table.clone(),
                                  persistent=False)
 
