@@ -9,8 +9,9 @@ integral of that map over 10⁴ Fibonacci normals, and the time per 1920×1080 f
     vs the reference-resolution brute force; time measured on a slice of the frame and
     scaled to 2,073,600 pixels — marked "extrapolated").
 Part 2: ms per 1080p frame of shade_diffuse (9 coefficients) for B ∈ {1, 8}, eager and
-``backend="compile"``, next to a plain copy of the normal buffer (the memory floor), all
-measured side by side in one run (medians over repeats, IQR in brackets).
+``backend="compile"`` and with the fused kernels off (``TORCH_SH_NO_EXT=1``), next to a
+plain copy of the normal buffer (the memory floor), all measured side by side in one run
+(medians over repeats, IQR in brackets).
 
 Run:  .venv/bin/python benchmarks/irradiance.py [--plot out.png] [--quick] [--threads N]
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -181,6 +183,7 @@ def speed_table(repeats: int):
         left[..., :, : W1080 // 2] = True            # left half: every tile mixed, gathered
         fns = {"copy": lambda n=n: n.clone(),
                "eager": lambda n=n, alb=alb, c=c: shade_diffuse(n, alb, c),
+               "no_ext": lambda n=n, alb=alb, c=c: without_extension(shade_diffuse, n, alb, c),
                "top": lambda n=n, alb=alb, c=c, m=top: shade_diffuse(n, alb, c, mask=m),
                "left": lambda n=n, alb=alb, c=c, m=left: shade_diffuse(n, alb, c, mask=m)}
         try:
@@ -190,8 +193,22 @@ def speed_table(repeats: int):
             print(f"  compile backend unavailable: {e}")
         t = interleaved(fns, repeats)
         nan = (float("nan"), float("nan"))
-        rows.append((B, t["copy"], t["eager"], t.get("compile", nan), t["top"], t["left"]))
+        rows.append((B, t["copy"], t["eager"], t.get("compile", nan), t["top"], t["left"],
+                     t["no_ext"]))
     return rows
+
+
+def without_extension(fn, *args):
+    """``fn(*args)`` with the fused C++ kernels switched off (``TORCH_SH_NO_EXT=1``)."""
+    old = os.environ.get("TORCH_SH_NO_EXT")
+    os.environ["TORCH_SH_NO_EXT"] = "1"
+    try:
+        return fn(*args)
+    finally:
+        if old is None:
+            del os.environ["TORCH_SH_NO_EXT"]
+        else:
+            os.environ["TORCH_SH_NO_EXT"] = old
 
 
 def main():
@@ -237,19 +254,23 @@ def run(args, result: dict) -> None:
           f"median [IQR])")
     speed = speed_table(args.repeats)
     print("| B | copy of normals | eager | eager / copy | compile | compile / copy "
-          "| eager, top half masked | eager, left half masked |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-    for B, tc, te, tk, tt, tl in speed:
+          "| eager, top half masked | eager, left half masked | no extension "
+          "| no extension / copy |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for B, tc, te, tk, tt, tl, tn in speed:
         print(f"| {B} | {tc[0]:.2f} [{tc[1]:.2f}] | {te[0]:.2f} [{te[1]:.2f}] | "
               f"{te[0] / tc[0]:.1f}x | {tk[0]:.2f} [{tk[1]:.2f}] | {tk[0] / tc[0]:.1f}x | "
-              f"{tt[0]:.2f} [{tt[1]:.2f}] | {tl[0]:.2f} [{tl[1]:.2f}] |")
+              f"{tt[0]:.2f} [{tt[1]:.2f}] | {tl[0]:.2f} [{tl[1]:.2f}] | "
+              f"{tn[0]:.2f} [{tn[1]:.2f}] | {tn[0] / tc[0]:.1f}x |")
     result["tables"].append(table(
         f"shade_diffuse at 1920x1080, float32, 9 coefficients (ms per frame, {clock}; "
-        "median, IQR)", ["B", "copy of normals", "IQR", "eager", "IQR", "eager / copy",
-                         "compile", "IQR", "compile / copy", "eager, top half masked",
-                         "eager, left half masked"],
-        [[B, *tc, *te, te[0] / tc[0], *tk, tk[0] / tc[0], tt[0], tl[0]]
-         for B, tc, te, tk, tt, tl in speed]))
+        "median, IQR; eager: the default backend, the fused C++ kernel where it is built; "
+        "no extension: TORCH_SH_NO_EXT=1)",
+        ["B", "copy of normals", "IQR", "eager", "IQR", "eager / copy",
+         "compile", "IQR", "compile / copy", "eager, top half masked",
+         "eager, left half masked", "no extension", "IQR", "no extension / copy"],
+        [[B, *tc, *te, te[0] / tc[0], *tk, tk[0] / tc[0], tt[0], tl[0], *tn, tn[0] / tc[0]]
+         for B, tc, te, tk, tt, tl, tn in speed]))
 
     if args.speed_only:
         return
