@@ -178,5 +178,6 @@ def test_default_diffuse_matches_brute_force_irradiance(sun):
     assert float((got - ref).abs().max()) < 0.01 * float(ref.max())
     assert float(out.min()) >= 0 and (out[0][:, ~m] == 0).all()
     g = torch_sh.GBuffer(normal=s["normal"], mask=s["mask"], albedo=s["albedo"])
-    old = torch_sh.DeferredShader(diffuse_l_max=2, window="nonnegative")(g, torch_sh.Environment(img))
+    old = torch_sh.DeferredShader(diffuse_l_max=2)(g, torch_sh.Environment(img))
+    assert float(old.min()) >= 0  # an explicit order keeps the non-negative kernel
     assert not torch.allclose(old, out, rtol=1e-3)  # the caller's order/window still honoured

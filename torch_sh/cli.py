@@ -390,7 +390,7 @@ def cmd_demo(args) -> int:
     from .environment import Environment
 
     env = Environment(sky.float())
-    shader = DeferredShader(brdf={2: Phong(30.0), 3: GGX(0.5)}, diffuse_l_max=2)
+    shader = DeferredShader(brdf={2: Phong(30.0), 3: GGX(0.5)})
     plan, t_plan = _timed(lambda: shader.plan(gb, env), repeats=1)
     print(f"\n4. Deferred shading plan (BRDF textures, prefiltered chains and probes of "
           f"every method in {t_plan:.0f} ms):")
@@ -807,12 +807,15 @@ def _add_splat_parser(command, overwrite) -> None:
     p.add_argument("ply", help="input PLY (x y z, f_dc_*, f_rest_*, rot_*, scale_*, ...)")
     rot = p.add_mutually_exclusive_group()
     rot.add_argument("--rotate-axis-angle", type=float, nargs=3, metavar=("AX", "AY", "AZ"),
-                     help="rotation as an axis-angle vector (radians, right-hand rule)")
+                     help="rotation as an axis-angle vector (radians, right-hand rule) "
+                     "(default: no rotation)")
     rot.add_argument("--rotate-quaternion", type=float, nargs=4, metavar=("W", "X", "Y", "Z"),
-                     help="rotation as a quaternion, real part first (normalised)")
+                     help="rotation as a quaternion, real part first (normalised) "
+                     "(default: no rotation)")
     p.add_argument("--translate", type=float, nargs=3, metavar=("TX", "TY", "TZ"),
-                   help="translation, applied after the rotation and scale")
-    p.add_argument("--scale", type=_positive, default=None, help="uniform scale > 0")
+                   help="translation, applied after the rotation and scale "
+                   "(default: none)")
+    p.add_argument("--scale", type=_positive, default=None, help="uniform scale > 0 (default: 1)")
     p.add_argument("--out", required=True, help="output PLY")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     overwrite(p)
@@ -971,8 +974,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one lighting for every image (default: one per image)")
     p.add_argument("--kernel", choices=["exact", "nonnegative"], default="exact",
                    help="irradiance kernel the images were shaded with: exact (shade_diffuse, "
-                   "the shader under SH coefficients) or nonnegative (torch-sh relight "
-                   "under a map)")
+                   "the shader under SH coefficients, and torch-sh relight's diffuse, the "
+                   "map's irradiance, to every band: fit it with --l-max 4 to 8) or "
+                   "nonnegative (the shader's SH path with window='nonnegative')")
     p.add_argument("--name", default="shared", help="stem of the shared fit's files")
     p.add_argument("--out", default="out/estimate", help="output folder: OUT/NAME.sh.pt, "
                    ".sh.json per image (or OUT/shared.sh.*), OUT/NAME.residual.exr")

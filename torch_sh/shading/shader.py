@@ -386,12 +386,14 @@ class DeferredShader(nn.Module):
             out = self._environment_diffuse(gbuffer, env)
             self.stats["diffuse_pixels"] = plan.pixels_shaded
         elif "diffuse" in plan.terms:
-            if env is not None:  # an order / window the caller chose, from the map's SH
+            window = self.window
+            if env is not None:  # the caller's order from the map's SH; non-negative kernel
                 coeffs = env.sh(self.diffuse_l_max or 2).to(gbuffer.albedo.dtype)
+                window = "nonnegative" if window is None else window
             else:
                 coeffs = lighting
             out = _shade(plan, gbuffer.normal, gbuffer.albedo, coeffs, l_max=self.diffuse_l_max,
-                         clamp=self.clamp, window=self.window, backend=self.backend)
+                         clamp=self.clamp, window=window, backend=self.backend)
             self.stats["diffuse_pixels"] = plan.pixels_shaded
         else:
             Bl = env.batch if env is not None else lighting.shape[0]
