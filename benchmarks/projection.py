@@ -289,15 +289,68 @@ def plot(points, th_points, path):
     print(f"\nsaved {path}")
 
 
+def angular_vs_latlong(quick: bool, repeats: int = 9) -> list:
+    """Issue 13: ``project_angular`` of an S×S probe vs ``project_latlong`` of a lat-long
+    map of about the same pixel count (H = S/√2, W = 2H), float32, 3 channels; and the
+    angular projection without its D4-folded cache (the blocked path it took before),
+    interleaved in each repeat. Rows: S, l_max, H×W, ms (folded, blocked, lat-long),
+    folded / lat-long, blocked / lat-long, max |folded − blocked| / max |c|."""
+    from torch_sh import projection as P
+
+    rows = []
+    S = 500 if quick else 1000
+    H = round(S / math.sqrt(2))
+    g = torch.Generator().manual_seed(0)
+    ang, ll = torch.rand(3, S, S, generator=g), torch.rand(3, H, 2 * H, generator=g)
+    for L in (2, 8):
+        def blocked(L=L, x=ang):  # the per-call blocks of ω Y rows (the path before)
+            out = P._pixels_apply(x.reshape(-1, S * S), "angular", S, L, None)
+            return out.to(x.dtype).reshape(*x.shape[:-2], -1)
+        fns = {"folded": lambda L=L: project_angular(ang, L), "blocked": blocked,
+               "latlong": lambda L=L: project_latlong(ll, L)}
+        for f in fns.values():
+            f()
+        ts = {k: [] for k in fns}
+        for _ in range(repeats):
+            for k, f in fns.items():
+                t = time.perf_counter()
+                f()
+                ts[k].append((time.perf_counter() - t) * 1e3)
+        med = {k: sorted(v)[len(v) // 2] for k, v in ts.items()}
+        a64 = ang.double()
+        ref, blocked_ref = project_angular(a64, L), blocked(L, a64)
+        err = float((ref - blocked_ref).abs().max() / blocked_ref.abs().max())
+        rows.append([S, L, f"{H}x{2 * H}", med["folded"], med["blocked"], med["latlong"],
+                     med["folded"] / med["latlong"], med["blocked"] / med["latlong"], err])
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer maps, sizes and l_max")
+    ap.add_argument("--ratio-only", action="store_true",
+                    help="only the angular vs lat-long ratio table")
     ap.add_argument("--json", default=None, help="write the tables as JSON (default: "
                     "$TORCH_SH_BENCH_JSON/projection.json when that is set)")
     args = ap.parse_args(argv)
     jpath = json_path(__file__, args.json)
     result = {"name": "projection", "title": __doc__.splitlines()[0],
               "run": run_info(args.quick), "notes": [], "tables": [], "plots": []}
+    ratio_cols = ["S", "l_max", "lat-long H x W", "angular ms", "angular blocked ms",
+                  "lat-long ms", "angular / lat-long", "blocked / lat-long",
+                  "max |folded − blocked| / max |c| (float64)"]
+    ratio_title = (f"project_angular (S x S, D4-folded cached table; blocked: without it) vs "
+                   f"project_latlong of equal pixel count, float32, 3 channels, "
+                   f"{torch.get_num_threads()} threads, medians of 9, interleaved; load "
+                   f"average {os.getloadavg()[0]:.2f}")
+    ratio_rows = angular_vs_latlong(args.quick)
+    print(f"\n## {ratio_title}\n")
+    print(markdown_table(ratio_cols, ratio_rows))
+    result["tables"].append(table(ratio_title, ratio_cols, ratio_rows))
+    if args.ratio_only:
+        if jpath:
+            write_json(jpath, result)
+        return
     if not ENVMAPS.is_dir():
         print(f"no environment maps at {ENVMAPS}; set TORCH_SH_ENVMAPS")
         if jpath:
