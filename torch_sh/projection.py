@@ -985,8 +985,9 @@ class Projector(nn.Module):
 
     ``Projector("latlong", l_max, (H, W))``, ``Projector("cube", l_max, S)``,
     ``Projector("angular", l_max, S)``; ``forward(env)`` as the matching function (same
-    shapes, convention and numbers; ``precise`` as in :func:`project_latlong`). Tables
-    above ``_TABLE_BUDGET`` elements are not stored (the function's blocked path runs).
+    shapes, convention and numbers; ``precise`` as in :func:`project_latlong`). Cube tables
+    above ``_TABLE_BUDGET`` elements are not stored (the function's blocked path runs);
+    angular maps read the D4-folded table cache of :func:`project_angular`.
 
     Args:
         layout: ``"latlong"``, ``"cube"`` or ``"angular"``.
