@@ -23,7 +23,7 @@ from torch_sh.io import read_exr, write_exr
 from torch_sh.projection import project_envmap
 from torch_sh.rotation import rotate, rotation_from_axis_angle
 from torch_sh.scenes import procedural_sky, random_bandlimited, sphere_scene
-from torch_sh.shading import DeferredShader, GBuffer, shade_diffuse
+from torch_sh.shading import DeferredShader, shade_diffuse
 
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = ["N.x", "N.y", "N.z", "albedo.R", "albedo.G", "albedo.B", "specular.R", "specular.G",
@@ -225,9 +225,15 @@ def test_killed_run_restarted_finishes_the_rest_without_rewriting(tmp_path, caps
     assert not stale.exists() and not (out / ".torch_sh").exists()
     for rec in m["written"]:
         assert rec["sha256"] == jobs._sha256(out / rec["exr"])
-    # a third run has nothing to do; a changed parameter is refused, not mixed in
+    # a third run has nothing to do; a changed input is rendered again (its old renders,
+    # untouched since written, are ours to replace); a changed parameter is refused
     code, stdout, _ = _run(argv, capsys)
     assert code == 0 and "wrote 0 render(s)" in stdout and "8 already complete" in stdout
+    write_exr(data / "m" / "m1.exr", procedural_sky(8, 16) * 3, envmap="latlong")
+    code, stdout, _ = _run(argv, capsys)
+    assert code == 0 and "wrote 4 render(s)" in stdout and "4 already complete" in stdout
+    assert {r["stem"].split("/")[0] for r in _manifest(out)["written"]
+            if r["run"] == _manifest(out)["runs"][-1]["id"]} == {"m1"}
     code, _, err = _run(argv + ["--tolerance", "0.05"], capsys)
     assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1
 
@@ -308,27 +314,34 @@ def test_methods_planned_once_per_map_and_material(tmp_path, monkeypatch):
                            want[0])
 
 
+def _smooth_sky(H=32):
+    """A sky whose SH above l = 8 carry ~nothing: diffuse renders are its l <= 8 SH's."""
+    return procedural_sky(H, 2 * H, sun_intensity=20.0, sun_sharpness=20.0)
+
+
 def test_rotation_jobs_turn_the_map(tmp_path):
-    """A job's rotation R renders the map turned by R: for diffuse light, the shader under
-    the rotated SH (non-negative kernel, as the shader uses under an Environment)."""
-    data = _dataset(tmp_path / "data", n=1, corrupt=(), maps=1)
+    """A job's rotation R renders the map turned by R (``rotate``'s ``f(Rᵀ x)``): the
+    diffuse render is shade_diffuse under the rotated SH of the map."""
+    _gbuffer_exr(tmp_path / "g0.exr", 0)
+    write_exr(tmp_path / "sky.exr", _smooth_sky(), envmap="latlong")
     csv = tmp_path / "jobs.csv"
-    csv.write_text("0,data/m/m0.exr,0.3 -1.1 0.5\n0,data/m/m0.exr,\n")
-    gbs, maps, job_list = jobs.read_job_list(csv, [str(data / "g" / "g0.exr")])
+    csv.write_text("0,sky.exr,0.3 -1.1 0.5\n0,sky.exr,\n")
+    gbs, maps, job_list = jobs.read_job_list(csv, [str(tmp_path / "g0.exr")])
     s = jobs.relight_dataset(gbs, maps, tmp_path / "o", jobs=job_list, png=False)
     assert s.written == 2
-    R = rotation_from_axis_angle(torch.tensor([0.3, -1.1, 0.5], dtype=torch.float64))
     from torch_sh.data import read_gbuffer
 
     g = read_gbuffer(gbs[0])
-    L = Environment(read_exr(maps[0]).pixels).sh(2)
-    shader = DeferredShader(window="nonnegative")
-    gb = GBuffer(normal=g.normal, albedo=g.albedo, mask=g.mask)
-    turned = read_exr(tmp_path / "o" / "m0" / "g0_r1.exr").pixels
-    plain = read_exr(tmp_path / "o" / "m0" / "g0.exr").pixels
-    assert torch.allclose(turned, shader(gb, rotate(L.double(), R).float())[0], atol=1e-5)
-    assert torch.allclose(plain, shader(gb, L)[0], atol=1e-5)
-    assert (turned - plain).abs().max() > 1e-2
+    R = rotation_from_axis_angle(torch.tensor([0.3, -1.1, 0.5], dtype=torch.float64))
+    L = project_envmap(_smooth_sky().double(), "latlong", 8)
+    n, a = g.normal.double(), g.albedo.double()
+    for name, light in (("g0_r1", rotate(L, R)), ("g0", L)):
+        got = read_exr(tmp_path / "o" / "sky" / f"{name}.exr").pixels.double()
+        want = shade_diffuse(n, a, light[None], g.mask)[0]
+        assert (got - want).abs().max() < 1e-2 * want.max(), name  # irradiance map: < 0.8 %
+    wrong = shade_diffuse(n, a, rotate(L, R.T)[None], g.mask)[0]  # the other direction
+    turned = read_exr(tmp_path / "o" / "sky" / "g0_r1.exr").pixels.double()
+    assert (turned - wrong).abs().max() > 0.05 * wrong.max()
 
 
 # ----------------------------------------------------------------------------- estimation
@@ -357,20 +370,24 @@ def test_estimate_recovers_known_lighting_per_image_and_shared(tmp_path, capsys)
     assert json.loads((tmp_path / "x" / "shared.sh.json").read_text())["relative_residual"] > 0.01
 
 
-def test_estimate_inverts_relight(tmp_path, capsys):
-    """``relight`` (diffuse, under a map) then ``estimate --kernel nonnegative`` gives back
-    the map's own order-2 SH."""
-    s = sphere_scene(16, 24)
-    write_exr(tmp_path / "g.exr", torch.cat([s["normal"][0], s["albedo"][0]]), NAMES[:6])
-    sky = procedural_sky(16, 32, sun_intensity=20.0, sun_sharpness=20.0)
-    write_exr(tmp_path / "sky.exr", sky, envmap="latlong")
+def test_estimate_of_relight_renders_gives_back_the_map(tmp_path, capsys):
+    """``relight`` (diffuse: the map's irradiance, every band) of normals covering the
+    sphere, then ``estimate --l-max 8``: the map's own order-2 SH within 1e-3. (Order 2
+    alone leaves the bands 4+ of the image to alias into it: 4 % here.)"""
+    from torch_sh.projection import latlong_directions
+
+    n = latlong_directions(32, 64).permute(2, 0, 1).float()  # every direction
+    write_exr(tmp_path / "g.exr", torch.cat([n, torch.full_like(n, 0.5)]), NAMES[:6])
+    write_exr(tmp_path / "sky.exr", _smooth_sky(), envmap="latlong")
     assert _run(["relight", tmp_path / "g.exr", "--envmap", tmp_path / "sky.exr", "--out",
                  tmp_path / "r", "--no-png", "--quiet"], capsys)[0] == 0
     code, _, err = _run(["estimate", tmp_path / "r" / "sky" / "g.exr", "--gbuffer",
-                         tmp_path / "g.exr", "--kernel", "nonnegative", "--out", tmp_path / "e",
+                         tmp_path / "g.exr", "--l-max", "8", "--out", tmp_path / "e",
                          "--quiet"], capsys)
     assert code == 0, err
-    assert _close(_coeffs(tmp_path / "e" / "g.sh.pt"), project_envmap(sky.double(), "latlong", 2))
+    c = _coeffs(tmp_path / "e" / "g.sh.pt")
+    assert c.shape == (3, 81)
+    assert _close(c[:, :9], project_envmap(_smooth_sky().double(), "latlong", 2))
 
 
 def test_estimate_errors(tmp_path, capsys):

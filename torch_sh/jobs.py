@@ -30,10 +30,12 @@ them is planned on each G-buffer that holds it.
 Resumability. Outputs are written atomically (temporary name, then ``os.replace``); each
 rank appends a record per output (paths, sizes, mtimes, sha256 of the EXR, parameters) to
 ``OUT/.torch_sh/rank-R.jsonl``, and rank 0 merges them into ``OUT/manifest.json`` once every
-rank is done. A restarted run skips every output whose record matches its job, parameters
-and file (size, mtime) and renders the rest; an existing file without such a record is
-replaced only when a run with the same parameters wrote into ``OUT`` before, or with
-``overwrite``. Inputs that cannot be read or shaded are failures of their jobs: recorded,
+rank is done. A restarted run skips every output whose record matches its job, parameters,
+inputs and file (sizes and mtimes) and renders the rest. An existing file is replaced when
+it is as its record left it (then stale: other inputs or parameters), when no record names
+it but a run with the same parameters wrote into ``OUT`` before (killed between the write
+and the record), or with ``overwrite``; otherwise (changed since written, or not ours) it is
+refused. Inputs that cannot be read or shaded are failures of their jobs: recorded,
 reported, the rest completed (exit status 1). Set ``TORCH_SH_FAIL_AFTER=k`` to stop a
 process after ``k`` outputs as if it had been killed (tests).
 """
@@ -77,8 +79,8 @@ MANIFEST = "manifest.json"
 _STATE = ".torch_sh"
 _TMP = re.compile(r"^\..+\.[0-9a-f]{12}\.tmp(\.png)?$")  # io.write_exr's and ours
 #: Irradiance kernels of :func:`estimate_lighting`: ``"exact"`` (the clamped cosine, as
-#: ``shade_diffuse`` and the shader with SH coefficients) or ``"nonnegative"`` (as the
-#: shader's diffuse term under an Environment, i.e. ``torch-sh relight``).
+#: ``shade_diffuse``, the shader with SH coefficients and, to every band, its default under
+#: an Environment) or ``"nonnegative"`` (the shader's SH path with that window).
 KERNELS = ("exact", "nonnegative")
 
 
@@ -481,8 +483,9 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
         jobs: None (every G-buffer under every map) or ``(g, m, rotation, row)`` tuples
             (:func:`read_job_list`); a rotation (axis-angle ``(3,)``, library frame) turns
             the map, and the render gets ``_rROW`` in its name.
-        brdf, l_max, tolerance: the :class:`~torch_sh.shading.DeferredShader`'s (diffuse
-            at R&H's order 2).
+        brdf, l_max, tolerance: the :class:`~torch_sh.shading.DeferredShader`'s
+            (``l_max`` caps the specular orders; the diffuse term reads the map's
+            irradiance, the shader's default under an Environment).
         load_map: ``text -> (pixels, layout, path)`` (default
             :func:`torch_sh.io.load_envmap`); its exceptions are the map's jobs' failures.
         validate: ``(path, GBuffer) -> None``, raising for a G-buffer these jobs cannot
@@ -510,7 +513,10 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
             raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
     if not gbuffers or not maps:
         raise ValueError(f"nothing to relight: {len(gbuffers)} G-buffer(s), {len(maps)} map(s)")
-    shader = DeferredShader(brdf=brdf, l_max=l_max, diffuse_l_max=2, tolerance=tolerance)
+    shader = DeferredShader(brdf=brdf, l_max=l_max, tolerance=tolerance)
+    # l_max caps the planner's SH orders only: the diffuse term keeps the shader's default
+    # under an Environment, the map's irradiance (exact clamped cosine, clamped at 0)
+    shader.diffuse_l_max = None
     group = _Group(device)
     if maps_per_pass is None:
         n_g = len(gbuffers) if jobs is None else len({j[0] for j in jobs})
@@ -560,6 +566,7 @@ class _Relight:
         self.timer = _Timer()
         self.written, self.failures, self.new_files = 0, [], []
         self.maps_cache: dict = {}
+        self._stamps: dict = {}
         self.fail_after = _fail_after()
 
     # -- planning the outputs
@@ -636,34 +643,54 @@ class _Relight:
                         records[rec["stem"]] = rec
         return records, same
 
+    def _stamp(self, text: str) -> list | None:
+        """``[size, mtime_ns]`` of an input file (a map's ``:LAYOUT`` dropped), None where
+        missing: a record matches only the inputs it was rendered from."""
+        if text not in self._stamps:
+            try:
+                st = os.stat(_split_layout(text)[0])
+                self._stamps[text] = [st.st_size, st.st_mtime_ns]
+            except OSError:
+                self._stamps[text] = None
+        return self._stamps[text]
+
+    @staticmethod
+    def _matches(out: Path, rec: dict, key: str) -> bool:
+        """The file ``rec[key]`` is as the record left it (size, mtime)."""
+        try:
+            st = os.stat(out / rec[key])
+            return (st.st_size, st.st_mtime_ns) == (rec[f"{key}_bytes"], rec[f"{key}_mtime_ns"])
+        except (OSError, KeyError, TypeError):
+            return False
+
     def _done(self, rec, gi: int, k: int, mi: int, rot) -> bool:
         if rec is None or rec.get("params") != self.phash:
             return False
-        want = (self.gbuffers[gi], k, self.maps[mi], None if rot is None else rot.tolist())
-        if (rec["gbuffer"], rec["item"], rec["map"], rec["rotation"]) != want:
-            return False
-        for key in ("exr", "png") if self.png else ("exr",):
-            try:
-                st = os.stat(self.out / rec[key])
-            except (OSError, KeyError, TypeError):
-                return False
-            if (st.st_size, st.st_mtime_ns) != (rec[f"{key}_bytes"], rec[f"{key}_mtime_ns"]):
-                return False
-        return True
+        g, m = self.gbuffers[gi], self.maps[mi]
+        want = (g, self._stamp(g), k, m, self._stamp(m), None if rot is None else rot.tolist())
+        got = tuple(rec.get(key) for key in ("gbuffer", "gbuffer_stamp", "item", "map",
+                                             "map_stamp", "rotation"))
+        return got == want and all(self._matches(self.out, rec, key)
+                                   for key in (("exr", "png") if self.png else ("exr",)))
 
     def _plan(self, units: list) -> tuple[int, str | None]:
         """Mark pending items; the first reason this rank's outputs cannot be written."""
         records, resumed = self._read_state()
         self.resumed = resumed
         exts = ("exr", "png") if self.png else ("exr",)
-
-        # a file written by a run with these parameters and not recorded (killed between
-        # the write and the record) is ours to replace; a recorded one changed since is not
-        recorded = {rec.get(k) for rec in records.values() for k in ("exr", "png")}
+        # which record wrote each file: a file as its record left it is ours to replace
+        # (stale: other inputs or parameters); a file no record names is ours when a run
+        # with these parameters wrote here before (killed between the write and the
+        # record); a recorded file changed since is someone else's
+        owner = {rec.get(k): rec for rec in records.values() for k in ("exr", "png")}
 
         def replaceable(f):
-            return self.overwrite or (resumed and f.relative_to(self.out).as_posix()
-                                      not in recorded)
+            rel = f.relative_to(self.out).as_posix()
+            if self.overwrite:
+                return True
+            if rel in owner:
+                return self._matches(self.out, owner[rel], rel.rsplit(".", 1)[1])
+            return resumed
 
         error = _check_folder(self.out, self.out / MANIFEST)
         skipped = 0
@@ -1025,8 +1052,10 @@ class _Relight:
             io.write_exr(exr, img)
             if self.png:
                 _write_png(png, img)
-            rec = {"stem": stems[k], "exr": f"{stems[k]}.exr", "gbuffer": self.gbuffers[u.g],
-                   "item": k, "map": self.maps[mi],
+            g, m = self.gbuffers[u.g], self.maps[mi]
+            rec = {"stem": stems[k], "exr": f"{stems[k]}.exr", "gbuffer": g,
+                   "gbuffer_stamp": self._stamp(g), "item": k, "map": m,
+                   "map_stamp": self._stamp(m),
                    "rotation": None if rot is None else rot.tolist(), "sha256": _sha256(exr),
                    "params": self.phash, "rank": self.g.rank, "run": self.run_id}
             for key, f in (("exr", exr), ("png", png)) if self.png else (("exr", exr),):
@@ -1059,7 +1088,9 @@ def diffuse_design(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> Ten
     clamped cosine, R&H 2001) and the shader's diffuse term under an Environment
     (``"nonnegative"``: :func:`~torch_sh.convolution.irradiance`'s non-negative kernel)
     compute. Normals are normalised; odd ``l >= 3`` have ``A_l = 0`` (invisible to a
-    diffuse image)."""
+    diffuse image). The shader's default diffuse term under an Environment (the map's
+    irradiance, every band) is the exact kernel to all orders: a fit at ``l_max`` 4–8 on
+    normals that cover the sphere recovers the map's low bands."""
     from .basis import sh_basis
     from .convolution import irradiance
 
@@ -1168,8 +1199,10 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
     ``coeffs`` ``(C, K)`` float32 in the library convention, ``residual`` (RMS),
     ``relative_residual`` (‖r‖/‖I‖), ``pixels``, ``rank``, ``l_max``, ``kernel``) and
     ``OUT/NAME.sh.json``; with ``shared``, one fit of every image: ``OUT/{name}.sh.pt`` and
-    ``.sh.json``. ``kernel``: ``"exact"`` inverts :func:`~torch_sh.shading.shade_diffuse`,
-    ``"nonnegative"`` the diffuse renders of :func:`relight_dataset`.
+    ``.sh.json``. ``kernel``: ``"exact"`` inverts :func:`~torch_sh.shading.shade_diffuse`
+    and the shader under SH coefficients (and fits :func:`relight_dataset`'s diffuse
+    renders, the maps' irradiance, band by band), ``"nonnegative"`` the shader's SH path
+    with ``window="nonnegative"``.
 
     Distributed: pairs sharded by ``index % world_size``; a shared fit sums ``AᵀA``,
     ``Aᵀb`` over ranks (exact, no gradient descent). Raises ValueError (nothing written)
