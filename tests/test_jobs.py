@@ -298,7 +298,7 @@ def test_methods_planned_once_per_map_and_material(tmp_path, monkeypatch):
     maps = sorted(str(p) for p in (data / "m").iterdir())
     s = jobs.relight_dataset(gbs, maps, tmp_path / "o", brdf=brdf, png=False, batch_size=3)
     assert s.written == 8 and len(calls) == 2 and len(envs) == 2
-    shader = DeferredShader(brdf=brdf, diffuse_l_max=2)
+    shader = DeferredShader(brdf=brdf)
     env = Environment(read_exr(maps[1]).pixels)
     g0, g2 = read_gbuffer(gbs[0]), read_gbuffer(gbs[2])
     methods = shader.plan(g0, env).specular.methods

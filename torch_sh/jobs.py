@@ -32,12 +32,13 @@ rank appends a record per output (paths, sizes, mtimes, sha256 of the EXR, param
 ``OUT/.torch_sh/rank-R.jsonl``, and rank 0 merges them into ``OUT/manifest.json`` once every
 rank is done. A restarted run skips every output whose record matches its job, parameters,
 inputs and file (sizes and mtimes) and renders the rest. An existing file is replaced when
-it is as its record left it (then stale: other inputs or parameters), when no record names
-it but a run with the same parameters wrote into ``OUT`` before (killed between the write
-and the record), or with ``overwrite``; otherwise (changed since written, or not ours) it is
-refused. Inputs that cannot be read or shaded are failures of their jobs: recorded,
-reported, the rest completed (exit status 1). Set ``TORCH_SH_FAIL_AFTER=k`` to stop a
-process after ``k`` outputs as if it had been killed (tests).
+these parameters wrote it and it is as its record left it (stale: its inputs changed), when
+no record names it but a run with these parameters wrote into ``OUT`` before (killed
+between the write and the record), or with ``overwrite``; otherwise (other parameters,
+changed since written, not ours) it is refused. Inputs that cannot be read or shaded are
+failures of their jobs: recorded, reported, the rest completed (exit status 1). Set
+``TORCH_SH_FAIL_AFTER=k`` to stop a process after ``k`` outputs as if it had been killed
+(tests).
 """
 
 from __future__ import annotations
@@ -678,10 +679,10 @@ class _Relight:
         records, resumed = self._read_state()
         self.resumed = resumed
         exts = ("exr", "png") if self.png else ("exr",)
-        # which record wrote each file: a file as its record left it is ours to replace
-        # (stale: other inputs or parameters); a file no record names is ours when a run
-        # with these parameters wrote here before (killed between the write and the
-        # record); a recorded file changed since is someone else's
+        # which record wrote each file: a file these parameters wrote, as its record left
+        # it, is ours to replace (stale: its inputs changed); a file no record names is
+        # ours when a run with these parameters wrote here before (killed between the
+        # write and the record); other parameters' files, or files changed since, are not
         owner = {rec.get(k): rec for rec in records.values() for k in ("exr", "png")}
 
         def replaceable(f):
@@ -689,7 +690,9 @@ class _Relight:
             if self.overwrite:
                 return True
             if rel in owner:
-                return self._matches(self.out, owner[rel], rel.rsplit(".", 1)[1])
+                rec = owner[rel]
+                return rec.get("params") == self.phash and self._matches(
+                    self.out, rec, rel.rsplit(".", 1)[1])
             return resumed
 
         error = _check_folder(self.out, self.out / MANIFEST)
