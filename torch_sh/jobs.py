@@ -854,6 +854,8 @@ class _Relight:
             buffered.setdefault(sig, []).append((u, jobs, item["gbuffer"]))
             if sum(v["normal"].shape[0] for _, _, v in buffered[sig]) >= self.batch_size:
                 self._shade_batch(buffered.pop(sig))
+            elif sum(map(len, buffered.values())) > 4 * self.batch_size:  # many sizes:
+                self._shade_batch(buffered.pop(max(buffered, key=lambda k: len(buffered[k]))))
         for batch in buffered.values():
             self._shade_batch(batch)
 
