@@ -474,3 +474,40 @@ def test_maps_per_pass_balances_rereads_against_duplicated_map_setup():
     assert jobs.choose_maps_per_pass(64, 8, 2) == 4  # sqrt(64 * 8 / 32): half the maps each
     assert jobs.choose_maps_per_pass(10 ** 5, 1000, 1280) == jobs.MAX_MAPS_PER_PASS
     assert jobs.choose_maps_per_pass(2, 2, 8) == 1
+
+
+def test_mixed_sizes_batch_by_size_and_match_one_by_one(tmp_path, monkeypatch):
+    """G-buffers of 12 sizes (a .pt batch of 2 among them), batch_size 2: batches of one
+    size; with no size reaching the batch size, at most 4 batches' worth wait (the largest
+    group is shaded before all are read); each render bitwise the shader's output for that
+    G-buffer alone."""
+    from torch_sh.data import read_gbuffer
+
+    paths = []
+    for i in range(12):
+        s = sphere_scene(8, 10 + i)
+        B = 2 if i == 4 else 1
+        p = tmp_path / f"g{i}.pt"
+        torch.save({"normal": s["normal"].repeat(B, 1, 1, 1),
+                    "albedo": s["albedo"].repeat(B, 1, 1, 1) * (1 + 0.1 * i)}, p)
+        paths.append(str(p))
+    write_exr(tmp_path / "sky.exr", _smooth_sky(8), envmap="latlong")
+    events, shade, read = [], jobs._Relight._shade_batch, jobs._Reader.__getitem__
+    monkeypatch.setattr(jobs._Relight, "_shade_batch",
+                        lambda self, b: events.append(("shade", len(b))) or shade(self, b))
+    monkeypatch.setattr(jobs._Reader, "__getitem__",
+                        lambda self, i: events.append(("read", i)) or read(self, i))
+    s = jobs.relight_dataset(paths, [str(tmp_path / "sky.exr")], tmp_path / "o", png=False,
+                             batch_size=2)
+    assert s.written == 13
+    shades = [e for e in events if e[0] == "shade"]
+    assert len(shades) == 12 and max(n for _, n in shades) == 1
+    first_reads = [e[0] for e in events[:events.index(("read", 11))]]
+    assert first_reads.count("shade") >= 2  # g4 (2 items) and the oldest waiting size
+    env, shader = Environment(_smooth_sky(8)), DeferredShader()
+    for i, p in enumerate(paths):
+        gb = read_gbuffer(p)
+        names = [f"g{i}"] if gb.batch == 1 else [f"g{i}_b0", f"g{i}_b1"]
+        for k, name in enumerate(names):
+            got = read_exr(tmp_path / "o" / "sky" / f"{name}.exr").pixels
+            assert torch.equal(got, shader(gb, env)[k]), name
