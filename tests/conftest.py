@@ -1,6 +1,7 @@
 """Shared fixtures: dtypes, devices, the tolerance table and the real-data folder."""
 
 import os
+import warnings
 from pathlib import Path
 
 import pytest
@@ -41,3 +42,31 @@ def random_dirs(n, dtype=torch.float64, seed=0, device="cpu"):
     g = torch.Generator().manual_seed(seed)
     d = torch.randn(n, 3, generator=g, dtype=torch.float64)
     return torch.nn.functional.normalize(d, dim=-1).to(dtype=dtype, device=device)
+
+
+@pytest.fixture(scope="session")
+def fused():
+    """torch_sh._fused with its extension built (skips where it cannot be, or where
+    TORCH_SH_NO_EXT is set)."""
+    from torch_sh import _fused
+
+    if os.environ.get("TORCH_SH_NO_EXT", "") not in ("", "0"):
+        pytest.skip("TORCH_SH_NO_EXT is set")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if not _fused.load_extension():
+            pytest.skip(f"fused kernel not built here: {_fused.info().get('error')}")
+    return _fused
+
+
+def run_cli(argv, capsys):
+    """(exit code, stdout, stderr) of ``torch_sh.cli.main(argv)``, argparse's exits included."""
+    from torch_sh.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    return code, out, err

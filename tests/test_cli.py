@@ -15,6 +15,7 @@ import cv2
 import pytest
 import torch
 
+from tests.conftest import run_cli
 from torch_sh import cli
 from torch_sh.cli import main
 from torch_sh.io import read_exr, write_exr
@@ -53,15 +54,7 @@ def _gbuffer_pt(path, batch=1, scale=None):
     return path
 
 
-def _run(argv, capsys):
-    """(exit code, stdout, stderr) of main(argv), argparse's exits included."""
-    capsys.readouterr()
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as e:
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, out, err
+_run = run_cli
 
 
 def _tree(root):

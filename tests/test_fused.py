@@ -23,17 +23,6 @@ from torch_sh import _fused, sh_basis
 REL = {torch.float64: 1e-13, torch.float32: 1e-6}
 
 
-@pytest.fixture(scope="session")
-def fused():
-    if os.environ.get("TORCH_SH_NO_EXT", "") not in ("", "0"):
-        pytest.skip("TORCH_SH_NO_EXT is set")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        if not _fused.load_extension():
-            pytest.skip(f"fused kernel not built here: {_fused.info().get('error')}")
-    return _fused
-
-
 def eager(d, L, normalize=True):
     """sh_basis on the eager path (the extension switched off by its environment variable)."""
     old = os.environ.get("TORCH_SH_NO_EXT")

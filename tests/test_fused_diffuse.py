@@ -7,8 +7,6 @@ Skipped where the extension cannot be built.
 """
 
 import math
-import os
-import warnings
 
 import pytest
 import torch
@@ -20,17 +18,6 @@ from torch_sh.shading import diffuse as D
 #: max |fused − eager| relative to the largest |output|
 REL = {torch.float64: 1e-12, torch.float32: 1e-6}
 DTYPES = (torch.float64, torch.float32)
-
-
-@pytest.fixture(scope="module")
-def fused():
-    if os.environ.get("TORCH_SH_NO_EXT", "") not in ("", "0"):
-        pytest.skip("TORCH_SH_NO_EXT is set")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        if not _fused.load_extension():
-            pytest.skip(f"fused kernel not built here: {_fused.info().get('error')}")
-    return _fused
 
 
 def hard_normals(B, H, W, dtype, seed=0):

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from tests.conftest import run_cli
 from torch_sh import jobs
 from torch_sh.cli import main
 from torch_sh.environment import Environment
@@ -73,14 +74,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _run(argv, capsys):
-    capsys.readouterr()
-    try:
-        code = main([str(a) for a in argv])
-    except SystemExit as e:
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, out, err
+_run = run_cli
 
 
 #: Run by torchrun in each of two ranks: a relight killed after 2 outputs per rank, its
