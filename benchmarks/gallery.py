@@ -15,8 +15,8 @@ head-on sphere (``--size`` pixels across, seen from +x, z up) is shaded by
   l = 4 and 16 with the BRDF texture, split-sum, FIS with 16 and 256 samples, FIS-64 with
   the map's brightest texels as point lights (where the light grid resolves the lobe),
   and the planner's own pick (``tolerance = 0.02``) where it is none of these. Matte has
-  no plan (the shader always uses R&H's 9 coefficients with a non-negative kernel): its
-  columns are that and ``shade_diffuse`` with the exact clamped-cosine kernel at l = 2, 4, 8.
+  no plan (the shader reads the Environment's irradiance map): its
+  columns are that, R&H's 9 terms with the non-negative kernel, and ``shade_diffuse`` with the exact clamped-cosine kernel at l = 2, 4, 8.
 
 Each method gets its picture (the row's exposure), a heatmap of the per-pixel relative
 error ``|Σc pred − Σc ref| / Σc ref`` (log scale, 0.1 % … 100 %), its mean relative error
@@ -241,7 +241,9 @@ def forced(shader, gb, mp: MaterialPlan):
     return replace(plan, specular=replace(plan.specular, methods={None: mp}))
 
 
-DIFFUSE = [("SH l=2, non-negative kernel (the shader's)", 2, "nonnegative"),
+#: The shader's own diffuse term under an Environment (its irradiance map), then SH orders.
+SHADER_DIFFUSE = "irradiance map (the shader's)"
+DIFFUSE = [("SH l=2, non-negative kernel", 2, "nonnegative"),
            ("SH l=2, exact kernel", 2, None), ("SH l=4, exact kernel", 4, None),
            ("SH l=8, exact kernel", 8, None)]
 
@@ -269,6 +271,13 @@ def run_row(material, env, n, budget, repeats, shader_cache):
     imgs, times = {}, {}
     with torch.no_grad():
         if brdf is None:  # matte: the diffuse term only
+            matte = torch_sh.DeferredShader()
+            imgs[SHADER_DIFFUSE] = matte(g, env)
+
+            def call_shader(k):
+                gt, inside = gbuffer(material, k)
+                return (lambda: matte(gt, env)), int(inside.sum())
+            times[SHADER_DIFFUSE] = per_frame(call_shader, n, budget, repeats)
             for name, L, w in DIFFUSE:
                 c = env.sh(L).float()
                 imgs[name] = torch_sh.shade_diffuse(g.normal, g.albedo, c, g.mask, l_max=L,
@@ -279,7 +288,7 @@ def run_row(material, env, n, budget, repeats, shader_cache):
                     return (lambda: torch_sh.shade_diffuse(gt.normal, gt.albedo, c, gt.mask,
                                                            l_max=L, window=w)), int(inside.sum())
                 times[name] = per_frame(call, n, budget, repeats)
-            return imgs, times, {"method": DIFFUSE[0][0], "predicted_error": None,
+            return imgs, times, {"method": SHADER_DIFFUSE, "predicted_error": None,
                                  "plan_ms": 0.0, "candidates": []}
         shader = shader_cache.setdefault(material, torch_sh.DeferredShader(
             brdf=brdf, tolerance=TOLERANCE))
@@ -439,7 +448,7 @@ def main(argv=None) -> dict:
                   "lat-long, mean 1, the same array for the shader and the reference",
                   ref_note + ".", time_note + ".",
                   f"planner: DeferredShader(brdf, tolerance={TOLERANCE}); matte has no plan "
-                  "(the diffuse term is always R&H's 9 coefficients, non-negative kernel).",
+                  "(the diffuse term reads the Environment's irradiance map).",
                   f"total {total:.0f} s (references {t_ref:.0f} s)."],
         "tables": [table("Every cell of the gallery", headline, summary,
                          "mean relative error: mean over pixels of |Σc pred − Σc ref| / Σc "
