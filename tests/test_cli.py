@@ -187,6 +187,9 @@ def test_plan_outputs_refuses_two_outputs_on_one_file(tmp_path):
     (["irradiance", "{sky}", "--height", "0"], "--height"),
     (["relight", "{g}", "--envmap", "{sky}", "--l-max", "-1"], "--l-max"),
     (["relight", "{g}", "--envmap", "{sky}", "--tolerance", "0"], "--tolerance"),
+    (["relight", "{g}", "--envmap", "{sky}", "--batch-size", "0"], "--batch-size"),
+    (["relight", "{g}", "--envmap", "{sky}", "--batch-size", "-1"], "--batch-size"),
+    (["relight", "{g}", "--envmap", "{sky}", "--workers", "-1"], "--workers"),
 ])
 def test_numeric_options_are_usage_errors(argv, option, sky_exr, tmp_path, capsys,
                                           monkeypatch):
