@@ -181,3 +181,25 @@ def test_default_diffuse_matches_brute_force_irradiance(sun):
     old = torch_sh.DeferredShader(diffuse_l_max=2)(g, torch_sh.Environment(img))
     assert float(old.min()) >= 0  # an explicit order keeps the non-negative kernel
     assert not torch.allclose(old, out, rtol=1e-3)  # the caller's order/window still honoured
+
+
+@pytest.mark.realdata
+def test_default_diffuse_on_the_real_maps(envmaps):
+    """The irradiance-map diffuse term on all six real maps (64×128, as the glossy
+    real-map test reads them) against brute-force texel sums: ≤ 1 % mean relative error
+    (measured ≤ 0.8 %, the studio's small bright lights the worst)."""
+    from .test_prefiltered import _real_map, _sphere_gbuffer
+
+    gb, nrm, _, inside = _sphere_gbuffer(12)
+    gb = torch_sh.GBuffer(normal=gb.normal, mask=gb.mask,
+                          albedo=gb.mask.to(torch.float64).expand(1, 3, 12, 12))
+    d = latlong_directions(64, 128).reshape(-1, 3)
+    om = torch_sh.projection.latlong_solid_angles(64, 128).reshape(-1)
+    cos = (torch.from_numpy(nrm) @ d.T).clamp_min(0) * om                   # (N, texels)
+    for name in ["grace_latlong.exr", "venice_sunset_1k.hdr", "studio_small_03_1k.hdr",
+                 "grace_probe.hdr", "rnl_probe.hdr", "campus_probe.hdr"]:
+        img = _real_map(envmaps, name)
+        out = torch_sh.DeferredShader()(gb, torch_sh.Environment(img))[0][:, inside].T
+        ref = cos @ img.reshape(3, -1).T / math.pi
+        err = float(((out - ref).abs().sum(-1) / ref.abs().sum(-1)).mean())
+        assert err <= 0.01, (name, err)
