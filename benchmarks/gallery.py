@@ -15,8 +15,9 @@ head-on sphere (``--size`` pixels across, seen from +x, z up) is shaded by
   l = 4 and 16 with the BRDF texture, split-sum, FIS with 16 and 256 samples, FIS-64 with
   the map's brightest texels as point lights (where the light grid resolves the lobe),
   and the planner's own pick (``tolerance = 0.02``) where it is none of these. Matte has
-  no plan (the shader reads the Environment's irradiance map): its
-  columns are that, R&H's 9 terms with the non-negative kernel, and ``shade_diffuse`` with the exact clamped-cosine kernel at l = 2, 4, 8.
+  no plan (the shader reads the Environment's irradiance map): its columns are that, R&H's
+  9 terms with the non-negative kernel, and ``shade_diffuse`` with the exact
+  clamped-cosine kernel at l = 2, 4, 8.
 
 Each method gets its picture (the row's exposure), a heatmap of the per-pixel relative
 error ``|Σc pred − Σc ref| / Σc ref`` (log scale, 0.1 % … 100 %), its mean relative error
