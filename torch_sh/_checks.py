@@ -110,6 +110,17 @@ def check_coeffs(coeffs, name: str = "coeffs") -> int:
     return l_max_of(coeffs.shape[-1], name)
 
 
+def check_broadcast(what: str, *shapes) -> torch.Size:
+    """``torch.broadcast_shapes(*shapes)``, with our ValueError naming ``what`` and the
+    batch shapes that came instead of torch's RuntimeError."""
+    try:
+        return torch.broadcast_shapes(*shapes)
+    except RuntimeError:
+        got = " and ".join(str(tuple(s)) for s in shapes)
+        raise ValueError(f"the batch dimensions of {what} do not broadcast, got {got}"
+                         ) from None
+
+
 def flatten_batch(t: Tensor, n_trailing: int):
     """Flatten all but the last ``n_trailing`` dims; return ``(flat, restore)``.
 

@@ -40,6 +40,7 @@ from torch import Tensor, nn
 from . import _fused
 from ._cache import byte_lru_cache
 from ._checks import (
+    check_broadcast,
     check_coeffs,
     check_dirs,
     check_l_max,
@@ -535,12 +536,8 @@ def sh_eval(coeffs: Tensor, dirs: Tensor, normalize: bool = True) -> Tensor:
         raise ValueError(f"coeffs must have shape (*, C, K), got {tuple(coeffs.shape)}")
     check_dirs(dirs)
     dt = check_same_dtype(("coeffs", coeffs), ("dirs", dirs))
-    try:
-        torch.broadcast_shapes(coeffs.shape[:-2], dirs.shape[:-1])
-    except RuntimeError:
-        raise ValueError(f"the batch dims of coeffs (*, C, K) = {tuple(coeffs.shape)} and dirs "
-                         f"(*, 3) = {tuple(dirs.shape)} must broadcast: "
-                         f"{tuple(coeffs.shape[:-2])} vs {tuple(dirs.shape[:-1])}") from None
+    check_broadcast(f"coeffs (*, C, K) = {tuple(coeffs.shape)} and dirs (*, 3) = "
+                    f"{tuple(dirs.shape)}", coeffs.shape[:-2], dirs.shape[:-1])
     cdt = compute_dtype(dt)
     Y = sh_basis(dirs.to(cdt), L, normalize=normalize)
     return torch.matmul(coeffs.to(cdt), Y[..., :, None])[..., 0].to(dt)

@@ -62,6 +62,7 @@ import torch
 from torch import Tensor
 
 from ._checks import (
+    check_broadcast,
     check_choice,
     check_coeffs,
     check_float_dtype,
@@ -270,12 +271,8 @@ def zonal_convolve(coeffs: Tensor, kernel: Tensor, normalization: str = "eigenva
     if kernel.ndim == 0 or kernel.shape[-1] < L + 1:
         raise ValueError(f"kernel must have shape (*, L'+1) with L' >= l_max = {L} of coeffs, "
                          f"got {tuple(kernel.shape)}")
-    try:
-        torch.broadcast_shapes(coeffs.shape[:-1], kernel.shape[:-1])
-    except RuntimeError:
-        raise ValueError(f"the leading dims of kernel {tuple(kernel.shape)} (all but L'+1) "
-                         f"must broadcast against those of coeffs {tuple(coeffs.shape)} "
-                         f"(all but K)") from None
+    check_broadcast(f"kernel {tuple(kernel.shape)} (all but L'+1) and coeffs "
+                    f"{tuple(coeffs.shape)} (all but K)", kernel.shape[:-1], coeffs.shape[:-1])
     k = kernel[..., :L + 1]
     if normalization == "zonal":
         k = k * torch.tensor(_zonal_scale(L), dtype=k.dtype, device=k.device)

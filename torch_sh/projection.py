@@ -78,6 +78,7 @@ from torch import Tensor, nn
 
 from ._cache import byte_lru_cache
 from ._checks import (
+    check_broadcast,
     check_choice,
     check_coeffs,
     check_dirs,
@@ -791,12 +792,9 @@ def project_samples(dirs: Tensor, values: Tensor, l_max: int, weights: Tensor | 
     if isinstance(ridge, bool) or not isinstance(ridge, (int, float)) or not ridge >= 0 \
             or math.isinf(ridge):
         raise ValueError(f"ridge must be a finite float >= 0, got {ridge!r}")
-    try:
-        batch = torch.broadcast_shapes(dirs.shape[:-2], values.shape[:-2], weights.shape[:-1])
-    except RuntimeError:
-        raise ValueError(f"the batch dims of dirs {tuple(dirs.shape)}, values "
-                         f"{tuple(values.shape)} and weights {tuple(weights.shape)} (all but "
-                         f"the last 2, 2 and 1) do not broadcast") from None
+    batch = check_broadcast(f"dirs {tuple(dirs.shape)}, values {tuple(values.shape)} and "
+                            f"weights {tuple(weights.shape)} (all but the last 2, 2 and 1)",
+                            dirs.shape[:-2], values.shape[:-2], weights.shape[:-1])
     B = math.prod(batch)
     shared = dirs.ndim == 2  # one set of directions for the whole batch
     n = max(64, CHUNK_ELEMENTS // (K * (1 if shared else max(B, 1))))

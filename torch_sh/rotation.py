@@ -68,7 +68,14 @@ import torch
 from torch import Tensor, nn
 
 from ._cache import byte_lru_cache
-from ._checks import check_coeffs, check_dirs, check_float_tensor, check_l_max, l_max_of
+from ._checks import (
+    check_broadcast,
+    check_coeffs,
+    check_dirs,
+    check_float_tensor,
+    check_l_max,
+    l_max_of,
+)
 from ._numerics import CHUNK_ELEMENTS
 from .basis import sh_basis
 
@@ -753,15 +760,6 @@ def _check_l_limit(l_max: int) -> None:
                          f"underflow beyond), got l_max = {l_max}")
 
 
-def _broadcast(what: str, *shapes) -> torch.Size:
-    """``torch.broadcast_shapes`` with our error: which batch shapes came for ``what``."""
-    try:
-        return torch.broadcast_shapes(*shapes)
-    except RuntimeError:
-        got = " and ".join(str(tuple(s)) for s in shapes)
-        raise ValueError(f"the batch dimensions of {what} must broadcast, got {got}") from None
-
-
 def _check_channel_coeffs(coeffs) -> int:
     """Check ``(*, C, K)`` coefficients; return their ``l_max``."""
     L = check_coeffs(coeffs)
@@ -804,7 +802,7 @@ def apply_blocks(coeffs: Tensor, blocks: list[Tensor]) -> Tensor:
         if blocks[l].dtype != coeffs.dtype:
             raise TypeError(f"coeffs and blocks must share a dtype, got {coeffs.dtype} and "
                             f"{blocks[l].dtype} (blocks[{l}])")
-    batch = _broadcast("coeffs (*, C, K) and blocks (*, 2l+1, 2l+1)", coeffs.shape[:-2],
+    batch = check_broadcast("coeffs (*, C, K) and blocks (*, 2l+1, 2l+1)", coeffs.shape[:-2],
                        *(blocks[l].shape[:-2] for l in range(L + 1)))
     out = [coeffs[..., l * l:(l + 1) ** 2] @ blocks[l].mT for l in range(L + 1)]
     return torch.cat([o.expand(*batch, *o.shape[-2:]) for o in out], -1)
@@ -844,7 +842,7 @@ def rotate(coeffs: Tensor, R: Tensor, *, orthonormalize: bool = False,
     _check_l_limit(L)
     if coeffs.dtype != R.dtype:
         raise TypeError(f"coeffs and R must share a dtype, got {coeffs.dtype} and {R.dtype}")
-    batch = _broadcast("coeffs (*, C, K) and R (*, 3, 3)", coeffs.shape[:-2], R.shape[:-2])
+    batch = check_broadcast("coeffs (*, C, K) and R (*, 3, 3)", coeffs.shape[:-2], R.shape[:-2])
     R = _prepare(R, orthonormalize)
     cdt = _compute_dtype(R.dtype, compute_dtype)
     low = min(L, _IR_MAX_L["rotate"])
@@ -950,7 +948,7 @@ def rotate_about_z(coeffs: Tensor, cos_phi: Tensor, sin_phi: Tensor) -> Tensor:
     c = torch.as_tensor(cos_phi, dtype=dt, device=dev)[..., None]   # (*, 1): against C
     s = torch.as_tensor(sin_phi, dtype=dt, device=dev)[..., None]
     zonal, plus, minus = _z_rows(L, dev)
-    batch = _broadcast("coeffs (*, C, K) and cos_phi, sin_phi (*)", coeffs.shape[:-2],
+    batch = check_broadcast("coeffs (*, C, K) and cos_phi, sin_phi (*)", coeffs.shape[:-2],
                        c.shape[:-1], s.shape[:-1]) + coeffs.shape[-2:-1]
     extra = len(batch) + 1 - coeffs.ndim                            # cos, sin with more dims
     x = coeffs.reshape((1,) * extra + coeffs.shape).movedim(-1, 0)  # (K, *, C) view
@@ -980,7 +978,7 @@ def rotate_z(coeffs: Tensor, angle: Tensor) -> Tensor:
     """
     _check_channel_coeffs(coeffs)
     angle = torch.as_tensor(angle, dtype=coeffs.dtype, device=coeffs.device)
-    _broadcast("coeffs (*, C, K) and angle (*)", coeffs.shape[:-2], angle.shape)
+    check_broadcast("coeffs (*, C, K) and angle (*)", coeffs.shape[:-2], angle.shape)
     return rotate_about_z(coeffs, torch.cos(angle), torch.sin(angle))
 
 
@@ -1022,7 +1020,7 @@ def rotate_zonal(zonal: Tensor, axis: Tensor) -> Tensor:
     check_dirs(axis, "axis")
     if zonal.dtype != axis.dtype:
         raise TypeError(f"zonal and axis must share a dtype, got {zonal.dtype} and {axis.dtype}")
-    _broadcast("zonal (*, C, L+1) and axis (*, 3)", zonal.shape[:-2], axis.shape[:-1])
+    check_broadcast("zonal (*, C, L+1) and axis (*, 3)", zonal.shape[:-2], axis.shape[:-1])
 
     L = zonal.shape[-1] - 1
     Y = sh_basis(axis, L)                                     # (*, K)
@@ -1103,7 +1101,7 @@ def rotation_from_euler(roll: Tensor, pitch: Tensor, yaw: Tensor) -> Tensor:
 
     for name, t in (("roll", roll), ("pitch", pitch), ("yaw", yaw)):
         check_float_tensor(t, name)
-    shape = _broadcast("roll, pitch and yaw (*)", roll.shape, pitch.shape, yaw.shape)
+    shape = check_broadcast("roll, pitch and yaw (*)", roll.shape, pitch.shape, yaw.shape)
     roll, pitch, yaw = (t.expand(shape) for t in (roll, pitch, yaw))
     w, x, y, z = quaternion_from_euler(roll.contiguous(), pitch.contiguous(), yaw.contiguous())
     return rotation_from_quaternion(torch.stack((w, x, y, z), -1))
