@@ -115,3 +115,18 @@ def write_json(path, data: dict) -> Path:
                    + "\n")
     os.replace(tmp, path)
     return path
+
+
+def real_map(path: Path, rows: int):
+    """A real map as a float64 ``(3, rows, 2·rows)`` lat-long of mean 1: angular probes
+    (``*_probe.*``) resampled at 4× the rows first, then area-pooled to ``rows``."""
+    import torch
+
+    import torch_sh
+
+    layout = "angular" if "_probe" in path.name else "latlong"
+    img = torch_sh.io.load_envmap(path, layout).pixels.double()
+    if layout == "angular":
+        img = torch_sh.environment.to_latlong(img[None], "angular", 4 * rows)[0]
+    img = torch.nn.functional.adaptive_avg_pool2d(img[None], (rows, 2 * rows))[0]
+    return img / img.mean()

@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import json_path, measure, run_info, table, write_json
+from _timing import json_path, measure, real_map, run_info, table, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -104,12 +104,7 @@ def load_maps(names: list, rows: int):
         p = ENVMAPS / f
         if not p.is_file():
             continue
-        layout = "angular" if "_probe" in p.name else "latlong"
-        img = torch_sh.io.load_envmap(p, layout).pixels.double()
-        if layout == "angular":
-            img = torch_sh.environment.to_latlong(img[None], "angular", 4 * rows)[0]
-        img = torch.nn.functional.adaptive_avg_pool2d(img[None], (rows, 2 * rows))[0]
-        out.append((p.stem, img / img.mean()))
+        out.append((p.stem, real_map(p, rows)))
     if not out:
         if "procedural" not in names:
             print(f"real maps not found in {ENVMAPS}: using the procedural sky", file=sys.stderr)

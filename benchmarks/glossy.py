@@ -49,7 +49,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import json_path, markdown_table, measure, run_info, table, write_json
+from _timing import (
+    json_path,
+    markdown_table,
+    measure,
+    real_map,
+    run_info,
+    table,
+    write_json,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch_sh  # noqa: E402
@@ -98,12 +106,7 @@ def load_maps(which: str, quick: bool):
         p = ENVMAPS / f
         if not p.is_file():
             continue
-        layout = "angular" if f.endswith("_probe.hdr") else "latlong"
-        img = torch_sh.io.load_envmap(p, layout).pixels.double()
-        if layout == "angular":
-            img = torch_sh.environment.to_latlong(img[None], "angular", 4 * MAP_ROWS)[0]
-        img = torch.nn.functional.adaptive_avg_pool2d(img[None], (MAP_ROWS, 2 * MAP_ROWS))[0]
-        out.append((p.stem, img / img.mean()))
+        out.append((p.stem, real_map(p, MAP_ROWS)))
     if not out:
         print(f"real maps not found in {ENVMAPS}: using the procedural sky", file=sys.stderr)
         sky = procedural_sky(MAP_ROWS, 2 * MAP_ROWS, torch.float64)
