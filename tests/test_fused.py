@@ -262,15 +262,15 @@ def test_fallbacks_give_the_same_values(fused, monkeypatch):
     assert "FusedSHBackward" not in graph(y) and "_SolidHarmonicsBackward" in graph(y)
     torch.testing.assert_close(y.detach(), ref, rtol=0, atol=1e-13, equal_nan=True)
     monkeypatch.delenv("TORCH_SH_NO_EXT")
-    monkeypatch.setattr(_fused, "load_extension", lambda: False)
+    monkeypatch.setattr(_fused, "load_extension", lambda ext="sh": False)
     torch.testing.assert_close(sh_basis(d, 6), ref, rtol=0, atol=1e-13, equal_nan=True)
 
 
 def test_failed_build_warns_once_and_never_raises(fused, monkeypatch):
-    def broken():
+    def broken(ext):
         raise OSError("no compiler here")
 
-    monkeypatch.setattr(_fused, "_state", {})
+    monkeypatch.setattr(_fused, "_states", {})
     monkeypatch.setattr(_fused, "_load", broken)
     with pytest.warns(RuntimeWarning, match="no compiler here"):
         assert _fused.load_extension() is False
@@ -290,7 +290,7 @@ def test_no_compiler_warns_and_computes_eagerly(tmp_path):
             "    y = sh_basis(torch.tensor([[0.0, 0.0, 2.0]]), 1)\n"
             "    sh_basis(torch.tensor([[1.0, 0.0, 0.0]]), 1)\n"
             "assert not _fused.available() and len(w) == 1, [str(x.message) for x in w]\n"
-            "assert 'fused CPU kernel unavailable' in str(w[0].message)\n"
+            "assert 'fused CPU kernel' in str(w[0].message)\n"
             "assert abs(y[0, 2].item() - (3 / (4 * 3.141592653589793)) ** 0.5) < 1e-6\n")
     env = dict(os.environ, TORCH_EXTENSIONS_DIR=str(tmp_path), CXX=str(tmp_path / "no-cxx"),
                OMP_NUM_THREADS="1")

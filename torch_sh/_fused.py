@@ -1,5 +1,9 @@
-"""Fused CPU kernels of :func:`torch_sh.sh_basis` and of the 9-term forward of
-:func:`torch_sh.shade_diffuse` (``csrc/diffuse.cpp``): loader and autograd wrapper.
+"""Fused CPU kernels: loader, and the autograd wrapper of :func:`torch_sh.sh_basis`.
+
+One extension per kernel family (:data:`EXTENSIONS`), so that each builds, caches and
+falls back on its own: ``"sh"`` — the basis (``csrc/sh_basis.cpp``) and the 9-term forward
+of :func:`torch_sh.shade_diffuse` (``csrc/diffuse.cpp``), ops ``torch.ops.torch_sh``; the
+others register ``torch.ops.torch_sh_<family>`` (:func:`ops`).
 
 The C++ sources ship in the package (``torch_sh/csrc/*.cpp``) and are compiled on
 first use with ``torch.utils.cpp_extension.load`` into torch's extension cache
@@ -33,11 +37,19 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["available", "load_extension", "info", "usable", "FusedSH", "fill", "diffuse"]
+__all__ = ["EXTENSIONS", "available", "load_extension", "info", "usable", "ops", "FusedSH",
+           "fill", "diffuse"]
 
-_SOURCES = tuple(Path(__file__).with_name("csrc") / f for f in ("sh_basis.cpp", "diffuse.cpp"))
+#: Kernel family → its C++ sources in ``torch_sh/csrc``.
+EXTENSIONS = {"sh": ("sh_basis.cpp", "diffuse.cpp"), "splats": ("splats.cpp",),
+              "rotation": ("rotation.cpp",), "glossy": ("glossy.cpp",)}
 _lock = threading.Lock()
-_state: dict = {}  # set once: "ok", and "path", "built", "build_seconds", "load_seconds"
+#: family → loader record, set once: "ok", and "path", "built", "build_seconds", "load_seconds"
+_states: dict[str, dict] = {}
+
+
+def _sources(ext: str) -> list[Path]:
+    return [Path(__file__).with_name("csrc") / f for f in EXTENSIONS[ext]]
 
 
 def _flags() -> tuple[list[str], list[str]]:
@@ -52,18 +64,18 @@ def _flags() -> tuple[list[str], list[str]]:
     return flags, []  # macOS: serial kernel (no OpenMP flag without libomp)
 
 
-def _name() -> str:
+def _name(ext: str) -> str:
     """Extension name keyed by source, flags and torch version (one cache folder each)."""
     cflags, ldflags = _flags()
-    h = hashlib.sha256(b"".join(f.read_bytes() for f in _SOURCES))
+    h = hashlib.sha256(b"".join(f.read_bytes() for f in _sources(ext)))
     h.update(repr((cflags, ldflags, torch.__version__)).encode())
-    return f"torch_sh_sh_basis_{h.hexdigest()[:12]}"
+    return f"torch_sh_{'sh_basis' if ext == 'sh' else ext}_{h.hexdigest()[:12]}"
 
 
-def _load() -> dict:
+def _load(ext: str) -> dict:
     from torch.utils import cpp_extension
 
-    name = _name()
+    name = _name(ext)
     build_dir = Path(cpp_extension._get_build_directory(name, verbose=False))
     lib = build_dir / f"{name}.so"
     timing = build_dir / "build_seconds.txt"
@@ -77,9 +89,9 @@ def _load() -> dict:
         except (OSError, RuntimeError, ValueError):
             pass  # partial or stale file: let load() rebuild it under its lock
     cflags, ldflags = _flags()
-    logging.getLogger("torch_sh").info("compiling the fused CPU kernel into %s (first use, "
-                                       "about a minute)", build_dir)
-    path = cpp_extension.load(name, [str(f) for f in _SOURCES], extra_cflags=cflags,
+    logging.getLogger("torch_sh").info("compiling the fused CPU kernel %r into %s (first use, "
+                                       "about a minute)", ext, build_dir)
+    path = cpp_extension.load(name, [str(f) for f in _sources(ext)], extra_cflags=cflags,
                               extra_ldflags=ldflags, build_directory=str(build_dir),
                               is_python_module=False, verbose=False)
     seconds = time.perf_counter() - t0
@@ -89,46 +101,55 @@ def _load() -> dict:
             "load_seconds": seconds}
 
 
-def load_extension() -> bool:
-    """Build (first use) or load the extension once per process; False if impossible.
+def load_extension(ext: str = "sh") -> bool:
+    """Build (first use) or load the family's extension once per process; False if
+    impossible.
 
     Never raises: a failure warns once (RuntimeWarning) and the eager path is used.
     """
-    if _state:
-        return _state["ok"]
+    state = _states.get(ext)
+    if state:
+        return state["ok"]
     with _lock:
-        if not _state:
+        if ext not in _states:
             try:
-                _state.update(_load())
+                _states[ext] = _load(ext)
             except Exception as e:  # no compiler, no ninja, build or load error
-                warnings.warn(f"torch_sh: fused CPU kernel unavailable, using the eager path "
-                              f"({type(e).__name__}: {str(e).strip()[:500]})", RuntimeWarning,
-                              stacklevel=2)
-                _state.update(ok=False, error=repr(e))
-    return _state["ok"]
+                warnings.warn(f"torch_sh: fused CPU kernel {ext!r} unavailable, using the eager "
+                              f"path ({type(e).__name__}: {str(e).strip()[:500]})",
+                              RuntimeWarning, stacklevel=2)
+                _states[ext] = {"ok": False, "error": repr(e)}
+    return _states[ext]["ok"]
 
 
-def available() -> bool:
-    """Whether the fused kernel is usable (builds it on first call); honours TORCH_SH_NO_EXT."""
-    return os.environ.get("TORCH_SH_NO_EXT", "") in ("", "0") and load_extension()
+def available(ext: str = "sh") -> bool:
+    """Whether the family's fused kernel is usable (builds it on first call); honours
+    TORCH_SH_NO_EXT."""
+    return os.environ.get("TORCH_SH_NO_EXT", "") in ("", "0") and load_extension(ext)
 
 
-def info() -> dict:
+def info(ext: str = "sh") -> dict:
     """Loader record: ``ok``, ``path``, ``built`` (this process compiled it),
     ``build_seconds`` (measured first build, kept next to the library), ``load_seconds``."""
-    return dict(_state)
+    return dict(_states.get(ext, {}))
 
 
-def usable(t: Tensor) -> bool:
+def usable(t: Tensor, ext: str = "sh") -> bool:
     """The fused kernel serves CPU float32/float64 tensors outside tracing/compilation."""
     return (t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
-            and not torch.compiler.is_compiling() and available())
+            and not torch.compiler.is_compiling() and available(ext))
 
 
-def _ops():
-    if not load_extension():
-        raise RuntimeError(f"torch_sh fused kernel unavailable: {_state.get('error')}")
-    return torch.ops.torch_sh
+def ops(ext: str = "sh"):
+    """The family's op namespace, ``torch.ops.torch_sh`` (``"sh"``) or
+    ``torch.ops.torch_sh_<ext>``; RuntimeError where the extension is unavailable."""
+    if not load_extension(ext):
+        raise RuntimeError(f"torch_sh fused kernel {ext!r} unavailable: "
+                           f"{_states[ext].get('error')}")
+    return torch.ops.torch_sh if ext == "sh" else getattr(torch.ops, f"torch_sh_{ext}")
+
+
+_ops = ops
 
 
 def fill(xyz: Tensor, l_max: int, out: Tensor, normalize: bool = False) -> Tensor:
