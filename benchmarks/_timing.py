@@ -3,6 +3,7 @@ and the JSON result files that ``torch_sh.report`` turns into the report page.""
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import math
@@ -74,10 +75,78 @@ def run_info(quick: bool = False) -> dict:
             "cpus": os.cpu_count(), "git": git}
 
 
-def table(title: str, columns: list, rows: list, note: str = "") -> dict:
-    """A table entry of a result JSON: ``{"title", "columns", "rows", "note"}``."""
-    return {"title": title, "columns": list(columns), "rows": [list(r) for r in rows],
-            "note": note}
+def table(title: str, columns: list, rows: list, note: str = "", readme: bool = False
+          ) -> dict:
+    """A table entry of a result JSON: ``{"title", "columns", "rows", "note"}``; ``readme``:
+    the README shows it (``python -m torch_sh.report RESULTS --readme`` prints it with a
+    line naming its source; ``tests/test_report.py`` checks the README holds it)."""
+    t = {"title": title, "columns": list(columns), "rows": [list(r) for r in rows],
+         "note": note}
+    if readme:
+        t["readme"] = True
+    return t
+
+
+# ----------------------------------------------------------------------------- contention
+BUSY = "import time\nend = time.monotonic() + {t}\nwhile time.monotonic() < end:\n    pass\n"
+
+
+def start_busy(k: int, seconds: float = 600.0) -> list:
+    """``k`` CPU-bound processes that exit by themselves after ``seconds``."""
+    return [subprocess.Popen([sys.executable, "-c", BUSY.format(t=seconds)]) for _ in range(k)]
+
+
+@contextlib.contextmanager
+def busy(k: int, seconds: float = 600.0):
+    """``k`` competing CPU-bound processes for the duration of the block (killed after it;
+    bounded by ``seconds`` should this process die first)."""
+    procs = start_busy(k, seconds)
+    try:
+        if k:
+            time.sleep(0.5)  # let them reach the scheduler
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+
+
+def interleaved(fns: dict, repeats: int) -> dict:
+    """Median wall seconds per call of each ``fn``, the calls interleaved round-robin so that
+    a change of load hits every one alike (one warm-up call each)."""
+    for f in fns.values():
+        f()
+    ts = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            ts[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in ts.items()}
+
+
+def contended(fns: dict, repeats: int = 9, conditions=(0, 1, 2), seconds: float = 600.0
+              ) -> dict:
+    """``{(k, name): median seconds}`` of each ``fn`` (interleaved, :func:`interleaved`)
+    with ``k`` competing busy processes, for each ``k`` in ``conditions`` (issue 13's
+    question: how much slower does each get beside DataLoader workers?)."""
+    out = {}
+    for k in conditions:
+        with busy(k, seconds):
+            med = interleaved(fns, repeats)
+        out.update({(k, name): t for name, t in med.items()})
+    return out
+
+
+def op_count(fn) -> int:
+    """Events the torch profiler records for one call of ``fn`` (every op, nested too)."""
+    import torch
+
+    with torch.no_grad(), torch.profiler.profile(
+            activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        fn()
+    return len(prof.events())
 
 
 def _plain(x):

@@ -26,13 +26,10 @@ import contextlib
 import gc
 import math
 import os
-import statistics
-import subprocess
-import sys
 import time
 
 import torch
-from _timing import markdown_table, measure
+from _timing import interleaved, markdown_table, measure, op_count, start_busy
 
 from torch_sh import _fused, sh_basis
 from torch_sh.conventions import dirs_to_e3nn
@@ -52,14 +49,6 @@ def eager_path():
             del os.environ["TORCH_SH_NO_EXT"]
         else:
             os.environ["TORCH_SH_NO_EXT"] = old
-
-
-def op_count(fn) -> int:
-    """Events the torch profiler records for one call of ``fn`` (every op, nested too)."""
-    with torch.no_grad(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]
-                                                 ) as prof:
-        fn()
-    return len(prof.events())
 
 
 def print_op_counts(lmaxes, n: int):
@@ -103,28 +92,6 @@ def max_error(fn, d32: torch.Tensor, ref: torch.Tensor) -> float:
     sign = torch.sign((y * ref).sum(0))
     sign[sign == 0] = 1
     return (y * sign - ref).abs().max().item()
-
-
-BUSY = "import time\nend = time.monotonic() + {t}\nwhile time.monotonic() < end:\n    pass\n"
-
-
-def start_busy(k: int, seconds: float) -> list:
-    """``k`` CPU-bound processes that exit by themselves after ``seconds``."""
-    return [subprocess.Popen([sys.executable, "-c", BUSY.format(t=seconds)]) for _ in range(k)]
-
-
-def interleaved(fns: dict, repeats: int) -> dict:
-    """Median wall seconds per call of each ``fn``, the calls interleaved round-robin so that
-    a change of load hits every library alike (one warm-up call each)."""
-    for f in fns.values():
-        f()
-    ts = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            ts[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in ts.items()}
 
 
 def workloads(L: int, n: int) -> dict:

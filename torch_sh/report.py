@@ -358,8 +358,9 @@ def _md_table(columns, rows) -> str:
 
 def readme_tables(folder) -> str:
     """The README's tables (Markdown) from the JSON results in ``folder``: the glossy
-    planner table (``glossy.json``) and the gallery's summary (``gallery.json``), each with
-    a line naming its source. Missing results are skipped."""
+    planner table (``glossy.json``), the gallery's summary (``gallery.json``) and every
+    table a script marked ``"readme": true`` (``benchmarks/_timing.table(readme=True)``,
+    in file-name order), each with a line naming its source. Missing results are skipped."""
     by_name = {r["name"]: r for r in load_results(folder) if "schema" in r}
     where = Path(folder).resolve()
     try:  # name the folder as the README's readers see it: from the checkout's root
@@ -395,6 +396,13 @@ def readme_tables(folder) -> str:
                    f"({by_name['gallery'].get('run', {}).get('date', '?')}) -->\n"
                    + _md_table(["map", "material", "planner's choice (error, time per 1080p "
                                 "frame)", "most accurate shown"], rows))
+    for r in sorted(by_name.values(), key=lambda r: r["name"]):
+        for t in r.get("tables", []):
+            if t.get("readme"):
+                out.append(f"<!-- from {where.as_posix()}/{r['name']}.json: {t['title']} "
+                           f"({r.get('run', {}).get('date', '?')}) -->\n"
+                           + _md_table(t["columns"], [[_fmt(v) for v in row]
+                                                      for row in t["rows"]]))
     return "\n\n".join(out) + ("\n" if out else "")
 
 
