@@ -29,14 +29,19 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
+from .. import _fused
 from .._checks import check_float_tensor
 from ..basis import normalize_dirs
+from ..brdf.texture import _check_roughness
 from ..rotation import rotate_about_z, rotation_matrices
 
 __all__ = ["orthonormal_basis", "local_frames", "rotate_to_world", "specular_coefficients",
            "shade_specular"]
 
 _PARALLEL_EPS = 1e-6  # |tangential part| below this (relative): the frame's x axis is free
+#: Pixels per eager call of :func:`shade_specular` (its intermediates are ~3 kB a pixel at
+#: l_max 8, so a 1080p frame in one piece took 5.7 GB); the fused kernel needs no chunks.
+_CHUNK = 1 << 15
 
 
 def orthonormal_basis(n: Tensor) -> tuple[Tensor, Tensor]:
@@ -110,6 +115,15 @@ def _quarter_turns(l_max: int) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
     plus = rotation_matrices(rx(math.pi / 2), l_max)
     minus = rotation_matrices(rx(-math.pi / 2), l_max)
     return tuple(plus), tuple(minus)
+
+
+@lru_cache(maxsize=16)
+def _block_table(L: int) -> Tensor:
+    """``(2, Σ (2l+1)²)`` float64: the flattened bands of :func:`_quarter_turns` (plus,
+    minus), as the fused kernel reads them."""
+    plus, minus = _quarter_turns(L)
+    return torch.stack([torch.cat([b.reshape(-1) for b in plus]),
+                        torch.cat([b.reshape(-1) for b in minus])])
 
 
 def _apply_blocks(x: Tensor, blocks, L: int) -> Tensor:
@@ -206,13 +220,17 @@ def rotate_to_world(b_local: Tensor, F: Tensor) -> Tensor:
     return _from_chart(_turn(b_local, ca, sa, cb, sb, cg, sg, L), polar, L)
 
 
+def _check_order(texture, l_max: int | None) -> None:
+    if l_max is not None and l_max > texture.l_max:
+        raise ValueError(f"texture holds l_max={texture.l_max}, {l_max} requested")
+
+
 def _specular_in_charts(texture, normal: Tensor, view: Tensor, roughness: Tensor | None,
                         tangent: Tensor | None, l_max: int | None
                         ) -> tuple[Tensor, Tensor, Tensor]:
     """BRDF vectors in each pixel's chart ``(N, P, K)``, the polar-chart mask ``(N,)`` and
     ``cos θo`` ``(N,)``: the world vectors are ``_from_chart`` of the first."""
-    if l_max is not None and l_max > texture.l_max:
-        raise ValueError(f"texture holds l_max={texture.l_max}, {l_max} requested")
+    _check_order(texture, l_max)
     L = texture.l_max if l_max is None else l_max
     K = (L + 1) ** 2
     if not texture.reduced:
@@ -312,6 +330,64 @@ def shade_specular(texture, brdf, normal: Tensor, view: Tensor, specular: Tensor
     """
     Bl, C, KL = lighting.shape
     L = min(texture.l_max if l_max is None else l_max, math.isqrt(KL) - 1)
+    out = _shade_fused(texture, brdf, normal, view, specular, lighting, roughness, L)
+    if out is not None:
+        return out
+    N = normal.shape[0] if isinstance(normal, Tensor) and normal.ndim == 2 else 0
+    if N > _CHUNK:  # eager in pieces: its intermediates are O(N·P·K) several times over
+
+        def rows(t, i):
+            return t if t is None or t.ndim == 0 or t.shape[0] != N else t[i:i + _CHUNK]
+
+        return torch.cat([_shade_eager(texture, brdf, normal[i:i + _CHUNK], view[i:i + _CHUNK],
+                                       rows(specular, i), lighting, rows(roughness, i),
+                                       rows(tangent, i), L)
+                          for i in range(0, N, _CHUNK)], 1)
+    return _shade_eager(texture, brdf, normal, view, specular, lighting, roughness, tangent, L)
+
+
+def _shade_fused(texture, brdf, normal: Tensor, view: Tensor, specular: Tensor,
+                 lighting: Tensor, roughness: Tensor | None, L: int) -> Tensor | None:
+    """:func:`shade_specular` by the fused kernel (``csrc/glossy.cpp``) at order ``L``, or
+    None where the eager path runs: full textures, anything requiring grad, other devices
+    or dtypes, no extension (``TORCH_SH_NO_EXT=1``), shapes the eager path must judge."""
+    ins = (normal, view, specular, lighting, roughness, texture.table)
+    if not (texture.reduced and L <= texture.l_max
+            and all(isinstance(t, Tensor) for t in (normal, view, specular, lighting))):
+        return None
+    if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in ins):
+        return None
+    N, dt = normal.shape[0] if normal.ndim == 2 else -1, normal.dtype
+    if (normal.shape != (N, 3) or view.shape != (N, 3) or lighting.ndim != 3
+            or any(t.dtype != dt for t in (view, specular, lighting))
+            or texture.table.device != normal.device
+            or (roughness is None) != (texture.roughness_values is None)
+            or (roughness is not None and (not isinstance(roughness, Tensor)
+                                           or roughness.shape != (N,)
+                                           or not roughness.dtype.is_floating_point))):
+        return None
+    if not _fused.usable(normal, "glossy"):
+        return None
+    Bl, C, _ = lighting.shape
+    P = texture.parts
+    w = brdf.part_weights(specular)
+    if w.ndim != 3 or w.shape[0] != N or w.shape[1] not in (1, C) or w.shape[2] != P:
+        return None
+    tab = texture.table.to(dt)
+    if texture.roughness_values is None:
+        tab, rv, r = tab[:, :, None], normal.new_empty(0), normal.new_empty(0)
+    else:
+        _check_roughness(roughness, texture.roughness_values)
+        rv, r = texture.roughness_values.to(dt), roughness.to(dt)
+    return _fused.ops("glossy").glossy_forward(normal, view, r, w.expand(N, C, P), tab, rv,
+                                               lighting[..., :(L + 1) ** 2], _block_table(L))
+
+
+def _shade_eager(texture, brdf, normal: Tensor, view: Tensor, specular: Tensor,
+                 lighting: Tensor, roughness: Tensor | None, tangent: Tensor | None,
+                 L: int) -> Tensor:
+    """The eager (differentiable) body of :func:`shade_specular` at order ``L``."""
+    Bl, C, _ = lighting.shape
     b, polar, _ = _specular_in_charts(texture, normal, view, roughness, tangent, L)
     N, P, K = b.shape  # only the bands both the texture and the lighting hold
     light = lighting[..., :K].reshape(Bl * C, K)
