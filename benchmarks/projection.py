@@ -8,9 +8,16 @@ averaging in image space), float32 and float64; then quadrature vs least squares
 random samples (10³ … 10⁶, values read from the nearest full-resolution pixel); then
 torch-harmonics' ``RealSHT`` against ``project_latlong`` side by side.
 
+Last, the peak memory of ``project_latlong`` on a 2048 × 4096 map at l_max 16 (the RSS
+growth of a child process; 1024 × 2048 with ``--quick``).
+
 Run ``python benchmarks/projection.py`` (≈ 3 minutes on 2 cores) or with ``--quick``.
-Prints markdown tables and saves ``benchmarks/out/projection.png`` (error vs time, one
-curve per l_max). Timings: medians (and IQR) over repeats; ratios measured side by side.
+Prints markdown tables and writes them, the error-vs-time plots (one curve per l_max and
+dtype over the resolutions of each layout's first map) and the measured points as JSON
+(``--json``, else ``$TORCH_SH_BENCH_JSON/projection.json``, else
+``benchmarks/out/projection.json``); the plot PNG beside it is drawn from that JSON by
+``python -m torch_sh.report FOLDER --figure projection PNG``, as ``docs/projection.png`` is.
+Timings: medians (and IQR) over repeats; ratios measured side by side.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import subprocess
 import sys
 import time
 import types
@@ -216,10 +224,12 @@ def samples_sweep(maps, refs, quick, rows):
 
 
 def torch_harmonics_section(maps, refs, quick, rows, th_points):
+    """Rows of RealSHT against ``project_latlong`` on grace_latlong.exr (appended to
+    ``rows``, ``th_points``); returns ``"NAME HxW"``, or None without torch-harmonics."""
     RealSHT, reason = import_torch_harmonics()
     if RealSHT is None:
         print(f"torch-harmonics unavailable: {reason}")
-        return
+        return None
     name, _, env = next(m for m in maps if m[0] == "grace_latlong.exr")
     H, W = env.shape[-2:]
     x = env.float().contiguous()
@@ -255,38 +265,28 @@ def torch_harmonics_section(maps, refs, quick, rows, th_points):
         agree = rel_err(c_th, c_us.double())
         rows.append([L, t_th, t_us, t_us / t_th, rel_err(c_th, ref), rel_err(c_us, ref), agree])
         th_points.append((L, rel_err(c_th, ref), t_th))
+    return f"{name} {H}x{W}"
 
 
-def plot(points, th_points, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    for ax, layout in zip(axes, ("latlong", "angular")):
-        for L, col in zip(L_ALL, ("C0", "C1", "C2", "C3")):
-            for dtype, ls in ((torch.float32, "-"), (torch.float64, ":")):
-                pts = [p for p in points if p[1] == layout and p[4] == L and p[3] == dtype]
-                names = sorted({p[0] for p in pts})
-                for k, nm in enumerate(names):
-                    q = sorted((p for p in pts if p[0] == nm), key=lambda p: p[2])
-                    if q:
-                        ax.loglog([p[6] for p in q], [max(p[5], 1e-17) for p in q], ls,
-                                  marker="o", ms=3, color=col,
-                                  label=f"l_max={L} {str(dtype)[6:]}" if k == 0 else None)
-        if layout == "latlong":
-            for _, e, t in th_points:
-                ax.loglog([t], [e], "k*", ms=9)
-            if th_points:
-                ax.plot([], [], "k*", label="torch-harmonics RealSHT (full res)")
-        ax.set_xlabel("time per map [ms] (median)")
-        ax.set_ylabel("relative coefficient error vs float64 full resolution")
-        ax.set_title(f"{layout} maps: resolution sweep")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    print(f"\nsaved {path}")
+def peak_memory(quick: bool, L: int = 16) -> list:
+    """``[H x W, l_max, peak RSS growth MiB, what an (H·W × K) float32 table would take
+    MiB]`` of ``project_latlong`` on a random ``(3, H, W)`` float32 map in a child process:
+    its peak resident size less the resident size just before the call (the tables of a
+    small map built first, so that start-up is not counted; Linux)."""
+    H = 1024 if quick else 2048
+    code = ("import os, resource, torch\n"
+            "from torch_sh.projection import project_latlong\n"
+            f"env = torch.rand(3, {H}, {2 * H})\n"
+            f"project_latlong(env[:, :64, :128].contiguous(), {L})\n"
+            "now = int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')\n"
+            f"c = project_latlong(env, {L})\n"
+            "assert torch.isfinite(c).all()\n"
+            "peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024\n"
+            "print(max(0, peak - now) / 2**20)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    return [[f"{H}x{2 * H}", L, round(float(out.stdout.strip())),
+             round(4 * H * 2 * H * (L + 1) ** 2 / 2**20)]]
 
 
 def angular_vs_latlong(quick: bool, repeats: int = 9) -> list:
@@ -330,10 +330,11 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer maps, sizes and l_max")
     ap.add_argument("--ratio-only", action="store_true",
                     help="only the angular vs lat-long ratio table")
-    ap.add_argument("--json", default=None, help="write the tables as JSON (default: "
-                    "$TORCH_SH_BENCH_JSON/projection.json when that is set)")
+    ap.add_argument("--json", default=None, help="the JSON to write (default: "
+                    "$TORCH_SH_BENCH_JSON/projection.json when that is set, else "
+                    "benchmarks/out/projection.json); the plot PNG goes beside it")
     args = ap.parse_args(argv)
-    jpath = json_path(__file__, args.json)
+    jpath = json_path(__file__, args.json) or OUT / "projection.json"
     result = {"name": "projection", "title": __doc__.splitlines()[0],
               "run": run_info(args.quick), "notes": [], "tables": [], "plots": []}
     ratio_cols = ["S", "l_max", "lat-long H x W", "angular ms", "angular blocked ms",
@@ -348,14 +349,12 @@ def main(argv=None):
     print(markdown_table(ratio_cols, ratio_rows))
     result["tables"].append(table(ratio_title, ratio_cols, ratio_rows))
     if args.ratio_only:
-        if jpath:
-            write_json(jpath, result)
+        write_json(jpath, result)
         return
     if not ENVMAPS.is_dir():
         print(f"no environment maps at {ENVMAPS}; set TORCH_SH_ENVMAPS")
-        if jpath:
-            result["notes"].append(f"no environment maps at {ENVMAPS}: nothing measured")
-            write_json(jpath, result)
+        result["notes"].append(f"no environment maps at {ENVMAPS}: nothing measured")
+        write_json(jpath, result)
         return
     torch.manual_seed(0)
     t0 = time.perf_counter()
@@ -374,51 +373,65 @@ def main(argv=None):
     print(markdown_table(["map", "N", "l_max", "method", "rel. error", "median ms", "IQR ms"],
                          srows))
     trows, th_points = [], []
-    torch_harmonics_section(maps, refs, args.quick, trows, th_points)
+    th_map = torch_harmonics_section(maps, refs, args.quick, trows, th_points)
+    th_title = (f"torch-harmonics RealSHT (equiangular, float32) vs project_latlong "
+                f"(float32), {th_map}, {torch.get_num_threads()} thread(s), same run, "
+                "interleaved; rel. err: coefficient error against the float64 projection")
+    th_cols = ["l_max", "RealSHT ms", "ours ms", "ours / RealSHT", "RealSHT rel. err",
+               "ours rel. err", "|Δ| between them"]
     if trows:
-        print("\n## torch-harmonics RealSHT (equiangular, float32) vs project_latlong "
-              "(float32), grace_latlong.exr 512x1024, same run, interleaved\n")
-        print(markdown_table(["l_max", "RealSHT ms", "ours ms", "ours / RealSHT",
-                              "RealSHT rel. err", "ours rel. err", "|Δ| between them"],
-                             trows))
-    plot(points, th_points, OUT / "projection.png")
+        print(f"\n## {th_title}\n")
+        print(markdown_table(th_cols, trows))
+    mem_cols = ["H x W", "l_max", "peak RSS above the map MiB",
+                "an (H·W × K) float32 table would take MiB"]
+    mem_title = ("Peak memory of project_latlong on a random 3-channel float32 map (RSS growth "
+                 "of a child process)")
+    mem_rows = peak_memory(args.quick)
+    print(f"\n## {mem_title}\n")
+    print(markdown_table(mem_cols, mem_rows))
     print(f"total {time.perf_counter() - t0:.0f} s")
-    if jpath:
-        result["notes"] += [f"maps: {ENVMAPS}", f"total {time.perf_counter() - t0:.0f} s"]
-        result["tables"] += [
-            table("Resolution sweep (error vs float64 full resolution; Projector tables built "
-                  "outside the timing)", ["map", "layout", "H x W", "dtype", "l_max",
-                                          "rel. error", "median ms", "IQR ms"], rows),
-            table("Random samples (uniform directions, nearest-pixel values): quadrature "
-                  "(weights 4π/N) vs least squares", ["map", "N", "l_max", "method",
-                                                      "rel. error", "median ms", "IQR ms"],
-                  srows)]
-        if trows:
-            result["tables"].append(table(
-                "torch-harmonics RealSHT (equiangular, float32) vs project_latlong (float32), "
-                "grace_latlong.exr 512x1024, same run, interleaved",
-                ["l_max", "RealSHT ms", "ours ms", "ours / RealSHT", "RealSHT rel. err",
-                 "ours rel. err", "|Δ| between them"], trows))
-        result["plots"] = plot_specs(points, th_points)
-        write_json(jpath, result)
-        print(f"json: {jpath}")
+    result["notes"] += [f"maps: {ENVMAPS}", f"total {time.perf_counter() - t0:.0f} s"]
+    result["tables"] += [
+        table("Resolution sweep (error vs float64 full resolution; Projector tables built "
+              "outside the timing)", ["map", "layout", "H x W", "dtype", "l_max",
+                                      "rel. error", "median ms", "IQR ms"], rows),
+        table("Random samples (uniform directions, nearest-pixel values): quadrature "
+              "(weights 4π/N) vs least squares", ["map", "N", "l_max", "method",
+                                                  "rel. error", "median ms", "IQR ms"],
+              srows)]
+    if trows:
+        result["tables"].append(table(th_title, th_cols, trows, readme=True))
+    result["tables"].append(table(mem_title, mem_cols, mem_rows, readme=True))
+    result["plots"] = plot_specs(points, th_points)
+    result["data"] = {"points": [{"map": m, "layout": lay, "rows": h, "dtype": str(dt)[6:],
+                                  "l_max": L, "error": e, "ms": t}
+                                 for m, lay, h, dt, L, e, t in points],
+                      "torch_harmonics": [{"l_max": L, "error": e, "ms": t}
+                                          for L, e, t in th_points]}
+    write_json(jpath, result)
+    print(f"json: {jpath}")
+    from torch_sh.report import figure
+
+    print(f"plot: {figure(jpath.parent, 'projection', jpath.with_suffix('.png'))}")
 
 
 def plot_specs(points, th_points) -> list:
     """The error-vs-time plots as JSON specs (``_timing.write_json``): per layout, one
-    curve per l_max and dtype over the resolutions of its first map."""
+    curve per l_max (a colour each) and dtype (float32 solid, float64 dotted) over the
+    resolutions of its first map."""
     specs = []
     for layout in ("latlong", "angular"):
         names = sorted({p[0] for p in points if p[1] == layout})
         if not names:
             continue
         series = []
-        for L in L_ALL:
+        for L, color in zip(L_ALL, ("C0", "C1", "C2", "C3")):
             for dtype, style in ((torch.float32, "o-"), (torch.float64, "o:")):
                 q = sorted((p for p in points if p[0] == names[0] and p[4] == L
                             and p[3] == dtype), key=lambda p: p[2])
                 if q:
                     series.append({"label": f"l_max={L} {str(dtype)[6:]}", "style": style,
+                                   "color": color,
                                    "x": [p[6] for p in q], "y": [max(p[5], 1e-17) for p in q],
                                    "point_labels": [str(p[2]) for p in q]})
         if layout == "latlong" and th_points:

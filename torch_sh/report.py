@@ -13,7 +13,11 @@ JSON, so that none is transcribed by hand.
 
     python -m torch_sh.report RESULTS [--out RESULTS/../index.html]
     python -m torch_sh.report RESULTS --readme
-    python -m torch_sh.report RESULTS --gallery-figure docs/gallery.png [--map NAME]
+    python -m torch_sh.report RESULTS --figure NAME PNG [--map NAME]
+
+``--figure`` (:func:`figure`) draws the README's figures from the same JSON:
+``gallery`` (``--gallery-figure PNG`` is the same), ``glossy_rings``, and the ``plots``
+of any other result, e.g. ``projection``.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import sys
 from pathlib import Path
 
 __all__ = ["SCHEMA", "load_results", "build_report", "render_html", "readme_tables",
-           "gallery_figure", "main"]
+           "figure", "gallery_figure", "glossy_rings_figure", "plots_figure", "main"]
 
 SCHEMA = "torch_sh.bench/1"
 _OPEN_ROWS = 30   # longer tables start folded (but a section's first)
@@ -130,24 +134,29 @@ def _table_html(t: dict, opened: bool) -> str:
             f"<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div></details>")
 
 
-def _plot_png(p: dict) -> str | None:
-    """A plot spec drawn by matplotlib as a base64 PNG data URI (None without matplotlib)."""
-    try:
-        import matplotlib
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend (ImportError without matplotlib)."""
+    import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        import matplotlib.ticker
-    except ImportError:
-        return None
-    fig, ax = plt.subplots(figsize=(5.2, 3.5))
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _draw_plot(ax, p: dict) -> None:
+    """A plot spec (``_timing.write_json``'s ``plots``; a series may also name its
+    matplotlib ``color``) drawn on a matplotlib axis."""
+    import matplotlib.ticker
+
     for s in p.get("series", []):
         pts = [(x, y) for x, y in zip(s.get("x", []), s.get("y", []))
                if x is not None and y is not None]
         if not pts:
             continue
         xs, ys = zip(*pts)
-        ax.plot(xs, ys, s.get("style", "o-"), ms=4, lw=1.2, label=s.get("label"))
+        ax.plot(xs, ys, s.get("style", "o-"), ms=4, lw=1.2, label=s.get("label"),
+                **({"color": s["color"]} if s.get("color") else {}))
         labels = s.get("point_labels") or []
         for (x, y), lab in zip(pts, labels):
             ax.annotate(str(lab), (x, y), fontsize=5.5, xytext=(2, 2),
@@ -172,11 +181,25 @@ def _plot_png(p: dict) -> str | None:
     ax.grid(True, which="major", lw=0.3, alpha=0.5)
     if sum(bool(s.get("label")) for s in p.get("series", [])) > 1:
         ax.legend(fontsize=6.5, frameon=False)
-    fig.tight_layout()
+
+
+def _png_uri(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
+    _pyplot().close(fig)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _plot_png(p: dict) -> str | None:
+    """A plot spec drawn by matplotlib as a base64 PNG data URI (None without matplotlib)."""
+    try:
+        plt = _pyplot()
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(5.2, 3.5))
+    _draw_plot(ax, p)
+    fig.tight_layout()
+    return _png_uri(fig)
 
 
 def _gallery_html(g: dict, folder: Path) -> str:
@@ -259,6 +282,17 @@ def _section_html(r: dict, plots: bool) -> str:
     figs = [f'<figure class="fig">{_img(folder / f["file"], f.get("title", ""), "figure")}'
             f'<figcaption>{_esc(f.get("caption") or f.get("title", ""))}</figcaption></figure>'
             for f in r.get("figures", [])]
+    if plots and name in FIGURES and name != "gallery":  # the gallery has its own cards
+        buf = io.BytesIO()
+        try:
+            FIGURES[name](folder, buf)
+            figs.append(f'<figure class="fig"><img class="figure" src="data:image/png;base64,'
+                        f'{base64.b64encode(buf.getvalue()).decode("ascii")}" '
+                        f'alt="{_esc(name)}"></figure>')
+        except ImportError:
+            figs.append('<p class="note">matplotlib is not installed: figure omitted.</p>')
+        except (OSError, ValueError, KeyError) as e:
+            figs.append(f'<p class="bad">figure: {_esc(e)}</p>')
     if r.get("plots"):
         if plots:
             for p in r["plots"]:
@@ -411,14 +445,11 @@ def gallery_figure(folder, out, map_name: str | None = None) -> Path:
     material the reference and every method, each over its error heatmap, titled with
     its mean error and time per 1080p frame; the planner's pick framed in gold. Needs
     matplotlib. ``map_name``: default the first map."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    plt = _pyplot()
     import matplotlib.image as mpimg
-    import matplotlib.pyplot as plt
 
     folder = Path(folder)
-    g = json.loads((folder / "gallery.json").read_text(encoding="utf-8"))["gallery"]
+    g = _result(folder, "gallery")["gallery"]
     maps = list(dict.fromkeys(r["map"] for r in g["rows"]))
     name = maps[0] if map_name is None else map_name
     if name not in maps:
@@ -454,11 +485,91 @@ def gallery_figure(folder, out, map_name: str | None = None) -> Path:
                  f"heatmaps: per-pixel relative error, log {_pct(lo)} (black) … {_pct(hi)} "
                  "(yellow); mean error · time per 1080p frame", fontsize=7.5)
     fig.tight_layout(rect=(0, 0, 1, 0.97), h_pad=0.3, w_pad=0.2)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    return _save(fig, out, 110)
+
+
+def _result(folder, name: str) -> dict:
+    """``NAME.json`` of ``folder`` (FileNotFoundError naming the results there; ValueError
+    if it is not a ``torch_sh.bench/1`` result)."""
+    p = Path(folder) / f"{name}.json"
+    if not p.is_file():
+        have = sorted(q.stem for q in Path(folder).glob("*.json"))
+        raise FileNotFoundError(f"no result {p.name} in {folder}; it has {have}")
+    data = json.loads(p.read_text(encoding="utf-8"))
+    if not isinstance(data, dict) or data.get("schema") != SCHEMA:
+        raise ValueError(f"{p}: not a {SCHEMA} result")
+    return data
+
+
+def _save(fig, out, dpi: int):
+    """Save a figure as PNG to a path (parents created; returned as a Path) or a binary
+    file object (returned as is), and close it."""
+    if isinstance(out, (str, Path)):
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, format="png", dpi=dpi)
+    _pyplot().close(fig)
     return out
+
+
+def plots_figure(folder, name: str, out) -> Path:
+    """The ``plots`` of ``NAME.json`` in ``folder`` side by side in one PNG, each drawn as
+    the report page draws it (e.g. ``docs/projection.png``). Needs matplotlib."""
+    plots = _result(folder, name).get("plots") or []
+    if not plots:
+        raise ValueError(f"{name}.json in {folder} has no plots to draw")
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(plots), figsize=(6 * len(plots), 4.5), squeeze=False)
+    for ax, p in zip(axes[0], plots):
+        _draw_plot(ax, p)
+    fig.tight_layout()
+    return _save(fig, out, 120)
+
+
+def glossy_rings_figure(folder, out) -> Path:
+    """The pictures of ``glossy_rings.json`` (``benchmarks/glossy_rings.py``) side by side
+    in one PNG: each linear ``(H, W, 3)`` ``.npy`` image of ``data["panels"]``
+    tonemapped at the shared ``data["exposure"]`` (Reinhard, sRGB, as ``io.write_png``),
+    titled with its label, its share of negative pixels (before any clamp), its mean
+    relative error against the reference and its time per 1080p frame. Needs matplotlib."""
+    import numpy as np
+    import torch
+
+    from .io import tonemap
+
+    d = _result(folder, "glossy_rings")["data"]
+    panels = d["panels"]
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels), 3.05), squeeze=False)
+    for ax, pnl in zip(axes[0], panels):
+        img = torch.from_numpy(np.load(Path(folder) / pnl["image"])).permute(2, 0, 1)
+        ax.imshow(tonemap(img.float(), d["exposure"]).permute(1, 2, 0).numpy(),
+                  interpolation="nearest")
+        ax.axis("off")
+        stats = [f"{_pct(pnl['negative_share'])} of pixels < 0"]
+        if pnl.get("mean_error") is not None:
+            stats.append(f"error {_pct(pnl['mean_error'])}")
+        stats.append(_ms(pnl.get("ms_per_frame")) + " / 1080p")
+        ax.set_title(f"{pnl['label']}\n" + " · ".join(stats), fontsize=7.5)
+    fig.suptitle(f"{d['brdf']} sphere under {d['map']}: mean relative error against the "
+                 "right-hand reference", fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 0.95), w_pad=0.4)
+    return _save(fig, out, 120)
+
+
+#: Results with a figure of their own (else a figure is the result's ``plots``).
+FIGURES = {"gallery": gallery_figure, "glossy_rings": glossy_rings_figure}
+
+
+def figure(folder, name: str, out, **options) -> Path:
+    """The figure of result ``name`` (``NAME.json`` in ``folder``) as a PNG at ``out``: the
+    gallery sheet (``options``: ``map_name``), the glossy-rings pictures, or else the
+    result's ``plots`` side by side (:func:`plots_figure`). Needs matplotlib."""
+    if name in FIGURES:
+        return FIGURES[name](folder, out, **options)
+    if options:
+        raise ValueError(f"options {sorted(options)} are for the gallery figure, not {name!r}")
+    return plots_figure(folder, name, out)
 
 
 def main(argv=None) -> int:
@@ -471,14 +582,24 @@ def main(argv=None) -> int:
     ap.add_argument("--readme", action="store_true",
                     help="print the README's tables (Markdown) from the JSON instead")
     ap.add_argument("--no-plots", action="store_true", help="tables only")
+    ap.add_argument("--figure", nargs=2, default=None, metavar=("NAME", "PNG"),
+                    help="write the figure of result NAME (NAME.json) to PNG instead: "
+                    "'gallery' (one map's sheet), 'glossy_rings' (its pictures) or any "
+                    "result with plots, e.g. 'projection'")
     ap.add_argument("--gallery-figure", default=None, metavar="PNG",
-                    help="write a sheet of one map's gallery rows (gallery.json) to PNG instead")
-    ap.add_argument("--map", default=None, help="the map of --gallery-figure (default: the "
+                    help="the same as --figure gallery PNG")
+    ap.add_argument("--map", default=None, help="the map of the gallery figure (default: the "
                     "gallery's first)")
     args = ap.parse_args(argv)
+    if args.figure and args.gallery_figure:
+        ap.error("give --figure or --gallery-figure, not both")
+    fig = ("gallery", args.gallery_figure) if args.gallery_figure else args.figure
+    if args.map is not None and (fig is None or fig[0] != "gallery"):
+        ap.error("--map goes with --figure gallery PNG (or --gallery-figure PNG)")
     try:
-        if args.gallery_figure:
-            print(gallery_figure(args.results, args.gallery_figure, args.map))
+        if fig:
+            options = {"map_name": args.map} if fig[0] == "gallery" else {}
+            print(figure(args.results, fig[0], fig[1], **options))
         elif args.readme:
             sys.stdout.write(readme_tables(args.results))
         else:
