@@ -15,8 +15,9 @@ Run ``python benchmarks/projection.py`` (≈ 3 minutes on 2 cores) or with ``--q
 Prints markdown tables and writes them, the error-vs-time plots (one curve per l_max and
 dtype over the resolutions of each layout's first map) and the measured points as JSON
 (``--json``, else ``$TORCH_SH_BENCH_JSON/projection.json``, else
-``benchmarks/out/projection.json``); the plot PNG beside it is drawn from that JSON by
-``python -m torch_sh.report FOLDER --figure projection PNG``, as ``docs/projection.png`` is.
+``benchmarks/out/projection.json``); ``benchmarks/out/projection.png`` is drawn from that
+JSON by ``python -m torch_sh.report FOLDER --figure projection PNG``, as
+``docs/projection.png`` is.
 Timings: medians (and IQR) over repeats; ratios measured side by side.
 """
 
@@ -271,13 +272,13 @@ def torch_harmonics_section(maps, refs, quick, rows, th_points):
 def peak_memory(quick: bool, L: int = 16) -> list:
     """``[H x W, l_max, peak RSS growth MiB, what an (H·W × K) float32 table would take
     MiB]`` of ``project_latlong`` on a random ``(3, H, W)`` float32 map in a child process:
-    its peak resident size less the resident size just before the call (the tables of a
-    small map built first, so that start-up is not counted; Linux)."""
+    its peak resident size less the resident size just before the call (a map of half the
+    rows projected first, so that start-up and extension loading are not counted; Linux)."""
     H = 1024 if quick else 2048
     code = ("import os, resource, torch\n"
             "from torch_sh.projection import project_latlong\n"
             f"env = torch.rand(3, {H}, {2 * H})\n"
-            f"project_latlong(env[:, :64, :128].contiguous(), {L})\n"
+            f"project_latlong(env[:, :{H // 2}, :{H}].contiguous(), {L})\n"
             "now = int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')\n"
             f"c = project_latlong(env, {L})\n"
             "assert torch.isfinite(c).all()\n"
@@ -332,7 +333,7 @@ def main(argv=None):
                     help="only the angular vs lat-long ratio table")
     ap.add_argument("--json", default=None, help="the JSON to write (default: "
                     "$TORCH_SH_BENCH_JSON/projection.json when that is set, else "
-                    "benchmarks/out/projection.json); the plot PNG goes beside it")
+                    "benchmarks/out/projection.json)")
     args = ap.parse_args(argv)
     jpath = json_path(__file__, args.json) or OUT / "projection.json"
     result = {"name": "projection", "title": __doc__.splitlines()[0],
@@ -412,7 +413,7 @@ def main(argv=None):
     print(f"json: {jpath}")
     from torch_sh.report import figure
 
-    print(f"plot: {figure(jpath.parent, 'projection', jpath.with_suffix('.png'))}")
+    print(f"plot: {figure(jpath.parent, 'projection', OUT / 'projection.png')}")
 
 
 def plot_specs(points, th_points) -> list:

@@ -91,6 +91,8 @@ def _pct(v) -> str:
 def _ms(v) -> str:
     if v is None or not math.isfinite(v):
         return "—"
+    if v >= 3.6e6:
+        return f"{v / 3.6e6:.3g} h"
     if v >= 1000:
         return f"{v / 1000:.3g} s"
     return f"{v:.3g} ms"
