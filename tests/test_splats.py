@@ -554,3 +554,14 @@ def test_degree_zero_file_round_trips(tmp_path):
     write_ply(tmp_path / "a.ply", s)
     back = read_ply(tmp_path / "a.ply")
     assert back.degree == 0 and torch.equal(back.means, s.means)
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_float32_overflow_on_rounding_is_reported(grad):
+    """A float64 result beyond float32's range rounds to inf: reported, chunked or not."""
+    means = torch.tensor([[1.0, 2.0, 3.0], [3e38, 0.0, 0.0]]).requires_grad_(grad)
+    s = Splats(means=means, features_dc=torch.zeros(2, 3), features_rest=torch.zeros(2, 0))
+    with torch.enable_grad(), pytest.raises(
+            ValueError, match=r"Splats.means has values that overflow when transformed in 1 "
+                              r"Gaussian\(s\) of this batch, first at index 1: \[3\.0000"):
+        transform(s, scale=2.0)

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import _fused
 from ._checks import check_float_tensor, check_real
 from .conventions import condon_shortley_sign, from_3dgs, gs_degree
 from .rotation import nearest_rotation, rotation_matrices
@@ -315,17 +316,20 @@ def _atomic_write(path: Path, ply) -> Path:
 class _Map:
     """One role's affine map ``x ↦ M x + b`` on rows of ``groups × k`` values (each group of
     ``k`` mapped alike), ``M`` block diagonal (``blocks``: ``(start, (r, r))`` float64 blocks
-    covering ``0 … k−1``), ``b`` a ``(k,)`` float64 shift or None. Arithmetic in the compute
-    dtype, one rounding to the input's dtype.
+    covering ``0 … k−1`` in order), ``b`` a ``(k,)`` float64 shift or None. Arithmetic in the
+    compute dtype, one rounding to the input's dtype.
 
-    The chunked path works batch last, as ``(k, groups, n)`` views: each block is one
-    ``(r, r) @ (r, groups·n)`` product, the shape BLAS does well on, on a chunk copied (and
-    cast) into contiguous scratch; a one-group map already in the compute dtype reads the
-    input and writes the output directly.
+    Without autograd, :meth:`apply` takes the fused kernel (``csrc/splats.cpp``: each row read
+    once, float64 in registers, one rounding, any strides, in place allowed) for CPU
+    float32/float64 data in float64, else :meth:`chunked`, which works batch last, as
+    ``(k, groups, n)`` views: each block is one ``(r, r) @ (r, groups·n)`` product, the shape
+    BLAS does well on, on a chunk copied (and cast) into contiguous scratch; a one-group map
+    already in the compute dtype reads the input and writes the output directly.
     """
 
     def __init__(self, k: int, blocks, shift: Tensor | None = None, groups: int = 1):
         self.k, self.blocks, self.shift, self.groups = k, blocks, shift, groups
+        self._packed = None
 
     def dense(self, device, dtype=torch.float64) -> Tensor:
         M = torch.zeros(self.k, self.k, dtype=dtype, device=device)
@@ -340,10 +344,39 @@ class _Map:
             y = y + self.shift.to(x.device, cdt)
         return y.reshape(x.shape).to(x.dtype)
 
+    def apply(self, x: Tensor, out: Tensor, chunk: int, label: str, offset: int = 0,
+              cdt=torch.float64) -> None:
+        """``out[:] = self(x)`` without autograd (``out`` may be ``x``); ValueError naming the
+        first non-finite result (after rounding), counted in its chunk of ``chunk`` rows as
+        :meth:`chunked` does. In place, a non-finite result raises :class:`_Overwritten`
+        instead (the input is gone: the caller redoes the work eagerly for the message)."""
+        bad = self.fused(x, out) if cdt == torch.float64 else None
+        if bad is None:
+            return self.chunked(x, out, chunk, label, offset, cdt)
+        if bad >= 0:
+            if out.data_ptr() == x.data_ptr():
+                raise _Overwritten(label)
+            i0 = bad // chunk * chunk
+            _report_nonfinite(label, x[i0:i0 + chunk], out[i0:i0 + chunk], offset + i0)
+
+    def fused(self, x: Tensor, out: Tensor) -> int | None:
+        """``out[:] = self(x)`` by the fused kernel: the first row with a non-finite result,
+        or −1; None (nothing done) where the kernel does not serve ``x``."""
+        if not (x.ndim == 2 and out.dtype == x.dtype and out.device == x.device
+                and _fused.usable(x, "splats")):
+            return None
+        if self._packed is None:
+            shift = None if self.shift is None else self.shift.to("cpu", torch.float64)
+            self._packed = (self.dense("cpu").contiguous(),
+                            None if shift is None else shift.contiguous(),
+                            [B.shape[0] for _, B in self.blocks])
+        M, shift, sizes = self._packed
+        return _fused.ops("splats").affine(x, M, shift, sizes, self.groups, out)
+
     def chunked(self, x: Tensor, out: Tensor, chunk: int, label: str, offset: int = 0,
                 cdt=torch.float64) -> None:
         """``out[:] = self(x)`` chunk by chunk (no autograd; ``out`` may be ``x``); ValueError
-        for non-finite results."""
+        for non-finite results (after rounding to ``out``'s dtype)."""
         g, k, dev = self.groups, self.k, x.device
         blocks = [(i, B.to(dev, cdt)) for i, B in self.blocks]
         shift = None if self.shift is None else self.shift.to(dev, cdt)[:, None]
@@ -369,10 +402,15 @@ class _Map:
                     torch.mm(M, a, out=b)
                 else:                                   # M a + b, b broadcast over the chunk
                     torch.addmm(shift[i:i + r], M, a, out=b)
-            if not bool(torch.isfinite(dst.sum())) and not bool(torch.isfinite(dst).all()):
-                _report_nonfinite(label, x[i0:i0 + n], dst.permute(2, 1, 0), offset + i0)
+            res = dst if out.dtype == cdt else dst.to(out.dtype)   # what will be stored
+            if not bool(torch.isfinite(res.sum())) and not bool(torch.isfinite(res).all()):
+                _report_nonfinite(label, x[i0:i0 + n], res.permute(2, 1, 0), offset + i0)
             if not direct:
-                oc.copy_(B)
+                oc.copy_(res)
+
+
+class _Overwritten(Exception):
+    """An in-place fused map met a non-finite result (its input is overwritten)."""
 
 
 class _Similarity:
@@ -513,7 +551,7 @@ def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int | None =
         else:
             y = torch.empty_like(x)
             with torch.no_grad():
-                m.chunked(x, y, rows, label, cdt=cdt)
+                m.apply(x, y, rows, label, cdt=cdt)
         changes[role] = y
     return dataclasses.replace(splats, **changes)
 
@@ -540,9 +578,6 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
         >>> out.means, out.log_scales
         (tensor([[2., 4., 6.]]), tensor([[0.6931, 0.6931, 0.6931]]))
     """
-    from plyfile import PlyData
-    from tqdm import tqdm
-
     src, dst = Path(src), Path(dst)
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file")
@@ -551,6 +586,19 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
     if not dst.parent.is_dir():
         raise FileNotFoundError(f"{dst.parent}: no such folder for the output")
     op = _Similarity(R, t, scale)
+    try:
+        ply = _transform_table(src, op, chunk, progress, fused=True)
+    except _Overwritten:         # a non-finite result in place: redo it eagerly, which
+        ply = _transform_table(src, op, chunk, progress, fused=False)   # names it
+    return _atomic_write(dst, ply)
+
+
+def _transform_table(src: Path, op: _Similarity, chunk: int, progress, fused: bool):
+    """The PlyData of ``src`` with its vertex table transformed in place, chunk by chunk
+    (``fused``: the fused kernel where it serves, else the eager :meth:`_Map.chunked`)."""
+    from plyfile import PlyData
+    from tqdm import tqdm
+
     ply = PlyData.read(str(src), mmap="c")            # private pages: src is never written
     v = _vertex(ply)
     layout = _layout(v)
@@ -570,10 +618,13 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
                 x = torch.from_numpy(cols)
                 label = f"{src.name}: {role} ({fields[0]} … {fields[-1]})"
                 if role in maps:
-                    maps[role].chunked(x, x, len(x), label, i0)     # in place, one chunk
+                    if fused:                                       # in place, one chunk
+                        maps[role].apply(x, x, len(x), label, i0)
+                    else:
+                        maps[role].chunked(x, x, len(x), label, i0)
                     if not np.shares_memory(cols, block):
                         _put(block, fields, cols)
                 elif not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
                     _report_nonfinite(label, x, x, i0)
             bar.update(len(block))
-    return _atomic_write(dst, ply)
+    return ply
