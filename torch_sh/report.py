@@ -542,7 +542,7 @@ def glossy_rings_figure(folder, out) -> Path:
     d = _result(folder, "glossy_rings")["data"]
     panels = d["panels"]
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels), 3.05), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.1 * len(panels), 3.4), squeeze=False)
     for ax, pnl in zip(axes[0], panels):
         img = torch.from_numpy(np.load(Path(folder) / pnl["image"])).permute(2, 0, 1)
         ax.imshow(tonemap(img.float(), d["exposure"]).permute(1, 2, 0).numpy(),
