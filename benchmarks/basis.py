@@ -1,22 +1,23 @@
 """How fast is the SH basis, and what does float32 cost in accuracy?
 
 ns per point for N random directions at l_max ∈ {2, 4, 8, 16, 32}, float32, forward and
-forward+backward, torch_sh next to sphericart-torch and e3nn (l ≤ 12) measured in the same
-run, with the memory floor (allocating and writing an output of the same size) and the
-max float32 error of each library against torch_sh's float64 values (checked against the
-NumPy oracle in the tests). torch_sh runs its fused C++ kernel where it is built
-(torch_sh/_fused.py) and its eager path as "torch_sh eager" (TORCH_SH_NO_EXT=1); the
-profiler's op count per call is printed for both.
+forward+backward (``y.sum().backward()``), torch_sh next to sphericart-torch and e3nn
+(l ≤ 12), all interleaved round-robin in one run (``_timing.interleaved``, medians of
+--repeats), with the memory floor (allocating and writing an output of the same size) and
+the max float32 error of each library against torch_sh's float64 values (checked against
+the NumPy oracle in the tests). torch_sh runs its fused C++ kernel where it is built
+(torch_sh/_fused.py) and its eager path as "eager" (TORCH_SH_NO_EXT=1); the profiler's op
+count per call is given for both, and the extension's first-build time.
 
 ``--contended`` asks issue 13's question: how much slower does each library get while one,
-then two, CPU-bound processes compete for the cores? Each is timed against its own quiet
-time (medians of --repeats interleaved runs, wall clock), and torch_sh against sphericart:
-forward with a fresh output, with ``out=``, and forward+backward (``y.sum().backward()``).
-The busy processes are bounded (they exit by themselves after --busy-timeout seconds)
-and killed when a condition ends.
+then two, CPU-bound processes compete for the cores (``_timing.contended``)? Each is timed
+against its own quiet time, and torch_sh against sphericart in the same condition. The busy
+processes are bounded (they exit by themselves after --busy-timeout seconds) and killed
+when a condition ends. Issue 13's targets are printed as ratios from this one run, next to
+the target, met or missed (the contention rows only with --contended).
 
-    python benchmarks/basis.py [--n 1000000] [--repeats 5] [--quick] [--threads T]
-    python benchmarks/basis.py --contended [--repeats 9] [--threads 2]
+    python benchmarks/basis.py [--n 1000000] [--repeats 9] [--quick] [--threads T]
+                               [--contended] [--json PATH]
 """
 
 from __future__ import annotations
@@ -26,15 +27,20 @@ import contextlib
 import gc
 import math
 import os
-import time
 
 import torch
-from _timing import interleaved, markdown_table, measure, op_count, start_busy
+from _timing import contended, json_path, markdown_table, op_count, run_info, table, write_json
 
 from torch_sh import _fused, sh_basis
 from torch_sh.conventions import dirs_to_e3nn
 
 LMAXES = [2, 4, 8, 16, 32]
+#: issue 13's targets: (key, what, target ratio); the key names a row of ``ratios``
+TARGETS = [("fwd", "fwd, fresh output / sphericart", 1.5),
+           ("out", "fwd with out= / sphericart", 1.0),
+           ("fb", "fwd+bwd / sphericart", 0.5),
+           ("busy1", "fwd, 1 busy process / its quiet time", 1.5),
+           ("busy2", "fwd, 2 busy processes / its quiet time", 2.0)]
 
 
 @contextlib.contextmanager
@@ -51,26 +57,19 @@ def eager_path():
             os.environ["TORCH_SH_NO_EXT"] = old
 
 
-def print_op_counts(lmaxes, n: int):
-    rows = []
-    d = torch.nn.functional.normalize(torch.randn(n, 3), dim=-1)
-    for L in lmaxes:
-        fused = op_count(lambda: sh_basis(d, L)) if _fused.available() else float("nan")
-        with eager_path():
-            eager = op_count(lambda: sh_basis(d, L))
-        rows.append([L, n, eager, fused])
-    print(markdown_table(["l_max", "N", "ops per call, eager", "ops per call, fused"], rows))
+def eager(x, L):
+    with eager_path():
+        return sh_basis(x, L)
 
 
-def peers(L: int):
+def peers(L: int) -> dict:
     """Callables ``dirs (N, 3) → (N, K)`` in torch_sh's convention, per available peer."""
     out = {}
     try:
         import sphericart.torch as sct
 
-        sc = sct.SphericalHarmonics(L)  # orthonormal real SH, same (l, m) order; xyz as given
-        # Its real SH may differ from ours by a sign per (l, m); max_error aligns signs.
-        out["sphericart"] = sc
+        # orthonormal real SH, same (l, m) order, xyz as given; signs may differ per (l, m)
+        out["sphericart"] = sct.SphericalHarmonics(L)
     except ImportError as e:  # pragma: no cover - bench extra
         print("sphericart-torch unavailable:", e)
     if L <= 12:
@@ -85,21 +84,19 @@ def peers(L: int):
     return out
 
 
-def max_error(fn, d32: torch.Tensor, ref: torch.Tensor) -> float:
-    """Max |f32 − f64| over a subset, up to a per-column sign (peers may use CS phase)."""
-    with torch.no_grad():
-        y = fn(d32).double()
-    sign = torch.sign((y * ref).sum(0))
-    sign[sign == 0] = 1
-    return (y * sign - ref).abs().max().item()
+def sizes(L: int, n: int) -> tuple[int, int, int]:
+    """Points per call: forward (outputs ≤ 400 MB), forward+backward, and the slow
+    libraries (eager torch_sh, e3nn: thousands of ops per call)."""
+    K = (L + 1) ** 2
+    nf, nfb = min(n, 100_000_000 // K), min(n // 4, 25_000_000 // K)
+    return nf, nfb, max(2_000, nf // 50)
 
 
 def workloads(L: int, n: int) -> dict:
-    """name → (callable, points per call): forward (fresh output, and out= for torch_sh)
-    and forward+backward, per library; smaller N where a library is slow (per point)."""
+    """name → (callable, points per call): the floor (fresh output, allocated and written),
+    forward (fresh output; out= for torch_sh) and forward+backward, per library."""
     K = (L + 1) ** 2
-    nf, nfb = min(n, 50_000_000 // K), min(250_000, 25_000_000 // K)
-    ne = max(2_000, nf // 50)  # eager torch_sh and e3nn: thousands of ops per call
+    nf, nfb, ne = sizes(L, n)
     d, dfb, de = (torch.nn.functional.normalize(torch.randn(m, 3), dim=-1) for m in (nf, nfb, ne))
     buf = torch.empty(nf, K)
 
@@ -115,16 +112,13 @@ def workloads(L: int, n: int) -> dict:
             fn(xg).sum().backward()
         return run
 
-    def eager(x):
-        with eager_path():
-            return sh_basis(x, L)
-
-    ts = (lambda x: sh_basis(x, L)) if _fused.available() else eager
-    out = {"torch_sh fwd": (fwd(ts, d), nf),
+    ts = (lambda x: sh_basis(x, L)) if _fused.available() else (lambda x: eager(x, L))
+    out = {"floor": (lambda: torch.empty(nf, K).fill_(1.0), nf),
+           "torch_sh fwd": (fwd(ts, d), nf),
            "torch_sh fwd out=": (fwd(lambda x: sh_basis(x, L, out=buf), d), nf),
+           "eager fwd": (fwd(lambda x: eager(x, L), de), ne),
            "torch_sh fwd+bwd": (fwd_bwd(ts, dfb), nfb),
-           "torch_sh eager fwd": (fwd(eager, de), ne),
-           "torch_sh eager fwd+bwd": (fwd_bwd(eager, de), ne)}
+           "eager fwd+bwd": (fwd_bwd(lambda x: eager(x, L), de), ne)}
     for name, fn in peers(L).items():
         x, xfb = (d, dfb) if name == "sphericart" else (de, de)
         out[f"{name} fwd"] = (fwd(fn, x), x.shape[0])
@@ -132,136 +126,194 @@ def workloads(L: int, n: int) -> dict:
     return out
 
 
-def contended(args):
-    conditions = [0, 1, 2]
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads "
-          f"(OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}), float32, "
-          f"{os.cpu_count()} CPUs, medians of {args.repeats} interleaved runs (wall clock); "
-          f"load average at start {os.getloadavg()}")
-    print(f"fused kernel: {_fused.info() if _fused.available() else 'unavailable (eager)'}")
+def max_error(fn, d32: torch.Tensor, ref: torch.Tensor) -> float:
+    """Max |f32 − f64| over a subset, up to a per-column sign (peers may use CS phase)."""
+    with torch.no_grad():
+        y = fn(d32).double()
+    sign = torch.sign((y * ref).sum(0))
+    sign[sign == 0] = 1
+    return (y * sign - ref).abs().max().item()
+
+
+def errors(L: int) -> dict:
+    """float32 max error per library, relative to the band's scale √((2l+1)/4π)."""
+    sub = torch.nn.functional.normalize(torch.randn(20_000, 3), dim=-1)
+    ref = sh_basis(sub.double(), L)
+    libs = {"torch_sh": lambda x: sh_basis(x, L), "eager": lambda x: eager(x, L), **peers(L)}
+    scale = math.sqrt((2 * L + 1) / (4 * math.pi))
+    return {name: max_error(fn, sub, ref) / scale for name, fn in libs.items()}
+
+
+def op_counts(lmaxes, n: int) -> list:
+    """[l_max, N, eager ops, fused ops] per call of the forward (profiler events)."""
+    rows = []
+    for L in lmaxes:
+        N = sizes(L, n)[0]
+        d = torch.nn.functional.normalize(torch.randn(N, 3), dim=-1)
+        fused = op_count(lambda: sh_basis(d, L)) if _fused.available() else float("nan")
+        rows.append([L, N, op_count(lambda: eager(d, L)), fused])
+        gc.collect()
+    return rows
+
+
+def fmt_err(v: float):
+    return v if math.isfinite(v) else "NaN"
+
+
+def verdict(vals: dict, target: float) -> str:
+    """"met" if every measured ratio is ≤ the target, else where it is missed."""
+    missed = [str(L) for L, v in vals.items() if not v <= target]
+    return "met" if not missed else "missed at l_max " + ", ".join(missed)
+
+
+def run(args, result: dict) -> None:
+    """The benchmark; its tables and notes are also collected into ``result``."""
+    conditions = (0, 1, 2) if args.contended else (0,)
     lmaxes = args.lmax or LMAXES
-    print_op_counts(lmaxes, 100_000)
-    print()
-    per_pt = {}  # (L, k, name) → ns per point
+    load0 = os.getloadavg()
+    head = (f"torch {torch.__version__}, {torch.get_num_threads()} threads (OMP_NUM_THREADS="
+            f"{os.environ.get('OMP_NUM_THREADS')}), float32, {os.cpu_count()} CPUs, medians of "
+            f"{args.repeats} interleaved runs (wall clock); load average at start "
+            f"{load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
+    print(head, flush=True)
+    info = _fused.info() if _fused.available() else {}
+    build = info.get("build_seconds", float("nan"))
+    print(f"fused kernel: {info or 'unavailable (eager)'}")
+    result["notes"] += [head, f"fused kernel: {'built' if info else 'unavailable'}; its first "
+                        f"build took {build:.0f} s (cached by source hash, then loaded in "
+                        f"{info.get('load_seconds', float('nan')) * 1e3:.1f} ms)"]
+    result["data"]["build_seconds"] = build
+
+    ops = op_counts(lmaxes, args.n)
+    t_ops = table("sh_basis forward: torch ops per call (profiler events)",
+                  ["l_max", "N", "eager", "fused"], ops)
+    print(markdown_table(t_ops["columns"], ops), flush=True)
+
+    per_pt, errs = {}, {}  # (L, k, name) → ns per point; L → {lib: error}
     for L in lmaxes:
         fns = workloads(L, args.n)
+        med = contended({name: f for name, (f, _) in fns.items()}, args.repeats, conditions,
+                        args.busy_timeout)
+        for (k, name), t in med.items():
+            per_pt[L, k, name] = t * 1e9 / fns[name][1]
         for k in conditions:
-            procs = start_busy(k, args.busy_timeout)
-            try:
-                time.sleep(0.5 if k else 0.0)
-                med = interleaved({name: f for name, (f, _) in fns.items()}, args.repeats)
-            finally:
-                for p in procs:
-                    p.kill()
-                for p in procs:
-                    p.wait()
-            for name, (_, m) in fns.items():
-                per_pt[L, k, name] = med[name] * 1e9 / m
             print(f"l_max={L:2d}, {k} busy: " + ", ".join(
                 f"{name} {per_pt[L, k, name]:.1f}" for name in fns) + " ns/pt", flush=True)
+        del fns
         gc.collect()
-    names = list(dict.fromkeys(key[2] for key in per_pt))  # in workload order
-    print()
-    print("ns per point (quiet | 1 busy | 2 busy)")
-    rows = [[L, name] + [per_pt[L, k, name] for k in conditions]
-            for L in lmaxes for name in names if (L, 0, name) in per_pt]
-    print(markdown_table(["l_max", "workload", "quiet", "1 busy", "2 busy"], rows))
-    print()
-    print("slowdown vs the library's own quiet time")
-    rows = [[L, name] + [per_pt[L, k, name] / per_pt[L, 0, name] for k in conditions[1:]]
-            for L in lmaxes for name in names if (L, 0, name) in per_pt]
-    print(markdown_table(["l_max", "workload", "1 busy", "2 busy"], rows))
-    if any(key[2] == "sphericart fwd" for key in per_pt):
-        print()
-        print("torch_sh / sphericart (same N, same condition)")
-        rows = []
+        errs[L] = errors(L)
+    result["data"]["ns_per_point"] = [[L, k, name, v] for (L, k, name), v in per_pt.items()]
+
+    def q(L, name, k=0):
+        return per_pt.get((L, k, name), float("nan"))
+
+    cols = ["l_max", "torch_sh fwd", "with out=", "eager fwd", "sphericart fwd", "e3nn fwd",
+            "floor", "torch_sh fwd+bwd", "eager fwd+bwd", "sphericart fwd+bwd",
+            "e3nn fwd+bwd"]
+    rows = [[L] + [q(L, n) for n in ("torch_sh fwd", "torch_sh fwd out=", "eager fwd",
+                                     "sphericart fwd", "e3nn fwd", "floor", "torch_sh fwd+bwd",
+                                     "eager fwd+bwd", "sphericart fwd+bwd", "e3nn fwd+bwd")]
+            for L in lmaxes]
+    ns = {L: sizes(L, args.n) for L in lmaxes}
+    sz = "; ".join(f"l_max {L}: {a}, {b}, {c}" for L, (a, b, c) in ns.items())
+    t_ns = table(f"sh_basis, ns per point, float32, {torch.get_num_threads()} threads (fwd "
+                 "under no_grad; fwd+bwd: y.sum().backward(); floor: a fresh output allocated "
+                 "and filled; eager: TORCH_SH_NO_EXT=1)", cols, rows,
+                 note=f"points per call (fwd, fwd+bwd, eager and e3nn): {sz}", readme=True)
+    print("\nns per point\n" + markdown_table(cols, rows))
+    ecols = ["l_max", "torch_sh", "eager", "sphericart", "e3nn"]
+    erows = [[L] + [fmt_err(errs[L].get(n, float("nan"))) for n in ecols[1:]] for L in lmaxes]
+    t_err = table("sh_basis float32 max error vs torch_sh float64, relative to the band's "
+                  "scale √((2l+1)/4π) (20,000 random directions)", ecols, erows, readme=True)
+    print("\nfloat32 error\n" + markdown_table(ecols, erows))
+    result["tables"] += [t_ns, t_err, t_ops]
+
+    ratios = {"fwd": {L: q(L, "torch_sh fwd") / q(L, "sphericart fwd") for L in lmaxes},
+              "out": {L: q(L, "torch_sh fwd out=") / q(L, "sphericart fwd") for L in lmaxes},
+              "fb": {L: q(L, "torch_sh fwd+bwd") / q(L, "sphericart fwd+bwd") for L in lmaxes}}
+    if args.contended:
+        crows, srows, rrows = [], [], []
         for L in lmaxes:
+            for name in ("torch_sh fwd", "torch_sh fwd out=", "torch_sh fwd+bwd",
+                         "sphericart fwd", "sphericart fwd+bwd", "e3nn fwd", "eager fwd"):
+                if (L, 0, name) in per_pt:
+                    crows.append([L, name] + [q(L, name, k) for k in conditions])
+                    srows.append([L, name] + [q(L, name, k) / q(L, name) for k in (1, 2)])
             for ours, theirs in (("torch_sh fwd", "sphericart fwd"),
                                  ("torch_sh fwd out=", "sphericart fwd"),
                                  ("torch_sh fwd+bwd", "sphericart fwd+bwd")):
-                rows.append([L, ours] + [per_pt[L, k, ours] / per_pt[L, k, theirs]
-                                         for k in conditions])
-        print(markdown_table(["l_max", "torch_sh workload", "quiet", "1 busy", "2 busy"], rows))
-    print(f"\nload average at end {os.getloadavg()}")
+                rrows.append([L, f"{ours} / {theirs}"]
+                             + [q(L, ours, k) / q(L, theirs, k) for k in conditions])
+        for k in (1, 2):
+            ratios[f"busy{k}"] = {L: q(L, "torch_sh fwd", k) / q(L, "torch_sh fwd")
+                                  for L in lmaxes}
+            ratios[f"sph busy{k}"] = {L: q(L, "sphericart fwd", k) / q(L, "sphericart fwd")
+                                      for L in lmaxes}
+        for title, c, r in (
+                ("contended: ns per point with 0, 1, 2 busy processes",
+                 ["l_max", "workload", "quiet", "1 busy", "2 busy"], crows),
+                ("contended: slowdown vs the library's own quiet time",
+                 ["l_max", "workload", "1 busy", "2 busy"], srows),
+                ("contended: torch_sh / sphericart in the same condition",
+                 ["l_max", "ratio", "quiet", "1 busy", "2 busy"], rrows)):
+            result["tables"].append(table(title, c, r))
+            print(f"\n{title}\n" + markdown_table(c, r))
+
+    tcols = ["issue 13 target"] + [f"l_max {L}" for L in lmaxes] + ["target", "met"]
+    trows = []
+    for key, what, target in TARGETS:
+        if key in ratios:
+            trows.append([what] + [ratios[key][L] for L in lmaxes]
+                         + [f"≤ {target:g}", verdict(ratios[key], target)])
+            if key.startswith("busy"):
+                trows.append([what.replace("fwd", "sphericart fwd")]
+                             + [ratios["sph " + key][L] for L in lmaxes] + ["—", "—"])
+    n8 = ns.get(8, sizes(8, args.n))
+    t_tg = table(f"sh_basis, issue 13's targets as ratios of this run (fwd: N = {n8[0]} at "
+                 f"l_max 8; fwd+bwd: N = {n8[1]} at l_max 8; first build of the fused kernel "
+                 f"{build:.0f} s)", tcols, trows, readme=True)
+    result["tables"].insert(0, t_tg)
+    print("\nissue 13's targets\n" + markdown_table(tcols, trows))
+    load1 = os.getloadavg()
+    end = f"load average at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}"
+    result["notes"].append(end)
+    print(f"\n{end}")
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
-    ap.add_argument("--repeats", type=int, default=None, help="default 5 (--contended: 9)")
-    ap.add_argument("--quick", action="store_true", help="N = 1e5, l_max ≤ 16, 3 repeats")
+    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--quick", action="store_true", help="N = 1e5, l_max ≤ 8, 3 repeats")
     ap.add_argument("--threads", type=int, default=None, help="torch and OpenMP threads")
     ap.add_argument("--contended", action="store_true",
                     help="time each library quiet, then with 1 and 2 busy processes")
     ap.add_argument("--busy-timeout", type=float, default=600.0,
                     help="seconds after which a busy process exits by itself")
     ap.add_argument("--lmax", type=int, nargs="*", help=f"l_max values (default {LMAXES})")
+    ap.add_argument("--json", default=None, help="write the tables as JSON (default: "
+                    "$TORCH_SH_BENCH_JSON/basis.json when that is set)")
     args = ap.parse_args()
+    if args.repeats < 1:
+        ap.error(f"--repeats must be ≥ 1, got {args.repeats}")
     if args.threads:
         torch.set_num_threads(args.threads)
         os.environ["OMP_NUM_THREADS"] = str(args.threads)  # sphericart's own OpenMP runtime
-    if args.contended:
-        args.repeats = args.repeats or 9
-        return contended(args)
-    n, reps, lmaxes = args.n, args.repeats or 5, args.lmax or LMAXES
     if args.quick:
-        n, reps, lmaxes = 100_000, 3, [2, 4, 8, 16]
+        args.n, args.repeats, args.lmax = 100_000, 3, args.lmax or [2, 4, 8]
     torch.manual_seed(0)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, N = {n}, "
-          f"fused kernel {'on' if _fused.available() else 'unavailable'}")
-    print_op_counts(lmaxes, min(n, 100_000))
-    rows = []
-    for L in lmaxes:
-        K = (L + 1) ** 2
-        # Fewer points where outputs get big (L = 32: 4.4 GB at 1e6); results are per point.
-        N = min(n, max(10_000, int(1.2e9 / (K * 4 * 4))))
-        d = torch.nn.functional.normalize(torch.randn(N, 3), dim=-1)
-        sub = d[:20_000]
-        ref = sh_basis(sub.double(), L)
-        buf = torch.empty(N, K)
-        t_alloc, _ = measure(lambda: torch.empty(N, K).fill_(1.0), reps)
-        t_fill, _ = measure(lambda: buf.fill_(1.0), reps)
-
-        def eager(x):
-            with eager_path():
-                return sh_basis(x, L)
-
-        libs = {"torch_sh": lambda x: sh_basis(x, L), "torch_sh eager": eager, **peers(L)}
-        res = {}
-        for name, fn in libs.items():
-            with torch.no_grad():
-                t_fwd, iqr = measure(lambda: fn(d), reps)
-
-            def fwd_bwd():
-                x = d.clone().requires_grad_()
-                y = fn(x)
-                y.backward(torch.ones_like(y))
-
-            t_fb, _ = measure(fwd_bwd, max(1, reps - 2))
-            res[name] = (t_fwd, t_fb)
-            gc.collect()
-            ns = 1e6 / N
-            row = [L, name, t_fwd * ns, iqr * ns, t_fb * ns, t_fwd / t_alloc,
-                   max_error(fn, sub, ref) / math.sqrt((2 * L + 1) / (4 * math.pi))]
-            rows.append(row)
-        with torch.no_grad():
-            t_out, _ = measure(lambda: sh_basis(d, L, out=buf), reps)
-        rows.append([L, "torch_sh out=", t_out * 1e6 / N, 0.0, float("nan"), t_out / t_alloc,
-                     float("nan")])
-        rows.append([L, "floor: alloc+fill", t_alloc * 1e6 / N, 0.0, float("nan"), 1.0,
-                     float("nan")])
-        rows.append([L, "floor: fill prealloc", t_fill * 1e6 / N, 0.0, float("nan"),
-                     t_fill / t_alloc, float("nan")])
-        if "sphericart" in res:
-            a, b = res["torch_sh"], res["sphericart"]
-            print(f"l_max={L:2d}: torch_sh/sphericart forward {a[0] / b[0]:.2f}x, "
-                  f"fwd+bwd {a[1] / b[1]:.2f}x" + (f"; torch_sh/e3nn forward "
-                                                   f"{a[0] / res['e3nn'][0]:.2f}x"
-                                                   if "e3nn" in res else ""))
-        gc.collect()
-    print()
-    print(markdown_table(["l_max", "library", "fwd ns/pt", "IQR", "fwd+bwd ns/pt",
-                          "fwd / floor", "f32 err (rel. band)"], rows))
+    result = {"name": "basis", "title": __doc__.splitlines()[0], "run": run_info(args.quick),
+              "notes": [], "tables": [], "data": {}}
+    try:
+        run(args, result)
+    except BaseException as e:
+        result["notes"].append(f"the run stopped early: {type(e).__name__}: {e}")
+        raise
+    finally:
+        path = json_path(__file__, args.json)
+        if path:
+            write_json(path, result)
+            print(f"json: {path}")
 
 
 if __name__ == "__main__":
