@@ -272,18 +272,24 @@ def torch_harmonics_section(maps, refs, quick, rows, th_points):
 def peak_memory(quick: bool, L: int = 16) -> list:
     """``[H x W, l_max, peak RSS growth MiB, what an (H·W × K) float32 table would take
     MiB]`` of ``project_latlong`` on a random ``(3, H, W)`` float32 map in a child process:
-    its peak resident size less the resident size just before the call (a map of half the
-    rows projected first, so that start-up and extension loading are not counted; Linux)."""
+    its peak resident size during the call (``VmHWM``, reset just before it; the
+    ``ru_maxrss`` of a child keeps its parent's size at ``exec``) less the resident size
+    before it (a map of half the rows projected first, so that start-up and extension
+    loading are not counted; Linux)."""
     H = 1024 if quick else 2048
-    code = ("import os, resource, torch\n"
+    code = ("import torch\n"
             "from torch_sh.projection import project_latlong\n"
+            "def kib(key):\n"
+            "    return next(int(x.split()[1]) for x in open('/proc/self/status')\n"
+            "                if x.startswith(key))\n"
             f"env = torch.rand(3, {H}, {2 * H})\n"
             f"project_latlong(env[:, :{H // 2}, :{H}].contiguous(), {L})\n"
-            "now = int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE')\n"
+            "with open('/proc/self/clear_refs', 'w') as f:\n"
+            "    f.write('5')\n"  # the peak (VmHWM) starts again from the RSS now
+            "now = kib('VmRSS:')\n"
             f"c = project_latlong(env, {L})\n"
             "assert torch.isfinite(c).all()\n"
-            "peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024\n"
-            "print(max(0, peak - now) / 2**20)\n")
+            "print(max(0, kib('VmHWM:') - now) / 1024)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     return [[f"{H}x{2 * H}", L, round(float(out.stdout.strip())),
@@ -379,7 +385,7 @@ def main(argv=None):
                 f"(float32), {th_map}, {torch.get_num_threads()} thread(s), same run, "
                 "interleaved; rel. err: coefficient error against the float64 projection")
     th_cols = ["l_max", "RealSHT ms", "ours ms", "ours / RealSHT", "RealSHT rel. err",
-               "ours rel. err", "|Δ| between them"]
+               "ours rel. err", "rel. difference between them"]
     if trows:
         print(f"\n## {th_title}\n")
         print(markdown_table(th_cols, trows))

@@ -191,6 +191,140 @@ def test_gallery_figure_sheet(tiny_gallery, tmp_path):
         report.gallery_figure(out.parent, tmp_path / "x.png", "no_such_map")
 
 
+def test_gallery_figure_commands(tiny_gallery, tmp_path, capsys):
+    """``--figure gallery PNG [--map]`` and the older ``--gallery-figure PNG`` draw the sheet;
+    ``--map`` goes with the gallery only."""
+    out, _ = tiny_gallery
+    res = str(out.parent)
+    assert report.main([res, "--figure", "gallery", str(tmp_path / "a.png"), "--map",
+                        "procedural_sky"]) == 0
+    assert report.main([res, "--gallery-figure", str(tmp_path / "b.png")]) == 0
+    assert (tmp_path / "a.png").stat().st_size > 1000 and (tmp_path / "b.png").is_file()
+    assert report.main([res, "--figure", "gallery", str(tmp_path / "c.png"), "--map",
+                        "nowhere"]) == 2
+    assert "procedural_sky" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        report.main([res, "--figure", "projection", str(tmp_path / "d.png"), "--map", "x"])
+
+
+# ----------------------------------------------------------------------------- figures
+def _png(path):
+    import cv2
+
+    img = cv2.imread(str(path))
+    assert img is not None, path
+    return img
+
+
+def _synthetic_figures(folder: Path) -> None:
+    """A projection-like result with two plots and a glossy-rings result whose left
+    picture is striped (half its pixels negative), the others smooth."""
+    timing.write_json(folder / "projection.json", _result("projection", plots=[
+        {"title": f"{lay}: sweep", "x_label": "ms", "y_label": "error", "x_log": True,
+         "y_log": True, "series": [{"label": f"l_max={L}", "style": "o-", "color": c,
+                                    "x": [0.1 * L, 1.0 * L], "y": [1e-2, 1e-8],
+                                    "point_labels": ["32", "512"]}
+                                   for L, c in ((2, "C0"), (8, "C2"))]}
+        for lay in ("latlong", "angular")]))
+    n = 24
+    (folder / "glossy_rings").mkdir(parents=True, exist_ok=True)
+    yy = np.arange(n)[:, None, None] * np.ones((1, n, 3))
+    images = {"sh": np.where((yy // 3) % 2 == 0, 4.0, 0.0),
+              "default": np.full((n, n, 3), 1.0), "reference": np.full((n, n, 3), 1.02)}
+    panels = []
+    for key, img in images.items():
+        np.save(folder / "glossy_rings" / f"{key}.npy", img.astype(np.float16))
+        panels.append({"label": key, "method": key, "key": key,
+                       "image": f"glossy_rings/{key}.npy",
+                       "negative_share": 0.5 if key == "sh" else 0.0,
+                       "mean_error": None if key == "reference" else 0.3,
+                       "ms_per_frame": 1234.5})
+    timing.write_json(folder / "glossy_rings.json", _result(
+        "glossy_rings", data={"map": "synthetic", "brdf": "GGX r=0.3", "size": n,
+                              "exposure": 1.0, "panels": panels}))
+
+
+def test_figure_command_draws_the_plots_of_a_json(tmp_path, capsys):
+    """``--figure projection PNG``: the result's plots side by side, from the JSON alone."""
+    res = tmp_path / "results"
+    _synthetic_figures(res)
+    png = tmp_path / "docs" / "projection.png"
+    assert report.main([str(res), "--figure", "projection", str(png)]) == 0
+    assert capsys.readouterr().out.strip() == str(png)
+    img = _png(png)
+    assert img.shape[1] > 1.8 * img.shape[0]  # two panels side by side
+    # the curves' colours (C0 blue, C2 green) are drawn, not just axes
+    b, g, r = (img[..., k].astype(int) for k in range(3))
+    assert ((b - r > 80) & (b > 150)).sum() > 50 and ((g - r > 50) & (g - b > 50)).sum() > 50
+    # a result without plots, or none of that name: one line, exit 2
+    timing.write_json(res / "bare.json", _result("bare"))
+    assert report.main([str(res), "--figure", "bare", str(tmp_path / "x.png")]) == 2
+    assert "no plots" in capsys.readouterr().err
+    assert report.main([str(res), "--figure", "nosuch", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err
+    assert "nosuch.json" in err and "projection" in err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_glossy_rings_figure_from_json(tmp_path):
+    """The pictures come from the JSON's images: the striped left panel shows its stripes,
+    the smooth ones do not; the page embeds the same figure."""
+    res = tmp_path / "results"
+    _synthetic_figures(res)
+    png = report.figure(res, "glossy_rings", tmp_path / "rings.png")
+    grey = _png(png).mean(-1)
+    H, W = grey.shape
+    assert W > 2.5 * H
+    band = grey[int(0.3 * H):int(0.8 * H)]  # through the pictures, below the titles
+    thirds = [band[:, int(k * W / 3) + 20:int((k + 1) * W / 3) - 20] for k in range(3)]
+    stripes = [np.abs(np.diff(t.mean(1))).max() for t in thirds]
+    assert stripes[0] > 100 and max(stripes[1:]) < 20, stripes
+    text = report.render_html(report.load_results(res))
+    assert re.search(r'<section id="glossy_rings">.*?<img class="figure" src="data:image/png',
+                     text, re.S)
+
+
+def test_glossy_rings_script_writes_its_json(tmp_path):
+    """``benchmarks/glossy_rings.py`` on the procedural sky and tiny sizes: three pictures
+    saved beside the JSON, their metrics, the README table and the figure from them."""
+    rings = _bench_module("glossy_rings")
+    out = tmp_path / "results" / "glossy_rings.json"
+    rings.main(["--map", "procedural", "--size", "10", "--map-rows", "32", "--time-budget",
+                "0.002", "--repeats", "1", "--jobs", "1", "--no-cache", "--json", str(out)])
+    saved = json.loads(out.read_text())
+    panels = saved["data"]["panels"]
+    assert [p["key"] for p in panels] == ["sh", "default", "reference"]
+    imgs = [np.load(out.parent / p["image"]) for p in panels]
+    assert all(i.shape == (10, 10, 3) for i in imgs)
+    assert all(float(i.min()) >= 0 for i in imgs)  # SH shown clamped; the others never < 0
+    assert panels[1]["negative_share"] == panels[2]["negative_share"] == 0
+    assert 0 <= panels[0]["negative_share"] <= 1
+    for p in panels[:2]:
+        assert math.isfinite(p["mean_error"]) and p["ms_per_frame"] > 0
+    # the default meets the planner's tolerance against the exact reference here
+    assert panels[1]["mean_error"] < 0.05
+    t = saved["tables"][0]
+    assert t["readme"] and [r[0] for r in t["rows"]] == ["left", "middle", "right"]
+    assert report.figure(out.parent, "glossy_rings", tmp_path / "f.png").is_file()
+
+
+def test_readme_figures_are_drawn_from_the_committed_json(tmp_path):
+    """docs/projection.png and docs/glossy_rings.png are what ``python -m torch_sh.report
+    benchmarks/results --figure NAME PNG`` draws from the committed JSON (redraw them when
+    it changes), and the glossy caption's share of negative pixels is the JSON's."""
+    pytest.importorskip("matplotlib")
+    results = BENCH / "results"
+    for name in ("projection", "glossy_rings"):
+        drawn = _png(report.figure(results, name, tmp_path / f"{name}.png")).astype(float)
+        docs = _png(ROOT / "docs" / f"{name}.png").astype(float)
+        assert docs.shape == drawn.shape, name
+        assert np.abs(docs - drawn).mean() < 2.0, name  # fonts may differ, not the content
+    readme = (ROOT / "README.md").read_text()
+    sh = json.loads((results / "glossy_rings.json").read_text())["data"]["panels"][0]
+    said = re.search(r"rings, with (\d+) % of its pixels negative", readme)
+    assert said and int(said.group(1)) == round(100 * sh["negative_share"]), said
+
+
 # ----------------------------------------------------------------------------- CLI
 _JSON_SCRIPT = """import json, os, sys
 d = os.environ["TORCH_SH_BENCH_JSON"]
