@@ -308,6 +308,16 @@ def test_glossy_rings_script_writes_its_json(tmp_path):
     assert report.figure(out.parent, "glossy_rings", tmp_path / "f.png").is_file()
 
 
+def test_projection_peak_memory_ignores_the_parent_size():
+    """``projection.peak_memory`` counts the child's call only: a child's ``ru_maxrss``
+    keeps its parent's size at ``exec``, which passed 600 MiB off as the call's peak."""
+    projection = _bench_module("projection")
+    parent = torch.ones(100 * 2**20)  # 400 MiB resident here
+    [(hw, L, peak, table_mib)] = projection.peak_memory(quick=True)
+    assert parent[-1] == 1 and (hw, L) == ("1024x2048", 16)
+    assert 1 <= peak < 200 < table_mib, peak  # the 1024x2048 call itself: ~30 MiB
+
+
 def test_readme_figures_are_drawn_from_the_committed_json(tmp_path):
     """docs/projection.png and docs/glossy_rings.png are what ``python -m torch_sh.report
     benchmarks/results --figure NAME PNG`` draws from the committed JSON (redraw them when
