@@ -419,6 +419,7 @@ class _Similarity:
     def __init__(self, R=None, t=None, scale=None):
         self.R = self.q = self.t = self.s = None
         self._sh: dict[int, _Map] = {}
+        self._maps: dict[int, dict[str, _Map]] = {}
         if R is not None:
             R = torch.as_tensor(R)
             check_float_tensor(R, "R")
@@ -454,7 +455,12 @@ class _Similarity:
             self.s = check_real(scale, "scale", low=0.0, low_open=True)
 
     def maps(self, n_rest: int) -> dict[str, _Map]:
-        """Role → map, for the roles this transform changes."""
+        """Role → map, for the roles this transform changes (built once per ``n_rest``)."""
+        if n_rest not in self._maps:
+            self._maps[n_rest] = self._build_maps(n_rest)
+        return self._maps[n_rest]
+
+    def _build_maps(self, n_rest: int) -> dict[str, _Map]:
         out = {}
         eye = torch.eye(3, dtype=torch.float64)
         if self.R is not None or self.t is not None or self.s is not None:
@@ -482,6 +488,35 @@ class _Similarity:
                 blocks.append((l * l - 1, sign[:, None] * D[l] * sign))
             self._sh[L] = _Map((L + 1) ** 2 - 1, blocks, groups=3)
         return self._sh[L]
+
+
+#: Recent similarities by the exact bits of their arguments (their D blocks, quaternion
+#: matrix and packed kernel tables take a few ms to build: once per (R, t, scale), not per
+#: call); never for tensors that require grad (their graph must be fresh)
+_RECENT: dict = {}
+
+
+def _similarity(R, t, scale) -> _Similarity:
+    """:class:`_Similarity` of the arguments, reused for tensors and numbers seen recently."""
+    key = []
+    for a in (R, t, scale):
+        if isinstance(a, Tensor):
+            if a.requires_grad:
+                return _Similarity(R, t, scale)
+            bits = a.detach().cpu().contiguous().flatten().view(torch.uint8).numpy().tobytes()
+            key.append((a.dtype, a.device, tuple(a.shape), bits))
+        elif a is None or type(a) in (float, int):
+            key.append((type(a), a))
+        else:                                 # lists, arrays, …: built afresh
+            return _Similarity(R, t, scale)
+    key = tuple(key)
+    op = _RECENT.get(key)
+    if op is None:
+        op = _Similarity(R, t, scale)
+        if len(_RECENT) >= 8:
+            _RECENT.pop(next(iter(_RECENT)))
+        _RECENT[key] = op
+    return op
 
 
 def _report_nonfinite(label: str, x: Tensor, y: Tensor, offset: int = 0) -> None:
@@ -535,7 +570,7 @@ def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int | None =
     if not (isinstance(cdt, torch.dtype) and cdt.is_floating_point):
         raise TypeError(f"compute_dtype must be a floating torch.dtype or None, got "
                         f"{compute_dtype!r}")
-    op = _Similarity(R, t, scale)
+    op = _similarity(R, t, scale)
     changes = {}
     for role, m in op.maps(splats.features_rest.shape[1]).items():
         x = getattr(splats, role)
@@ -585,7 +620,7 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
         raise FileExistsError(f"{dst} exists; pass overwrite=True to replace it")
     if not dst.parent.is_dir():
         raise FileNotFoundError(f"{dst.parent}: no such folder for the output")
-    op = _Similarity(R, t, scale)
+    op = _similarity(R, t, scale)
     try:
         ply = _transform_table(src, op, chunk, progress, fused=True)
     except _Overwritten:         # a non-finite result in place: redo it eagerly, which

@@ -5,23 +5,25 @@
 // for every row n and group g (each group of k values mapped alike), M (k, k) float64 block
 // diagonal (blocks of `sizes`, consecutive from 0), b (k,) float64 or none. x and out are
 // float32 or float64 (one dtype) with any strides; out may be x (in place) but must not
-// overlap it otherwise. Each row is read once and written once: tiles of T rows, one group
-// at a time, are converted into a small float64 buffer laid out column by column (so the
-// inner loops run over rows, in vectors), multiplied in float64, rounded once to the
-// output dtype, checked and stored.
+// overlap it otherwise. Each value is read once and written once, computed in float64 in
+// registers and rounded once. Rows are taken in chunks; within a chunk, one block of one
+// group at a time (its r columns only: a batch-last input, the layout read_ply gives, is
+// then read as r long column streams, not as groups·k short ones). Batch-last in and out go
+// straight from the input to the output, four rows per AVX2 vector; other layouts through a
+// float64 tile of T rows laid out column by column.
 //
-// Rounding: every output is Σ_j M_ij x_j left to right in float64 (j from the block's first
-// column), then + b_i; no fused multiply-adds (built with -ffp-contract=off; the AVX2 build
-// is the same IEEE operations on wider vectors, so results do not depend on the CPU), one
-// rounding to the output dtype. The eager path (a BLAS mm/addmm per block in float64) sums
-// in its own order: float64 results differ by a few ulp, float32 results are the same
-// rounding of float64 values that differ by ~1e-16 relatively, i.e. equal or (rarely) 1 ulp
-// apart.
+// Rounding: out = m_i0·x_0, then one fused multiply-add per later column (ascending), then
+// + b_i, in float64; one rounding to the output dtype. The scalar and AVX2 + FMA builds do
+// the same IEEE operations (std::fma is exact on every CPU), so results do not depend on the
+// CPU. The eager path (a BLAS mm/addmm per block in float64) sums in its own order: float64
+// results differ by a few ulp, float32 results are the same rounding of float64 values that
+// differ by ~1e-16 relatively, i.e. equal or (rarely) 1 ulp apart.
 //
 // Returns the index of the first row with a non-finite output (after rounding: a float32
-// overflow counts; a non-finite input always gives a non-finite output), or -1. The outputs
-// are written either way. One at::parallel_for over tiles (torch's thread count).
-// Loaded by torch_sh/_fused.py as the "splats" family (torch.ops.torch_sh_splats).
+// overflow counts; a non-finite input always gives a non-finite output), or -1; after such a
+// row the outputs of later chunks may be left unwritten. One at::parallel_for over chunks
+// (torch's thread count). Loaded by torch_sh/_fused.py as the "splats" family
+// (torch.ops.torch_sh_splats).
 
 #include <ATen/ATen.h>
 #include <ATen/MemoryOverlap.h>
@@ -47,47 +49,8 @@
 
 namespace {
 
-#ifndef SPLATS_T
-#define SPLATS_T 128
-#endif
-#ifndef SPLATS_PF
-#define SPLATS_PF 2
-#endif
-constexpr int64_t T = SPLATS_T;  // rows per tile
-constexpr int64_t PF = SPLATS_PF;  // tiles ahead to prefetch
-
-// exponent field of a float: all ones ⇔ inf or NaN
-template <typename X> struct Bits;
-template <> struct Bits<float> {
-  using U = uint32_t;
-  static constexpr int kMant = 23, kExp = 8;
-};
-template <> struct Bits<double> {
-  using U = uint64_t;
-  static constexpr int kMant = 52, kExp = 11;
-};
-
-#ifdef SPLATS_AVX2
-// streaming (non-temporal) stores of n values: written once and not read back, the output
-// bypasses the cache (no read for ownership), as a large memcpy does; the ends that are not
-// 32-byte aligned are stored normally
-__attribute__((target("avx2"))) inline void stream_vec(float* o, const float* s) {
-  _mm256_stream_ps(o, _mm256_loadu_ps(s));
-}
-__attribute__((target("avx2"))) inline void stream_vec(double* o, const double* s) {
-  _mm256_stream_pd(o, _mm256_loadu_pd(s));
-}
-template <typename X>
-__attribute__((target("avx2"))) inline void stream(X* o, const X* s, int64_t n) {
-  constexpr int64_t L = 32 / sizeof(X);
-  const auto a = reinterpret_cast<uintptr_t>(o);
-  int64_t head = a % sizeof(X) ? n : std::min<int64_t>(n, ((32 - a % 32) % 32) / sizeof(X));
-  std::memcpy(o, s, sizeof(X) * head);
-  int64_t i = head;
-  for (; i + L <= n; i += L) stream_vec(o + i, s + i);
-  std::memcpy(o + i, s + i, sizeof(X) * (n - i));
-}
-#endif
+constexpr int64_t T = 128;   // rows per tile of the float64 buffer (block size × T)
+constexpr int64_t C = 8192;  // rows per chunk of a batch-last input (a task's unit)
 
 struct Map {
   const double* M;   // (k, k) row-major
@@ -100,184 +63,235 @@ struct Strides {
   int64_t xr, xc, orow, oc;  // row and column strides of x and out (elements)
 };
 
-// one block of R rows: o[i][t] = round(Σ_j m[i][j] buf[j][t] (+ b[i])), t < T
-template <int R, bool SHIFT, typename X>
-SPLATS_INLINE void block_fixed(const double* __restrict m, int64_t k,
-                               const double* __restrict buf, const double* b,
-                               X* __restrict o) {
-  for (int i = 0; i < R; ++i) {
-    double mm[R];
-    for (int j = 0; j < R; ++j) mm[j] = m[i * k + j];
+// |a| below this rounds to a finite X (float: FLT_MAX + half an ulp rounds to inf)
+template <typename X> constexpr double kFinite = 0x1.ffffffp127;
+template <> constexpr double kFinite<double> = 1.7976931348623157e308;
+
+// One block of R outputs on n rows; input column j at in[j·is + t] (the input itself, or
+// the float64 tile buffer), output i at o[i·os + t]:
+//   o = round(Σ_j m[i][j] in[j][t] (+ b[i])): m[i][0]·in[0], then one FMA per later j
+// (ascending), then + b[i]. Returns whether any o is inf or NaN. Scalar form:
+template <int R, bool SHIFT, typename In, typename X>
+SPLATS_INLINE bool block_fixed(const double* __restrict m, int64_t k, const In* in, int64_t is,
+                               const double* b, int64_t t0, int64_t n, X* o, int64_t os) {
+  int64_t bad = 0;
+  for (int64_t t = t0; t < n; ++t) {
+    double v[R];
+    for (int j = 0; j < R; ++j) v[j] = static_cast<double>(in[j * is + t]);
+    for (int i = 0; i < R; ++i) {
+      double a = m[i * k] * v[0];
+      for (int j = 1; j < R; ++j) a = std::fma(m[i * k + j], v[j], a);
+      if (SHIFT) a += b[i];
+      bad |= !(std::fabs(a) < kFinite<X>);
+      o[i * os + t] = static_cast<X>(a);
+    }
+  }
+  return bad;
+}
+
+#ifdef SPLATS_AVX2
+// the same, four rows per step in AVX2 + FMA registers (identical IEEE operations)
+__attribute__((target("avx2,fma"))) inline __m256d load4(const float* p) {
+  return _mm256_cvtps_pd(_mm_loadu_ps(p));
+}
+__attribute__((target("avx2,fma"))) inline __m256d load4(const double* p) {
+  return _mm256_loadu_pd(p);
+}
+__attribute__((target("avx2,fma"))) inline void store4(float* p, __m256d v) {
+  _mm_storeu_ps(p, _mm256_cvtpd_ps(v));
+}
+__attribute__((target("avx2,fma"))) inline void store4(double* p, __m256d v) {
+  _mm256_storeu_pd(p, v);
+}
+
+template <int R, bool SHIFT, typename In, typename X>
+__attribute__((target("avx2,fma"))) inline bool block_avx2(const double* __restrict m,
+                                                           int64_t k, const In* in,
+                                                           int64_t is, const double* b,
+                                                           int64_t n, X* o, int64_t os) {
+  const __m256d lim = _mm256_set1_pd(kFinite<X>);
+  const __m256d sign = _mm256_set1_pd(-0.0);
+  __m256d bad = _mm256_setzero_pd();
+  int64_t t = 0;
+  for (; t + 4 <= n; t += 4) {
+    __m256d v[R];
+    for (int j = 0; j < R; ++j) v[j] = load4(in + j * is + t);
+    for (int i = 0; i < R; ++i) {
+      __m256d a = _mm256_mul_pd(_mm256_broadcast_sd(m + i * k), v[0]);
+      for (int j = 1; j < R; ++j) a = _mm256_fmadd_pd(_mm256_broadcast_sd(m + i * k + j), v[j], a);
+      if (SHIFT) a = _mm256_add_pd(a, _mm256_broadcast_sd(b + i));
+      bad = _mm256_or_pd(bad, _mm256_cmp_pd(_mm256_andnot_pd(sign, a), lim, _CMP_NLT_UQ));
+      store4(o + i * os + t, a);
+    }
+  }
+  return !_mm256_testz_pd(bad, bad) |
+         block_fixed<R, SHIFT, In, X>(m, k, in, is, b, t, n, o, os);
+}
+#endif
+
+// any block size: the same operations in the same order, one output row at a time
+template <bool SHIFT, typename In, typename X>
+SPLATS_INLINE bool block_any(int64_t r, const double* __restrict m, int64_t k, const In* in,
+                             int64_t is, const double* b, int64_t n, X* o, int64_t os,
+                             double* __restrict acc) {
+  int64_t bad = 0;
+  for (int64_t i = 0; i < r; ++i) {
+    const double* mi = m + i * k;
+    for (int64_t t = 0; t < n; ++t) acc[t] = mi[0] * static_cast<double>(in[t]);
+    for (int64_t j = 1; j < r; ++j) {
+      const double mj = mi[j];
+      const In* ij = in + j * is;
+      for (int64_t t = 0; t < n; ++t) acc[t] = std::fma(mj, static_cast<double>(ij[t]), acc[t]);
+    }
     const double bi = SHIFT ? b[i] : 0.0;
-    X* oi = o + i * T;
-    for (int64_t t = 0; t < T; ++t) {
-      double a = mm[0] * buf[t];
-      for (int j = 1; j < R; ++j) a += mm[j] * buf[j * T + t];
-      if (SHIFT) a += bi;
+    X* oi = o + i * os;
+    for (int64_t t = 0; t < n; ++t) {
+      const double a = SHIFT ? acc[t] + bi : acc[t];
+      bad |= !(std::fabs(a) < kFinite<X>);
       oi[t] = static_cast<X>(a);
     }
   }
+  return bad;
 }
 
-// any block size, the same operations in the same order (acc kept in a row buffer)
-template <bool SHIFT, typename X>
-SPLATS_INLINE void block_any(int64_t r, const double* __restrict m, int64_t k,
-                             const double* __restrict buf, const double* b, X* __restrict o,
-                             double* __restrict acc) {
-  for (int64_t i = 0; i < r; ++i) {
-    const double* mi = m + i * k;
-    for (int64_t t = 0; t < T; ++t) acc[t] = mi[0] * buf[t];
-    for (int64_t j = 1; j < r; ++j) {
-      const double mj = mi[j];
-      const double* bj = buf + j * T;
-      for (int64_t t = 0; t < T; ++t) acc[t] += mj * bj[t];
-    }
-    if (SHIFT) {
-      const double bi = b[i];
-      for (int64_t t = 0; t < T; ++t) acc[t] += bi;
-    }
-    X* oi = o + i * T;
-    for (int64_t t = 0; t < T; ++t) oi[t] = static_cast<X>(acc[t]);
+// block sizes with a register kernel (others: block_any, which needs its input apart from
+// its output, so in place only through the tile)
+constexpr bool fixed(int64_t r) { return r == 1 || r == 3 || r == 4 || r == 5 || r == 7 || r == 9; }
+
+template <bool SHIFT, bool AVX, typename In, typename X>
+SPLATS_INLINE bool block(int64_t r, const double* m, int64_t k, const In* in, int64_t is,
+                         const double* b, int64_t n, X* o, int64_t os, double* acc) {
+#ifdef SPLATS_AVX2
+#define SPLATS_CASE(R)                                                          \
+  case R:                                                                       \
+    if constexpr (AVX) return block_avx2<R, SHIFT, In, X>(m, k, in, is, b, n, o, os); \
+    return block_fixed<R, SHIFT, In, X>(m, k, in, is, b, 0, n, o, os);
+#else
+#define SPLATS_CASE(R) \
+  case R: return block_fixed<R, SHIFT, In, X>(m, k, in, is, b, 0, n, o, os);
+#endif
+  switch (r) {
+    SPLATS_CASE(1)
+    SPLATS_CASE(3)
+    SPLATS_CASE(4)
+    SPLATS_CASE(5)
+    SPLATS_CASE(7)
+    SPLATS_CASE(9)
+    default: return block_any<SHIFT, In, X>(r, m, k, in, is, b, n, o, os, acc);
   }
+#undef SPLATS_CASE
 }
 
-template <bool SHIFT, typename X>
-SPLATS_INLINE void compute(const Map& mp, const double* buf, X* ob, double* acc) {
-  for (int64_t q = 0, s = 0; q < mp.nblocks; s += mp.sizes[q++]) {
-    const int64_t r = mp.sizes[q];
-    const double* m = mp.M + s * mp.k + s;
-    const double* b = SHIFT ? mp.b + s : nullptr;
-    const double* bs = buf + s * T;
-    X* o = ob + s * T;
-    switch (r) {
-      case 1: block_fixed<1, SHIFT>(m, mp.k, bs, b, o); break;
-      case 3: block_fixed<3, SHIFT>(m, mp.k, bs, b, o); break;
-      case 4: block_fixed<4, SHIFT>(m, mp.k, bs, b, o); break;
-      case 5: block_fixed<5, SHIFT>(m, mp.k, bs, b, o); break;
-      case 7: block_fixed<7, SHIFT>(m, mp.k, bs, b, o); break;
-      case 9: block_fixed<9, SHIFT>(m, mp.k, bs, b, o); break;
-      default: block_any<SHIFT>(r, m, mp.k, bs, b, o, acc);
-    }
-  }
-}
-
-// first row t < n of the (k, T) tile ob with a non-finite value, or -1
+// first row t < n of r columns o[c·os + t] with a non-finite value, or -1 (rare path)
 template <typename X>
-SPLATS_INLINE int64_t first_bad(const X* ob, int64_t k, int64_t n) {
-  using B = Bits<X>;
-  typename B::U any = 0;
-  for (int64_t c = 0; c < k; ++c) {
-    const X* oc = ob + c * T;
-    for (int64_t t = 0; t < n; ++t) {
-      typename B::U u;
-      std::memcpy(&u, oc + t, sizeof u);
-      any |= (((u >> B::kMant) & ((typename B::U(1) << B::kExp) - 1)) + 1) >> B::kExp;
-    }
-  }
-  if (!any) return -1;
+int64_t first_bad(const X* o, int64_t os, int64_t r, int64_t n) {
   for (int64_t t = 0; t < n; ++t)
-    for (int64_t c = 0; c < k; ++c)
-      if (!std::isfinite(ob[c * T + t])) return t;
+    for (int64_t c = 0; c < r; ++c)
+      if (!std::isfinite(o[c * os + t])) return t;
   return -1;
 }
 
-// rows [r0, r0 + n) of every group: load, compute, check, store; first bad row or -1
-template <bool SHIFT, bool NT, typename X>
-SPLATS_INLINE int64_t tile(const Map& mp, const X* x, X* out, const Strides& st, int64_t r0,
-                           int64_t n, double* __restrict buf, X* __restrict ob, double* acc) {
-  const int64_t k = mp.k;
+// columns [c0, c0 + r) of rows [r0, r0 + n) (n <= T) into the (r, T) float64 buffer
+template <typename X>
+SPLATS_INLINE void load(const X* x, const Strides& st, int64_t r0, int64_t n, int64_t c0,
+                        int64_t r, double* __restrict buf) {
+  const X* xs = x + r0 * st.xr + c0 * st.xc;
+  if (st.xr == 1) {                         // batch last: each column contiguous
+    for (int64_t c = 0; c < r; ++c) {
+      const X* p = xs + c * st.xc;
+      for (int64_t t = 0; t < n; ++t) buf[c * T + t] = static_cast<double>(p[t]);
+    }
+  } else if (st.xc == 1) {                  // rows contiguous
+    for (int64_t t = 0; t < n; ++t)
+      for (int64_t c = 0; c < r; ++c) buf[c * T + t] = static_cast<double>(xs[t * st.xr + c]);
+  } else {
+    for (int64_t c = 0; c < r; ++c)
+      for (int64_t t = 0; t < n; ++t)
+        buf[c * T + t] = static_cast<double>(xs[c * st.xc + t * st.xr]);
+  }
+}
+
+// the (r, T) tile ob into columns [c0, c0 + r) of rows [r0, r0 + n) of out (not batch last)
+template <typename X>
+SPLATS_INLINE void store(const X* __restrict ob, const Strides& st, int64_t r0, int64_t n,
+                         int64_t c0, int64_t r, X* out) {
+  X* os = out + r0 * st.orow + c0 * st.oc;
+  if (st.oc == 1) {
+    for (int64_t t = 0; t < n; ++t)
+      for (int64_t c = 0; c < r; ++c) os[t * st.orow + c] = ob[c * T + t];
+  } else {
+    for (int64_t c = 0; c < r; ++c)
+      for (int64_t t = 0; t < n; ++t) os[c * st.oc + t * st.orow] = ob[c * T + t];
+  }
+}
+
+// rows [a, b) (at most C): for each group and block, the block's columns only (a
+// batch-last input is read as a few long column streams, not as k·groups short ones);
+// first bad row or -1
+template <bool SHIFT, bool AVX, typename X>
+SPLATS_INLINE int64_t rows(const Map& mp, const X* x, X* out, const Strides& st, int64_t a,
+                           int64_t b, double* buf, X* ob, double* acc) {
   int64_t bad = -1;
+  auto note = [&](const X* o, int64_t os, int64_t r, int64_t r0, int64_t n) {
+    const int64_t e = first_bad(o, os, r, n);
+    if (e >= 0 && (bad < 0 || r0 + e < bad)) bad = r0 + e;
+  };
   for (int64_t g = 0; g < mp.groups; ++g) {
-    const X* xg = x + r0 * st.xr + g * k * st.xc;
-    if (st.xr == 1) {                       // batch last: each column contiguous
-      for (int64_t c = 0; c < k; ++c) {
-        const X* p = xg + c * st.xc;
-        double* d = buf + c * T;
-        for (int64_t t = 0; t < n; ++t) d[t] = static_cast<double>(p[t]);
+    for (int64_t q = 0, s = 0; q < mp.nblocks; s += mp.sizes[q++]) {
+      const int64_t r = mp.sizes[q], c0 = g * mp.k + s;
+      const double* m = mp.M + s * mp.k + s;
+      const double* sh = SHIFT ? mp.b + s : nullptr;
+      if (st.xr == 1 && st.orow == 1 && fixed(r)) {  // batch last in and out: straight
+        const X* in = x + a + c0 * st.xc;   // (in place is safe: a row's r inputs are all
+        X* o = out + a + c0 * st.oc;        //  read before its r outputs are written)
+        if (block<SHIFT, AVX, X, X>(r, m, mp.k, in, st.xc, sh, b - a, o, st.oc, acc))
+          note(o, st.oc, r, a, b - a);
+        continue;
       }
-    } else if (st.xc == 1) {                // rows contiguous
-      for (int64_t t = 0; t < n; ++t) {
-        const X* p = xg + t * st.xr;
-        for (int64_t c = 0; c < k; ++c) buf[c * T + t] = static_cast<double>(p[c]);
+      for (int64_t r0 = a; r0 < b; r0 += T) {  // through the float64 tile
+        const int64_t n = std::min(T, b - r0);
+        load(x, st, r0, n, c0, r, buf);
+        if (block<SHIFT, AVX, double, X>(r, m, mp.k, buf, T, sh, n, ob, T, acc))
+          note(ob, T, r, r0, n);
+        store(ob, st, r0, n, c0, r, out);
       }
-    } else {
-      for (int64_t c = 0; c < k; ++c)
-        for (int64_t t = 0; t < n; ++t)
-          buf[c * T + t] = static_cast<double>(xg[c * st.xc + t * st.xr]);
     }
-    compute<SHIFT, X>(mp, buf, ob, acc);
-    const int64_t b = first_bad(ob, k, n);
-    if (b >= 0 && (bad < 0 || b < bad)) bad = b;
-    X* og = out + r0 * st.orow + g * k * st.oc;
-    if (st.orow == 1) {
-      for (int64_t c = 0; c < k; ++c) {
-#ifdef SPLATS_AVX2
-        if constexpr (NT) {
-          stream(og + c * st.oc, ob + c * T, n);
-          continue;
-        }
-#endif
-        std::memcpy(og + c * st.oc, ob + c * T, sizeof(X) * n);
-      }
-    } else if (st.oc == 1) {
-      for (int64_t t = 0; t < n; ++t) {
-        X* p = og + t * st.orow;
-        for (int64_t c = 0; c < k; ++c) p[c] = ob[c * T + t];
-      }
-    } else {
-      for (int64_t c = 0; c < k; ++c)
-        for (int64_t t = 0; t < n; ++t) og[c * st.oc + t * st.orow] = ob[c * T + t];
-    }
-  }
-  return bad < 0 ? -1 : r0 + bad;
-}
-
-// batch last: every column's T values of a later tile, so that the ~k·groups concurrent
-// streams (more than the hardware prefetcher tracks) arrive before they are needed
-template <typename X>
-SPLATS_INLINE void prefetch_tile(const X* x, const Strides& st, const Map& mp, int64_t r0) {
-  const int64_t cols = mp.k * mp.groups;
-  for (int64_t c = 0; c < cols; ++c) {
-    const char* p = reinterpret_cast<const char*>(x + r0 + c * st.xc);
-    for (int64_t o = 0; o < static_cast<int64_t>(sizeof(X) * T); o += 64)
-      __builtin_prefetch(p + o, 0, 0);
-  }
-}
-
-// tiles [t0, t1) of N rows; first bad row or -1
-template <bool SHIFT, bool NT, typename X>
-SPLATS_INLINE int64_t tiles(const Map& mp, const X* x, X* out, const Strides& st, int64_t N,
-                            int64_t t0, int64_t t1) {
-  std::vector<double> buf(static_cast<size_t>(mp.k * T + T), 0.0);
-  std::vector<X> ob(static_cast<size_t>(mp.k * T));
-  int64_t bad = -1;
-  for (int64_t q = t0; q < t1; ++q) {
-    const int64_t r0 = q * T, n = std::min(T, N - r0);
-    if (st.xr == 1 && q + PF < t1) prefetch_tile(x, st, mp, (q + PF) * T);
-    const int64_t b = tile<SHIFT, NT, X>(mp, x, out, st, r0, n, buf.data(), ob.data(),
-                                     buf.data() + mp.k * T);
-    if (b >= 0 && bad < 0) bad = b;  // tiles in order: the first one found is the first
   }
   return bad;
 }
 
+// chunks [q0, q1) of `chunk` rows each (of N); first bad row or -1 (stops at the first
+// chunk that has one)
+template <bool SHIFT, bool AVX, typename X>
+SPLATS_INLINE int64_t chunks(const Map& mp, const X* x, X* out, const Strides& st, int64_t N,
+                             int64_t chunk, int64_t q0, int64_t q1) {
+  int64_t rmax = 1;
+  for (int64_t q = 0; q < mp.nblocks; ++q) rmax = std::max(rmax, mp.sizes[q]);
+  std::vector<double> buf(static_cast<size_t>((rmax + 1) * T));  // the tile + acc
+  std::vector<X> ob(static_cast<size_t>(rmax * T));
+  for (int64_t q = q0; q < q1; ++q) {
+    const int64_t bad = rows<SHIFT, AVX, X>(mp, x, out, st, q * chunk,
+                                            std::min(N, (q + 1) * chunk), buf.data(),
+                                            ob.data(), buf.data() + rmax * T);
+    if (bad >= 0) return bad;
+  }
+  return -1;
+}
+
 template <typename X>
-int64_t run_plain(const Map& mp, const X* x, X* out, const Strides& st, int64_t N, int64_t t0,
-                  int64_t t1) {
-  return mp.b ? tiles<true, false, X>(mp, x, out, st, N, t0, t1)
-              : tiles<false, false, X>(mp, x, out, st, N, t0, t1);
+int64_t run_plain(const Map& mp, const X* x, X* out, const Strides& st, int64_t N,
+                  int64_t chunk, int64_t q0, int64_t q1) {
+  return mp.b ? chunks<true, false, X>(mp, x, out, st, N, chunk, q0, q1)
+              : chunks<false, false, X>(mp, x, out, st, N, chunk, q0, q1);
 }
 #ifdef SPLATS_AVX2
-// AVX2 build of the same code: wider vectors, identical IEEE operations (no FMA); NT:
-// streaming stores of a batch-last output
-template <bool NT, typename X>
-__attribute__((target("avx2"))) int64_t run_avx2(const Map& mp, const X* x, X* out,
-                                                 const Strides& st, int64_t N, int64_t t0,
-                                                 int64_t t1) {
-  const int64_t bad = mp.b ? tiles<true, NT, X>(mp, x, out, st, N, t0, t1)
-                           : tiles<false, NT, X>(mp, x, out, st, N, t0, t1);
-  if (NT) _mm_sfence();  // streamed stores visible before the task ends
-  return bad;
+// AVX2 + FMA build of the same code: wider vectors, the same IEEE operations
+template <typename X>
+__attribute__((target("avx2,fma"))) int64_t run_avx2(const Map& mp, const X* x, X* out,
+                                                     const Strides& st, int64_t N,
+                                                     int64_t chunk, int64_t q0, int64_t q1) {
+  return mp.b ? chunks<true, true, X>(mp, x, out, st, N, chunk, q0, q1)
+              : chunks<false, true, X>(mp, x, out, st, N, chunk, q0, q1);
 }
 #endif
 
@@ -322,24 +336,24 @@ int64_t affine(const at::Tensor& x, const at::Tensor& M, const c10::optional<at:
                groups};
   const Strides st{x.stride(0), x.stride(1), out.stride(0), out.stride(1)};
 #ifdef SPLATS_AVX2
-  static const bool avx2 = __builtin_cpu_supports("avx2");
+  static const bool avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
 #endif
-  // stream a batch-last output too large to stay in the cache
-  const bool nt = st.orow == 1 && N * groups * k * out.element_size() >= (int64_t(1) << 22);
+  // a batch-last input is swept block by block over chunks of C rows; other layouts read
+  // whole rows, so all blocks of a tile are done while it is in L1
+  const int64_t chunk = st.xr == 1 ? C : T;
+  const int64_t nchunks = (N + chunk - 1) / chunk;
+  // grain: about 2^16 values per task, so small inputs stay on the calling thread
+  const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 16) / (chunk * groups * k));
   std::atomic<int64_t> first{-1};
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "splats_affine", [&] {
     const scalar_t* xv = x.data_ptr<scalar_t>();
     scalar_t* ov = out.data_ptr<scalar_t>();
-    const int64_t ntiles = (N + T - 1) / T;
-    // grain: about 2^16 values per task, so small inputs stay on the calling thread
-    const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 16) / (T * groups * k));
-    at::parallel_for(0, ntiles, grain, [&](int64_t t0, int64_t t1) {
+    at::parallel_for(0, nchunks, grain, [&](int64_t q0, int64_t q1) {
 #ifdef SPLATS_AVX2
-      const int64_t bad = !avx2 ? run_plain<scalar_t>(mp, xv, ov, st, N, t0, t1)
-                          : nt ? run_avx2<true, scalar_t>(mp, xv, ov, st, N, t0, t1)
-                               : run_avx2<false, scalar_t>(mp, xv, ov, st, N, t0, t1);
+      const int64_t bad = avx2 ? run_avx2<scalar_t>(mp, xv, ov, st, N, chunk, q0, q1)
+                               : run_plain<scalar_t>(mp, xv, ov, st, N, chunk, q0, q1);
 #else
-      const int64_t bad = run_plain<scalar_t>(mp, xv, ov, st, N, t0, t1);
+      const int64_t bad = run_plain<scalar_t>(mp, xv, ov, st, N, chunk, q0, q1);
 #endif
       if (bad < 0) return;
       int64_t cur = first.load();
