@@ -34,6 +34,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 #if defined(__GNUC__)
@@ -89,37 +90,52 @@ GL_INLINE void normalize3(T& x, T& y, T& z) {
   z = zero ? T(0) : Z / l;
 }
 
-// one quarter-turn matrix as a sparse list of flat (row, col, value), bands in order
+// one quarter-turn matrix as sparse rows: row i's entries are [start[i], start[i + 1])
 template <typename T>
 struct Sparse {
-  std::vector<int32_t> row, col;
+  std::vector<int32_t> start, col;
   std::vector<T> val;
 };
 
 template <typename T>
 struct Ctx {
-  int64_t N, C, P, Bl, K, L, R, nr;
+  int64_t N, C, Cp, P, Bl, K, L, R, nr;  // Cp: C rounded up to a multiple of CB
   const T *nv, *vv, *rv, *wv;
   int64_t ns0, ns1, vs0, vs1, rs0, ws0, ws1, ws2;
   std::vector<T> tab;     // (nr, R, P, K): one node's P·K entries contiguous
   std::vector<T> vals;    // roughness nodes (nr), empty without a roughness axis
-  std::vector<T> light;   // (Bl, C, K)
-  std::vector<T> lightq;  // (Bl, C, K): the lighting turned by D(Rx(+90°)) per band
+  std::vector<T> light;   // (Bl, Cp, K), zero rows for the padding channels
+  std::vector<T> lightq;  // (Bl, Cp, K): the lighting turned by D(Rx(+90°)) per band
   Sparse<T> plus, minus;
   T* out;                 // (Bl, N, C) contiguous
 };
 
+// W lanes of T as one GCC/Clang vector (lowered to 2 AVX2 or 4 SSE registers of floats):
+// every per-lane step is written as a vector operation, so no loop has to be vectorised
+template <typename T> struct Lanes;
+// (aligned to 64 bytes explicitly: a default-target translation unit would give the type
+// SSE's 16 while the AVX2 clone assumes 32)
+template <> struct Lanes<float> {
+  typedef float V __attribute__((vector_size(sizeof(float) * W), aligned(64)));
+};
+template <> struct Lanes<double> {
+  typedef double V __attribute__((vector_size(sizeof(double) * W), aligned(64)));
+};
+constexpr int64_t CB = 4;  // colour channels per pass of the lighting dot
+
 // a tile's per-lane inputs (structure of arrays)
 template <typename T>
 struct Tile {
+  using V = typename Lanes<T>::V;
   int n = 0;
   int64_t pix[W];
-  T ca[W], sa[W], cb[W], sb[W], cw[W], sw[W], fu[W], tr[W], lift[W], guard[W];
+  V ca, sa, cb, sb, cw, sw;
+  T fu[W], tr[W], lift[W], guard[W];
   int32_t ju[W], ir[W];
 };
 
-// the frame, the view in it and the texture coordinates of pixel i, into lane q of a tile
-// of its chart; returns the chart (true: polar)
+// the frame, the view in it and the texture coordinates of pixel i, into the next lane of
+// the tile of its chart; returns the chart (true: polar)
 template <typename T>
 GL_INLINE bool geometry(const Ctx<T>& A, int64_t i, Tile<T>* tiles) {
   T nx = A.nv[i * A.ns0], ny = A.nv[i * A.ns0 + A.ns1], nz = A.nv[i * A.ns0 + 2 * A.ns1];
@@ -194,10 +210,13 @@ GL_INLINE bool geometry(const Ctx<T>& A, int64_t i, Tile<T>* tiles) {
   return polar;
 }
 
-// x[p][k][lane] ← the texture factors A of each lane (P·K·W buffer)
+// x[p·K + k][lane] ← the texture factors A of each lane; the NaN guard (0 for finite
+// inputs) is added first, which is exact, as the eager path's A + 0·(c + w²) after the lift
 template <typename T>
-GL_INLINE void read_texture(const Ctx<T>& A, const Tile<T>& tl, T* x) {
+GL_INLINE void read_texture(const Ctx<T>& A, const Tile<T>& tl, typename Lanes<T>::V* x) {
   const int64_t P = A.P, K = A.K, R = A.R, PK = P * K;
+  if (tl.n < W)
+    for (int64_t pk = 0; pk < PK; ++pk) x[pk] = typename Lanes<T>::V{};  // idle lanes: 0
   for (int p = 0; p < tl.n; ++p) {
     const T f = tl.fu[p], t = tl.tr[p], lift = tl.lift[p], guard = tl.guard[p];
     const T* a0 = A.tab.data() + (int64_t(tl.ir[p]) * R + tl.ju[p]) * PK;  // node (i, j)
@@ -210,111 +229,124 @@ GL_INLINE void read_texture(const Ctx<T>& A, const Tile<T>& tl, T* x) {
       for (int64_t pk = 0; pk < PK; ++pk) {
         const T lo = a0[pk] * (1 - f) + a1[pk] * f;
         const T hi = b0[pk] * (1 - f) + b1[pk] * f;
-        x[pk * W + p] = lo + (hi - lo) * t;
+        x[pk][p] = (lo + (hi - lo) * t) + guard;
       }
       for (int64_t q = 0; q < P; ++q)
         for (int64_t l = 0; l <= A.L; ++l) {
           const int64_t k = q * K + l * (l + 1);
           const T d0 = (z0[k] * (1 - t) + y0[k] * t) - (z0[PK + k] * (1 - t) + y0[PK + k] * t);
-          x[k * W + p] = x[k * W + p] + d0 * lift;
+          x[k][p] = x[k][p] + d0 * lift;
         }
     } else {
       const T* z0 = A.tab.data();
-      for (int64_t pk = 0; pk < PK; ++pk) x[pk * W + p] = a0[pk] * (1 - f) + a1[pk] * f;
+      for (int64_t pk = 0; pk < PK; ++pk) x[pk][p] = (a0[pk] * (1 - f) + a1[pk] * f) + guard;
       for (int64_t q = 0; q < P; ++q)
         for (int64_t l = 0; l <= A.L; ++l) {
           const int64_t k = q * K + l * (l + 1);
-          x[k * W + p] = x[k * W + p] + (z0[k] - z0[PK + k]) * lift;
+          x[k][p] = x[k][p] + (z0[k] - z0[PK + k]) * lift;
         }
     }
-    for (int64_t pk = 0; pk < PK; ++pk) x[pk * W + p] = x[pk * W + p] + guard;
   }
-  for (int p = tl.n; p < W; ++p)  // idle lanes: zeros
-    for (int64_t pk = 0; pk < PK; ++pk) x[pk * W + p] = 0;
 }
 
 // rotate_about_z of every part, in place: c'_m = C_m c_m − S_m c_−m, c'_−m = C_m c_−m + S_m c_m
-template <typename T>
-GL_INLINE void zturn(T* x, int64_t P, int64_t K, int64_t L, const T* c, const T* s) {
-  alignas(64) T cm[W], sm[W];
-  LANES { cm[p] = 1; sm[p] = 0; }
+template <typename T, typename V>
+GL_INLINE void zturn(V* x, int64_t P, int64_t K, int64_t L, V c, V s) {
+  V cm = V{} + T(1), sm = V{};
   for (int64_t m = 1; m <= L; ++m) {
-    LANES {
-      const T a = cm[p] * c[p] - sm[p] * s[p], b = sm[p] * c[p] + cm[p] * s[p];
-      cm[p] = a;
-      sm[p] = b;
-    }
+    const V a = cm * c - sm * s, b = sm * c + cm * s;
+    cm = a;
+    sm = b;
     for (int64_t q = 0; q < P; ++q)
       for (int64_t l = m; l <= L; ++l) {
-        T* xp = x + (q * K + l * (l + 1) + m) * W;
-        T* xm = x + (q * K + l * (l + 1) - m) * W;
-        LANES {
-          const T bp = xp[p], bm = xm[p];
-          xp[p] = bp * cm[p] - bm * sm[p];
-          xm[p] = bm * cm[p] + bp * sm[p];
-        }
+        V* xp = x + q * K + l * (l + 1) + m;
+        V* xm = x + q * K + l * (l + 1) - m;
+        const V bp = *xp, bm = *xm;
+        *xp = bp * cm - bm * sm;
+        *xm = bm * cm + bp * sm;
       }
   }
 }
 
-// y = D x per band for every part (D a quarter-turn matrix, as a sparse list)
-template <typename T>
-GL_INLINE void quarter(const T* __restrict x, T* __restrict y, const Sparse<T>& S, int64_t P,
-                       int64_t K) {
-  std::memset(y, 0, sizeof(T) * P * K * W);
-  const int64_t n = static_cast<int64_t>(S.val.size());
+// y = D x per band for every part (D a quarter-turn matrix, as sparse rows)
+template <typename T, typename V>
+GL_INLINE void quarter(const V* x, V* y, const Sparse<T>& S, int64_t P, int64_t K) {
+  const int32_t* start = S.start.data();
+  const int32_t* col = S.col.data();
+  const T* val = S.val.data();
   for (int64_t q = 0; q < P; ++q) {
-    const T* xq = x + q * K * W;
-    T* yq = y + q * K * W;
-    for (int64_t e = 0; e < n; ++e) {
-      const T d = S.val[e];
-      const T* xs = xq + int64_t(S.col[e]) * W;
-      T* yd = yq + int64_t(S.row[e]) * W;
-      LANES yd[p] += d * xs[p];
+    const V* xq = x + q * K;
+    V* yq = y + q * K;
+    for (int64_t i = 0; i < K; ++i) {
+      V acc = V{};
+      for (int32_t e = start[i]; e < start[i + 1]; ++e) acc += val[e] * xq[col[e]];
+      yq[i] = acc;
     }
   }
 }
 
+// one tile: texture, D(Fᵀ), and Σ_p W Σ_k x L' into out; x, y: P·K lanes, wb: Cp·P lanes
 template <typename T>
-GL_INLINE void tile_body(const Ctx<T>& A, const Tile<T>& tl, bool polar, T* x, T* y, T* wb) {
-  const int64_t P = A.P, K = A.K, L = A.L, C = A.C;
-  for (int p = 0; p < W; ++p)  // part weights W[n, c, p] of each lane
+GL_INLINE void tile_body(const Ctx<T>& A, const Tile<T>& tl, bool polar,
+                         typename Lanes<T>::V* x, typename Lanes<T>::V* y,
+                         typename Lanes<T>::V* wb) {
+  using V = typename Lanes<T>::V;
+  const int64_t P = A.P, K = A.K, L = A.L, C = A.C, Cp = A.Cp;
+  for (int64_t j = 0; j < Cp * P; ++j) wb[j] = V{};
+  for (int p = 0; p < tl.n; ++p)  // part weights W[n, c, p] of each lane
     for (int64_t c = 0; c < C; ++c)
       for (int64_t q = 0; q < P; ++q)
-        wb[(c * P + q) * W + p] =
-            p < tl.n ? A.wv[tl.pix[p] * A.ws0 + c * A.ws1 + q * A.ws2] : T(0);
+        wb[c * P + q][p] = A.wv[tl.pix[p] * A.ws0 + c * A.ws1 + q * A.ws2];
   read_texture(A, tl, x);
   if (L > 0) {
-    zturn(x, P, K, L, tl.cw, tl.sw);
+    zturn<T>(x, P, K, L, tl.cw, tl.sw);
     quarter(x, y, A.plus, P, K);
-    zturn(y, P, K, L, tl.cb, tl.sb);
+    zturn<T>(y, P, K, L, tl.cb, tl.sb);
     quarter(y, x, A.minus, P, K);
-    zturn(x, P, K, L, tl.ca, tl.sa);
+    zturn<T>(x, P, K, L, tl.ca, tl.sa);
   }
-  const std::vector<T>& light = polar ? A.lightq : A.light;
-  alignas(64) T acc[W], res[W];
+  const T* light = polar ? A.lightq.data() : A.light.data();  // (Bl, Cp, K), zero-padded
   for (int64_t b = 0; b < A.Bl; ++b)
-    for (int64_t c = 0; c < C; ++c) {
-      const T* Lv = light.data() + (b * C + c) * K;
-      LANES res[p] = 0;
+    for (int64_t c0 = 0; c0 < Cp; c0 += CB) {
+      const T* L0 = light + (b * Cp + c0) * K;
+      const T *L1 = L0 + K, *L2 = L1 + K, *L3 = L2 + K;
+      V r0 = V{}, r1 = V{}, r2 = V{}, r3 = V{};
       for (int64_t q = 0; q < P; ++q) {
-        LANES acc[p] = 0;
-        const T* xq = x + q * K * W;
+        const V* xq = x + q * K;
+        V a0 = V{}, a1 = V{}, a2 = V{}, a3 = V{};
         for (int64_t k = 0; k < K; ++k) {
-          const T lk = Lv[k];
-          const T* xk = xq + k * W;
-          LANES acc[p] += xk[p] * lk;
+          const V xk = xq[k];
+          a0 += xk * L0[k];
+          a1 += xk * L1[k];
+          a2 += xk * L2[k];
+          a3 += xk * L3[k];
         }
-        const T* wq = wb + (c * P + q) * W;
-        LANES res[p] += acc[p] * wq[p];
+        const V* wq = wb + c0 * P + q;
+        r0 += a0 * wq[0];
+        r1 += a1 * wq[P];
+        r2 += a2 * wq[2 * P];
+        r3 += a3 * wq[3 * P];
       }
-      T* o = A.out + b * A.N * C + c;
-      for (int p = 0; p < tl.n; ++p) o[tl.pix[p] * C] = res[p];
+      const V rs[CB] = {r0, r1, r2, r3};
+      for (int64_t j = 0; j < CB && c0 + j < C; ++j) {
+        T* o = A.out + b * A.N * C + c0 + j;
+        for (int p = 0; p < tl.n; ++p) o[tl.pix[p] * C] = rs[j][p];
+      }
     }
 }
 
+// pixels [i0, i1): queue each into the tile of its chart, shade a tile when full
 template <typename T>
-void run_range_plain(const Ctx<T>& A, int64_t i0, int64_t i1, T* x, T* y, T* wb) {
+GL_INLINE void run_range(const Ctx<T>& A, int64_t i0, int64_t i1) {
+  using V = typename Lanes<T>::V;
+  // aligned by hand (std::vector<V> need not honour alignof(V))
+  const size_t n = static_cast<size_t>(2 * A.P * A.K + A.Cp * A.P);
+  std::vector<unsigned char> raw(n * sizeof(V) + alignof(V));
+  void* ptr = raw.data();
+  size_t space = raw.size();
+  V* x = static_cast<V*>(std::align(alignof(V), n * sizeof(V), ptr, space));
+  V* y = x + A.P * A.K;
+  V* wb = y + A.P * A.K;
   Tile<T> tiles[2];
   for (int64_t i = i0; i < i1; ++i) {
     const bool polar = geometry(A, i, tiles);
@@ -335,47 +367,34 @@ void run_range_plain(const Ctx<T>& A, int64_t i0, int64_t i1, T* x, T* y, T* wb)
     }
 }
 
+template <typename T>
+void run_range_plain(const Ctx<T>& A, int64_t i0, int64_t i1) { run_range(A, i0, i1); }
+
 #ifdef GL_AVX2_VARIANT
 // AVX2 build of the same code: wider vectors, the same IEEE operations (no FMA)
 template <typename T>
-__attribute__((target("avx2"))) void run_range_avx2(const Ctx<T>& A, int64_t i0, int64_t i1,
-                                                    T* x, T* y, T* wb) {
-  Tile<T> tiles[2];
-  for (int64_t i = i0; i < i1; ++i) {
-    const bool polar = geometry(A, i, tiles);
-    Tile<T>& tl = tiles[polar ? 1 : 0];
-    if (tl.n == W) {
-      tile_body(A, tl, polar, x, y, wb);
-      tl.n = 0;
-    }
-  }
-  for (int h = 0; h < 2; ++h)
-    if (tiles[h].n) {
-      Tile<T>& tl = tiles[h];
-      for (int p = tl.n; p < W; ++p) {
-        tl.ca[p] = tl.cb[p] = tl.cw[p] = 1;
-        tl.sa[p] = tl.sb[p] = tl.sw[p] = 0;
-      }
-      tile_body(A, tl, h == 1, x, y, wb);
-    }
+__attribute__((target("avx2"))) void run_range_avx2(const Ctx<T>& A, int64_t i0, int64_t i1) {
+  run_range(A, i0, i1);
 }
 #endif
 
 template <typename T>
 Sparse<T> sparse_of(const double* d, int64_t L) {
   Sparse<T> S;
+  S.start.push_back(0);
   int64_t off = 0;
   for (int64_t l = 0; l <= L; ++l) {
     const int64_t n = 2 * l + 1;
-    for (int64_t i = 0; i < n; ++i)
+    for (int64_t i = 0; i < n; ++i) {
       for (int64_t j = 0; j < n; ++j) {
         const double v = d[off + i * n + j];
         if (std::abs(v) > 1e-12) {
-          S.row.push_back(static_cast<int32_t>(l * l + i));
           S.col.push_back(static_cast<int32_t>(l * l + j));
           S.val.push_back(static_cast<T>(v));
         }
       }
+      S.start.push_back(static_cast<int32_t>(S.val.size()));
+    }
     off += n * n;
   }
   return S;
@@ -441,23 +460,30 @@ at::Tensor glossy_forward(const at::Tensor& normal, const at::Tensor& view,
       const at::Tensor rvc = rvalues.contiguous();
       A.vals.assign(rvc.data_ptr<T>(), rvc.data_ptr<T>() + nr);
     }
+    A.Cp = (C + CB - 1) / CB * CB;
     const at::Tensor lc = light_in.contiguous();
-    A.light.assign(lc.data_ptr<T>(), lc.data_ptr<T>() + lc.numel());
-    // L'q = L D(Rx(+90°))ᵀ per band, as sh_specular._apply_blocks(light, plus)
+    const T* lp = lc.data_ptr<T>();
+    A.light.assign(static_cast<size_t>(Bl * A.Cp * K), T(0));
     A.lightq.assign(A.light.size(), T(0));
-    for (int64_t bc = 0; bc < Bl * C; ++bc) {
-      int64_t off = 0;
-      for (int64_t l = 0; l <= L; ++l) {
-        const int64_t n = 2 * l + 1;
-        for (int64_t i = 0; i < n; ++i) {
-          T acc = 0;
-          for (int64_t j = 0; j < n; ++j)
-            acc += A.light[bc * K + l * l + j] * static_cast<T>(bp[off + i * n + j]);
-          A.lightq[bc * K + l * l + i] = acc;
+    for (int64_t b = 0; b < Bl; ++b)
+      for (int64_t c = 0; c < C; ++c) {
+        const T* src = lp + (b * C + c) * K;
+        T* dst = A.light.data() + (b * A.Cp + c) * K;
+        T* dq = A.lightq.data() + (b * A.Cp + c) * K;
+        std::copy(src, src + K, dst);
+        // L'q = L D(Rx(+90°))ᵀ per band, as sh_specular._apply_blocks(light, plus)
+        int64_t off = 0;
+        for (int64_t l = 0; l <= L; ++l) {
+          const int64_t n = 2 * l + 1;
+          for (int64_t i = 0; i < n; ++i) {
+            T acc = 0;
+            for (int64_t j = 0; j < n; ++j)
+              acc += src[l * l + j] * static_cast<T>(bp[off + i * n + j]);
+            dq[l * l + i] = acc;
+          }
+          off += n * n;
         }
-        off += n * n;
       }
-    }
     A.plus = sparse_of<T>(bp, L);
     A.minus = sparse_of<T>(bp + S, L);
     A.out = out.data_ptr<T>();
@@ -466,14 +492,10 @@ at::Tensor glossy_forward(const at::Tensor& normal, const at::Tensor& view,
 #endif
     // grain: about 2^11 pixels per task, so small inputs stay on the calling thread
     at::parallel_for(0, N, 2048, [&](int64_t i0, int64_t i1) {
-      std::vector<T> buf(static_cast<size_t>((2 * P * K + C * P) * W) + 16);
-      T* x = buf.data();
-      T* y = x + P * K * W;
-      T* wb = y + P * K * W;
 #ifdef GL_AVX2_VARIANT
-      if (avx2) return run_range_avx2<T>(A, i0, i1, x, y, wb);
+      if (avx2) return run_range_avx2<T>(A, i0, i1);
 #endif
-      run_range_plain<T>(A, i0, i1, x, y, wb);
+      run_range_plain<T>(A, i0, i1);
     });
   });
   return out;
