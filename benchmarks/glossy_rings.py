@@ -171,7 +171,8 @@ def main(argv=None) -> dict:
     repeats = args.repeats or (1 if q else 5)
     for name, value, lo in (("--size", n, 4), ("--map-rows", rows, 8),
                             ("--time-budget", budget, 0), ("--repeats", repeats, 1),
-                            ("--jobs", args.jobs, 1), ("--threads", args.threads or 1, 1)):
+                            ("--jobs", args.jobs, 1),
+                            ("--threads", 1 if args.threads is None else args.threads, 1)):
         if value < lo:
             ap.error(f"{name} must be >= {lo}, got {value}")
     if args.threads:
