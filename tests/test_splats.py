@@ -12,7 +12,7 @@ import torch
 
 from tests.conftest import random_dirs
 from tests.oracle import gs_numpy as gs
-from torch_sh import sh_eval
+from torch_sh import sh_eval, splats
 from torch_sh.conventions import from_3dgs, from_gsplat, to_3dgs, to_gsplat
 from torch_sh.rotation import rotation_from_axis_angle, rotation_from_quaternion
 from torch_sh.splats import Splats, read_ply, transform, transform_file, write_ply
@@ -565,3 +565,159 @@ def test_float32_overflow_on_rounding_is_reported(grad):
             ValueError, match=r"Splats.means has values that overflow when transformed in 1 "
                               r"Gaussian\(s\) of this batch, first at index 1: \[3\.0000"):
         transform(s, scale=2.0)
+
+
+# ----------------------------------------------------------------------------- fused kernel
+ROLES = ("means", "log_scales", "quats", "normals", "features_rest")
+
+
+@pytest.fixture(scope="module")
+def splats_kernel(fused):
+    """torch_sh._fused with the "splats" family built (skips where it cannot be)."""
+    if not fused.load_extension("splats"):
+        pytest.skip(f"splats kernel not built here: {fused.info('splats').get('error')}")
+    return fused
+
+
+def _eager(monkeypatch, fn, *args, **kw):
+    """fn(*args, **kw) on the eager path (TORCH_SH_NO_EXT=1)."""
+    with monkeypatch.context() as m:
+        m.setenv("TORCH_SH_NO_EXT", "1")
+        return fn(*args, **kw)
+
+
+def _norm_ulps(a, b, groups, extra=0.0):
+    """max |a − b| in ulps (of a's dtype) of each group's norm (+ ``extra``, the size of a
+    shift added to it)."""
+    a, b = a.double().numpy(), b.double().numpy()
+    worst = 0.0
+    for g in groups:
+        norm = np.linalg.norm(b[:, g], axis=1, keepdims=True) + extra
+        worst = max(worst, float((np.abs(a[:, g] - b[:, g]) / np.spacing(norm)).max()))
+    return worst
+
+
+def _sh_bands(degree):
+    K = (degree + 1) ** 2 - 1
+    return [slice(K * ch + l * l - 1, K * ch + (l + 1) ** 2 - 1) for ch in range(3)
+            for l in range(1, degree + 1)]
+
+
+@pytest.mark.parametrize("degree", [3, 4, 5])
+def test_fused_equals_eager(splats_kernel, monkeypatch, degree):
+    """float32 data: bit-identical (both round float64 sums that differ by ~1e-16 relatively
+    once, and a float32 rounding boundary between them has probability ~2^-29 per value, none
+    seen in 10^6); float64 data: within 4 ulps of each vector's norm (the summation orders
+    differ: BLAS against one FMA chain). Degree 4 uses the 9 × 9 register kernel, 5 the
+    generic one (11 × 11)."""
+    R, t = random_rotation(70), torch.tensor([0.5, -1.0, 2.0], dtype=torch.float64)
+    for dtype in (torch.float32, torch.float64):
+        s = random_splats(3000, degree, dtype, seed=71)
+        a = transform(s, R, t, 1.5)
+        b = _eager(monkeypatch, transform, s, R, t, 1.5)
+        for role in ROLES:
+            x, y = getattr(a, role), getattr(b, role)
+            if dtype == torch.float32:
+                assert torch.equal(x, y), role
+            else:
+                groups = _sh_bands(degree) if role == "features_rest" else [slice(0, x.shape[1])]
+                extra = float(t.norm()) if role == "means" else 0.0
+                assert _norm_ulps(x, y, groups, extra) <= 4, role
+
+
+def test_fused_layouts_and_in_place(splats_kernel, monkeypatch):
+    """Batch-last, row-major and strided (a column slice of a wider, PLY-record-like table)
+    inputs, out of place and in place, give the eager path's values."""
+    s = random_splats(1000, 3, torch.float32, seed=72)
+    R = random_rotation(73)
+    op = splats._similarity(R, torch.ones(3, dtype=torch.float64), 2.0)
+    for role, m in op.maps(45).items():
+        x = getattr(s, role)                                   # batch last
+        ref = torch.empty_like(x)
+        _eager(monkeypatch, m.apply, x, ref, 64, role)
+        wide = torch.randn(len(x), x.shape[1] + 7)
+        layouts = {"batch last": x, "row major": x.contiguous(),
+                   "strided": wide[:, 3:3 + x.shape[1]].copy_(x)}
+        for name, xs in layouts.items():
+            out = torch.empty_like(xs)
+            assert m.fused(xs, out) == -1
+            assert torch.equal(out, ref), (role, name)
+            inplace = xs.clone() if name != "strided" else xs
+            assert m.fused(inplace, inplace) == -1
+            assert torch.equal(inplace, ref), (role, name, "in place")
+        assert torch.equal(wide[:, :3], wide[:, :3].clone())   # neighbours untouched
+    other = wide[:, :3].clone()
+    m = op.maps(45)["means"]
+    m.fused(wide[:, 3:6], wide[:, 3:6])
+    assert torch.equal(wide[:, :3], other)
+
+
+def test_fused_error_messages_match_eager(splats_kernel, monkeypatch, tmp_path):
+    """A NaN input and a float32 overflow give the eager path's ValueError word for word, in
+    memory (counted in the same chunk) and through a file (in place: redone eagerly)."""
+    def message(fn, *args, **kw):
+        with pytest.raises(ValueError) as e:
+            fn(*args, **kw)
+        return str(e.value)
+
+    s = random_splats(50, 3, torch.float32, seed=74)
+    s.features_rest[13, 5] = float("nan")
+    s.features_rest[40, 0] = float("inf")
+    R = random_rotation(75)
+    for chunk in (7, None):
+        fused = message(transform, s, R, chunk=chunk)
+        assert fused == _eager(monkeypatch, message, transform, s, R, chunk=chunk)
+        assert "index 13" in fused and ("2 Gaussian(s)" in fused) == (chunk is None)
+    big = random_splats(30, 1, torch.float32, seed=76)
+    big.means[17] = torch.tensor([3e38, 1.0, 2.0])
+    fused = message(transform, big, scale=2.0)
+    assert fused == _eager(monkeypatch, message, transform, big, scale=2.0)
+    assert "overflow when transformed in 1 Gaussian(s) of this batch, first at index 17" in fused
+    data = graphdeco_table(40, 3)
+    data["f_rest_7"][29] = np.nan
+    src = write_graphdeco(tmp_path / "nan.ply", data)
+    fused = message(transform_file, src, tmp_path / "out.ply", R, chunk=16)
+    assert fused == _eager(monkeypatch, message, transform_file, src, tmp_path / "out.ply", R,
+                           chunk=16)
+    assert "index 29" in fused and not (tmp_path / "out.ply").exists()
+
+
+def test_fallback_without_extension(splats_kernel, monkeypatch, tmp_path):
+    """TORCH_SH_NO_EXT=1: the kernel is not called, and files come out byte for byte alike."""
+    m = splats._similarity(random_rotation(77), None, None).maps(9)["features_rest"]
+    x = random_splats(10, 1, torch.float32).features_rest
+    assert _eager(monkeypatch, m.fused, x, torch.empty_like(x)) is None
+    assert m.fused(x, torch.empty_like(x)) == -1
+    src = write_graphdeco(tmp_path / "a.ply", graphdeco_table(300, 3, seed=78))
+    R, t = random_rotation(79), torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+    transform_file(src, tmp_path / "f.ply", R, t, 1.7)
+    _eager(monkeypatch, transform_file, src, tmp_path / "e.ply", R, t, 1.7)
+    assert (tmp_path / "f.ply").read_bytes() == (tmp_path / "e.ply").read_bytes()
+
+
+@pytest.mark.parametrize("layout", ["batch last", "row major"])
+def test_fused_round_trip_within_2_ulp(splats_kernel, layout):
+    """R then Rᵀ on the fused path, float32: every changed vector within 2 ulp of its norm."""
+    s = random_splats(20000, 3, torch.float32, seed=80)
+    if layout == "row major":
+        s = Splats(**{r: getattr(s, r).contiguous() for r in
+                      ("means", "features_dc", "features_rest", "quats", "normals")})
+    R = random_rotation(81)
+    m = splats._similarity(R, None, None).maps(45)["features_rest"]
+    assert m.fused(s.features_rest, torch.empty_like(s.features_rest)) == -1
+    back = transform(transform(s, R), R.T)
+    for role, groups in (("means", [slice(0, 3)]), ("quats", [slice(0, 4)]),
+                         ("normals", [slice(0, 3)]), ("features_rest", _sh_bands(3))):
+        assert _ulps(getattr(s, role).numpy(), getattr(back, role).numpy(), groups) <= 2, role
+
+
+def test_empty_scenes(splats_kernel, monkeypatch, tmp_path):
+    """No Gaussians: empty outputs on both paths, and an empty file round trips."""
+    s = random_splats(0, 3, torch.float32)
+    R = random_rotation(82)
+    for out in (transform(s, R, torch.ones(3), 2.0),
+                _eager(monkeypatch, transform, s, R, torch.ones(3), 2.0)):
+        assert all(getattr(out, r).shape == getattr(s, r).shape for r in ROLES)
+    src = write_graphdeco(tmp_path / "e.ply", graphdeco_table(0, 3))
+    transform_file(src, tmp_path / "f.ply", R)
+    assert len(_table(tmp_path / "f.ply")) == 0

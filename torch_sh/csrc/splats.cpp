@@ -12,12 +12,13 @@
 // straight from the input to the output, four rows per AVX2 vector; other layouts through a
 // float64 tile of T rows laid out column by column.
 //
-// Rounding: out = m_i0·x_0, then one fused multiply-add per later column (ascending), then
-// + b_i, in float64; one rounding to the output dtype. The scalar and AVX2 + FMA builds do
-// the same IEEE operations (std::fma is exact on every CPU), so results do not depend on the
-// CPU. The eager path (a BLAS mm/addmm per block in float64) sums in its own order: float64
-// results differ by a few ulp, float32 results are the same rounding of float64 values that
-// differ by ~1e-16 relatively, i.e. equal or (rarely) 1 ulp apart.
+// Rounding: out = +0, then one fused multiply-add per column (ascending; from +0, so that
+// a zero row gives +0 as BLAS does), then + b_i, in float64; one rounding to the output
+// dtype. The scalar and AVX2 + FMA builds do the same IEEE operations (std::fma is exact on
+// every CPU), so results do not depend on the CPU. The eager path (a BLAS mm/addmm per block
+// in float64) sums in its own order: float64 results differ by a few ulp of the vector's
+// norm; float32 results are the same rounding of float64 values that differ by ~1e-16
+// relatively, i.e. equal or (rarely) 1 ulp apart.
 //
 // Returns the index of the first row with a non-finite output (after rounding: a float32
 // overflow counts; a non-finite input always gives a non-finite output), or -1; after such a
@@ -69,8 +70,8 @@ template <> constexpr double kFinite<double> = 1.7976931348623157e308;
 
 // One block of R outputs on n rows; input column j at in[j·is + t] (the input itself, or
 // the float64 tile buffer), output i at o[i·os + t]:
-//   o = round(Σ_j m[i][j] in[j][t] (+ b[i])): m[i][0]·in[0], then one FMA per later j
-// (ascending), then + b[i]. Returns whether any o is inf or NaN. Scalar form:
+//   o = round(Σ_j m[i][j] in[j][t] (+ b[i])): one FMA per j (ascending) from +0, then
+// + b[i]. Returns whether any o is inf or NaN. Scalar form:
 template <int R, bool SHIFT, typename In, typename X>
 SPLATS_INLINE bool block_fixed(const double* __restrict m, int64_t k, const In* in, int64_t is,
                                const double* b, int64_t t0, int64_t n, X* o, int64_t os) {
@@ -79,7 +80,7 @@ SPLATS_INLINE bool block_fixed(const double* __restrict m, int64_t k, const In* 
     double v[R];
     for (int j = 0; j < R; ++j) v[j] = static_cast<double>(in[j * is + t]);
     for (int i = 0; i < R; ++i) {
-      double a = m[i * k] * v[0];
+      double a = std::fma(m[i * k], v[0], 0.0);
       for (int j = 1; j < R; ++j) a = std::fma(m[i * k + j], v[j], a);
       if (SHIFT) a += b[i];
       bad |= !(std::fabs(a) < kFinite<X>);
@@ -110,15 +111,16 @@ __attribute__((target("avx2,fma"))) inline bool block_avx2(const double* __restr
                                                            int64_t is, const double* b,
                                                            int64_t n, X* o, int64_t os) {
   const __m256d lim = _mm256_set1_pd(kFinite<X>);
-  const __m256d sign = _mm256_set1_pd(-0.0);
+  const __m256d sign = _mm256_set1_pd(-0.0), zero = _mm256_setzero_pd();
   __m256d bad = _mm256_setzero_pd();
   int64_t t = 0;
   for (; t + 4 <= n; t += 4) {
     __m256d v[R];
     for (int j = 0; j < R; ++j) v[j] = load4(in + j * is + t);
     for (int i = 0; i < R; ++i) {
-      __m256d a = _mm256_mul_pd(_mm256_broadcast_sd(m + i * k), v[0]);
-      for (int j = 1; j < R; ++j) a = _mm256_fmadd_pd(_mm256_broadcast_sd(m + i * k + j), v[j], a);
+      __m256d a = _mm256_fmadd_pd(_mm256_broadcast_sd(m + i * k), v[0], zero);
+      for (int j = 1; j < R; ++j)
+        a = _mm256_fmadd_pd(_mm256_broadcast_sd(m + i * k + j), v[j], a);
       if (SHIFT) a = _mm256_add_pd(a, _mm256_broadcast_sd(b + i));
       bad = _mm256_or_pd(bad, _mm256_cmp_pd(_mm256_andnot_pd(sign, a), lim, _CMP_NLT_UQ));
       store4(o + i * os + t, a);
@@ -137,7 +139,8 @@ SPLATS_INLINE bool block_any(int64_t r, const double* __restrict m, int64_t k, c
   int64_t bad = 0;
   for (int64_t i = 0; i < r; ++i) {
     const double* mi = m + i * k;
-    for (int64_t t = 0; t < n; ++t) acc[t] = mi[0] * static_cast<double>(in[t]);
+    for (int64_t t = 0; t < n; ++t)
+      acc[t] = std::fma(mi[0], static_cast<double>(in[t]), 0.0);
     for (int64_t j = 1; j < r; ++j) {
       const double mj = mi[j];
       const In* ij = in + j * is;
