@@ -15,9 +15,9 @@
 //     first cell's zonal lift, NaN in → NaN out; (cw, sw) = (wx, wy)/s unnormalised;
 //   * D(Fᵀ) = Z(α) X₋ Z(β) X₊ Z(γ = φo): three turns about z (Chebyshev recurrence of the
 //     unnormalised (cos, sin), as rotate_about_z) and two products with the constant
-//     quarter-turn blocks D(Rx(±90°)), applied as sparse lists (entries below 1e-12 are
-//     the rounding of exact zeros and are dropped: about a quarter of the 969 entries at
-//     l_max 8 are non-zero);
+//     quarter-turn blocks D(Rx(±90°)), applied as sparse rows (entries below 1e-12 are
+//     the rounding of exact zeros and are dropped: 247 of the 969 entries at l_max 8 are
+//     non-zero, about (l + 1)/2 a row);
 //   * out[b, n, c] = Σ_p W[n, c, p] Σ_k x[p, k] L'[b, c, k] with L' the lighting, or for
 //     polar-chart pixels the lighting turned by D(Rx(+90°)) (= D(Q)ᵀ, once per call).
 // Accumulation orders differ from the eager GEMMs: float64 agrees to ~1e-15, float32 to
@@ -90,10 +90,12 @@ GL_INLINE void normalize3(T& x, T& y, T& z) {
   z = zero ? T(0) : Z / l;
 }
 
-// one quarter-turn matrix as sparse rows: row i's entries are [start[i], start[i + 1])
+// one quarter-turn matrix as sparse rows, padded per band to the band's longest row
+// (value 0): band l's rows hold cnt[l] entries each, from off[l] (a fixed trip count per
+// band, unrolled by rows<N>)
 template <typename T>
 struct Sparse {
-  std::vector<int32_t> start, col;
+  std::vector<int32_t> cnt, off, col;
   std::vector<T> val;
 };
 
@@ -268,19 +270,44 @@ GL_INLINE void zturn(V* x, int64_t P, int64_t K, int64_t L, V c, V s) {
   }
 }
 
-// y = D x per band for every part (D a quarter-turn matrix, as sparse rows)
+// rows [r0, r1) of y = D x, N entries per row from col/val
+template <int N, typename T, typename V>
+GL_INLINE void rows(const V* x, V* y, const int32_t* col, const T* val, int64_t r0, int64_t r1) {
+  for (int64_t i = r0; i < r1; ++i, col += N, val += N) {
+    V acc = val[0] * x[col[0]];
+    for (int e = 1; e < N; ++e) acc += val[e] * x[col[e]];
+    y[i] = acc;
+  }
+}
+
+// y = D x per band for every part (D a quarter-turn matrix, as padded sparse rows)
 template <typename T, typename V>
-GL_INLINE void quarter(const V* x, V* y, const Sparse<T>& S, int64_t P, int64_t K) {
-  const int32_t* start = S.start.data();
-  const int32_t* col = S.col.data();
-  const T* val = S.val.data();
+GL_INLINE void quarter(const V* x, V* y, const Sparse<T>& S, int64_t P, int64_t K, int64_t L) {
   for (int64_t q = 0; q < P; ++q) {
     const V* xq = x + q * K;
     V* yq = y + q * K;
-    for (int64_t i = 0; i < K; ++i) {
-      V acc = V{};
-      for (int32_t e = start[i]; e < start[i + 1]; ++e) acc += val[e] * xq[col[e]];
-      yq[i] = acc;
+    for (int64_t l = 0; l <= L; ++l) {
+      const int32_t* col = S.col.data() + S.off[l];
+      const T* val = S.val.data() + S.off[l];
+      const int64_t r0 = l * l, r1 = (l + 1) * (l + 1);
+      switch (S.cnt[l]) {
+        case 1: rows<1>(xq, yq, col, val, r0, r1); break;
+        case 2: rows<2>(xq, yq, col, val, r0, r1); break;
+        case 3: rows<3>(xq, yq, col, val, r0, r1); break;
+        case 4: rows<4>(xq, yq, col, val, r0, r1); break;
+        case 5: rows<5>(xq, yq, col, val, r0, r1); break;
+        case 6: rows<6>(xq, yq, col, val, r0, r1); break;
+        case 7: rows<7>(xq, yq, col, val, r0, r1); break;
+        case 8: rows<8>(xq, yq, col, val, r0, r1); break;
+        case 9: rows<9>(xq, yq, col, val, r0, r1); break;
+        default:
+          for (int64_t i = r0; i < r1; ++i) {
+            const int64_t n = S.cnt[l], o = (i - r0) * n;
+            V acc = val[o] * xq[col[o]];
+            for (int64_t e = 1; e < n; ++e) acc += val[o + e] * xq[col[o + e]];
+            yq[i] = acc;
+          }
+      }
     }
   }
 }
@@ -300,9 +327,9 @@ GL_INLINE void tile_body(const Ctx<T>& A, const Tile<T>& tl, bool polar,
   read_texture(A, tl, x);
   if (L > 0) {
     zturn<T>(x, P, K, L, tl.cw, tl.sw);
-    quarter(x, y, A.plus, P, K);
+    quarter(x, y, A.plus, P, K, L);
     zturn<T>(y, P, K, L, tl.cb, tl.sb);
-    quarter(y, x, A.minus, P, K);
+    quarter(y, x, A.minus, P, K, L);
     zturn<T>(x, P, K, L, tl.ca, tl.sa);
   }
   const T* light = polar ? A.lightq.data() : A.light.data();  // (Bl, Cp, K), zero-padded
@@ -381,19 +408,31 @@ __attribute__((target("avx2"))) void run_range_avx2(const Ctx<T>& A, int64_t i0,
 template <typename T>
 Sparse<T> sparse_of(const double* d, int64_t L) {
   Sparse<T> S;
-  S.start.push_back(0);
   int64_t off = 0;
   for (int64_t l = 0; l <= L; ++l) {
     const int64_t n = 2 * l + 1;
+    int32_t most = 1;
     for (int64_t i = 0; i < n; ++i) {
+      int32_t c = 0;
+      for (int64_t j = 0; j < n; ++j) c += std::abs(d[off + i * n + j]) > 1e-12;
+      most = std::max(most, c);
+    }
+    S.cnt.push_back(most);
+    S.off.push_back(static_cast<int32_t>(S.val.size()));
+    for (int64_t i = 0; i < n; ++i) {
+      int32_t c = 0;
       for (int64_t j = 0; j < n; ++j) {
         const double v = d[off + i * n + j];
         if (std::abs(v) > 1e-12) {
           S.col.push_back(static_cast<int32_t>(l * l + j));
           S.val.push_back(static_cast<T>(v));
+          ++c;
         }
       }
-      S.start.push_back(static_cast<int32_t>(S.val.size()));
+      for (; c < most; ++c) {  // padding: 0 times this band's first entry
+        S.col.push_back(static_cast<int32_t>(l * l));
+        S.val.push_back(T(0));
+      }
     }
     off += n * n;
   }
