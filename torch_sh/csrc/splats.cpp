@@ -6,11 +6,10 @@
 // diagonal (blocks of `sizes`, consecutive from 0), b (k,) float64 or none. x and out are
 // float32 or float64 (one dtype) with any strides; out may be x (in place) but must not
 // overlap it otherwise. Each value is read once and written once, computed in float64 in
-// registers and rounded once. Rows are taken in chunks; within a chunk, one block of one
-// group at a time (its r columns only: a batch-last input, the layout read_ply gives, is
-// then read as r long column streams, not as groups·k short ones). Batch-last in and out go
-// straight from the input to the output, four rows per AVX2 vector; other layouts through a
-// float64 tile of T rows laid out column by column.
+// registers and rounded once. Batch-last in and out (the layout read_ply gives) go straight
+// from the input to the output, one block of one group at a time over chunks of C rows (a
+// few long column streams), four rows per AVX2 vector; other layouts go through a float64
+// tile of T whole rows laid out column by column.
 //
 // Rounding: out = +0, then one fused multiply-add per column (ascending; from +0, so that
 // a zero row gives +0 as BLAS does), then + b_i, in float64; one rounding to the output
@@ -50,7 +49,9 @@
 
 namespace {
 
-constexpr int64_t T = 128;   // rows per tile of the float64 buffer (block size × T)
+constexpr int64_t T = 128;   // rows per tile of the float64 buffer (columns × T)
+constexpr int64_t TB = T + 4, TO = T + 8;  // row strides of the tile buffers (not a power of
+                                           // two: the columns of a tile fall in many L1 sets)
 constexpr int64_t C = 8192;  // rows per chunk of a batch-last input (a task's unit)
 
 struct Map {
@@ -157,8 +158,8 @@ SPLATS_INLINE bool block_any(int64_t r, const double* __restrict m, int64_t k, c
   return bad;
 }
 
-// block sizes with a register kernel (others: block_any, which needs its input apart from
-// its output, so in place only through the tile)
+// block sizes with a register kernel (block_any reads its input after writing some
+// outputs, so it runs on the tile only)
 constexpr bool fixed(int64_t r) { return r == 1 || r == 3 || r == 4 || r == 5 || r == 7 || r == 9; }
 
 template <bool SHIFT, bool AVX, typename In, typename X>
@@ -194,7 +195,7 @@ int64_t first_bad(const X* o, int64_t os, int64_t r, int64_t n) {
   return -1;
 }
 
-// columns [c0, c0 + r) of rows [r0, r0 + n) (n <= T) into the (r, T) float64 buffer
+// columns [c0, c0 + r) of rows [r0, r0 + n) (n <= T) into the (r, TB) float64 buffer
 template <typename X>
 SPLATS_INLINE void load(const X* x, const Strides& st, int64_t r0, int64_t n, int64_t c0,
                         int64_t r, double* __restrict buf) {
@@ -202,63 +203,68 @@ SPLATS_INLINE void load(const X* x, const Strides& st, int64_t r0, int64_t n, in
   if (st.xr == 1) {                         // batch last: each column contiguous
     for (int64_t c = 0; c < r; ++c) {
       const X* p = xs + c * st.xc;
-      for (int64_t t = 0; t < n; ++t) buf[c * T + t] = static_cast<double>(p[t]);
+      for (int64_t t = 0; t < n; ++t) buf[c * TB + t] = static_cast<double>(p[t]);
     }
   } else if (st.xc == 1) {                  // rows contiguous
     for (int64_t t = 0; t < n; ++t)
-      for (int64_t c = 0; c < r; ++c) buf[c * T + t] = static_cast<double>(xs[t * st.xr + c]);
+      for (int64_t c = 0; c < r; ++c) buf[c * TB + t] = static_cast<double>(xs[t * st.xr + c]);
   } else {
     for (int64_t c = 0; c < r; ++c)
       for (int64_t t = 0; t < n; ++t)
-        buf[c * T + t] = static_cast<double>(xs[c * st.xc + t * st.xr]);
+        buf[c * TB + t] = static_cast<double>(xs[c * st.xc + t * st.xr]);
   }
 }
 
-// the (r, T) tile ob into columns [c0, c0 + r) of rows [r0, r0 + n) of out (not batch last)
+// the (r, TO) tile ob into columns [c0, c0 + r) of rows [r0, r0 + n) of out
 template <typename X>
 SPLATS_INLINE void store(const X* __restrict ob, const Strides& st, int64_t r0, int64_t n,
                          int64_t c0, int64_t r, X* out) {
   X* os = out + r0 * st.orow + c0 * st.oc;
-  if (st.oc == 1) {
+  if (st.orow == 1) {
+    for (int64_t c = 0; c < r; ++c) std::memcpy(os + c * st.oc, ob + c * TO, sizeof(X) * n);
+  } else if (st.oc == 1) {
     for (int64_t t = 0; t < n; ++t)
-      for (int64_t c = 0; c < r; ++c) os[t * st.orow + c] = ob[c * T + t];
+      for (int64_t c = 0; c < r; ++c) os[t * st.orow + c] = ob[c * TO + t];
   } else {
     for (int64_t c = 0; c < r; ++c)
-      for (int64_t t = 0; t < n; ++t) os[c * st.oc + t * st.orow] = ob[c * T + t];
+      for (int64_t t = 0; t < n; ++t) os[c * st.oc + t * st.orow] = ob[c * TO + t];
   }
 }
 
-// rows [a, b) (at most C): for each group and block, the block's columns only (a
-// batch-last input is read as a few long column streams, not as k·groups short ones);
-// first bad row or -1
+// rows [a, b) (at most C); first bad row or -1. Batch last in and out (`direct`): one
+// block of one group at a time, straight from the input columns to the output columns (a
+// few long column streams, not groups·k short ones; in place is safe: a row's r inputs are
+// all read before its r outputs are written). Other layouts: a tile of T whole rows at a
+// time through the float64 buffer (column by column) and the output tile ob.
 template <bool SHIFT, bool AVX, typename X>
-SPLATS_INLINE int64_t rows(const Map& mp, const X* x, X* out, const Strides& st, int64_t a,
-                           int64_t b, double* buf, X* ob, double* acc) {
+SPLATS_INLINE int64_t rows(const Map& mp, const X* x, X* out, const Strides& st, bool direct,
+                           int64_t a, int64_t b, double* buf, X* ob, double* acc) {
   int64_t bad = -1;
   auto note = [&](const X* o, int64_t os, int64_t r, int64_t r0, int64_t n) {
     const int64_t e = first_bad(o, os, r, n);
     if (e >= 0 && (bad < 0 || r0 + e < bad)) bad = r0 + e;
   };
-  for (int64_t g = 0; g < mp.groups; ++g) {
-    for (int64_t q = 0, s = 0; q < mp.nblocks; s += mp.sizes[q++]) {
-      const int64_t r = mp.sizes[q], c0 = g * mp.k + s;
-      const double* m = mp.M + s * mp.k + s;
-      const double* sh = SHIFT ? mp.b + s : nullptr;
-      if (st.xr == 1 && st.orow == 1 && fixed(r)) {  // batch last in and out: straight
-        const X* in = x + a + c0 * st.xc;   // (in place is safe: a row's r inputs are all
-        X* o = out + a + c0 * st.oc;        //  read before its r outputs are written)
-        if (block<SHIFT, AVX, X, X>(r, m, mp.k, in, st.xc, sh, b - a, o, st.oc, acc))
-          note(o, st.oc, r, a, b - a);
-        continue;
-      }
-      for (int64_t r0 = a; r0 < b; r0 += T) {  // through the float64 tile
-        const int64_t n = std::min(T, b - r0);
-        load(x, st, r0, n, c0, r, buf);
-        if (block<SHIFT, AVX, double, X>(r, m, mp.k, buf, T, sh, n, ob, T, acc))
-          note(ob, T, r, r0, n);
-        store(ob, st, r0, n, c0, r, out);
+  const int64_t cols = mp.groups * mp.k;
+  for (int64_t r0 = a; r0 < b; r0 += direct ? b - a : T) {
+    const int64_t n = direct ? b - a : std::min(T, b - r0);
+    if (!direct) load(x, st, r0, n, 0, cols, buf);
+    for (int64_t g = 0; g < mp.groups; ++g) {
+      for (int64_t q = 0, s = 0; q < mp.nblocks; s += mp.sizes[q++]) {
+        const int64_t r = mp.sizes[q], c0 = g * mp.k + s;
+        const double* m = mp.M + s * mp.k + s;
+        const double* sh = SHIFT ? mp.b + s : nullptr;
+        if (direct) {
+          X* o = out + r0 + c0 * st.oc;
+          if (block<SHIFT, AVX, X, X>(r, m, mp.k, x + r0 + c0 * st.xc, st.xc, sh, n, o, st.oc,
+                                      acc))
+            note(o, st.oc, r, r0, n);
+        } else if (block<SHIFT, AVX, double, X>(r, m, mp.k, buf + c0 * TB, TB, sh, n,
+                                                ob + c0 * TO, TO, acc)) {
+          note(ob + c0 * TO, TO, r, r0, n);
+        }
       }
     }
+    if (!direct) store(ob, st, r0, n, 0, cols, out);
   }
   return bad;
 }
@@ -266,35 +272,35 @@ SPLATS_INLINE int64_t rows(const Map& mp, const X* x, X* out, const Strides& st,
 // chunks [q0, q1) of `chunk` rows each (of N); first bad row or -1 (stops at the first
 // chunk that has one)
 template <bool SHIFT, bool AVX, typename X>
-SPLATS_INLINE int64_t chunks(const Map& mp, const X* x, X* out, const Strides& st, int64_t N,
-                             int64_t chunk, int64_t q0, int64_t q1) {
-  int64_t rmax = 1;
-  for (int64_t q = 0; q < mp.nblocks; ++q) rmax = std::max(rmax, mp.sizes[q]);
-  std::vector<double> buf(static_cast<size_t>((rmax + 1) * T));  // the tile + acc
-  std::vector<X> ob(static_cast<size_t>(rmax * T));
+SPLATS_INLINE int64_t chunks(const Map& mp, const X* x, X* out, const Strides& st, bool direct,
+                             int64_t N, int64_t chunk, int64_t q0, int64_t q1) {
+  const size_t cols = direct ? 0 : static_cast<size_t>(mp.groups * mp.k);
+  std::vector<double> buf(cols * TB + T);  // the tile + acc
+  std::vector<X> ob(cols * TO);
   for (int64_t q = q0; q < q1; ++q) {
-    const int64_t bad = rows<SHIFT, AVX, X>(mp, x, out, st, q * chunk,
+    const int64_t bad = rows<SHIFT, AVX, X>(mp, x, out, st, direct, q * chunk,
                                             std::min(N, (q + 1) * chunk), buf.data(),
-                                            ob.data(), buf.data() + rmax * T);
+                                            ob.data(), buf.data() + cols * TB);
     if (bad >= 0) return bad;
   }
   return -1;
 }
 
 template <typename X>
-int64_t run_plain(const Map& mp, const X* x, X* out, const Strides& st, int64_t N,
-                  int64_t chunk, int64_t q0, int64_t q1) {
-  return mp.b ? chunks<true, false, X>(mp, x, out, st, N, chunk, q0, q1)
-              : chunks<false, false, X>(mp, x, out, st, N, chunk, q0, q1);
+int64_t run_plain(const Map& mp, const X* x, X* out, const Strides& st, bool direct,
+                  int64_t N, int64_t chunk, int64_t q0, int64_t q1) {
+  return mp.b ? chunks<true, false, X>(mp, x, out, st, direct, N, chunk, q0, q1)
+              : chunks<false, false, X>(mp, x, out, st, direct, N, chunk, q0, q1);
 }
 #ifdef SPLATS_AVX2
 // AVX2 + FMA build of the same code: wider vectors, the same IEEE operations
 template <typename X>
 __attribute__((target("avx2,fma"))) int64_t run_avx2(const Map& mp, const X* x, X* out,
-                                                     const Strides& st, int64_t N,
-                                                     int64_t chunk, int64_t q0, int64_t q1) {
-  return mp.b ? chunks<true, true, X>(mp, x, out, st, N, chunk, q0, q1)
-              : chunks<false, true, X>(mp, x, out, st, N, chunk, q0, q1);
+                                                     const Strides& st, bool direct,
+                                                     int64_t N, int64_t chunk, int64_t q0,
+                                                     int64_t q1) {
+  return mp.b ? chunks<true, true, X>(mp, x, out, st, direct, N, chunk, q0, q1)
+              : chunks<false, true, X>(mp, x, out, st, direct, N, chunk, q0, q1);
 }
 #endif
 
@@ -341,9 +347,11 @@ int64_t affine(const at::Tensor& x, const at::Tensor& M, const c10::optional<at:
 #ifdef SPLATS_AVX2
   static const bool avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
 #endif
-  // a batch-last input is swept block by block over chunks of C rows; other layouts read
-  // whole rows, so all blocks of a tile are done while it is in L1
-  const int64_t chunk = st.xr == 1 ? C : T;
+  // batch last in and out, register kernels for every block: straight through, in chunks
+  // of C rows; else tiles of T whole rows
+  bool direct = st.xr == 1 && st.orow == 1;
+  for (const int64_t r : sizes) direct = direct && fixed(r);
+  const int64_t chunk = direct ? C : T;
   const int64_t nchunks = (N + chunk - 1) / chunk;
   // grain: about 2^16 values per task, so small inputs stay on the calling thread
   const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 16) / (chunk * groups * k));
@@ -353,10 +361,10 @@ int64_t affine(const at::Tensor& x, const at::Tensor& M, const c10::optional<at:
     scalar_t* ov = out.data_ptr<scalar_t>();
     at::parallel_for(0, nchunks, grain, [&](int64_t q0, int64_t q1) {
 #ifdef SPLATS_AVX2
-      const int64_t bad = avx2 ? run_avx2<scalar_t>(mp, xv, ov, st, N, chunk, q0, q1)
-                               : run_plain<scalar_t>(mp, xv, ov, st, N, chunk, q0, q1);
+      const int64_t bad = avx2 ? run_avx2<scalar_t>(mp, xv, ov, st, direct, N, chunk, q0, q1)
+                               : run_plain<scalar_t>(mp, xv, ov, st, direct, N, chunk, q0, q1);
 #else
-      const int64_t bad = run_plain<scalar_t>(mp, xv, ov, st, N, chunk, q0, q1);
+      const int64_t bad = run_plain<scalar_t>(mp, xv, ov, st, direct, N, chunk, q0, q1);
 #endif
       if (bad < 0) return;
       int64_t cur = first.load();
