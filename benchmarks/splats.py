@@ -4,16 +4,19 @@
 quaternions, normals and degree-3 SH, float32, batch-last tensors as ``read_ply`` gives them)
 in Gaussians per second at N = 1e5 and 1e6 (1e7 with ``--big``), next to
 
-* the floor: writing the same outputs once (a fresh tensor per changed field, copied), and
+* the floor: writing the same outputs once (a fresh tensor per changed field, copied);
+* the eager path (``TORCH_SH_NO_EXT=1``: BLAS on float64 chunks) and its float32-compute
+  option (``compute_dtype=torch.float32``, eager);
 * e3nn: ``Irreps.D_from_matrix`` for the SH (through ``conventions.rotation_to_e3nn``) plus
   einsums for everything, in float32, the way one would write it by hand,
 
-all timed interleaved in the same run (median of ≥ 9 rounds, 1 thread). Peak memory is
-measured in a fresh subprocess per size (after a warm-up): its peak RSS during the transform
-less its resident memory with the inputs built. Results go to
-``benchmarks/results/splats.md``.
+all timed interleaved in the same run (median of ≥ 9 rounds, 1 thread), plus the one-time
+set-up of a new ``R`` (Wigner-D blocks, quaternion matrix; reused for a repeated ``R``).
+Peak memory is measured in a fresh subprocess per size (after a warm-up): its peak RSS
+during the transform less its resident memory with the inputs built. Results go to
+``benchmarks/results/splats.md`` and ``splats.json`` (``--json``).
 
-    python benchmarks/splats.py [--big] [--repeats 9] [--no-file]
+    python benchmarks/splats.py [--big] [--repeats 9] [--no-file] [--json PATH]
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import markdown_table, measure
+from _timing import interleaved, markdown_table, run_info, table, write_json
 
+from torch_sh import _fused, splats
 from torch_sh.conventions import condon_shortley_sign, rotation_to_e3nn
 from torch_sh.rotation import rotation_from_quaternion
 from torch_sh.splats import CHUNK, Splats, transform, transform_file
@@ -41,6 +45,7 @@ from torch_sh.splats import CHUNK, Splats, transform, transform_file
 DEGREE = 3
 ROLES = ("means", "log_scales", "quats", "normals", "features_rest")
 RESULTS = Path(__file__).resolve().parent / "results" / "splats.md"
+JSON = RESULTS.with_suffix(".json")
 
 
 def scene(N: int, seed: int = 0) -> Splats:
@@ -88,13 +93,27 @@ def e3nn_transform():
     return run
 
 
-def interleaved(fns: dict, reps: int) -> dict:
-    """Median ms of each function, the functions timed in turn in each of ``reps`` rounds."""
-    times = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, fn in fns.items():
-            times[k].append(measure(fn, repeats=1, warmup=0)[0])
-    return {k: statistics.median(v) for k, v in times.items()}
+def eager(fn):
+    """``fn`` on the eager path (``TORCH_SH_NO_EXT=1`` while it runs)."""
+    def run():
+        os.environ["TORCH_SH_NO_EXT"] = "1"
+        try:
+            return fn()
+        finally:
+            del os.environ["TORCH_SH_NO_EXT"]
+    return run
+
+
+def setup_ms(repeats: int) -> float:
+    """Median ms of a transform of 10 Gaussians with a new R each time (no reuse)."""
+    s, (R, t, scale) = scene(10), similarity()
+    ts = []
+    for _ in range(repeats):
+        splats._RECENT.clear()
+        t0 = time.perf_counter()
+        transform(s, R, t, scale)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts) * 1e3
 
 
 def peak_memory(N: int) -> dict:
@@ -130,12 +149,44 @@ print(json.dumps({{"inputs": r0, "peak": r1 / 1024, "how": "VmHWM" if hwm else "
     return json.loads(r.stdout)
 
 
+def file_rows(sizes, R, t, scale, repeats: int) -> list:
+    """``transform_file`` against plyfile's read + write of the same file and a file copy."""
+    from plyfile import PlyData, PlyElement
+
+    out = []
+    for N in sizes[:2]:
+        with tempfile.TemporaryDirectory() as tmp:
+            names = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+                     + [f"f_rest_{i}" for i in range(45)]
+                     + ["opacity", "scale_0", "scale_1", "scale_2"]
+                     + [f"rot_{i}" for i in range(4)])
+            data = np.zeros(N, dtype=[(n, "<f4") for n in names])
+            for n in names:
+                data[n] = np.random.default_rng(0).standard_normal(N)
+            src, dst = Path(tmp) / "in.ply", Path(tmp) / "out.ply"
+            PlyData([PlyElement.describe(data, "vertex")]).write(str(src))
+            del data
+            med = interleaved({
+                "transform_file": lambda: transform_file(src, dst, R, t, scale,
+                                                         overwrite=True, progress=False),
+                "plyfile": lambda: PlyData.read(str(src)).write(str(dst)),
+                "copy": lambda: shutil.copyfile(src, dst)}, max(3, repeats // 3))
+            med = {k: v * 1e3 for k, v in med.items()}
+            out.append([f"{N:.0e}", med["transform_file"], N / med["transform_file"] / 1e3,
+                        med["plyfile"], med["transform_file"] / med["plyfile"], med["copy"],
+                        os.path.getsize(src) / 2**20])
+            print(f"file N={N:.0e}: " + ", ".join(f"{k} {v:.4g} ms" for k, v in med.items()),
+                  flush=True)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--big", action="store_true", help="also N = 1e7 (≈ 5 GB, minutes)")
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--no-file", action="store_true", help="skip the PLY file rows")
     ap.add_argument("--results", default=str(RESULTS))
+    ap.add_argument("--json", default=str(JSON), help="the results as JSON (tables)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     t_start = time.perf_counter()
@@ -143,14 +194,22 @@ def main():
     R, t, scale = similarity()
     ref = e3nn_transform()
     rows, notes = [], []
+    fused = _fused.available("splats")
+    build = _fused.info("splats").get("build_seconds", float("nan"))
+    notes.append(f"fused kernel (`csrc/splats.cpp`): {'used' if fused else 'UNAVAILABLE'}; "
+                 f"its first build took {build:.0f} s (cached afterwards)")
+    setup = setup_ms(args.repeats)
+    notes.append(f"set-up of a new R (Wigner-D blocks, quaternion matrix, kernel tables), "
+                 f"reused for a repeated R: {setup:.2g} ms, once per R (median of "
+                 f"{args.repeats}; included in no row below, where R repeats)")
     mem = {N: peak_memory(N) for N in sizes}          # before this process holds big tensors
     mem_rows = [[f"{N:.0e}", m["inputs"], m["peak"], m["peak"] - m["inputs"],
                  N * 58 * 4 / 2**20, m["how"]] for N, m in mem.items()]
     for N in sizes:
         s = scene(N)
         fns = {"transform": lambda: transform(s, R, t, scale),
-               "transform f32c": lambda: transform(s, R, t, scale,
-                                                   compute_dtype=torch.float32),
+               "eager": eager(lambda: transform(s, R, t, scale)),
+               "eager f32c": lambda: transform(s, R, t, scale, compute_dtype=torch.float32),
                "floor": lambda: floor(s)}
         if ref is not None:
             fns["e3nn"] = lambda: ref(s, R, t, scale)
@@ -160,74 +219,64 @@ def main():
                 err = max((getattr(a, r) - x).abs().max().item() for r, x in zip(ROLES, b))
                 notes.append(f"e3nn agrees with transform to {err:.2g} (max abs, float32, "
                              f"N = {N:.0e})")
-            med = interleaved(fns, args.repeats)
+            med = {k: v * 1e3 for k, v in interleaved(fns, args.repeats).items()}
         out_mb = sum(getattr(s, r).numel() for r in ROLES) * 4 / 2**20
-        e3 = med.get("e3nn", float("nan"))
-        rows.append([f"{N:.0e}", med["transform"], N / med["transform"] / 1e3, med["floor"],
-                     med["transform"] / med["floor"], med["transform f32c"],
-                     med["transform f32c"] / med["floor"], e3, e3 / med["transform"], out_mb])
+        fl, tr, e3 = med["floor"], med["transform"], med.get("e3nn", float("nan"))
+        rows.append([f"{N:.0e}", tr, N / tr / 1e3, fl, tr / fl, med["eager"],
+                     med["eager"] / fl, med["eager f32c"] / fl, e3, e3 / tr, out_mb])
         print(f"N={N:.0e}: " + ", ".join(f"{k} {v:.4g} ms" for k, v in med.items()), flush=True)
         s = fns = None  # free the inputs before the next size
-    file_rows = []
-    if not args.no_file:
-        from plyfile import PlyData, PlyElement
-
-        for N in sizes[:2]:
-            with tempfile.TemporaryDirectory() as tmp:
-                names = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-                         + [f"f_rest_{i}" for i in range(45)]
-                         + ["opacity", "scale_0", "scale_1", "scale_2"]
-                         + [f"rot_{i}" for i in range(4)])
-                data = np.zeros(N, dtype=[(n, "<f4") for n in names])
-                for n in names:
-                    data[n] = np.random.default_rng(0).standard_normal(N)
-                src, dst = Path(tmp) / "in.ply", Path(tmp) / "out.ply"
-                PlyData([PlyElement.describe(data, "vertex")]).write(str(src))
-                del data
-                reps = max(3, args.repeats // 3)
-                med = interleaved({
-                    "transform_file": lambda: transform_file(src, dst, R, t, scale,
-                                                             overwrite=True, progress=False),
-                    "plyfile": lambda: PlyData.read(str(src)).write(str(dst)),
-                    "copy": lambda: shutil.copyfile(src, dst)}, reps)
-                file_rows.append([f"{N:.0e}", med["transform_file"],
-                                  N / med["transform_file"] / 1e3, med["plyfile"],
-                                  med["transform_file"] / med["plyfile"], med["copy"],
-                                  os.path.getsize(src) / 2**20])
-                print(f"file N={N:.0e}: " + ", ".join(f"{k} {v:.4g} ms" for k, v in med.items()),
-                      flush=True)
+    files = [] if args.no_file else file_rows(sizes, R, t, scale, args.repeats)
     if ref is None:
-        notes.append("e3nn is not installed: its column is NaN")
+        notes.append("e3nn is not installed: its columns are NaN")
     load = os.getloadavg()
     head = (f"torch {torch.__version__}, 1 thread, {os.cpu_count()} CPUs "
             f"({platform.processor() or platform.machine()}), load average "
-            f"{load[0]:.1f} / {load[1]:.1f} at the end; degree {DEGREE}, float32, chunks of "
-            f"{CHUNK} values; median of {args.repeats} interleaved rounds; total "
-            f"{time.perf_counter() - t_start:.0f} s")
-    table = markdown_table(["N", "transform ms", "M Gaussians/s", "floor ms",
-                            "transform/floor", "f32 compute ms", "f32 compute/floor", "e3nn ms",
-                            "e3nn/transform", "output MB"], rows)
-    mem_table = markdown_table(["N", "RSS with inputs MB", "peak RSS MB", "peak − inputs MB",
-                                "outputs MB", "peak from"], mem_rows)
-    text = [f"# Gaussian-splat transform benchmark (`benchmarks/splats.py`)\n\n{head}\n",
-            "`transform(splats, R, t, scale)` changes means, log-scales, quaternions, normals and "
-            "the 45 f_rest coefficients (58 floats per Gaussian); the floor writes those 58 "
-            "floats once (fresh tensors, copied). e3nn: `Irreps.D_from_matrix` + `einsum`, "
-            "float32.\n", table, "\n## Peak memory (fresh process per size; peak RSS from VmHWM)\n",
-            "The transform's own memory is its outputs plus one chunk of float64 scratch "
-            f"(2 × {CHUNK} values × 8 B = {2 * CHUNK * 8 / 2**20:.1f} MB), whatever N.\n",
-            mem_table]
-    if file_rows:
-        text += ["\n## Files: `transform_file` (mmap read, chunked, validated, atomic write) "
+            f"{load[0]:.1f} / {load[1]:.1f} at the end; degree {DEGREE}, float32; median of "
+            f"{args.repeats} interleaved rounds; total {time.perf_counter() - t_start:.0f} s")
+    cols = ["N", "transform ms", "M Gaussians/s", "floor ms", "transform/floor", "eager ms",
+            "eager/floor", "eager f32 compute/floor", "e3nn ms", "e3nn/transform", "output MB"]
+    mem_cols = ["N", "RSS with inputs MB", "peak RSS MB", "peak − inputs MB", "outputs MB",
+                "peak from"]
+    file_cols = ["N", "transform_file ms", "M Gaussians/s", "plyfile read+write ms", "ratio",
+                 "file copy ms", "file MB"]
+    about = ("`transform(splats, R, t, scale)` changes means, log-scales, quaternions, normals "
+             "and the 45 f_rest coefficients (58 floats per Gaussian); the floor writes those "
+             "58 floats once (fresh tensors, copied). transform: the fused kernel (float64 "
+             "arithmetic, one rounding); eager: `TORCH_SH_NO_EXT=1` (BLAS on float64 chunks of "
+             f"{CHUNK} values); eager f32 compute: `compute_dtype=torch.float32`. e3nn: "
+             "`Irreps.D_from_matrix` + `einsum`, float32.")
+    mem_note = ("Fresh process per size; peak RSS from VmHWM reset after the inputs. The "
+                "transform's own memory is its outputs (the fused kernel has no scratch beyond a "
+                "few KB per thread; the eager path one chunk of float64 scratch, "
+                f"2 × {CHUNK} values × 8 B = {2 * CHUNK * 8 / 2**20:.1f} MB), whatever N.")
+    file_note = ("`transform_file` (mmap read, chunked, validated, in place, atomic write) "
                  "against reading and writing the same file with plyfile (no change), and "
-                 "against a plain file copy\n",
-                 markdown_table(["N", "transform_file ms", "M Gaussians/s", "plyfile read+write ms",
-                                 "ratio", "file copy ms", "file MB"], file_rows)]
-    text += ["\n" + "\n".join(f"- {n}" for n in notes)] if notes else []
+                 "against a plain file copy.")
+    text = [f"# Gaussian-splat transform benchmark (`benchmarks/splats.py`)\n\n{head}\n",
+            about + "\n", markdown_table(cols, rows), "\n## Peak memory\n", mem_note + "\n",
+            markdown_table(mem_cols, mem_rows)]
+    if files:
+        text += ["\n## Files\n", file_note + "\n", markdown_table(file_cols, files)]
+    text += ["\n" + "\n".join(f"- {n}" for n in notes)]
     out = "\n".join(text) + "\n"
     print("\n" + out)
     Path(args.results).parent.mkdir(parents=True, exist_ok=True)
     Path(args.results).write_text(out)
+    readme = [[r[0], f"{r[1]:.3g}", f"{r[3]:.3g}", f"{r[4]:.2f}", f"{r[6]:.2f}", f"{r[9]:.2f}"]
+              for r in rows]
+    tables = [table("Gaussian-splat transform, degree 3, float32, 1 thread",
+                    ["N", "transform ms", "floor ms (write once)", "transform / floor",
+                     "eager / floor", "e3nn / transform"], readme,
+                    note=f"{head}. {about}", readme=True),
+              table("transform against the floor, eager and e3nn", cols, rows, note=about),
+              table("peak memory", mem_cols, mem_rows, note=mem_note)]
+    if files:
+        tables.append(table("files", file_cols, files, note=file_note))
+    if args.json:
+        write_json(args.json, {"name": "splats", "title": __doc__.splitlines()[0],
+                               "run": run_info(), "notes": notes, "tables": tables})
+        print(f"json: {args.json}")
 
 
 if __name__ == "__main__":
