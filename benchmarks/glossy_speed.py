@@ -1,0 +1,226 @@
+"""Speed of the glossy SH path (issue 13): the fused kernel (``csrc/glossy.cpp``) against
+the eager path, quiet and beside busy processes.
+
+1. Per glossy pixel: ``shade_specular`` with ``BRDFTexture(Phong(20), 8)`` (resolution
+   32), float32, no autograd, on 480×270 = 129,600 random pixels (normal, view facing it
+   within ~30°) under one RGB lighting at l_max 8; fused vs eager (``TORCH_SH_NO_EXT=1``)
+   and the floor (a fresh ``(1, N, 3)`` output written), interleaved medians; scaled to a
+   1920×1080 frame by the pixel count. Target ≤ 1 s per frame (moonshot 0.25 s).
+2. ``--contended``: the same with 0, 1 and 2 competing busy processes
+   (``_timing.contended``), each path's slowdown against its own quiet time.
+3. One all-glossy 1920×1080 frame through ``DeferredShader(Phong(20), l_max=8,
+   texture_l_max=8)`` with SH lighting at l_max 8, measured whole (planning included), in a
+   fresh subprocess per path: wall time and peak RSS above the G-buffer (``VmHWM`` after
+   resetting it once the G-buffer and the texture exist). Targets ≤ 1 s and ≤ 1 GB.
+
+Op counts per call are the profiler's event counts; the extension's build time is
+``_fused.info("glossy")`` (measured at its first build, kept beside the library).
+
+    python benchmarks/glossy_speed.py [--quick] [--contended] [--threads 2] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from _timing import contended, json_path, op_count, run_info, table, write_json
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from torch_sh import _fused  # noqa: E402
+from torch_sh.brdf import BRDFTexture, Phong  # noqa: E402
+from torch_sh.shading.sh_specular import shade_specular  # noqa: E402
+
+FRAME = 1920 * 1080
+H, W = 270, 480
+
+
+def pixels(N: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    n = torch.nn.functional.normalize(torch.randn(N, 3, generator=g), dim=-1)
+    v = torch.nn.functional.normalize(n + 0.5 * torch.randn(N, 3, generator=g), dim=-1)
+    return n, v, torch.ones(N, 3), torch.randn(1, 3, 81, generator=g)
+
+
+class eager_path:
+    """``TORCH_SH_NO_EXT=1`` for the duration (the library reads it on every call)."""
+
+    def __enter__(self):
+        self.old = os.environ.get("TORCH_SH_NO_EXT")
+        os.environ["TORCH_SH_NO_EXT"] = "1"
+
+    def __exit__(self, *exc):
+        if self.old is None:
+            os.environ.pop("TORCH_SH_NO_EXT", None)
+        else:
+            os.environ["TORCH_SH_NO_EXT"] = self.old
+
+
+def per_pixel(repeats: int, conditions) -> dict:
+    brdf = Phong(20.0)
+    tex = BRDFTexture(brdf, 8)
+    N = H * W
+    n, v, s, L = pixels(N)
+
+    def fused():
+        with torch.no_grad():
+            shade_specular(tex, brdf, n, v, s, L)
+
+    def eager():
+        with eager_path(), torch.no_grad():
+            shade_specular(tex, brdf, n, v, s, L)
+
+    def floor():
+        torch.zeros(1, N, 3)
+
+    fns = {"fused": fused, "eager": eager, "floor": floor}
+    with torch.no_grad():
+        a = shade_specular(tex, brdf, n, v, s, L)
+        with eager_path():
+            b = shade_specular(tex, brdf, n, v, s, L)
+    diff = float((a - b).abs().max() / b.abs().max())
+    times = contended(fns, repeats, conditions)
+    ops = {"fused": op_count(fused), "eager": op_count(eager)}
+    return {"N": N, "times": {f"{k}|{name}": t for (k, name), t in times.items()},
+            "ops": ops, "max_rel_diff": diff}
+
+
+FRAME_CODE = r"""
+import json, os, sys, time, torch
+sys.path.insert(0, {root!r})
+import torch_sh
+from torch_sh.brdf import Phong
+
+def rss(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1]) * 1024
+torch.set_num_threads({threads})
+torch.manual_seed(0)
+H, W = 1080, 1920
+n = torch.nn.functional.normalize(torch.randn(1, 3, H, W), dim=1)
+v = torch.nn.functional.normalize(n + 0.5 * torch.randn(1, 3, H, W), dim=1)
+gb = torch_sh.GBuffer(normal=n, view=v, specular=torch.ones(1, 3, H, W),
+                      mask=torch.ones(1, 1, H, W, dtype=torch.bool))
+L = torch.randn(1, 3, 81)
+shader = torch_sh.DeferredShader(brdf=Phong(20.0), l_max=8, texture_l_max=8, tolerance=1e-4)
+small = torch_sh.GBuffer(normal=n[..., :8, :8], view=v[..., :8, :8],
+                         specular=torch.ones(1, 3, 8, 8))
+with torch.no_grad():
+    shader(small, L)  # builds the texture (and loads the extension): not part of a frame
+    times, peaks = [], []
+    for i in range({repeats}):
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # reset VmHWM to the current RSS
+        base = rss("VmRSS:")
+        t0 = time.perf_counter()
+        img = shader(gb, L)
+        times.append(time.perf_counter() - t0)
+        peaks.append(rss("VmHWM:") - base)
+        del img
+plan = shader.plan(gb, L)
+mp = plan.specular.methods[None] if plan.specular.methods else None
+print(json.dumps({{"times": times, "peaks": peaks, "stats": shader.stats,
+                  "method": None if mp is None else [mp.method, mp.l_max]}}))
+"""
+
+
+def frame(path: str, repeats: int, threads: int) -> dict:
+    env = dict(os.environ)
+    if path == "eager":
+        env["TORCH_SH_NO_EXT"] = "1"
+    code = FRAME_CODE.format(root=str(Path(__file__).resolve().parents[1]), repeats=repeats,
+                             threads=threads)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def verdict(value: float, target: float) -> str:
+    return "met" if value <= target else "missed"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, no eager frame")
+    ap.add_argument("--contended", action="store_true", help="also with 1 and 2 busy processes")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default=None, help="write the result JSON here")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    t0 = time.perf_counter()
+    ok = _fused.load_extension("glossy")
+    build = _fused.info("glossy")
+    if not ok:
+        print(f"glossy extension unavailable: {build.get('error')}")
+        return 1
+    repeats = 5 if a.quick else 9
+    conditions = (0, 1, 2) if a.contended else (0,)
+    pp = per_pixel(repeats, conditions)
+    T = pp["times"]
+    scale = FRAME / pp["N"]
+    fu, ea, fl = T["0|fused"], T["0|eager"], T["0|floor"]
+    rows = [["fused", fu * 1e3, fu * scale, fu / fl, pp["ops"]["fused"],
+             "≤ 1 s", verdict(fu * scale, 1.0), verdict(fu * scale, 0.25)],
+            ["eager", ea * 1e3, ea * scale, ea / fl, pp["ops"]["eager"],
+             "≤ 1 s", verdict(ea * scale, 1.0), verdict(ea * scale, 0.25)],
+            ["floor (fresh output)", fl * 1e3, fl * scale, 1.0, None, "", "", ""]]
+    tables = [table(f"Glossy SH path, Phong 20, l_max 8, {W}×{H} = {pp['N']:,} pixels, "
+                    f"float32, {a.threads} threads (glossy_speed.py)",
+                    ["path", "ms per call", "s per 1080p frame (scaled)", "× floor",
+                     "ops per call", "target", "target met", "moonshot 0.25 s"],
+                    rows, note=f"fused/eager: {ea / fu:.1f}× faster; largest difference "
+                               f"{pp['max_rel_diff']:.1e} of the largest value",
+                    readme=True)]
+    if a.contended:
+        crow = []
+        for name in ("fused", "eager"):
+            q = T[f"0|{name}"]
+            crow.append([name, q * 1e3, T[f"1|{name}"] / q, T[f"2|{name}"] / q,
+                         verdict(T[f"1|{name}"] / q, 1.5), verdict(T[f"2|{name}"] / q, 2.0)])
+        tables.append(table("Glossy SH path beside busy processes: slowdown against its own "
+                            "quiet time (interleaved medians)",
+                            ["path", "quiet ms", "1 busy ×", "2 busy ×", "≤ 1.5× (1 busy)",
+                             "≤ 2× (2 busy)"], crow))
+    fr = {"fused": frame("fused", 3 if a.quick else 5, a.threads)}
+    if not a.quick:
+        fr["eager"] = frame("eager", 1, a.threads)
+    frows = []
+    for name, r in fr.items():
+        t = sorted(r["times"])[len(r["times"]) // 2]
+        peak = max(r["peaks"]) / 2**30
+        frows.append([name, t, peak, r["method"], verdict(t, 1.0), verdict(peak, 1.0)])
+    tables.append(table(f"One all-glossy 1920×1080 frame through DeferredShader (Phong 20, SH "
+                        f"lighting l_max 8), whole, fresh process, {a.threads} threads",
+                        ["path", "s per frame (median)", "peak GB above the G-buffer",
+                         "method, order", "≤ 1 s", "≤ 1 GB"], frows, readme=True))
+    notes = [f"extension build {build.get('build_seconds', float('nan')):.1f} s (first use, "
+             f"cached by source hash); load {build.get('load_seconds', float('nan')):.3f} s",
+             f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"]
+    for t in tables:
+        print(f"\n{t['title']}")
+        print(" | ".join(t["columns"]))
+        for r in t["rows"]:
+            print(" | ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in r))
+        if t["note"]:
+            print(t["note"])
+    for n_ in notes:
+        print(n_)
+    out = json_path(__file__, a.json)
+    if out:
+        write_json(out, {"name": "glossy_speed", "title": "Glossy SH path: fused vs eager",
+                         "run": run_info(a.quick), "notes": notes, "tables": tables,
+                         "data": {"per_pixel": pp, "frame": fr, "build": build,
+                                  "seconds": time.perf_counter() - t0}})
+        print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
