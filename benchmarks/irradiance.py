@@ -12,8 +12,14 @@ Part 2: ms per 1080p frame of shade_diffuse (9 coefficients) for B ∈ {1, 8}, e
 ``backend="compile"`` and with the fused kernels off (``TORCH_SH_NO_EXT=1``), next to a
 plain copy of the normal buffer (the memory floor), all measured side by side in one run
 (medians over repeats, IQR in brackets).
+Part 0, issue 13's target: shade_diffuse (1080p, 9 coefficients, default backend) against
+a clone of the normal buffer, interleaved in one run (``_timing.interleaved``, medians of
+--repeats ≥ 9), quiet and, with ``--contended``, beside 1 and 2 CPU-bound busy processes
+(``_timing.contended``; bounded, killed after each condition); the ratio next to the target
+(≤ 3×), and the torch ops per call (profiler events) with and without the fused kernel.
 
 Run:  .venv/bin/python benchmarks/irradiance.py [--plot out.png] [--quick] [--threads N]
+          [--contended] [--json PATH]
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import json_path, measure, run_info, table, write_json
+from _timing import contended, json_path, measure, op_count, run_info, table, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -198,6 +204,59 @@ def speed_table(repeats: int):
     return rows
 
 
+TARGET = 3.0  # issue 13: shade_diffuse at 1080p, 9 coefficients, ≤ 3× a clone of the normals
+
+
+def target_table(args, result: dict) -> None:
+    """Issue 13's row: shade_diffuse vs a clone of the normal buffer, interleaved, with 0
+    (and with --contended 1 and 2) busy processes; op counts per call."""
+    n = frame_normals(1)
+    alb = torch.rand(1, 3, H1080, W1080, generator=torch.Generator().manual_seed(1))
+    c = torch.randn(1, 3, 9, generator=torch.Generator().manual_seed(2))
+    c[..., 0] += 3
+    fns = {"clone": lambda: n.clone(), "shade_diffuse": lambda: shade_diffuse(n, alb, c),
+           "no extension": lambda: without_extension(shade_diffuse, n, alb, c)}
+    ops = [["shade_diffuse (default)", op_count(fns["shade_diffuse"])],
+           ["shade_diffuse, no extension", op_count(fns["no extension"])],
+           ["clone of the normals", op_count(fns["clone"])]]
+    conditions = (0, 1, 2) if args.contended else (0,)
+    med = contended(fns, args.repeats, conditions, args.busy_timeout)
+    ms = {key: t * 1e3 for key, t in med.items()}
+    labels = {0: "quiet", 1: "1 busy", 2: "2 busy"}
+    cols = ["shade_diffuse 1080p, 9 coefficients"] + [labels[k] for k in conditions] + [
+        "target", "met"]
+    ratio = [ms[k, "shade_diffuse"] / ms[k, "clone"] for k in conditions]
+    missed = [labels[k] for k, r in zip(conditions, ratio) if not r <= TARGET]
+    rows = [["default backend / clone of the normals", *ratio, f"≤ {TARGET:g}",
+             "met" if not missed else "missed " + ", ".join(missed)],
+            ["no extension / clone", *[ms[k, "no extension"] / ms[k, "clone"]
+                                       for k in conditions], "—", "—"],
+            ["default backend, ms", *[ms[k, "shade_diffuse"] for k in conditions], "—", "—"],
+            ["clone of the normals, ms", *[ms[k, "clone"] for k in conditions], "—", "—"],
+            ["no extension, ms", *[ms[k, "no extension"] for k in conditions], "—", "—"]]
+    if args.contended:
+        rows += [[f"{name}, slowdown vs its quiet time", 1.0,
+                  *[ms[k, name] / ms[0, name] for k in conditions[1:]], "—", "—"]
+                 for name in ("shade_diffuse", "clone")]
+    title = (f"shade_diffuse vs a clone of the normal buffer, issue 13's target, "
+             f"{torch.get_num_threads()} threads, float32, B = 1, wall time, medians of "
+             f"{args.repeats} interleaved runs")
+    print(f"\n## {title}")
+    _print_md(cols, rows)
+    print(f"ops per call: {', '.join(f'{a} {b}' for a, b in ops)}")
+    result["tables"] += [table(title, cols, rows, readme=True),
+                         table("torch ops per call (profiler events)", ["call", "ops"], ops)]
+
+
+def _print_md(cols, rows):
+    def f(v):
+        return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(f(v) for v in r) + " |")
+
+
 def without_extension(fn, *args):
     """``fn(*args)`` with the fused C++ kernels switched off (``TORCH_SH_NO_EXT=1``)."""
     old = os.environ.get("TORCH_SH_NO_EXT")
@@ -216,7 +275,11 @@ def main():
     ap.add_argument("--plot", type=Path, default=None, help="write the error-vs-time plot here")
     ap.add_argument("--quick", action="store_true", help="fewer maps and resolutions")
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--repeats", type=int, default=9, help="at least 9 (medians)")
+    ap.add_argument("--contended", action="store_true",
+                    help="also time the target row beside 1 and 2 busy processes")
+    ap.add_argument("--busy-timeout", type=float, default=600.0,
+                    help="seconds after which a busy process exits by itself")
     ap.add_argument("--speed-only", action="store_true", help="only the shade_diffuse table")
     ap.add_argument("--cpu-time", action="store_true",
                     help="time the shade_diffuse table in process CPU time (steadier than wall "
@@ -224,6 +287,8 @@ def main():
     ap.add_argument("--json", default=None, help="write the tables as JSON (default: "
                     "$TORCH_SH_BENCH_JSON/irradiance.json when that is set)")
     args = ap.parse_args()
+    if args.repeats < 9:
+        ap.error(f"--repeats must be at least 9 (medians of the floor), got {args.repeats}")
     result = {"name": "irradiance", "title": __doc__.splitlines()[0],
               "run": run_info(args.quick), "notes": [], "tables": [], "plots": []}
     try:
@@ -232,6 +297,9 @@ def main():
         result["notes"].append(f"the run stopped early: {type(e).__name__}: {e}")
         raise
     finally:
+        load = os.getloadavg()
+        result["notes"].append(f"load average at end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+        print(result["notes"][-1])
         path = json_path(__file__, args.json)
         if path:
             write_json(path, result)
@@ -245,9 +313,13 @@ def run(args, result: dict) -> None:
     global CLOCK
     if args.cpu_time:
         CLOCK = time.process_time
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; projection: "
-          f"{PROJECT_NAME}")
-    result["notes"].append(f"projection: {PROJECT_NAME}")
+    load = os.getloadavg()
+    head = (f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} "
+            f"CPUs; load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; "
+            f"projection: {PROJECT_NAME}")
+    print(head)
+    result["notes"].append(head)
+    target_table(args, result)
 
     clock = "process CPU time" if args.cpu_time else "wall time"
     print(f"\n## shade_diffuse at 1920x1080, float32, 9 coefficients (ms per frame, {clock}, "
@@ -300,11 +372,14 @@ def run(args, result: dict) -> None:
         bf = next(r for r in rows if r[0] == name and r[1].startswith("brute 64x128"))
         print(f"  {name}: brute {bf[5]:.0f} ms / SH {sh[5]:.1f} ms = {bf[5] / sh[5]:.0f}x, "
               f"SH error mean {sh[3]:.4f} max {sh[4]:.3f}")
-        speedup.append([name, bf[5], sh[5], bf[5] / sh[5], sh[3], sh[4]])
+        sh8 = next(r for r in rows if r[0] == name and r[1] == "SH l_max=8")
+        speedup.append([name, bf[5], sh[5], bf[5] / sh[5], sh[3], sh[4], sh8[3]])
     result["tables"].append(table(
-        "speed-up of the 9-coefficient path over brute force at equal resolution (64x128)",
-        ["map", "brute ms", "SH l_max=2 ms", "speed-up", "SH mean rel. err",
-         "SH max rel. err"], speedup))
+        "speed-up of the 9-coefficient path over brute force at equal resolution (64x128; "
+        "ms per 1080p frame, brute force extrapolated from a slice; relative irradiance "
+        "errors vs brute force over 1e4 normals)",
+        ["map", "brute ms", "SH l_max=2 ms", "speed-up", "SH l_max=2 mean rel. err",
+         "SH l_max=2 max rel. err", "SH l_max=8 mean rel. err"], speedup, readme=True))
     series = []
     for name in dict.fromkeys(r[0] for r in rows):
         for kind, style in (("SH", "o-"), ("brute", "s--")):
