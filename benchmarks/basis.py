@@ -283,8 +283,8 @@ def run(args, result: dict) -> None:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
-    ap.add_argument("--repeats", type=int, default=9)
-    ap.add_argument("--quick", action="store_true", help="N = 1e5, l_max ≤ 8, 3 repeats")
+    ap.add_argument("--repeats", type=int, default=9, help="medians of this many calls")
+    ap.add_argument("--quick", action="store_true", help="N = 1e5, l_max ≤ 8")
     ap.add_argument("--threads", type=int, default=None, help="torch and OpenMP threads")
     ap.add_argument("--contended", action="store_true",
                     help="time each library quiet, then with 1 and 2 busy processes")
@@ -300,7 +300,7 @@ def main():
         torch.set_num_threads(args.threads)
         os.environ["OMP_NUM_THREADS"] = str(args.threads)  # sphericart's own OpenMP runtime
     if args.quick:
-        args.n, args.repeats, args.lmax = 100_000, 3, args.lmax or [2, 4, 8]
+        args.n, args.lmax = 100_000, args.lmax or [2, 4, 8]
     torch.manual_seed(0)
     result = {"name": "basis", "title": __doc__.splitlines()[0], "run": run_info(args.quick),
               "notes": [], "tables": [], "data": {}}
