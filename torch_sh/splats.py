@@ -544,13 +544,18 @@ def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int | None =
     kept), normals (``R n``) and every SH band (``colour'(R d) = colour(d)``, see the module
     docstring); a role an argument does not change is the same tensor object, and the DC
     term and opacities never change. Arithmetic in ``compute_dtype`` (default float64),
-    rounded once to each tensor's dtype: a round trip ``R`` then ``Rᵀ`` of float32 data comes
-    back within 1 ulp of each vector's norm (2 ulp is the test's bound); ``torch.float32`` is
-    faster on float32 data and within ≈ 3 ulp. Without autograd it runs in chunks of
-    :data:`CHUNK` values per role (``chunk``: Gaussians per chunk instead), so its memory is
-    the outputs plus a few MB of scratch; with a tensor that requires grad it is one
-    differentiable pass. ValueError for non-finite inputs (naming the first
-    Gaussian) or a non-rotation ``R``.
+    rounded once to each tensor's dtype: a round trip ``R`` then ``Rᵀ`` of float32 data
+    comes back within 1 ulp of each vector's norm (2 ulp is the test's bound);
+    ``torch.float32`` (eager only: slower than the fused kernel) is within ≈ 3 ulp. Without
+    autograd, CPU float32/float64 roles in float64 go through the fused kernel
+    (``csrc/splats.cpp``: each value read once, float64 in registers, one rounding; float32
+    results bit-identical to the eager path's), else the eager path runs in chunks of
+    :data:`CHUNK` values per role (``chunk``: Gaussians per chunk instead; on the fused path
+    it only sets the batch an error message counts in); either way the memory is the outputs
+    plus at most a few MB of scratch. With a tensor that requires grad it is one
+    differentiable pass. The set-up of a new ``(R, t, scale)`` (a few ms) is reused when the
+    same values come again. ValueError for non-finite results (naming the first Gaussian; a
+    float32 overflow included) or a non-rotation ``R``.
 
     Example: a quarter turn about ``+z`` and a lift by 2 move the mean ``(1, 0, 0)`` to
     ``(0, 1, 2)``; the colour seen along ``R d`` afterwards is the colour along ``d`` before:
@@ -596,10 +601,11 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
     """Read the PLY ``src``, :func:`transform` it chunk by chunk, write ``dst``; return ``dst``.
 
     The vertex table is read once and transformed in place, ``chunk`` Gaussians at a time
-    (memory ≈ the file's size plus one chunk's float64 scratch). Every chunk is validated
-    (means, SH, opacities, scales, quaternions, normals finite before and after) before
-    anything is written; then ``dst`` is written atomically (a temporary file
-    beside it, then ``os.replace``), so a failure never leaves a partial file. An existing
+    (memory ≈ the file's size plus one chunk's scratch; the fused kernel as in
+    :func:`transform`, redone eagerly for the message if a result is not finite). Every
+    chunk is validated (means, SH, opacities, scales, quaternions, normals finite before
+    and after) before anything is written; then ``dst`` is written atomically (a temporary
+    file beside it, then ``os.replace``), so a failure never leaves a partial file. An existing
     ``dst`` is refused (FileExistsError) unless ``overwrite``; ``dst`` may be ``src`` then.
     ``progress``: a tqdm bar on stderr (None: for files of ≥ 10⁶ Gaussians).
 
