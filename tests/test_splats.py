@@ -721,3 +721,25 @@ def test_empty_scenes(splats_kernel, monkeypatch, tmp_path):
     src = write_graphdeco(tmp_path / "e.ply", graphdeco_table(0, 3))
     transform_file(src, tmp_path / "f.ply", R)
     assert len(_table(tmp_path / "f.ply")) == 0
+
+
+def test_fused_threads_agree(splats_kernel):
+    """Two threads (chunks of rows on each): the same values, and the first bad row named."""
+    s = random_splats(40000, 3, torch.float32, seed=83)
+    rows = Splats(**{r: getattr(s, r).contiguous() for r in
+                     ("means", "features_dc", "features_rest", "quats", "normals")})
+    R = random_rotation(84)
+    threads = torch.get_num_threads()
+    try:
+        one = [transform(x, R, scale=1.5) for x in (s, rows)]
+        torch.set_num_threads(2)
+        two = [transform(x, R, scale=1.5) for x in (s, rows)]
+        s.features_rest[35000, 3] = float("nan")
+        s.features_rest[9000, 40] = float("inf")
+        with pytest.raises(ValueError, match="first at index 9000"):
+            transform(s, R)
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(one, two):
+        for role in ("means", "quats", "normals", "features_rest"):
+            assert torch.equal(getattr(a, role), getattr(b, role)), role
