@@ -101,7 +101,7 @@ struct Sparse {
 
 template <typename T>
 struct Ctx {
-  int64_t N, C, Cp, P, Bl, K, L, R, nr;  // Cp: C rounded up to a multiple of CB
+  int64_t N, C, Cp, NB, P, Bl, K, L, R, nr;  // NB = min(C, CB) per pass; Cp: C padded to NB
   const T *nv, *vv, *rv, *wv;
   int64_t ns0, ns1, vs0, vs1, rs0, ws0, ws1, ws2;
   std::vector<T> tab;     // (nr, R, P, K): one node's P·K entries contiguous
@@ -123,7 +123,7 @@ template <> struct Lanes<float> {
 template <> struct Lanes<double> {
   typedef double V __attribute__((vector_size(sizeof(double) * W), aligned(64)));
 };
-constexpr int64_t CB = 4;  // colour channels per pass of the lighting dot
+constexpr int64_t CB = 4;  // at most this many colour channels per pass of the lighting dot
 
 // a tile's per-lane inputs (structure of arrays)
 template <typename T>
@@ -212,15 +212,15 @@ GL_INLINE bool geometry(const Ctx<T>& A, int64_t i, Tile<T>* tiles) {
   return polar;
 }
 
-// x[p·K + k][lane] ← the texture factors A of each lane; the NaN guard (0 for finite
-// inputs) is added first, which is exact, as the eager path's A + 0·(c + w²) after the lift
+// x[p·K + k][lane] ← the texture factors A of each lane (without the NaN guard, which
+// tile_body adds to the result: 0 for finite inputs, so exact, NaN otherwise)
 template <typename T>
 GL_INLINE void read_texture(const Ctx<T>& A, const Tile<T>& tl, typename Lanes<T>::V* x) {
   const int64_t P = A.P, K = A.K, R = A.R, PK = P * K;
   if (tl.n < W)
     for (int64_t pk = 0; pk < PK; ++pk) x[pk] = typename Lanes<T>::V{};  // idle lanes: 0
   for (int p = 0; p < tl.n; ++p) {
-    const T f = tl.fu[p], t = tl.tr[p], lift = tl.lift[p], guard = tl.guard[p];
+    const T f = tl.fu[p], t = tl.tr[p], lift = tl.lift[p];
     const T* a0 = A.tab.data() + (int64_t(tl.ir[p]) * R + tl.ju[p]) * PK;  // node (i, j)
     const T* a1 = a0 + PK;                                               // (i, j + 1)
     if (A.nr > 1) {
@@ -231,7 +231,7 @@ GL_INLINE void read_texture(const Ctx<T>& A, const Tile<T>& tl, typename Lanes<T
       for (int64_t pk = 0; pk < PK; ++pk) {
         const T lo = a0[pk] * (1 - f) + a1[pk] * f;
         const T hi = b0[pk] * (1 - f) + b1[pk] * f;
-        x[pk][p] = (lo + (hi - lo) * t) + guard;
+        x[pk][p] = lo + (hi - lo) * t;
       }
       for (int64_t q = 0; q < P; ++q)
         for (int64_t l = 0; l <= A.L; ++l) {
@@ -241,7 +241,7 @@ GL_INLINE void read_texture(const Ctx<T>& A, const Tile<T>& tl, typename Lanes<T
         }
     } else {
       const T* z0 = A.tab.data();
-      for (int64_t pk = 0; pk < PK; ++pk) x[pk][p] = (a0[pk] * (1 - f) + a1[pk] * f) + guard;
+      for (int64_t pk = 0; pk < PK; ++pk) x[pk][p] = a0[pk] * (1 - f) + a1[pk] * f;
       for (int64_t q = 0; q < P; ++q)
         for (int64_t l = 0; l <= A.L; ++l) {
           const int64_t k = q * K + l * (l + 1);
@@ -312,6 +312,23 @@ GL_INLINE void quarter(const V* x, V* y, const Sparse<T>& S, int64_t P, int64_t 
   }
 }
 
+// r[j] = Σ_p W[c0 + j, p] Σ_k x[p, k] L[c0 + j, k] for NB channels at once (NB independent
+// accumulators share each load of x)
+template <int NB, typename T, typename V>
+GL_INLINE void dot_block(const V* x, const T* Lb, const V* wb, int64_t P, int64_t K, V* r) {
+  for (int j = 0; j < NB; ++j) r[j] = V{};
+  for (int64_t q = 0; q < P; ++q) {
+    const V* xq = x + q * K;
+    V a[NB];
+    for (int j = 0; j < NB; ++j) a[j] = V{};
+    for (int64_t k = 0; k < K; ++k) {
+      const V xk = xq[k];
+      for (int j = 0; j < NB; ++j) a[j] += xk * Lb[j * K + k];
+    }
+    for (int j = 0; j < NB; ++j) r[j] += a[j] * wb[j * P + q];
+  }
+}
+
 // one tile: texture, D(Fᵀ), and Σ_p W Σ_k x L' into out; x, y: P·K lanes, wb: Cp·P lanes
 template <typename T>
 GL_INLINE void tile_body(const Ctx<T>& A, const Tile<T>& tl, bool polar,
@@ -334,30 +351,18 @@ GL_INLINE void tile_body(const Ctx<T>& A, const Tile<T>& tl, bool polar,
   }
   const T* light = polar ? A.lightq.data() : A.light.data();  // (Bl, Cp, K), zero-padded
   for (int64_t b = 0; b < A.Bl; ++b)
-    for (int64_t c0 = 0; c0 < Cp; c0 += CB) {
-      const T* L0 = light + (b * Cp + c0) * K;
-      const T *L1 = L0 + K, *L2 = L1 + K, *L3 = L2 + K;
-      V r0 = V{}, r1 = V{}, r2 = V{}, r3 = V{};
-      for (int64_t q = 0; q < P; ++q) {
-        const V* xq = x + q * K;
-        V a0 = V{}, a1 = V{}, a2 = V{}, a3 = V{};
-        for (int64_t k = 0; k < K; ++k) {
-          const V xk = xq[k];
-          a0 += xk * L0[k];
-          a1 += xk * L1[k];
-          a2 += xk * L2[k];
-          a3 += xk * L3[k];
-        }
-        const V* wq = wb + c0 * P + q;
-        r0 += a0 * wq[0];
-        r1 += a1 * wq[P];
-        r2 += a2 * wq[2 * P];
-        r3 += a3 * wq[3 * P];
+    for (int64_t c0 = 0; c0 < Cp; c0 += A.NB) {
+      const T* Lb = light + (b * Cp + c0) * K;
+      alignas(64) V r[CB];
+      switch (A.NB) {
+        case 1: dot_block<1>(x, Lb, wb + c0 * P, P, K, r); break;
+        case 2: dot_block<2>(x, Lb, wb + c0 * P, P, K, r); break;
+        case 3: dot_block<3>(x, Lb, wb + c0 * P, P, K, r); break;
+        default: dot_block<4>(x, Lb, wb + c0 * P, P, K, r);
       }
-      const V rs[CB] = {r0, r1, r2, r3};
-      for (int64_t j = 0; j < CB && c0 + j < C; ++j) {
+      for (int64_t j = 0; j < A.NB && c0 + j < C; ++j) {
         T* o = A.out + b * A.N * C + c0 + j;
-        for (int p = 0; p < tl.n; ++p) o[tl.pix[p] * C] = rs[j][p];
+        for (int p = 0; p < tl.n; ++p) o[tl.pix[p] * C] = r[j][p] + tl.guard[p];
       }
     }
 }
@@ -499,7 +504,8 @@ at::Tensor glossy_forward(const at::Tensor& normal, const at::Tensor& view,
       const at::Tensor rvc = rvalues.contiguous();
       A.vals.assign(rvc.data_ptr<T>(), rvc.data_ptr<T>() + nr);
     }
-    A.Cp = (C + CB - 1) / CB * CB;
+    A.NB = std::min<int64_t>(C, CB);
+    A.Cp = (C + A.NB - 1) / A.NB * A.NB;
     const at::Tensor lc = light_in.contiguous();
     const T* lp = lc.data_ptr<T>();
     A.light.assign(static_cast<size_t>(Bl * A.Cp * K), T(0));
