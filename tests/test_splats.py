@@ -743,3 +743,15 @@ def test_fused_threads_agree(splats_kernel):
     for a, b in zip(one, two):
         for role in ("means", "quats", "normals", "features_rest"):
             assert torch.equal(getattr(a, role), getattr(b, role)), role
+
+
+def test_fused_huge_finite_values_pass(splats_kernel, monkeypatch):
+    """float64 values near 1e200 (their squares overflow the kernel's quick check): no error,
+    the eager path's values within 4 ulps of the norm; float32 values near FLT_MAX alike."""
+    R = random_rotation(85)
+    for dtype, size in ((torch.float64, 1e200), (torch.float32, 1e38)):
+        s = random_splats(50, 1, dtype, seed=86)
+        s.means.mul_(size / 4)
+        a, b = transform(s, R), _eager(monkeypatch, transform, s, R)
+        assert bool(torch.isfinite(a.means).all())
+        assert _norm_ulps(a.means, b.means, [slice(0, 3)]) <= 4

@@ -111,22 +111,38 @@ __attribute__((target("avx2,fma"))) inline bool block_avx2(const double* __restr
                                                            int64_t k, const In* in,
                                                            int64_t is, const double* b,
                                                            int64_t n, X* o, int64_t os) {
-  const __m256d lim = _mm256_set1_pd(kFinite<X>);
-  const __m256d sign = _mm256_set1_pd(-0.0), zero = _mm256_setzero_pd();
-  __m256d bad = _mm256_setzero_pd();
+  // check: Σ o² per output (two running sums) is >= lim² or NaN if any o is inf, NaN or
+  // (float) beyond FLT_MAX once rounded; a false alarm only costs first_bad's exact scan
+  const __m256d zero = _mm256_setzero_pd();
+  __m256d q0 = zero, q1 = zero;
   int64_t t = 0;
-  for (; t + 4 <= n; t += 4) {
-    __m256d v[R];
-    for (int j = 0; j < R; ++j) v[j] = load4(in + j * is + t);
+  for (; t + 8 <= n; t += 8) {  // two vectors per step: each broadcast feeds two FMAs
+    __m256d v[R], w[R];
+    for (int j = 0; j < R; ++j) {
+      v[j] = load4(in + j * is + t);
+      w[j] = load4(in + j * is + t + 4);
+    }
     for (int i = 0; i < R; ++i) {
-      __m256d a = _mm256_fmadd_pd(_mm256_broadcast_sd(m + i * k), v[0], zero);
-      for (int j = 1; j < R; ++j)
-        a = _mm256_fmadd_pd(_mm256_broadcast_sd(m + i * k + j), v[j], a);
-      if (SHIFT) a = _mm256_add_pd(a, _mm256_broadcast_sd(b + i));
-      bad = _mm256_or_pd(bad, _mm256_cmp_pd(_mm256_andnot_pd(sign, a), lim, _CMP_NLT_UQ));
+      __m256d mij = _mm256_broadcast_sd(m + i * k);
+      __m256d a = _mm256_fmadd_pd(mij, v[0], zero), c = _mm256_fmadd_pd(mij, w[0], zero);
+      for (int j = 1; j < R; ++j) {
+        mij = _mm256_broadcast_sd(m + i * k + j);
+        a = _mm256_fmadd_pd(mij, v[j], a);
+        c = _mm256_fmadd_pd(mij, w[j], c);
+      }
+      if (SHIFT) {
+        const __m256d bi = _mm256_broadcast_sd(b + i);
+        a = _mm256_add_pd(a, bi);
+        c = _mm256_add_pd(c, bi);
+      }
+      q0 = _mm256_fmadd_pd(a, a, q0);
+      q1 = _mm256_fmadd_pd(c, c, q1);
       store4(o + i * os + t, a);
+      store4(o + i * os + t + 4, c);
     }
   }
+  const __m256d lim = _mm256_set1_pd(kFinite<X> * kFinite<X>);
+  const __m256d bad = _mm256_cmp_pd(_mm256_add_pd(q0, q1), lim, _CMP_NLT_UQ);
   return !_mm256_testz_pd(bad, bad) |
          block_fixed<R, SHIFT, In, X>(m, k, in, is, b, t, n, o, os);
 }
