@@ -10,17 +10,38 @@
 2. Orthogonality error max|D Dᵀ − I| per l in float32 (default float64 recursion, and
    ``compute_dtype=float32``) and float64, next to e3nn, with the time each costs.
 
+3. ``--targets``: issue 13's two rows as ratios from one run, interleaved, medians of ≥ 9,
+   at each ``--threads`` setting: blocks of 10³ rotations vs e3nn at every l_max (target
+   ≥ 20×), and blocks and ``rotate`` of 10⁶ rotations at l_max 4 vs writing the output (a
+   fresh allocation + fill of the same size; target ≤ 2×); with the torch op count per call
+   (profiler events, fused and ``TORCH_SH_NO_EXT=1``) and the kernel's build time.
+   ``--contended`` adds each library's slowdown with 1 and 2 competing busy processes.
+
     python benchmarks/rotation.py [--threads 1] [--repeats 5] [--quick]
+    python benchmarks/rotation.py --targets [--contended] --threads 2 1
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
+import os
 
 import torch
-from _timing import json_path, markdown_table, measure, run_info, table, write_json
+from _timing import (
+    contended,
+    interleaved,
+    json_path,
+    markdown_table,
+    measure,
+    op_count,
+    run_info,
+    table,
+    write_json,
+)
 
+from torch_sh import _fused
 from torch_sh.conventions import rotation_to_e3nn
 from torch_sh.rotation import rotate, rotation_from_quaternion, rotation_matrices
 
@@ -137,16 +158,158 @@ def accuracy_table(lmaxes, reps, n=1000):
     return ["variant", *[f"l={l}" for l in lmaxes], f"ms (N={n}, l_max={L})"], rows
 
 
+# ----------------------------------------------------------------------------- targets
+TARGET_E3NN = 20.0         # blocks of 10³ rotations: e3nn time / ours ≥ this at every l_max
+TARGET_FLOOR = 2.0         # 10⁶ rotations at l_max 4: ours / writing the output ≤ this
+
+
+@contextlib.contextmanager
+def eager_only():
+    """The eager path for the block (TORCH_SH_NO_EXT=1, read on every call)."""
+    old = os.environ.get("TORCH_SH_NO_EXT")
+    os.environ["TORCH_SH_NO_EXT"] = "1"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["TORCH_SH_NO_EXT"]
+        else:
+            os.environ["TORCH_SH_NO_EXT"] = old
+
+
+def build_info() -> str:
+    """Whether the kernel is in use, and its measured first build (seconds)."""
+    if not _fused.available("rotation"):
+        return "fused kernel unavailable (eager path)"
+    i = _fused.info("rotation")
+    return (f"fused kernel built in {i.get('build_seconds', float('nan')):.0f} s on first use "
+            f"({'this run' if i.get('built') else 'cached'}), loaded in "
+            f"{1e3 * i.get('load_seconds', float('nan')):.0f} ms")
+
+
+def op_counts(lmaxes) -> list[list]:
+    """Profiler events per call (fused / eager) for the two target workloads."""
+    R3, R5 = rotations(1000), rotations(100_000)
+    c = torch.randn(1, 3, 25)
+    rows = []
+    calls = [(f"rotation_matrices, 10³, l_max {L}", lambda L=L: rotation_matrices(R3, L))
+             for L in lmaxes]
+    calls += [("rotation_matrices, 10⁵, l_max 4", lambda: rotation_matrices(R5, 4)),
+              ("rotate (C = 3), 10⁵, l_max 4", lambda: rotate(c, R5))]
+    for name, fn in calls:
+        fused = op_count(fn) if _fused.available("rotation") else float("nan")
+        with eager_only():
+            eager = op_count(fn)
+        rows.append([name, fused, eager])
+    return rows
+
+
+def target_rows(lmaxes, reps: int, threads: int, build_e3nn) -> list[list]:
+    """Issue 13's rows at ``threads``: [what, l_max, N, ours ms, reference ms, ratio, target,
+    met]."""
+    torch.set_num_threads(threads)
+    rows = []
+    with torch.no_grad():
+        R = rotations(1000)
+        for L in lmaxes:
+            e3 = build_e3nn(L)
+            t = interleaved({"ours": lambda L=L: rotation_matrices(R, L),
+                             "e3nn": lambda e3=e3: e3(R)}, reps if L <= 8 else max(5, reps // 2))
+            ratio = t["e3nn"] / t["ours"]
+            rows.append([threads, "blocks vs e3nn D_from_matrix", L, 1000, 1e3 * t["ours"],
+                         1e3 * t["e3nn"], ratio, f">= {TARGET_E3NN:g}",
+                         "met" if ratio >= TARGET_E3NN else "missed"])
+            print(rows[-1], flush=True)
+        N, L = 1_000_000, 4
+        R, c = rotations(N), torch.randn(1, 3, (L + 1) ** 2)
+        E, K = n_blocks(L), (L + 1) ** 2
+        t = interleaved({"blocks": lambda: rotation_matrices(R, L),
+                         "floor blocks": lambda: torch.empty(N, E).fill_(1.0),
+                         "rotate": lambda: rotate(c, R),
+                         "floor rotate": lambda: torch.empty(N, 3, K).fill_(1.0)}, reps)
+        for what in ("blocks", "rotate"):
+            ratio = t[what] / t[f"floor {what}"]
+            rows.append([threads, f"{what} vs writing its output", L, N, 1e3 * t[what],
+                         1e3 * t[f"floor {what}"], ratio, f"<= {TARGET_FLOOR:g}",
+                         "met" if ratio <= TARGET_FLOOR else "missed"])
+            print(rows[-1], flush=True)
+    return rows
+
+
+def contention_rows(reps: int, threads: int, build_e3nn) -> list[list]:
+    """Slowdown of each contender with 1 and 2 busy processes vs its own quiet time."""
+    torch.set_num_threads(threads)
+    R3, R6 = rotations(1000), rotations(200_000)
+    c = torch.randn(1, 3, 25)
+    e3 = build_e3nn(4)
+    fns = {"torch_sh blocks 10³, l_max 4": lambda: rotation_matrices(R3, 4),
+           "e3nn D_from_matrix 10³, l_max 4": lambda: e3(R3),
+           "torch_sh blocks 2·10⁵, l_max 4": lambda: rotation_matrices(R6, 4),
+           "torch_sh rotate 2·10⁵, l_max 4": lambda: rotate(c, R6),
+           "floor (write 2·10⁵ × 75)": lambda: torch.empty(200_000, 3, 25).fill_(1.0)}
+    with torch.no_grad():
+        t = contended(fns, reps, (0, 1, 2))
+    return [[threads, name, 1e3 * t[0, name], t[1, name] / t[0, name], t[2, name] / t[0, name]]
+            for name in fns]
+
+
+def run_targets(args, reps: int) -> dict:
+    lmaxes = [2, 4, 8] if args.quick else [2, 4, 8, 16, 32]
+    build_e3nn = e3nn_build_checked
+    print(build_info())
+    ops = op_counts([2, 4])
+    print(markdown_table(["call", "ops fused", "ops eager"], ops))
+    rows = []
+    for th in args.threads:
+        rows += target_rows(lmaxes, reps, th, build_e3nn)
+    head = ["threads", "what", "l_max", "N", "torch_sh ms", "reference ms", "ratio", "target",
+            "met"]
+    print("\n" + markdown_table(head, rows))
+    tables = [table("Issue 13 rotation targets (float32 input, interleaved medians)", head, rows,
+                    note=build_info(), readme=True),
+              table("Torch ops per call (profiler events)", ["call", "ops fused", "ops eager"],
+                    ops)]
+    if args.contended:
+        c_head = ["threads", "call", "quiet ms", "slowdown, 1 busy", "slowdown, 2 busy"]
+        c_rows = []
+        for th in args.threads:
+            c_rows += contention_rows(reps, th, build_e3nn)
+        print("\n" + markdown_table(c_head, c_rows))
+        tables.append(table("Slowdown beside CPU-bound processes (2 cores)", c_head, c_rows))
+    return {"name": "rotation", "title": __doc__.splitlines()[0], "run": run_info(args.quick),
+            "notes": [f"float32 input, times in ms (interleaved, median of {reps})",
+                      build_info()], "tables": tables}
+
+
+def e3nn_build_checked(L: int):
+    fn = e3nn_build(L)
+    if fn is None:
+        raise SystemExit("--targets needs e3nn (the bench extra)")
+    return fn
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    ap.add_argument("--threads", type=int, nargs="+", default=[0],
+                    help="torch threads (0: default); --targets runs each setting given")
+    ap.add_argument("--targets", action="store_true", help="issue 13's rotation targets only")
+    ap.add_argument("--contended", action="store_true",
+                    help="with --targets: slowdowns with 1 and 2 competing busy processes")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="N ≤ 1e5, l_max ≤ 16, 3 repeats")
     ap.add_argument("--json", default=None, help="write the tables as JSON (default: "
                     "$TORCH_SH_BENCH_JSON/rotation.json when that is set)")
     args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if args.targets:
+        args.threads = [t or torch.get_num_threads() for t in args.threads]
+        result = run_targets(args, max(9, args.repeats))
+        path = json_path(__file__, args.json)
+        if path:
+            write_json(path, result)
+            print(f"json: {path}")
+        return
+    if args.threads[0]:
+        torch.set_num_threads(args.threads[0])
     ns, lmaxes, reps = [1, 1_000, 1_000_000], [2, 4, 8, 16, 32], args.repeats
     if args.quick:
         ns, lmaxes, reps = [1, 1_000, 100_000], [2, 4, 8, 16], 3

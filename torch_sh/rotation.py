@@ -56,6 +56,17 @@ polar decomposition, exact to rounding for inputs within ``atol``), and by defau
 input is computed in float64 and rounded once at the end (``compute_dtype``). In float64,
 ``max|D Dᵀ − I| ≲ 1e-12`` at every ``l ≤ L_LIMIT`` (≈ 1e-14 above l = 48); in float32
 ``≲ 1e-7``. See ``benchmarks/rotation.py`` for the cost.
+
+**Fused kernel.** Without autograd, on CPU float32/float64 (computed in float64, or float32
+in float32), the recursion's bands (blocks, and :func:`rotate`'s bands ≤ 16) come from one
+C++ kernel per call (``csrc/rotation.cpp``, ``torch_sh._fused`` family ``"rotation"``):
+the same steps in the same order, eight rotations per vector lane block, one
+``at::parallel_for``; :func:`rotate` applies each lane block's blocks as they are made. Its
+blocks equal the eager path's bit for bit (multiply-adds fused where torch's kernels fuse
+them); :func:`rotate` differs only by the order of its sums (≲ 1e-15 relative in float64).
+The gradient w.r.t. the coefficients alone (a rotation by ``Rᵀ``) takes it too; one w.r.t.
+``R``, other dtypes and devices, ``torch.compile`` and ``TORCH_SH_NO_EXT=1`` take the eager
+path, as do the bands above the switch points (the quarter turns).
 """
 
 from __future__ import annotations
@@ -67,6 +78,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from . import _fused
 from ._cache import byte_lru_cache
 from ._checks import (
     check_broadcast,
@@ -702,6 +714,12 @@ def _blocks_ir(R: Tensor, l_max: int, cdt: torch.dtype, atol: float) -> list[Ten
         return [D.permute(2, 0, 1).to(R.dtype).reshape(*batch, *D.shape[:2]).contiguous()
                 for D in _recursion(D1, l_max, tables)]
     out = [R.new_empty(N, 2 * l + 1, 2 * l + 1) for l in range(l_max + 1)]
+    if _fusable(R, cdt):
+        margin = _fused.ops("rotation").rotation_blocks(Rf.contiguous(), l_max, False, atol,
+                                                        cdt, out)
+        if not margin > 0:
+            check_rotation(R, atol)
+        return [o.view(*batch, *o.shape[1:]) for o in out]
     margins = []
     with torch.no_grad():
         for i0, n, w in _chunks(l_max, N, cdt, R.device):
@@ -712,6 +730,14 @@ def _blocks_ir(R: Tensor, l_max: int, cdt: torch.dtype, atol: float) -> list[Ten
                 out[l][i0:i0 + n].view(n, r * r).copy_(D.view(r * r, n).T)
     _check_margins(margins, R, atol)
     return [o.view(*batch, *o.shape[1:]) for o in out]
+
+
+def _fusable(R: Tensor, cdt: torch.dtype) -> bool:
+    """Whether the fused kernel (``csrc/rotation.cpp``, family ``"rotation"``) serves
+    rotations ``R`` computed in ``cdt``: CPU float32/float64 with ``cdt`` float64, or
+    float32 in float32 (callers take it only where no autograd graph is needed)."""
+    return ((cdt == torch.float64 or cdt == R.dtype == torch.float32)
+            and _fused.usable(R, "rotation"))
 
 
 def _check_margins(margins: list[Tensor], R: Tensor, atol: float) -> None:
@@ -877,6 +903,12 @@ def _rotate_fused(coeffs: Tensor, R: Tensor, atol: float, cdt: torch.dtype) -> T
     shared = N_c == 1
     cf = coeffs.reshape(C, K) if shared else coeffs.expand(*batch, C, K).reshape(N, C, K)
     out = coeffs.new_empty(N, C, K)
+    if _fusable(R, cdt):   # blocks made and applied per lane block, in one kernel
+        margin = _fused.ops("rotation").rotation_rotate(
+            cf.reshape(-1, C, K).contiguous(), Rf.contiguous(), atol, cdt, out)
+        if not margin > 0:
+            check_rotation(R, atol)
+        return out.view(*batch, C, K)
     tables = _tables_as(L, cdt, R.device)
     c_shared = [cf[:, band].to(cdt) for band in _bands(L)] if shared else None
     margins = []
