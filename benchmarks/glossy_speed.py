@@ -13,6 +13,10 @@ the eager path, quiet and beside busy processes.
    fresh subprocess per path: wall time and peak RSS above the G-buffer (``VmHWM`` after
    resetting it once the G-buffer and the texture exist). Targets ≤ 1 s and ≤ 1 GB.
 
+Wall times on a shared machine grow with its load (printed at the end); the CPU seconds
+(``time.process_time``, all threads) grow much less, and bound the wall time of an
+unloaded machine from above when divided by the thread count.
+
 Op counts per call are the profiler's event counts; the extension's build time is
 ``_fused.info("glossy")`` (measured at its first build, kept beside the library).
 
@@ -87,8 +91,16 @@ def per_pixel(repeats: int, conditions) -> dict:
     diff = float((a - b).abs().max() / b.abs().max())
     times = contended(fns, repeats, conditions)
     ops = {"fused": op_count(fused), "eager": op_count(eager)}
+    cpu = {}  # CPU seconds per call, all threads (what load cannot inflate much)
+    for name in ("fused", "eager"):
+        ts = []
+        for _ in range(repeats if name == "fused" else 3):
+            c0 = time.process_time()
+            fns[name]()
+            ts.append(time.process_time() - c0)
+        cpu[name] = sorted(ts)[len(ts) // 2]
     return {"N": N, "times": {f"{k}|{name}": t for (k, name), t in times.items()},
-            "ops": ops, "max_rel_diff": diff}
+            "ops": ops, "cpu": cpu, "max_rel_diff": diff}
 
 
 FRAME_CODE = r"""
@@ -114,19 +126,20 @@ small = torch_sh.GBuffer(normal=n[..., :8, :8], view=v[..., :8, :8],
                          specular=torch.ones(1, 3, 8, 8))
 with torch.no_grad():
     shader(small, L)  # builds the texture (and loads the extension): not part of a frame
-    times, peaks = [], []
+    times, peaks, cpus = [], [], []
     for i in range({repeats}):
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")  # reset VmHWM to the current RSS
         base = rss("VmRSS:")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         img = shader(gb, L)
         times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
         peaks.append(rss("VmHWM:") - base)
         del img
 plan = shader.plan(gb, L)
 mp = plan.specular.methods[None] if plan.specular.methods else None
-print(json.dumps({{"times": times, "peaks": peaks, "stats": shader.stats,
+print(json.dumps({{"times": times, "peaks": peaks, "cpu": cpus, "stats": shader.stats,
                   "method": None if mp is None else [mp.method, mp.l_max]}}))
 """
 
@@ -166,14 +179,16 @@ def main(argv=None) -> int:
     T = pp["times"]
     scale = FRAME / pp["N"]
     fu, ea, fl = T["0|fused"], T["0|eager"], T["0|floor"]
-    rows = [["fused", fu * 1e3, fu * scale, fu / fl, pp["ops"]["fused"],
+    cpu = pp["cpu"]
+    rows = [["fused", fu * 1e3, fu * scale, cpu["fused"] * scale, fu / fl, pp["ops"]["fused"],
              "≤ 1 s", verdict(fu * scale, 1.0), verdict(fu * scale, 0.25)],
-            ["eager", ea * 1e3, ea * scale, ea / fl, pp["ops"]["eager"],
+            ["eager", ea * 1e3, ea * scale, cpu["eager"] * scale, ea / fl, pp["ops"]["eager"],
              "≤ 1 s", verdict(ea * scale, 1.0), verdict(ea * scale, 0.25)],
-            ["floor (fresh output)", fl * 1e3, fl * scale, 1.0, None, "", "", ""]]
+            ["floor (fresh output)", fl * 1e3, fl * scale, None, 1.0, None, "", "", ""]]
     tables = [table(f"Glossy SH path, Phong 20, l_max 8, {W}×{H} = {pp['N']:,} pixels, "
                     f"float32, {a.threads} threads (glossy_speed.py)",
-                    ["path", "ms per call", "s per 1080p frame (scaled)", "× floor",
+                    ["path", "ms per call", "s per 1080p frame (scaled)",
+                     "CPU s per 1080p frame (all threads)", "× floor",
                      "ops per call", "target", "target met", "moonshot 0.25 s"],
                     rows, note=f"fused/eager: {ea / fu:.1f}× faster; largest difference "
                                f"{pp['max_rel_diff']:.1e} of the largest value",
@@ -195,10 +210,12 @@ def main(argv=None) -> int:
     for name, r in fr.items():
         t = sorted(r["times"])[len(r["times"]) // 2]
         peak = max(r["peaks"]) / 2**30
-        frows.append([name, t, peak, r["method"], verdict(t, 1.0), verdict(peak, 1.0)])
+        cpu_t = sorted(r["cpu"])[len(r["cpu"]) // 2]
+        frows.append([name, t, cpu_t, peak, r["method"], verdict(t, 1.0), verdict(peak, 1.0)])
     tables.append(table(f"One all-glossy 1920×1080 frame through DeferredShader (Phong 20, SH "
                         f"lighting l_max 8), whole, fresh process, {a.threads} threads",
-                        ["path", "s per frame (median)", "peak GB above the G-buffer",
+                        ["path", "s per frame (median)", "CPU s (all threads)",
+                         "peak GB above the G-buffer",
                          "method, order", "≤ 1 s", "≤ 1 GB"], frows, readme=True))
     notes = [f"extension build {build.get('build_seconds', float('nan')):.1f} s (first use, "
              f"cached by source hash); load {build.get('load_seconds', float('nan')):.3f} s",
