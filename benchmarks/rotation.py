@@ -161,6 +161,7 @@ def accuracy_table(lmaxes, reps, n=1000):
 # ----------------------------------------------------------------------------- targets
 TARGET_E3NN = 20.0         # blocks of 10³ rotations: e3nn time / ours ≥ this at every l_max
 TARGET_FLOOR = 2.0         # 10⁶ rotations at l_max 4: ours / writing the output ≤ this
+E3NN_TARGET_N = {16: 100, 32: 100}   # e3nn's seconds per call there: timed on this many, scaled
 
 
 @contextlib.contextmanager
@@ -197,8 +198,10 @@ def op_counts(lmaxes) -> list[list]:
     calls += [("rotation_matrices, 10⁵, l_max 4", lambda: rotation_matrices(R5, 4)),
               ("rotate (C = 3), 10⁵, l_max 4", lambda: rotate(c, R5))]
     for name, fn in calls:
+        fn()                                   # warm: tables cached, kernel loaded
         fused = op_count(fn) if _fused.available("rotation") else float("nan")
         with eager_only():
+            fn()
             eager = op_count(fn)
         rows.append([name, fused, eager])
     return rows
@@ -212,11 +215,14 @@ def target_rows(lmaxes, reps: int, threads: int, build_e3nn) -> list[list]:
     with torch.no_grad():
         R = rotations(1000)
         for L in lmaxes:
-            e3 = build_e3nn(L)
+            e3, n_e = build_e3nn(L), E3NN_TARGET_N.get(L, 1000)
             t = interleaved({"ours": lambda L=L: rotation_matrices(R, L),
-                             "e3nn": lambda e3=e3: e3(R)}, reps if L <= 8 else max(5, reps // 2))
+                             "e3nn": lambda e3=e3, n_e=n_e: e3(R[:n_e])}, reps)
+            t["e3nn"] *= 1000 / n_e
             ratio = t["e3nn"] / t["ours"]
-            rows.append([threads, "blocks vs e3nn D_from_matrix", L, 1000, 1e3 * t["ours"],
+            what = "blocks vs e3nn D_from_matrix" + (f" (e3nn on {n_e}, scaled)"
+                                                      if n_e < 1000 else "")
+            rows.append([threads, what, L, 1000, 1e3 * t["ours"],
                          1e3 * t["e3nn"], ratio, f">= {TARGET_E3NN:g}",
                          "met" if ratio >= TARGET_E3NN else "missed"])
             print(rows[-1], flush=True)
@@ -226,10 +232,14 @@ def target_rows(lmaxes, reps: int, threads: int, build_e3nn) -> list[list]:
         t = interleaved({"blocks": lambda: rotation_matrices(R, L),
                          "floor blocks": lambda: torch.empty(N, E).fill_(1.0),
                          "rotate": lambda: rotate(c, R),
-                         "floor rotate": lambda: torch.empty(N, 3, K).fill_(1.0)}, reps)
-        for what in ("blocks", "rotate"):
+                         "floor rotate": lambda: torch.empty(N, 3, K).fill_(1.0),
+                         "rotate f32c": lambda: rotate(c, R, compute_dtype=torch.float32)},
+                        reps)
+        t["floor rotate f32c"] = t["floor rotate"]
+        for what in ("blocks", "rotate", "rotate f32c"):
             ratio = t[what] / t[f"floor {what}"]
-            rows.append([threads, f"{what} vs writing its output", L, N, 1e3 * t[what],
+            name = ("rotate, compute_dtype=float32," if what == "rotate f32c" else what)
+            rows.append([threads, f"{name} vs writing its output", L, N, 1e3 * t[what],
                          1e3 * t[f"floor {what}"], ratio, f"<= {TARGET_FLOOR:g}",
                          "met" if ratio <= TARGET_FLOOR else "missed"])
             print(rows[-1], flush=True)

@@ -704,9 +704,16 @@ def _blocks_ir(R: Tensor, l_max: int, cdt: torch.dtype, atol: float) -> list[Ten
     """:func:`rotation_matrices` by the recursion in ``cdt`` (checks ``R`` against ``atol``)."""
     batch, N = R.shape[:-2], R[..., 0, 0].numel()
     Rf = R.reshape(N, 3, 3)
-    tables = _tables_as(l_max, cdt, R.device)
     if N == 0:
         return [R.new_empty(*batch, 2 * l + 1, 2 * l + 1) for l in range(l_max + 1)]
+    if not _needs_grad(R) and _fusable(R, cdt):   # the same recursion in one C++ kernel
+        out = [R.new_empty(N, 2 * l + 1, 2 * l + 1) for l in range(l_max + 1)]
+        margin = _fused.ops("rotation").rotation_blocks(Rf.contiguous(), l_max, False, atol,
+                                                        cdt, out)
+        if not margin > 0:
+            check_rotation(R, atol)
+        return [o.view(*batch, *o.shape[1:]) for o in out]
+    tables = _tables_as(l_max, cdt, R.device)
     if _needs_grad(R):
         D1, margin = _band1(Rf, cdt, atol)
         if not margin > 0:
@@ -714,12 +721,6 @@ def _blocks_ir(R: Tensor, l_max: int, cdt: torch.dtype, atol: float) -> list[Ten
         return [D.permute(2, 0, 1).to(R.dtype).reshape(*batch, *D.shape[:2]).contiguous()
                 for D in _recursion(D1, l_max, tables)]
     out = [R.new_empty(N, 2 * l + 1, 2 * l + 1) for l in range(l_max + 1)]
-    if _fusable(R, cdt):
-        margin = _fused.ops("rotation").rotation_blocks(Rf.contiguous(), l_max, False, atol,
-                                                        cdt, out)
-        if not margin > 0:
-            check_rotation(R, atol)
-        return [o.view(*batch, *o.shape[1:]) for o in out]
     margins = []
     with torch.no_grad():
         for i0, n, w in _chunks(l_max, N, cdt, R.device):

@@ -501,11 +501,13 @@ bool use_fma() {
 
 // One fork/join per call: as many tasks as threads (fewer for small inputs), each taking
 // chunks of blocks from a shared counter until none is left, so that a thread slowed by a
-// competing process takes fewer chunks instead of holding the others at the join. Returns
+// competing process takes fewer chunks instead of holding the others at the join. A task
+// is worth about 2^18 output values (≈ 0.2 ms): below that one thread does it all, since
+// on a busy machine a fork/join can wait milliseconds for a descheduled thread. Returns
 // the smallest margin of all chunks (NaN if any is NaN).
 template <typename Fn>
 double parallel_blocks(int64_t nblocks, int64_t values_per_rotation, const Fn& fn) {
-  const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 15) / (P * values_per_rotation));
+  const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 18) / (P * values_per_rotation));
   const int64_t tasks = std::min<int64_t>(at::get_num_threads(), nblocks / grain);
   if (tasks <= 1) return fn(0, nblocks);
   const int64_t chunk = std::max<int64_t>(grain, nblocks / (16 * tasks));
