@@ -593,7 +593,8 @@ def _norm_ulps(a, b, groups, extra=0.0):
     worst = 0.0
     for g in groups:
         norm = np.linalg.norm(b[:, g], axis=1, keepdims=True) + extra
-        worst = max(worst, float((np.abs(a[:, g] - b[:, g]) / np.spacing(norm)).max()))
+        r = float((np.abs(a[:, g] - b[:, g]) / np.spacing(norm)).max())
+        worst = max(worst, r if math.isfinite(r) else math.inf)   # NaN must not pass
     return worst
 
 
@@ -746,12 +747,14 @@ def test_fused_threads_agree(splats_kernel):
 
 
 def test_fused_huge_finite_values_pass(splats_kernel, monkeypatch):
-    """float64 values near 1e200 (their squares overflow the kernel's quick check): no error,
-    the eager path's values within 4 ulps of the norm; float32 values near FLT_MAX alike."""
+    """float64 values near 1e198 (their squares overflow the kernel's quick check): no error,
+    the eager path's values within 4 ulps of the norm; float32 values near FLT_MAX alike
+    (compared scaled back by the same power of two, which is exact)."""
     R = random_rotation(85)
-    for dtype, size in ((torch.float64, 1e200), (torch.float32, 1e38)):
+    for dtype, size in ((torch.float64, 2.0 ** 658), (torch.float32, 2.0 ** 124)):
         s = random_splats(50, 1, dtype, seed=86)
-        s.means.mul_(size / 4)
+        s.means.mul_(size)
         a, b = transform(s, R), _eager(monkeypatch, transform, s, R)
-        assert bool(torch.isfinite(a.means).all())
-        assert _norm_ulps(a.means, b.means, [slice(0, 3)]) <= 4
+        assert bool(torch.isfinite(a.means).all()) and a.means.abs().max() > size
+        ulps = _norm_ulps(a.means / size, b.means / size, [slice(0, 3)])
+        assert math.isfinite(ulps) and ulps <= 4
