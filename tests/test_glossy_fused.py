@@ -109,6 +109,22 @@ def test_fused_channels_parts_and_broadcast_specular(glossy, textures):
             torch.testing.assert_close(f, e, atol=tol, rtol=0)
 
 
+def test_fused_on_several_threads(glossy, textures):
+    """Chunks of pixels shared by two threads give the one-thread result exactly."""
+    brdf, tex = textures["ggx_rough"]
+    n, v, spec, light, r = inputs(F64, 8, True)
+    rep = 40  # ~15k pixels: several chunks of 2048
+    n, v, spec, r = n.repeat(rep, 1), v.repeat(rep, 1), spec.repeat(rep, 1), r.repeat(rep)
+    one = _shade_fused(tex, brdf, n, v, spec, light, r, 8)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        two = _shade_fused(tex, brdf, n, v, spec, light, r, 8)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one, two)
+
+
 def test_shade_specular_takes_the_fused_path_without_grad(glossy, textures, monkeypatch):
     brdf, tex = textures["phong"]
     n, v, spec, light, _ = inputs(F64, 8, False)

@@ -24,13 +24,15 @@
 // its rounding (tests/test_glossy_fused.py).
 // Pixels are processed in tiles of W lanes (structure of arrays: every band product is a
 // vector operation over lanes), each tile holding pixels of one chart (two queues per
-// task). One at::parallel_for per call. Loaded by torch_sh/_fused.py (family "glossy").
+// task). One at::parallel_for per call, its threads sharing chunks of pixels.
+// Loaded by torch_sh/_fused.py (family "glossy").
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -535,13 +537,27 @@ at::Tensor glossy_forward(const at::Tensor& normal, const at::Tensor& view,
 #ifdef GL_AVX2_VARIANT
     static const bool avx2 = __builtin_cpu_supports("avx2");
 #endif
-    // grain: about 2^11 pixels per task, so small inputs stay on the calling thread
-    at::parallel_for(0, N, 2048, [&](int64_t i0, int64_t i1) {
+    // one fork/join: as many tasks as threads (one for small inputs), each taking chunks
+    // of pixels from a shared counter until none is left, so that a thread slowed by a
+    // competing process takes fewer chunks instead of holding the others at the join
+    // (as sh_basis.cpp's parallel_blocks)
+    constexpr int64_t grain = 2048;
+    const int64_t tasks = std::min<int64_t>(at::get_num_threads(), N / grain);
+    auto range = [&](int64_t i0, int64_t i1) {
 #ifdef GL_AVX2_VARIANT
       if (avx2) return run_range_avx2<T>(A, i0, i1);
 #endif
       run_range_plain<T>(A, i0, i1);
-    });
+    };
+    if (tasks <= 1) {
+      range(0, N);
+    } else {
+      const int64_t chunk = std::max<int64_t>(grain, N / (16 * tasks));
+      std::atomic<int64_t> next{0};
+      at::parallel_for(0, tasks, 1, [&](int64_t, int64_t) {
+        for (int64_t i0; (i0 = next.fetch_add(chunk)) < N;) range(i0, std::min(N, i0 + chunk));
+      });
+    }
   });
   return out;
 }
