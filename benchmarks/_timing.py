@@ -87,6 +87,20 @@ def table(title: str, columns: list, rows: list, note: str = "", readme: bool = 
     return t
 
 
+@contextlib.contextmanager
+def eager_path():
+    """torch_sh's eager path for the block: ``TORCH_SH_NO_EXT=1`` (read on every call)."""
+    old = os.environ.get("TORCH_SH_NO_EXT")
+    os.environ["TORCH_SH_NO_EXT"] = "1"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["TORCH_SH_NO_EXT"]
+        else:
+            os.environ["TORCH_SH_NO_EXT"] = old
+
+
 # ----------------------------------------------------------------------------- contention
 BUSY = "import time\nend = time.monotonic() + {t}\nwhile time.monotonic() < end:\n    pass\n"
 

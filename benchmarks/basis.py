@@ -23,13 +23,21 @@ the target, met or missed (the contention rows only with --contended).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import gc
 import math
 import os
 
 import torch
-from _timing import contended, json_path, markdown_table, op_count, run_info, table, write_json
+from _timing import (
+    contended,
+    eager_path,
+    json_path,
+    markdown_table,
+    op_count,
+    run_info,
+    table,
+    write_json,
+)
 
 from torch_sh import _fused, sh_basis
 from torch_sh.conventions import dirs_to_e3nn
@@ -41,20 +49,6 @@ TARGETS = [("fwd", "fwd, fresh output / sphericart", 1.5),
            ("fb", "fwd+bwd / sphericart", 0.5),
            ("busy1", "fwd, 1 busy process / its quiet time", 1.5),
            ("busy2", "fwd, 2 busy processes / its quiet time", 2.0)]
-
-
-@contextlib.contextmanager
-def eager_path():
-    """torch_sh's eager path for the duration (the fused kernel switched off)."""
-    old = os.environ.get("TORCH_SH_NO_EXT")
-    os.environ["TORCH_SH_NO_EXT"] = "1"
-    try:
-        yield
-    finally:
-        if old is None:
-            del os.environ["TORCH_SH_NO_EXT"]
-        else:
-            os.environ["TORCH_SH_NO_EXT"] = old
 
 
 def eager(x, L):

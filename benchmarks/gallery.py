@@ -212,14 +212,6 @@ def references(maps, nrm, v, workers: int, cache: Path | None) -> tuple[dict, fl
 
 
 # ----------------------------------------------------------------------------- methods
-def plan_name(mp: MaterialPlan) -> str:
-    if mp.method == "sh":
-        return f"SH l={mp.l_max}" + (" Hann" if mp.window else "")
-    if mp.method == "split_sum":
-        return "split-sum"
-    return f"FIS k={mp.samples}" + (" + lights" if mp.lights else "")
-
-
 def glossy_methods(brdf, env) -> list[MaterialPlan]:
     """The fixed columns: one or two settings of every method the planner chooses from."""
     out = [MaterialPlan(None, "sh", 4), MaterialPlan(None, "sh", 16),
@@ -292,12 +284,12 @@ def run_row(material, env, n, budget, repeats, shader_cache):
         mp = shader.plan(g, env).specular.methods[None]
         plan_ms = (time.perf_counter() - t0) * 1e3
         methods = glossy_methods(brdf, env)
-        if plan_name(mp) not in [plan_name(m) for m in methods]:
+        if mp.label not in [m.label for m in methods]:
             methods.append(mp)
         with warnings.catch_warnings():  # "tolerance cannot be met": in the JSON instead
             warnings.simplefilter("ignore")
             for m in methods:
-                name = plan_name(m)
+                name = m.label
                 imgs[name] = shader(g, env, plan=forced(shader, g, m))
 
                 def call(k, m=m):
@@ -305,7 +297,7 @@ def run_row(material, env, n, budget, repeats, shader_cache):
                     pt = forced(shader, gt, m)
                     return (lambda: shader(gt, env, plan=pt)), int(inside.sum())
                 times[name] = per_frame(call, n, budget, repeats)
-    return imgs, times, {"method": plan_name(mp), "predicted_error": mp.predicted_error,
+    return imgs, times, {"method": mp.label, "predicted_error": mp.predicted_error,
                          "plan_ms": plan_ms, "meets_tolerance": mp.meets_tolerance,
                          "candidates": [list(c) for c in mp.candidates]}
 

@@ -285,14 +285,6 @@ def _frame_pixels(step: int = 1):
     return fn, fv, int(fm.sum())
 
 
-def _plan_name(mp) -> str:
-    if mp.method == "sh":
-        return f"SH l={mp.l_max}" + (" Hann" if mp.window else "")
-    if mp.method == "split_sum":
-        return "split-sum"
-    return f"FIS k={mp.samples}" + (" + lights" if getattr(mp, "lights", False) else "")
-
-
 def family_times(kind: str, brdf, tex, env, fn, fv, fis, repeats: int) -> dict:
     """Times (ms on the given pixels) of SH at every order, split-sum, FIS and equal-time MC,
     side by side; the MC count is calibrated against FIS-64 first (t = a + b k)."""
@@ -472,7 +464,7 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
                 mp = shader.plan(gb, env).specular.methods[None]
                 t_first = (time.perf_counter() - t0) * 1e3
                 t_plan = measure(lambda: shader.plan(gb, env), repeats, 0)[0]
-                pname = _plan_name(mp)
+                pname = mp.label
                 hit = [i for i, m in enumerate(meth) if m[0] == pname]
                 li = bool(getattr(mp, "lights", False))
                 if hit and meth[hit[0]][4] == "†":  # a lights row: time it on this map

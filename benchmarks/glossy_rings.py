@@ -121,14 +121,6 @@ def reference(env: np.ndarray, nrm: np.ndarray, v: np.ndarray, jobs: int,
     return shade, per_px
 
 
-def plan_name(mp: MaterialPlan) -> str:
-    if mp.method == "sh":
-        return f"SH l={mp.l_max}" + (" Hann" if mp.window else "")
-    if mp.method == "split_sum":
-        return "split-sum"
-    return f"FIS k={mp.samples}" + (" + lights" if mp.lights else "")
-
-
 def pct(x) -> str:
     """A share as the README writes it: ``0 %``, ``2.0 %``, ``39 %``; None as ``—``."""
     if x is None:
@@ -206,7 +198,7 @@ def main(argv=None) -> dict:
                              env.sh(L_SH).float(), l_max=L_SH)[0]          # (N, 3) unclamped
         panels = []
         for label, mp, key in ((f"SH l={L_SH}, clamped", sh_plan, "sh"),
-                               (f"shader default: {plan_name(chosen)}", None, "default")):
+                               (f"shader default: {chosen.label}", None, "default")):
             out = shader(g, env, plan=forced(g, mp))[0]                 # (3, n, n)
             pred = out[:, inside].T.double()
 
@@ -216,7 +208,7 @@ def main(argv=None) -> dict:
                 return (lambda: shader(gk, env, plan=pk)), int(ink.sum())
             ms = per_frame(call, n, budget, repeats)[0]
             neg = raw if key == "sh" else pred
-            panels.append({"label": label, "method": plan_name(mp or chosen), "key": key,
+            panels.append({"label": label, "method": (mp or chosen).label, "key": key,
                            "image": out.permute(1, 2, 0),
                            "negative_share": float((neg < 0).any(-1).double().mean()),
                            "mean_error": mean_relative_error(pred, ref),
@@ -252,7 +244,7 @@ def main(argv=None) -> dict:
                   f"reference: tests/oracle/envmap_numpy.shade_exact (rel_tol {REL_TOL:g}); "
                   "its time: the oracle's core-seconds per pixel × 2073600",
                   f"shader: DeferredShader(brdf=GGX({ROUGHNESS:g})), planner pick "
-                  f"{plan_name(chosen)} (predicted {pct(chosen.predicted_error)}, planned in "
+                  f"{chosen.label} (predicted {pct(chosen.predicted_error)}, planned in "
                   f"{plan_ms:.0f} ms); SH l={L_SH}: the same shader forced to it",
                   f"times: median of {repeats} calls, float32, no autograd, "
                   f"{torch.get_num_threads()} thread(s), on a sphere grown until one call "

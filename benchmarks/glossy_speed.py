@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 import torch
-from _timing import contended, json_path, op_count, run_info, table, write_json
+from _timing import contended, eager_path, json_path, op_count, run_info, table, write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from torch_sh import _fused  # noqa: E402
@@ -50,20 +50,6 @@ def pixels(N: int, seed: int = 0):
     n = torch.nn.functional.normalize(torch.randn(N, 3, generator=g), dim=-1)
     v = torch.nn.functional.normalize(n + 0.5 * torch.randn(N, 3, generator=g), dim=-1)
     return n, v, torch.ones(N, 3), torch.randn(1, 3, 81, generator=g)
-
-
-class eager_path:
-    """``TORCH_SH_NO_EXT=1`` for the duration (the library reads it on every call)."""
-
-    def __enter__(self):
-        self.old = os.environ.get("TORCH_SH_NO_EXT")
-        os.environ["TORCH_SH_NO_EXT"] = "1"
-
-    def __exit__(self, *exc):
-        if self.old is None:
-            os.environ.pop("TORCH_SH_NO_EXT", None)
-        else:
-            os.environ["TORCH_SH_NO_EXT"] = self.old
 
 
 def per_pixel(repeats: int, conditions) -> dict:

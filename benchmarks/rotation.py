@@ -24,13 +24,12 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import gc
-import os
 
 import torch
 from _timing import (
     contended,
+    eager_path,
     interleaved,
     json_path,
     markdown_table,
@@ -164,20 +163,6 @@ TARGET_FLOOR = 2.0         # 10⁶ rotations at l_max 4: ours / writing the outp
 E3NN_TARGET_N = {16: 100, 32: 100}   # e3nn's seconds per call there: timed on this many, scaled
 
 
-@contextlib.contextmanager
-def eager_only():
-    """The eager path for the block (TORCH_SH_NO_EXT=1, read on every call)."""
-    old = os.environ.get("TORCH_SH_NO_EXT")
-    os.environ["TORCH_SH_NO_EXT"] = "1"
-    try:
-        yield
-    finally:
-        if old is None:
-            del os.environ["TORCH_SH_NO_EXT"]
-        else:
-            os.environ["TORCH_SH_NO_EXT"] = old
-
-
 def build_info() -> str:
     """Whether the kernel is in use, and its measured first build (seconds)."""
     if not _fused.available("rotation"):
@@ -200,7 +185,7 @@ def op_counts(lmaxes) -> list[list]:
     for name, fn in calls:
         fn()                                   # warm: tables cached, kernel loaded
         fused = op_count(fn) if _fused.available("rotation") else float("nan")
-        with eager_only():
+        with eager_path():
             fn()
             eager = op_count(fn)
         rows.append([name, fused, eager])

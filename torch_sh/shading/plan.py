@@ -142,6 +142,16 @@ class SpecularGroup:
     l_max: int
     index: Tensor  # flat pixel indices (N,)
 
+    @property
+    def label(self) -> str:
+        """Short name: ``"SH l=8"`` (``" Hann"`` when windowed), ``"split-sum"``,
+        ``"FIS k=256"`` (``" + lights"`` with point lights)."""
+        if self.method == "sh":
+            return f"SH l={self.l_max}" + (" Hann" if self.window else "")
+        if self.method == "split_sum":
+            return "split-sum"
+        return f"FIS k={self.samples}" + (" + lights" if self.lights else "")
+
     def __repr__(self) -> str:
         m = "all" if self.material is None else self.material
         return (f"(b={self.batch_index}, material={m}, l_max={self.l_max}, "
@@ -275,9 +285,12 @@ class MaterialPlan:
     ``cost``: estimated multiply–adds per pixel (:func:`method_cost`).
     ``candidates``: every ``(name, predicted error, cost)`` the planner scored.
 
-    Example (as ``print(plan)`` shows it: split-sum, 1 % mean error, 84 multiply–adds):
+    Example (as ``print(plan)`` shows it: split-sum, 1 % mean error, 84 multiply–adds;
+    :attr:`label` is the short name the benchmarks and the report print):
         >>> MaterialPlan(2, "split_sum", predicted_error=0.01, cost=method_cost("split_sum"))
         (material=2: split_sum, predicted error 1.00%, ~84 madds/pixel)
+        >>> MaterialPlan(1, "fis", samples=256, lights=True).label
+        'FIS k=256 + lights'
     """
 
     material: int | None
@@ -290,6 +303,16 @@ class MaterialPlan:
     meets_tolerance: bool = True
     candidates: tuple = ()
     lights: bool = False  # FIS of the residual map plus its brightest texels as point lights
+
+    @property
+    def label(self) -> str:
+        """Short name: ``"SH l=8"`` (``" Hann"`` when windowed), ``"split-sum"``,
+        ``"FIS k=256"`` (``" + lights"`` with point lights)."""
+        if self.method == "sh":
+            return f"SH l={self.l_max}" + (" Hann" if self.window else "")
+        if self.method == "split_sum":
+            return "split-sum"
+        return f"FIS k={self.samples}" + (" + lights" if self.lights else "")
 
     def __repr__(self) -> str:
         m = "all" if self.material is None else self.material
