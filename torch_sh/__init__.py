@@ -1,4 +1,5 @@
-"""torch_sh: real spherical harmonics for graphics and learning, in pure PyTorch.
+"""torch_sh: real spherical harmonics for graphics and learning, in PyTorch (fused C++
+CPU kernels for the hot paths, :mod:`torch_sh._fused`, with the plain PyTorch code as fallback).
 
 Convention everywhere: real orthonormal SH, no Condon–Shortley phase, z up, flat index
 ``i = l(l+1) + m``; coefficients ``(*, C, K)``; images ``(B, C, H, W)``; linear radiance.
