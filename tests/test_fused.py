@@ -11,6 +11,7 @@ import platform
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -338,3 +339,16 @@ def test_plain_variant_matches_eager_default_kernels(fused):
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip() == "DEFAULT"
+
+
+def test_extension_names_cover_the_shared_headers(monkeypatch, tmp_path):
+    """A change to a shared header (``csrc/*.h``) rebuilds every family, not a stale cache."""
+    header = tmp_path / "extra.h"
+    header.write_text("// one\n")
+    before = _fused._name("rotation")
+    glob = Path.glob
+    monkeypatch.setattr(Path, "glob", lambda self, pattern: [*glob(self, pattern), header]
+                        if pattern == "*.h" else glob(self, pattern))
+    with_header = _fused._name("rotation")
+    header.write_text("// two\n")
+    assert len({before, with_header, _fused._name("rotation")}) == 3

@@ -65,9 +65,11 @@ def _flags() -> tuple[list[str], list[str]]:
 
 
 def _name(ext: str) -> str:
-    """Extension name keyed by source, flags and torch version (one cache folder each)."""
+    """Extension name keyed by sources, the shared headers (``csrc/*.h``), flags and torch
+    version (one cache folder each)."""
     cflags, ldflags = _flags()
-    h = hashlib.sha256(b"".join(f.read_bytes() for f in _sources(ext)))
+    headers = sorted(Path(__file__).with_name("csrc").glob("*.h"))  # shared by the families
+    h = hashlib.sha256(b"".join(f.read_bytes() for f in [*_sources(ext), *headers]))
     h.update(repr((cflags, ldflags, torch.__version__)).encode())
     return f"torch_sh_{'sh_basis' if ext == 'sh' else ext}_{h.hexdigest()[:12]}"
 

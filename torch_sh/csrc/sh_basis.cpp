@@ -35,15 +35,12 @@
 #include <mutex>
 #include <vector>
 
-#if defined(__GNUC__)
-#define SH_INLINE inline __attribute__((always_inline))
-#else
-#define SH_INLINE inline
-#endif
-#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#include "simd.h"
+
+#define SH_INLINE TSH_INLINE
+#ifdef TSH_AVX2_VARIANT
 #define SH_AVX2_VARIANT 1
-#define SH_AVX2 __attribute__((target("avx2,fma")))
-#include <immintrin.h>
+#define SH_AVX2 TSH_AVX2
 #endif
 
 namespace {
@@ -224,33 +221,8 @@ SH_INLINE void points_to_rows(const T* __restrict g, int64_t g0, int width, T* _
 }
 
 #ifdef SH_AVX2_VARIANT
-SH_AVX2 inline void transpose8(__m256 r[8]) {
-  const __m256 t0 = _mm256_unpacklo_ps(r[0], r[1]), t1 = _mm256_unpackhi_ps(r[0], r[1]);
-  const __m256 t2 = _mm256_unpacklo_ps(r[2], r[3]), t3 = _mm256_unpackhi_ps(r[2], r[3]);
-  const __m256 t4 = _mm256_unpacklo_ps(r[4], r[5]), t5 = _mm256_unpackhi_ps(r[4], r[5]);
-  const __m256 t6 = _mm256_unpacklo_ps(r[6], r[7]), t7 = _mm256_unpackhi_ps(r[6], r[7]);
-  const __m256 s0 = _mm256_shuffle_ps(t0, t2, 0x44), s1 = _mm256_shuffle_ps(t0, t2, 0xEE);
-  const __m256 s2 = _mm256_shuffle_ps(t1, t3, 0x44), s3 = _mm256_shuffle_ps(t1, t3, 0xEE);
-  const __m256 s4 = _mm256_shuffle_ps(t4, t6, 0x44), s5 = _mm256_shuffle_ps(t4, t6, 0xEE);
-  const __m256 s6 = _mm256_shuffle_ps(t5, t7, 0x44), s7 = _mm256_shuffle_ps(t5, t7, 0xEE);
-  r[0] = _mm256_permute2f128_ps(s0, s4, 0x20);
-  r[1] = _mm256_permute2f128_ps(s1, s5, 0x20);
-  r[2] = _mm256_permute2f128_ps(s2, s6, 0x20);
-  r[3] = _mm256_permute2f128_ps(s3, s7, 0x20);
-  r[4] = _mm256_permute2f128_ps(s0, s4, 0x31);
-  r[5] = _mm256_permute2f128_ps(s1, s5, 0x31);
-  r[6] = _mm256_permute2f128_ps(s2, s6, 0x31);
-  r[7] = _mm256_permute2f128_ps(s3, s7, 0x31);
-}
-
-SH_AVX2 inline void transpose4(__m256d r[4]) {
-  const __m256d t0 = _mm256_unpacklo_pd(r[0], r[1]), t1 = _mm256_unpackhi_pd(r[0], r[1]);
-  const __m256d t2 = _mm256_unpacklo_pd(r[2], r[3]), t3 = _mm256_unpackhi_pd(r[2], r[3]);
-  r[0] = _mm256_permute2f128_pd(t0, t2, 0x20);
-  r[1] = _mm256_permute2f128_pd(t1, t3, 0x20);
-  r[2] = _mm256_permute2f128_pd(t0, t2, 0x31);
-  r[3] = _mm256_permute2f128_pd(t1, t3, 0x31);
-}
+using torch_sh_simd::transpose4;
+using torch_sh_simd::transpose8;
 
 // Full block (n = P): tiles of 8 rows × 8 lanes, the remaining rows one by one.
 SH_AVX2 inline void rows_to_points_avx2(const float* y, int width, float* o, int64_t K) {
