@@ -142,16 +142,6 @@ class SpecularGroup:
     l_max: int
     index: Tensor  # flat pixel indices (N,)
 
-    @property
-    def label(self) -> str:
-        """Short name: ``"SH l=8"`` (``" Hann"`` when windowed), ``"split-sum"``,
-        ``"FIS k=256"`` (``" + lights"`` with point lights)."""
-        if self.method == "sh":
-            return f"SH l={self.l_max}" + (" Hann" if self.window else "")
-        if self.method == "split_sum":
-            return "split-sum"
-        return f"FIS k={self.samples}" + (" + lights" if self.lights else "")
-
     def __repr__(self) -> str:
         m = "all" if self.material is None else self.material
         return (f"(b={self.batch_index}, material={m}, l_max={self.l_max}, "
