@@ -22,21 +22,13 @@
 #include <cstdint>
 #include <cstring>
 
+#include "common.h"
+
 namespace {
 
 constexpr int64_t Q = 256;  // pixels per block (structure of arrays on the stack)
 
-template <typename T> struct DBits;
-template <> struct DBits<float> {
-  using U = uint32_t;
-  using I = int32_t;
-  static constexpr int kMant = 23, kBias = 127;
-};
-template <> struct DBits<double> {
-  using U = uint64_t;
-  using I = int64_t;
-  static constexpr int kMant = 52, kBias = 1023;
-};
+using torch_sh_kernels::normalize3;
 
 struct Args {
   int64_t G, Bl, Bout, C, N;
@@ -44,11 +36,7 @@ struct Args {
   bool clamp;
 };
 
-#if defined(__GNUC__)
-#define DIFFUSE_INLINE inline __attribute__((always_inline))
-#else
-#define DIFFUSE_INLINE inline
-#endif
+#define DIFFUSE_INLINE TSH_INLINE
 
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #define DIFFUSE_AVX2 1
@@ -66,9 +54,6 @@ __attribute__((target("avx2"))) void stream(double* o, const double* r) {
 template <bool CLAMP, bool NT, typename T>
 DIFFUSE_INLINE void block(const Args& A, const T* __restrict nv, const T* __restrict av,
                   const T* __restrict wv, T* __restrict ov, int64_t i0, int64_t len) {
-  using B = DBits<T>;
-  using U = typename B::U;
-  using I = typename B::I;
   alignas(32) T x[Q], y[Q], z[Q], valid[Q], res[Q];
   for (int64_t g = 0; g < A.G; ++g) {
     const T* px = nv + g * A.n0 + i0;
@@ -76,24 +61,11 @@ DIFFUSE_INLINE void block(const Args& A, const T* __restrict nv, const T* __rest
     const T* pz = py + A.n1;
     for (int64_t p = 0; p < len; ++p) {
       const T vx = px[p], vy = py[p], vz = pz[p];
-      const T big = std::max(std::max(std::abs(vx), std::abs(vy)), std::abs(vz));
-      U u;
-      std::memcpy(&u, &big, sizeof u);
-      const I e = static_cast<I>(u >> B::kMant) - (B::kBias - 1);
-      const I k1 = (-e) >> 1, k2 = -e - k1;
-      const U b1 = static_cast<U>(k1 + B::kBias) << B::kMant;
-      const U b2 = static_cast<U>(k2 + B::kBias) << B::kMant;
-      T f1, f2;
-      std::memcpy(&f1, &b1, sizeof f1);
-      std::memcpy(&f2, &b2, sizeof f2);
-      const T X = (vx * f1) * f2, Y = (vy * f1) * f2, Z = (vz * f1) * f2;
-      T n2 = X * X + Y * Y + Z * Z;
-      n2 = n2 + (n2 - n2);  // an infinite component makes the row NaN
-      const bool zero = n2 == 0;
-      const T l = std::sqrt(zero ? T(1) : n2);
-      x[p] = zero ? T(0) : X / l;
-      y[p] = zero ? T(0) : Y / l;
-      z[p] = zero ? T(0) : Z / l;
+      T X = vx, Y = vy, Z = vz;
+      normalize3(X, Y, Z);
+      x[p] = X;
+      y[p] = Y;
+      z[p] = Z;
       valid[p] = (vx != 0) | (vy != 0) | (vz != 0) ? T(1) : T(0);  // NaN ≠ 0: stays NaN
     }
     // output batches served by normals g: all of them when G == 1, else g itself

@@ -39,11 +39,9 @@
 #include <memory>
 #include <vector>
 
-#if defined(__GNUC__)
-#define GL_INLINE inline __attribute__((always_inline))
-#else
-#define GL_INLINE inline
-#endif
+#include "common.h"
+
+#define GL_INLINE TSH_INLINE
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #define GL_AVX2_VARIANT 1
 #endif
@@ -53,44 +51,7 @@ namespace {
 constexpr int W = 16;  // lanes (pixels) per tile
 #define LANES for (int p = 0; p < W; ++p)
 
-template <typename T> struct DBits;
-template <> struct DBits<float> {
-  using U = uint32_t;
-  using I = int32_t;
-  static constexpr int kMant = 23, kBias = 127;
-};
-template <> struct DBits<double> {
-  using U = uint64_t;
-  using I = int64_t;
-  static constexpr int kMant = 52, kBias = 1023;
-};
-
-// normalize_dirs: scale by the power of two of the largest |component| (two exact
-// factors), divide by the correctly rounded length; zero stays zero, inf/NaN → NaN
-template <typename T>
-GL_INLINE void normalize3(T& x, T& y, T& z) {
-  using B = DBits<T>;
-  using U = typename B::U;
-  using I = typename B::I;
-  const T big = std::max(std::max(std::abs(x), std::abs(y)), std::abs(z));
-  U u;
-  std::memcpy(&u, &big, sizeof u);
-  const I e = static_cast<I>(u >> B::kMant) - (B::kBias - 1);
-  const I k1 = (-e) >> 1, k2 = -e - k1;
-  const U b1 = static_cast<U>(k1 + B::kBias) << B::kMant;
-  const U b2 = static_cast<U>(k2 + B::kBias) << B::kMant;
-  T f1, f2;
-  std::memcpy(&f1, &b1, sizeof f1);
-  std::memcpy(&f2, &b2, sizeof f2);
-  const T X = (x * f1) * f2, Y = (y * f1) * f2, Z = (z * f1) * f2;
-  T n2 = X * X + Y * Y + Z * Z;
-  n2 = n2 + (n2 - n2);
-  const bool zero = n2 == 0;
-  const T l = std::sqrt(zero ? T(1) : n2);
-  x = zero ? T(0) : X / l;
-  y = zero ? T(0) : Y / l;
-  z = zero ? T(0) : Z / l;
-}
+using torch_sh_kernels::normalize3;
 
 // one quarter-turn matrix as sparse rows, padded per band to the band's longest row
 // (value 0): band l's rows hold cnt[l] entries each, from off[l] (a fixed trip count per

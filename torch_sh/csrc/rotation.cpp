@@ -35,7 +35,7 @@
 #include <mutex>
 #include <vector>
 
-#include "simd.h"
+#include "common.h"
 
 #define ROT_INLINE TSH_INLINE
 #ifdef TSH_AVX2_VARIANT
@@ -269,8 +269,8 @@ ROT_INLINE void rows_to_lanes(const TI* __restrict x, int64_t stride, int64_t wi
 }
 
 #ifdef ROT_AVX2_VARIANT
-using torch_sh_simd::transpose4;
-using torch_sh_simd::transpose8;
+using torch_sh_kernels::transpose4;
+using torch_sh_kernels::transpose8;
 
 ROT_AVX2 inline void put4(double* o, __m256d v) { _mm256_storeu_pd(o, v); }
 ROT_AVX2 inline void put4(float* o, __m256d v) { _mm_storeu_ps(o, _mm256_cvtpd_ps(v)); }

@@ -35,7 +35,7 @@
 #include <mutex>
 #include <vector>
 
-#include "simd.h"
+#include "common.h"
 
 #define SH_INLINE TSH_INLINE
 #ifdef TSH_AVX2_VARIANT
@@ -221,8 +221,8 @@ SH_INLINE void points_to_rows(const T* __restrict g, int64_t g0, int width, T* _
 }
 
 #ifdef SH_AVX2_VARIANT
-using torch_sh_simd::transpose4;
-using torch_sh_simd::transpose8;
+using torch_sh_kernels::transpose4;
+using torch_sh_kernels::transpose8;
 
 // Full block (n = P): tiles of 8 rows × 8 lanes, the remaining rows one by one.
 SH_AVX2 inline void rows_to_points_avx2(const float* y, int width, float* o, int64_t K) {
