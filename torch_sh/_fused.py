@@ -186,8 +186,7 @@ class FusedSH(torch.autograd.Function):
         (xyz,) = ctx.saved_tensors
         L, normalize = ctx.l_max, ctx.normalize
         if torch.is_grad_enabled():  # create_graph=True: keep the computation traced
-            from .basis import _solid_reference, normalize_dirs
+            from .basis import _traced_backward  # basis imports this module
 
-            y = _solid_reference(normalize_dirs(xyz) if normalize else xyz, L)
-            return torch.autograd.grad(y, xyz, grad_out, create_graph=True)[0], None, None
+            return _traced_backward(xyz, L, normalize, grad_out), None, None
         return _ops().sh_backward(xyz, L, normalize, grad_out), None, None

@@ -425,6 +425,13 @@ def _solid_backward_fast(xyz: Tensor, l_max: int, grad_out: Tensor, normalize: b
     return grad
 
 
+def _traced_backward(xyz: Tensor, l_max: int, normalize: bool, grad_out: Tensor) -> Tensor:
+    """The gradient w.r.t. ``xyz`` through the out-of-place reference, traced: the backward
+    of a double backward (``create_graph=True``), for the chunked and the fused paths."""
+    y = _solid_reference(normalize_dirs(xyz) if normalize else xyz, l_max)
+    return torch.autograd.grad(y, xyz, grad_out, create_graph=True)[0]
+
+
 class _SolidHarmonics(torch.autograd.Function):
     """Fast chunked forward and analytic chunked backward (bounded memory); when a graph
     of the backward is requested (double backward) it goes through the reference path."""
@@ -442,8 +449,7 @@ class _SolidHarmonics(torch.autograd.Function):
         (xyz,) = ctx.saved_tensors
         L, normalize = ctx.l_max, ctx.normalize
         if torch.is_grad_enabled():  # create_graph=True: keep the whole computation traced
-            y = _solid_reference(normalize_dirs(xyz) if normalize else xyz, L)
-            return torch.autograd.grad(y, xyz, grad_out, create_graph=True)[0], None, None
+            return _traced_backward(xyz, L, normalize, grad_out), None, None
         return _solid_backward_fast(xyz, L, grad_out.contiguous(), normalize), None, None
 
 
