@@ -200,6 +200,23 @@ def write_json(path, data: dict) -> Path:
     return path
 
 
+@contextlib.contextmanager
+def recorded(script: str, path: str | None, result: dict):
+    """Write ``result`` as JSON (:func:`json_path` of ``script`` and a ``--json`` ``path``)
+    when the block ends, also when it fails: then with a note saying why it stopped."""
+    try:
+        yield result
+    except BaseException as e:
+        result.setdefault("notes", []).append(
+            f"the run stopped early: {type(e).__name__}: {e}")
+        raise
+    finally:
+        out = json_path(script, path)
+        if out:
+            write_json(out, result)
+            print(f"json: {out}")
+
+
 def real_map(path: Path, rows: int):
     """A real map as a float64 ``(3, rows, 2·rows)`` lat-long of mean 1: angular probes
     (``*_probe.*``) resampled at 4× the rows first, then area-pooled to ``rows``."""

@@ -31,12 +31,11 @@ import torch
 from _timing import (
     contended,
     eager_path,
-    json_path,
     markdown_table,
     op_count,
+    recorded,
     run_info,
     table,
-    write_json,
 )
 
 from torch_sh import _fused, sh_basis
@@ -298,16 +297,8 @@ def main():
     torch.manual_seed(0)
     result = {"name": "basis", "title": __doc__.splitlines()[0], "run": run_info(args.quick),
               "notes": [], "tables": [], "data": {}}
-    try:
+    with recorded(__file__, args.json, result):
         run(args, result)
-    except BaseException as e:
-        result["notes"].append(f"the run stopped early: {type(e).__name__}: {e}")
-        raise
-    finally:
-        path = json_path(__file__, args.json)
-        if path:
-            write_json(path, result)
-            print(f"json: {path}")
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import contended, json_path, measure, op_count, run_info, table, write_json
+from _timing import contended, measure, op_count, recorded, run_info, table
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -291,19 +291,14 @@ def main():
         ap.error(f"--repeats must be at least 9 (medians of the floor), got {args.repeats}")
     result = {"name": "irradiance", "title": __doc__.splitlines()[0],
               "run": run_info(args.quick), "notes": [], "tables": [], "plots": []}
-    try:
-        run(args, result)
-    except BaseException as e:
-        result["notes"].append(f"the run stopped early: {type(e).__name__}: {e}")
-        raise
-    finally:
-        load = os.getloadavg()
-        result["notes"].append(f"load average at end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-        print(result["notes"][-1])
-        path = json_path(__file__, args.json)
-        if path:
-            write_json(path, result)
-            print(f"json: {path}")
+    with recorded(__file__, args.json, result):
+        try:
+            run(args, result)
+        finally:
+            load = os.getloadavg()
+            result["notes"].append(f"load average at end {load[0]:.2f} {load[1]:.2f} "
+                                   f"{load[2]:.2f}")
+            print(result["notes"][-1])
 
 
 def run(args, result: dict) -> None:
