@@ -59,6 +59,16 @@ def fused():
     return _fused
 
 
+def require_family(fused, ext: str):
+    """``fused`` (the fixture) with the kernel family ``ext`` built; skips where it cannot be
+    (the reason: the loader's error)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if not fused.load_extension(ext):
+            pytest.skip(f"{ext} kernel not built here: {fused.info(ext).get('error')}")
+    return fused
+
+
 def run_cli(argv, capsys):
     """(exit code, stdout, stderr) of ``torch_sh.cli.main(argv)``, argparse's exits included."""
     from torch_sh.cli import main

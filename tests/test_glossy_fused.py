@@ -1,12 +1,11 @@
 """The fused glossy kernel (csrc/glossy.cpp) against the eager SH glossy path."""
 
-import warnings
 
 import pytest
 import torch
 from torch.autograd import gradcheck
 
-from tests.conftest import TOL, random_dirs
+from tests.conftest import TOL, random_dirs, require_family
 from torch_sh.brdf import GGX, BRDFTexture, Phong
 from torch_sh.shading import sh_specular
 from torch_sh.shading.sh_specular import _shade_eager, _shade_fused, shade_specular
@@ -17,11 +16,7 @@ ROUGH = (0.1, 0.3, 0.6, 1.0)
 
 @pytest.fixture(scope="module")
 def glossy(fused):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        if not fused.load_extension("glossy"):
-            pytest.skip(f"glossy kernel not built here: {fused.info('glossy').get('error')}")
-    return fused
+    return require_family(fused, "glossy")
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ import math
 import pytest
 import torch
 
+from tests.conftest import require_family
 from tests.test_rotation import F64, g_seed, hard_rotations, random_rotations
 from torch_sh import rotation
 from torch_sh.rotation import rotate, rotation_matrices
@@ -25,13 +26,7 @@ EPS32 = 2.0 ** -24
 @pytest.fixture(scope="module")
 def kernel(fused):
     """The rotation family built (skips where it cannot be)."""
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        if not fused.load_extension("rotation"):
-            pytest.skip(f"rotation kernel not built here: {fused.info('rotation').get('error')}")
-    return fused
+    return require_family(fused, "rotation")
 
 
 @pytest.fixture

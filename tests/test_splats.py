@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import random_dirs
+from tests.conftest import random_dirs, require_family
 from tests.oracle import gs_numpy as gs
 from torch_sh import sh_eval, splats
 from torch_sh.conventions import from_3dgs, from_gsplat, to_3dgs, to_gsplat
@@ -574,9 +574,7 @@ ROLES = ("means", "log_scales", "quats", "normals", "features_rest")
 @pytest.fixture(scope="module")
 def splats_kernel(fused):
     """torch_sh._fused with the "splats" family built (skips where it cannot be)."""
-    if not fused.load_extension("splats"):
-        pytest.skip(f"splats kernel not built here: {fused.info('splats').get('error')}")
-    return fused
+    return require_family(fused, "splats")
 
 
 def _eager(monkeypatch, fn, *args, **kw):
