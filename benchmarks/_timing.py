@@ -1,5 +1,6 @@
-"""Shared timing helpers: medians and interquartile ranges over repeats (STYLE.md §12),
-and the JSON result files that ``torch_sh.report`` turns into the report page."""
+"""Shared timing helpers: medians and interquartile ranges over repeats, and the JSON
+result files that ``benchmarks/report.py`` turns into the report page and the
+documentation's Performance page (``docs/performance.md``)."""
 
 from __future__ import annotations
 
@@ -78,8 +79,9 @@ def run_info(quick: bool = False) -> dict:
 def table(title: str, columns: list, rows: list, note: str = "", readme: bool = False
           ) -> dict:
     """A table entry of a result JSON: ``{"title", "columns", "rows", "note"}``; ``readme``:
-    the README shows it (``python -m torch_sh.report RESULTS --readme`` prints it with a
-    line naming its source; ``tests/test_report.py`` checks the README holds it)."""
+    the documentation's Performance page shows it (``python benchmarks/report.py RESULTS
+    --readme`` prints it with a line naming its source; ``tests/test_docs.py`` checks the
+    page holds it)."""
     t = {"title": title, "columns": list(columns), "rows": [list(r) for r in rows],
          "note": note}
     if readme:
@@ -183,7 +185,7 @@ def _plain(x):
 def write_json(path, data: dict) -> Path:
     """Write a result dict as JSON at ``path`` (parents created, written atomically).
 
-    Convention (``schema`` ``torch_sh.bench/1``, read by :mod:`torch_sh.report`): ``name``
+    Convention (``schema`` ``torch_sh.bench/1``, read by ``report.py``): ``name``
     (script stem), ``title``, ``run`` (:func:`run_info`), optional ``notes`` (list of
     str), ``tables`` (:func:`table`), ``plots`` (``{"title", "x_label", "y_label",
     "x_log", "y_log", "series": [{"label", "x", "y", "style", "point_labels"}]}``),

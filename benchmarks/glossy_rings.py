@@ -22,7 +22,7 @@ Each gets its share of negative pixels, its mean relative error against the refe
 Writes ``glossy_rings.json`` (``--json``, else ``$TORCH_SH_BENCH_JSON/glossy_rings.json``,
 else ``benchmarks/out/glossy_rings.json``), the three linear images ``(n, n, 3)`` float16
 as ``.npy`` in ``glossy_rings/`` beside it, and ``benchmarks/out/glossy_rings.png`` drawn
-from them by ``python -m torch_sh.report FOLDER --figure glossy_rings PNG`` (as
+from them by ``python benchmarks/report.py FOLDER --figure glossy_rings PNG`` (as
 ``docs/glossy_rings.png`` is); prints a table. ``--quick`` (a 64-row map, a 32-pixel
 sphere, one repeat) takes well under a minute on 2 cores; the default (128 rows, 96
 pixels) a few minutes, most of it the reference, once.
@@ -263,7 +263,7 @@ def main(argv=None) -> dict:
     print(markdown_table(cols, trows))
     print(f"\njson: {out_json}")
     try:
-        from torch_sh.report import figure
+        from report import figure
 
         png = ROOT / "benchmarks" / "out" / "glossy_rings.png"
         print(f"figure: {figure(out_json.parent, 'glossy_rings', png)}")

@@ -16,7 +16,7 @@ Prints markdown tables and writes them, the error-vs-time plots (one curve per l
 dtype over the resolutions of each layout's first map) and the measured points as JSON
 (``--json``, else ``$TORCH_SH_BENCH_JSON/projection.json``, else
 ``benchmarks/out/projection.json``); ``benchmarks/out/projection.png`` is drawn from that
-JSON by ``python -m torch_sh.report FOLDER --figure projection PNG``, as
+JSON by ``python benchmarks/report.py FOLDER --figure projection PNG``, as
 ``docs/projection.png`` is.
 Timings: medians (and IQR) over repeats; ratios measured side by side.
 """
@@ -417,7 +417,7 @@ def main(argv=None):
                                           for L, e, t in th_points]}
     write_json(jpath, result)
     print(f"json: {jpath}")
-    from torch_sh.report import figure
+    from report import figure
 
     print(f"plot: {figure(jpath.parent, 'projection', OUT / 'projection.png')}")
 

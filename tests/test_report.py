@@ -1,6 +1,7 @@
-"""The benchmark report: JSON results → one self-contained page (torch_sh.report), the
+"""The benchmark report: JSON results → one self-contained page (benchmarks/report.py), the
 benchmarks' JSON convention (benchmarks/_timing.py), the gallery (benchmarks/gallery.py),
-``torch-sh bench --report`` and the README tables generated from the JSON."""
+``torch-sh bench --report`` and the figures drawn from the JSON (the documentation's tables
+from it: tests/test_docs.py)."""
 
 import importlib.util
 import json
@@ -15,7 +16,6 @@ import numpy as np
 import pytest
 import torch
 
-from torch_sh import report
 from torch_sh.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,6 +33,7 @@ def _bench_module(name: str):
 
 
 timing = _bench_module("_timing")
+report = _bench_module("report")
 
 
 def _result(name="demo", **extra):
@@ -318,10 +319,10 @@ def test_projection_peak_memory_ignores_the_parent_size():
     assert 1 <= peak < 200 < table_mib, peak  # the 1024x2048 call itself: ~30 MiB
 
 
-def test_readme_figures_are_drawn_from_the_committed_json(tmp_path):
-    """docs/projection.png and docs/glossy_rings.png are what ``python -m torch_sh.report
+def test_docs_figures_are_drawn_from_the_committed_json(tmp_path):
+    """docs/projection.png and docs/glossy_rings.png are what ``python benchmarks/report.py
     benchmarks/results --figure NAME PNG`` draws from the committed JSON (redraw them when
-    it changes), and the glossy caption's share of negative pixels is the JSON's."""
+    it changes)."""
     pytest.importorskip("matplotlib")
     results = BENCH / "results"
     for name in ("projection", "glossy_rings"):
@@ -329,10 +330,6 @@ def test_readme_figures_are_drawn_from_the_committed_json(tmp_path):
         docs = _png(ROOT / "docs" / f"{name}.png").astype(float)
         assert docs.shape == drawn.shape, name
         assert np.abs(docs - drawn).mean() < 2.0, name  # fonts may differ, not the content
-    readme = (ROOT / "README.md").read_text()
-    sh = json.loads((results / "glossy_rings.json").read_text())["data"]["panels"][0]
-    said = re.search(r"rings, with (\d+) % of its pixels negative", readme)
-    assert said and int(said.group(1)) == round(100 * sh["negative_share"]), said
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -370,15 +367,20 @@ def test_bench_report_writes_the_page(tmp_path, capsys):
     assert "STALE" not in page and "TEXT ONLY 2718" in page
 
 
-# ----------------------------------------------------------------------------- README
-def test_readme_tables_come_from_the_committed_json():
-    """The README's generated tables equal ``python -m torch_sh.report benchmarks/results
-    --readme``: regenerate them with it when the JSON changes."""
-    tables = report.readme_tables(BENCH / "results")
-    assert tables.count("<!-- from benchmarks/results/") >= 1
-    readme = (ROOT / "README.md").read_text()
-    for block in tables.strip().split("\n\n"):
-        assert block in readme, block.splitlines()[0]
+# ----------------------------------------------------------------------------- tables
+def test_generated_tables_are_the_json_tables(tmp_path):
+    """Every table a result marks ``readme`` comes out with its columns and formatted rows,
+    under its result's name; unmarked ones do not; the Markdown names the source."""
+    res = tmp_path / "results"
+    timing.write_json(res / "alpha.json", _result("alpha", tables=[
+        timing.table("shown", ["l_max", "ms"], [[2, 12.3456], [4, float("nan")]], readme=True),
+        timing.table("hidden", ["x"], [[1]])]))
+    [t] = report.generated_tables(res)
+    assert (t["name"], t["title"], t["columns"]) == ("alpha", "shown", ["l_max", "ms"])
+    assert t["rows"] == [["2", "12.3"], ["4", "—"]]
+    md = report.readme_tables(res)
+    assert md.startswith(f"<!-- from {res.resolve().as_posix()}/alpha.json: shown (")
+    assert "| 2 | 12.3 |" in md and "hidden" not in md
 
 
 # ----------------------------------------------------------------------------- browser

@@ -701,7 +701,7 @@ def cmd_bench(args) -> int:
     """Run the benchmark scripts: ``OUT/REPORT.md`` (what they printed), ``OUT/results/``
     (each script's printed text ``STEM.txt`` and, written by the script itself through
     ``$TORCH_SH_BENCH_JSON``, its JSON ``STEM.json`` and the files it refers to) and,
-    with ``--report``, the page ``OUT/index.html`` built from them (:mod:`torch_sh.report`)."""
+    with ``--report``, the page ``OUT/index.html`` built from them (``benchmarks/report.py``)."""
     root = Path(args.dir) if args.dir else Path(__file__).resolve().parents[1] / "benchmarks"
     if not root.is_dir():
         raise UserError(f"benchmarks folder not found at {root} (run from a source checkout)")
@@ -734,10 +734,14 @@ def cmd_bench(args) -> int:
                                             f"\n[exit code {r.returncode}]\n{r.stderr[-2000:]}"))
                 sections.append(f"## {p.stem}\n\n```\n{r.stdout.strip()}\n```\n")
         report.write_text("# torch_sh accuracy/time report\n\n" + "\n".join(sections))
-        if args.report:
-            from .report import build_report
+        if args.report:  # the page's builder is a tool of the checkout: benchmarks/report.py
+            import importlib.util
 
-            build_report(results, page)
+            spec = importlib.util.spec_from_file_location("_torch_sh_report", Path(
+                __file__).resolve().parents[1] / "benchmarks" / "report.py")
+            builder = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(builder)
+            builder.build_report(results, page)
     dt = time.perf_counter() - t0
     wrote = f"{report}" + (f" and {page}" if args.report else "")
     if failed:

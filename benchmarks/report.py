@@ -8,12 +8,13 @@ printed as ``<stem>.txt``. :func:`build_report` turns that folder into one
 self-contained ``index.html``: every table generated from the JSON, plots drawn from the
 JSON with matplotlib (if installed; else the tables alone) and embedded as base64 PNG,
 the gallery's pictures and error heatmaps embedded likewise, and a script's printed text
-where it wrote no JSON. :func:`readme_tables` prints the README's tables from the same
-JSON, so that none is transcribed by hand.
+where it wrote no JSON. :func:`generated_tables` gives the documentation's tables (the
+site's Performance page, ``docs/performance.md``) from the same JSON, so that none is
+transcribed by hand; :func:`readme_tables` prints them as Markdown.
 
-    python -m torch_sh.report RESULTS [--out RESULTS/../index.html]
-    python -m torch_sh.report RESULTS --readme
-    python -m torch_sh.report RESULTS --figure NAME PNG [--map NAME]
+    python benchmarks/report.py RESULTS [--out RESULTS/../index.html]
+    python benchmarks/report.py RESULTS --readme
+    python benchmarks/report.py RESULTS --figure NAME PNG [--map NAME]
 
 ``--figure`` (:func:`figure`) draws the README's figures from the same JSON:
 ``gallery`` (``--gallery-figure PNG`` is the same), ``glossy_rings``, and the ``plots``
@@ -31,8 +32,8 @@ import math
 import sys
 from pathlib import Path
 
-__all__ = ["SCHEMA", "load_results", "build_report", "render_html", "readme_tables",
-           "figure", "gallery_figure", "glossy_rings_figure", "plots_figure", "main"]
+__all__ = ["SCHEMA", "load_results", "build_report", "render_html", "generated_tables",
+           "readme_tables", "figure", "gallery_figure", "glossy_rings_figure", "plots_figure", "main"]
 
 SCHEMA = "torch_sh.bench/1"
 _OPEN_ROWS = 30   # longer tables start folded (but a section's first)
@@ -392,17 +393,15 @@ def _md_table(columns, rows) -> str:
     return "\n".join(lines)
 
 
-def readme_tables(folder) -> str:
-    """The README's tables (Markdown) from the JSON results in ``folder``: the glossy
+def generated_tables(folder) -> list[dict]:
+    """The tables the documentation shows, from the JSON results in ``folder``: the glossy
     planner table (``glossy.json``), the gallery's summary (``gallery.json``) and every
     table a script marked ``"readme": true`` (``benchmarks/_timing.table(readme=True)``,
-    in file-name order), each with a line naming its source. Missing results are skipped."""
+    in file-name order). Each is a dict ``name`` (the result), ``title``, ``date`` (of the
+    run), ``columns`` and ``rows`` (cells formatted as strings). Missing results are
+    skipped."""
     by_name = {r["name"]: r for r in load_results(folder) if "schema" in r}
-    where = Path(folder).resolve()
-    try:  # name the folder as the README's readers see it: from the checkout's root
-        where = where.relative_to(Path(__file__).resolve().parents[1])
-    except ValueError:
-        pass
+    date = {n: r.get("run", {}).get("date", "?") for n, r in by_name.items()}
     out = []
     g = by_name.get("glossy", {}).get("data")
     if g:
@@ -412,10 +411,9 @@ def readme_tables(folder) -> str:
             pl = e["planner"]
             cells[e["map"], e["cell"]] = f"{100 * pl[2]:.1f} % {pl[0]}"
         names = list(dict.fromkeys(e["cell"] for e in g["results"]))
-        rows = [[c] + [cells.get((m, c), "—") for m in maps] for c in names]
-        out.append(f"<!-- from {where.as_posix()}/glossy.json "
-                   f"({by_name['glossy'].get('run', {}).get('date', '?')}) -->\n"
-                   + _md_table(["BRDF", *maps], rows))
+        out.append({"name": "glossy", "title": None, "date": date["glossy"],
+                    "columns": ["BRDF", *maps],
+                    "rows": [[c] + [cells.get((m, c), "—") for m in maps] for c in names]})
     gal = by_name.get("gallery", {}).get("gallery")
     if gal:
         rows = []
@@ -428,17 +426,32 @@ def readme_tables(folder) -> str:
                          f"{_ms(chosen['ms_per_frame'])}",
                          f"{best['method']}: {_pct(best['mean_error'])}, "
                          f"{_ms(best['ms_per_frame'])}"])
-        out.append(f"<!-- from {where.as_posix()}/gallery.json "
-                   f"({by_name['gallery'].get('run', {}).get('date', '?')}) -->\n"
-                   + _md_table(["map", "material", "planner's choice (error, time per 1080p "
-                                "frame)", "most accurate shown"], rows))
+        out.append({"name": "gallery", "title": None, "date": date["gallery"],
+                    "columns": ["map", "material", "planner's choice (error, time per "
+                                "1080p frame)", "most accurate shown"], "rows": rows})
     for r in sorted(by_name.values(), key=lambda r: r["name"]):
         for t in r.get("tables", []):
             if t.get("readme"):
-                out.append(f"<!-- from {where.as_posix()}/{r['name']}.json: {t['title']} "
-                           f"({r.get('run', {}).get('date', '?')}) -->\n"
-                           + _md_table(t["columns"], [[_fmt(v) for v in row]
-                                                      for row in t["rows"]]))
+                out.append({"name": r["name"], "title": t["title"], "date": date[r["name"]],
+                            "columns": list(t["columns"]),
+                            "rows": [[_fmt(v) for v in row] for row in t["rows"]]})
+    return out
+
+
+def readme_tables(folder) -> str:
+    """:func:`generated_tables` as Markdown, each table after a comment line naming its
+    source (``<!-- from FOLDER/NAME.json: TITLE (DATE) -->``, FOLDER as seen from the
+    checkout's root), blank-line separated."""
+    where = Path(folder).resolve()
+    try:  # name the folder as the readers see it: from the checkout's root
+        where = where.relative_to(Path(__file__).resolve().parents[1])
+    except ValueError:
+        pass
+    out = []
+    for t in generated_tables(folder):
+        title = f": {t['title']}" if t["title"] else ""
+        out.append(f"<!-- from {where.as_posix()}/{t['name']}.json{title} ({t['date']}) -->\n"
+                   + _md_table(t["columns"], t["rows"]))
     return "\n\n".join(out) + ("\n" if out else "")
 
 
@@ -537,7 +550,7 @@ def glossy_rings_figure(folder, out) -> Path:
     import numpy as np
     import torch
 
-    from .io import tonemap
+    from torch_sh.io import tonemap
 
     d = _result(folder, "glossy_rings")["data"]
     panels = d["panels"]
@@ -575,14 +588,14 @@ def figure(folder, name: str, out, **options) -> Path:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m torch_sh.report",
+    ap = argparse.ArgumentParser(prog="python benchmarks/report.py",
                                  description="build the benchmark report page from JSON results")
     ap.add_argument("results", help="folder of the benchmarks' JSON (and .txt) results, e.g. "
                     "out/report/results")
     ap.add_argument("--out", default=None, help="the page (default: index.html beside the "
                     "results folder)")
     ap.add_argument("--readme", action="store_true",
-                    help="print the README's tables (Markdown) from the JSON instead")
+                    help="print the documentation's tables (Markdown) from the JSON instead")
     ap.add_argument("--no-plots", action="store_true", help="tables only")
     ap.add_argument("--figure", nargs=2, default=None, metavar=("NAME", "PNG"),
                     help="write the figure of result NAME (NAME.json) to PNG instead: "
@@ -607,7 +620,7 @@ def main(argv=None) -> int:
         else:
             print(build_report(args.results, args.out, plots=not args.no_plots))
     except (OSError, ValueError) as e:
-        print(f"torch_sh.report: {e}", file=sys.stderr)
+        print(f"report.py: {e}", file=sys.stderr)
         return 2
     return 0
 
