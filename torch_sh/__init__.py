@@ -12,7 +12,7 @@ integer ``dtype=`` arguments, raise TypeError listing float16, bfloat16, float32
 Scalars (Python numbers) and ``dtype=`` arguments set no dtype of their own.
 """
 
-from . import brdf, conventions, glossy, io, rotation, scenes, splats
+from . import brdf, conventions, io, rotation, scenes, splats  # glossy: deprecated
 from .basis import (
     SphericalHarmonics,
     index_lm,
@@ -60,7 +60,7 @@ from .window import dering_lambda, window, window_factors
 
 __all__ = [
     # submodules
-    "brdf", "conventions", "glossy", "io", "rotation", "scenes",
+    "brdf", "conventions", "io", "rotation", "scenes",
     "splats",
     # basis
     "SphericalHarmonics", "index_lm", "lm_index", "normalize_dirs", "num_coeffs", "sh_basis",

@@ -998,17 +998,23 @@ def rotate_about_z(coeffs: Tensor, cos_phi: Tensor, sin_phi: Tensor) -> Tensor:
 
 
 def rotate_z(coeffs: Tensor, angle: Tensor) -> Tensor:
-    """Rotate coefficients about ``+z`` by ``angle`` (radians, x toward y): ``(*, C, K), (*) →
-    (*, C, K)``; equal to ``rotate(coeffs, Rz(angle))`` at O(K) cost.
+    """Deprecated: use ``rotate_about_z(coeffs, angle.cos(), angle.sin())`` (the same
+    result; this warns with a :class:`DeprecationWarning`).
 
-    :func:`rotate_about_z` with ``(cos angle, sin angle)``; ``angle``'s shape broadcasts
-    with ``coeffs.shape[:-2]``. Differentiable.
+    Rotates coefficients about ``+z`` by ``angle`` (radians, x toward y): ``(*, C, K), (*)
+    → (*, C, K)``; equal to ``rotate(coeffs, Rz(angle))`` at O(K) cost. ``angle``'s shape
+    broadcasts with ``coeffs.shape[:-2]``. Differentiable.
 
     Example: a quarter turn takes the function ``∝ x`` (``Y_11``) to ``∝ y`` (``Y_1,−1``):
         >>> c = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)  # (C = 1, K = 4)
-        >>> rotate_z(c, torch.tensor(math.pi / 2, dtype=torch.float64)).round(decimals=6)
+        >>> a = torch.tensor(math.pi / 2, dtype=torch.float64)
+        >>> rotate_about_z(c, a.cos(), a.sin()).round(decimals=6)
         tensor([[0., 1., 0., 0.]], dtype=torch.float64)
     """
+    import warnings
+
+    warnings.warn("rotate_z(coeffs, angle) is deprecated: use rotate_about_z(coeffs, "
+                  "angle.cos(), angle.sin())", DeprecationWarning, stacklevel=2)
     _check_channel_coeffs(coeffs)
     angle = torch.as_tensor(angle, dtype=coeffs.dtype, device=coeffs.device)
     check_broadcast("coeffs (*, C, K) and angle (*)", coeffs.shape[:-2], angle.shape)
