@@ -42,7 +42,8 @@ __all__ = ["EXTENSIONS", "available", "load_extension", "info", "usable", "ops",
 
 #: Kernel family → its C++ sources in ``torch_sh/csrc``.
 EXTENSIONS = {"sh": ("sh_basis.cpp", "diffuse.cpp"), "splats": ("splats.cpp",),
-              "rotation": ("rotation.cpp",), "glossy": ("glossy.cpp",)}
+              "rotation": ("rotation.cpp",), "glossy": ("glossy.cpp",),
+              "prefiltered": ("prefiltered.cpp",)}
 _lock = threading.Lock()
 #: family → loader record, set once: "ok", and "path", "built", "build_seconds", "load_seconds"
 _states: dict[str, dict] = {}

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from . import _fused
 from ._checks import check_choice, check_float_tensor, check_l_max
 from .convolution import irradiance
 from .io import load_envmap
@@ -336,6 +337,7 @@ class PrefilteredChain:
                     _rows_for(H, a, _TEXELS_PER_FWHM), kernel)))
         self.alphas = torch.tensor(alphas, dtype=torch.float64)
         self.levels = levels
+        self._texel_major = None
 
     @property
     def channels(self) -> int:
@@ -357,13 +359,35 @@ class PrefilteredChain:
         last = (n - 2) + torch.log(a.clamp_min(top) / top) / math.log(1.0 / top)
         return torch.where(a > top, last, pos).clamp(0, n - 1)
 
+    def fused_args(self, *inputs: Tensor) -> tuple | None:
+        """``(levels, α₁, α_top, B)`` for the fused kernel (``csrc/prefiltered.cpp``):
+        the levels texel-major ``(H_j, W_j + 2, B·C)``, built once per chain; None where
+        the kernel cannot serve the ``inputs`` (not CPU float32/float64 of the levels'
+        dtype, B·C > 64) or a gradient is being recorded (the eager path keeps autograd)."""
+        lv0 = self.levels[0]
+        if (any(t.dtype != lv0.dtype for t in inputs) or not _fused.usable(lv0, "prefiltered")
+                or lv0.shape[0] * lv0.shape[1] > 64
+                or (torch.is_grad_enabled() and any(
+                    t.requires_grad for t in (*inputs, lv0, self.levels[-1])))):
+            return None
+        if self._texel_major is None:
+            self._texel_major = [lv.detach().permute(2, 3, 0, 1).reshape(
+                lv.shape[2], lv.shape[3], -1).contiguous() for lv in self.levels]
+        return (self._texel_major, float(self.alphas[1]), float(self.alphas[-2]),
+                lv0.shape[0])
+
     def sample(self, dirs: Tensor, alpha: Tensor) -> Tensor:
         """Prefiltered radiance at unit dirs ``(N, 3)`` and GGX ``α`` ``(N,)`` →
-        ``(B, N, C)``. Differentiable w.r.t. the map, ``dirs`` and ``alpha``."""
+        ``(B, N, C)``. Differentiable w.r.t. the map, ``dirs`` and ``alpha`` (the fused
+        kernel serves CPU float32/float64 calls that record no gradient)."""
         N = dirs.shape[0]
         B, C = self.levels[0].shape[:2]
         if N == 0:
             return dirs.new_zeros(B, 0, C)
+        fused = self.fused_args(dirs, alpha)
+        if fused is not None:
+            return _fused.ops("prefiltered").chain_sample(
+                dirs.contiguous(), alpha.contiguous(), *fused)
         pos = self.level_position(alpha)
         j0 = pos.detach().floor().long().clamp(0, self.num_levels - 2)
         t = (pos - j0.to(pos.dtype))[None, :, None]

@@ -37,6 +37,7 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
+from .. import _fused
 from ..basis import normalize_dirs
 from ..brdf import GGX, BlinnPhong, Phong, project_brdf
 from .sh_specular import local_frames
@@ -237,6 +238,32 @@ def _lobe_samples(brdf, sin_o: Tensor, cos_o: Tensor, alpha: Tensor, u: Tensor):
 
 
 # ----------------------------------------------------------------------------- shading
+
+
+def _fused_fis(env, chain, brdf, F: Tensor, sin_o: Tensor, cos_o: Tensor, alpha: Tensor,
+               W: Tensor, dfg: Tensor, k: int, lights: bool) -> Tensor | None:
+    """FIS (and its point lights) in one pass of the fused kernel, ``(B, N, C)``; None
+    where it cannot serve (no kernel, another dtype or device, a gradient recorded)."""
+    args = chain.fused_args(F, sin_o, cos_o, alpha, W, dfg)
+    if args is None:
+        return None
+    if lights:
+        dirs, phi = env.lights(light_rows(brdf, alpha))
+        if dirs.requires_grad and torch.is_grad_enabled():
+            return None
+        dirs, phi = dirs.detach().contiguous(), phi.detach().contiguous()
+    else:
+        B, C = args[3], chain.channels
+        dirs, phi = F.new_zeros(B, 0, 3), F.new_zeros(B, 0, C)
+    u = _hammersley(k).to(dtype=cos_o.dtype)
+    e = float(getattr(brdf, "exponent", 0.0))
+    return _fused.ops("prefiltered").fis_forward(
+        F.contiguous(), sin_o.contiguous(), cos_o.contiguous(), alpha.contiguous(),
+        W.expand(F.shape[0], -1, -1).contiguous(), dfg.contiguous(), u, *args,
+        0 if isinstance(brdf, GGX) else 1 if isinstance(brdf, BlinnPhong) else 2, e,
+        FOOTPRINT_BIAS, dirs, phi)
+
+
 def _reflect_inputs(normal: Tensor, view: Tensor):
     """Unit n, the view clamped to the horizon, its local frame, ``sin θo, cos θo``."""
     F = local_frames(normal, view)                       # rows t, b, n
@@ -364,6 +391,9 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
         return (W * dfg[:, None, :]).sum(-1)[None] * L
     k = int(samples)
     chain = env.chain("phong", residual=lights)
+    fused = _fused_fis(env, chain, brdf, F, sin_o, cos_o, alpha, W, dfg, k, lights)
+    if fused is not None:
+        return fused
     extra = None
     if lights:
         extra = _light_sum(env, brdf, F, sin_o, cos_o, alpha, light_rows(brdf, alpha))
