@@ -15,6 +15,12 @@ import sys
 import time
 from pathlib import Path
 
+#: The real environment maps (grace, studio, venice, ...): ``$TORCH_SH_ENVMAPS``, else the
+#: checkout's ``data/envmaps/``. Benchmarks fall back to the procedural sky, or skip the
+#: real-map part, where the folder is absent.
+ENVMAPS = Path(os.environ.get("TORCH_SH_ENVMAPS", Path(__file__).resolve().parents[1] / "data"
+                              / "envmaps"))
+
 
 def measure(fn, repeats: int = 5, warmup: int = 1) -> tuple[float, float]:
     """Run ``fn`` ``warmup + repeats`` times; return (median, IQR) in milliseconds."""

@@ -1,6 +1,6 @@
 """The visual accuracy gallery: what each shading method looks like next to the exact answer.
 
-For a few maps (real ones from ``../shared/data/envmaps`` or ``$TORCH_SH_ENVMAPS``: grace,
+For a few maps (real ones from ``$TORCH_SH_ENVMAPS``, default ``data/envmaps/``: grace,
 studio, venice; the procedural sky where none is found or with ``--maps procedural``) and
 four materials — matte (Lambert, albedo 0.8), plastic (red Lambert + white Phong 60,
 specular 0.05), rough metal (GGX 0.5, gold F0) and smooth metal (GGX 0.1, silver F0) — a
@@ -42,7 +42,6 @@ import functools
 import hashlib
 import math
 import multiprocessing
-import os
 import sys
 import time
 import warnings
@@ -51,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import json_path, measure, real_map, run_info, table, write_json
+from _timing import ENVMAPS, json_path, measure, real_map, run_info, table, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -63,7 +62,6 @@ from torch_sh.scenes import procedural_sky  # noqa: E402
 from torch_sh.shading.plan import MaterialPlan, mean_relative_error  # noqa: E402
 from torch_sh.shading.prefiltered import equivalent_alpha, lights_resolve  # noqa: E402
 
-ENVMAPS = Path(os.environ.get("TORCH_SH_ENVMAPS", ROOT.parent / "shared" / "data" / "envmaps"))
 CACHE = ROOT / "benchmarks" / "out" / "gallery_cache"
 MAPS = ["grace_latlong.exr", "studio_small_03_1k.hdr", "venice_sunset_1k.hdr"]
 VIEW = (1.0, 0.0, 0.0)

@@ -50,6 +50,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from _timing import (
+    ENVMAPS,
     json_path,
     markdown_table,
     measure,
@@ -76,8 +77,6 @@ from torch_sh.shading.prefiltered import (  # noqa: E402
 )
 from torch_sh.shading.sh_specular import shade_specular  # noqa: E402
 
-ENVMAPS = Path(os.environ.get("TORCH_SH_ENVMAPS",
-                              Path(__file__).resolve().parents[2] / "shared" / "data" / "envmaps"))
 CACHE = Path(__file__).resolve().parent / "out" / "glossy_reference_cache"
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -2,7 +2,7 @@
 
 Three pictures of one head-on sphere (``--size`` pixels across, seen from +x, z up; GGX
 roughness 0.3 with F0 = 1, no diffuse term) under studio_small_03 (from
-``../shared/data/envmaps`` or ``$TORCH_SH_ENVMAPS``, as a ``--map-rows`` × 2·rows lat-long
+``$TORCH_SH_ENVMAPS`` (default ``data/envmaps/``), as a ``--map-rows`` × 2·rows lat-long
 of mean 1, the same array for the shader and the reference; ``--map procedural``: the
 built-in sky, also taken where the map is absent):
 

@@ -1,8 +1,9 @@
 """What accuracy costs in time: SH irradiance vs brute force, and the diffuse shader at 1080p.
 
-Part 1, per real map in ../shared/data/envmaps (area-downsampled to 64×128 lat-long /
-128×128 angular, the "reference resolution"): the irradiance error vs the brute-force
-integral of that map over 10⁴ Fibonacci normals, and the time per 1920×1080 frame, for
+Part 1, per real map in ``$TORCH_SH_ENVMAPS`` (default ``data/envmaps/``; area-downsampled
+to 64×128 lat-long / 128×128 angular, the "reference resolution"): the irradiance error vs
+the brute-force integral of that map over 10⁴ Fibonacci normals, and the time per 1920×1080
+frame, for
   * SH with l_max ∈ {1, 2, 4, 8} (shade_diffuse on a 1080p normal buffer; projection of the
     map is done once per map and timed apart),
   * brute force E(n) = Σ_p L_p max(n·ω_p, 0) dΩ_p at several env-map resolutions (error
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import contended, measure, op_count, recorded, run_info, table
+from _timing import ENVMAPS, contended, measure, op_count, recorded, run_info, table
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -43,7 +44,6 @@ from torch_sh.basis import sh_basis  # noqa: E402
 from torch_sh.io import load_envmap  # noqa: E402
 from torch_sh.shading import shade_diffuse  # noqa: E402
 
-ENVMAPS = ROOT.parent / "shared" / "data" / "envmaps"
 H1080, W1080 = 1080, 1920
 
 

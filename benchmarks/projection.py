@@ -1,6 +1,6 @@
 """What accuracy costs in time: SH projection of the real environment maps.
 
-For each map in ``../shared/data/envmaps`` (or ``$TORCH_SH_ENVMAPS``): coefficient error
+For each map in ``$TORCH_SH_ENVMAPS`` (default ``data/envmaps/``): coefficient error
 (relative L2, ``|c − c_ref| / |c_ref|`` over bands ≤ l_max) against a float64 projection at
 full resolution, and the median time, for l_max ∈ {2, 4, 8, 16}, input resolutions from
 full down to 32 × 64 (downsampled with kornia's area interpolation, i.e. exact box
@@ -36,7 +36,15 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _timing import json_path, markdown_table, measure, run_info, table, write_json  # noqa: E402
+from _timing import (  # noqa: E402
+    ENVMAPS,
+    json_path,
+    markdown_table,
+    measure,
+    run_info,
+    table,
+    write_json,
+)
 
 from torch_sh.io import load_envmap  # noqa: E402
 from torch_sh.projection import (  # noqa: E402
@@ -48,7 +56,6 @@ from torch_sh.projection import (  # noqa: E402
 )
 
 REPO = Path(__file__).resolve().parents[1]
-ENVMAPS = Path(os.environ.get("TORCH_SH_ENVMAPS", REPO.parent / "shared" / "data" / "envmaps"))
 OUT = REPO / "benchmarks" / "out"
 L_ALL = (2, 4, 8, 16)
 

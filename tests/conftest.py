@@ -7,11 +7,13 @@ from pathlib import Path
 import pytest
 import torch
 
-#: One table of tolerances (STYLE.md §10): absolute errors of values of O(1).
+#: One table of tolerances: absolute errors of values of O(1) (docs/conventions.md, dtypes).
 TOL = {torch.float64: 1e-12, torch.float32: 1e-5}
 
+#: The real environment maps of the ``realdata`` tests: ``$TORCH_SH_ENVMAPS``, else the
+#: checkout's ``data/envmaps/`` (not committed; the tests skip where it is absent).
 ENVMAPS = Path(os.environ.get("TORCH_SH_ENVMAPS",
-                              Path(__file__).resolve().parents[2] / "shared" / "data" / "envmaps"))
+                              Path(__file__).resolve().parents[1] / "data" / "envmaps"))
 
 
 def _devices():

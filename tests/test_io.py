@@ -1,7 +1,7 @@
 """Tests for torch_sh.io: EXR/HDR round trips, error paths, atomic writes, frame changes.
 
 Files are made procedurally in tmp_path; the real maps are used only by ``realdata``
-tests, which skip where ../shared/data/envmaps (or $TORCH_SH_ENVMAPS) is absent.
+tests, which skip where $TORCH_SH_ENVMAPS (default data/envmaps/) is absent.
 """
 
 import math
@@ -478,7 +478,7 @@ def test_frame_change_matrices():
 
 
 def _library_dirs(h, w):
-    """Library lat-long pixel centres (DESIGN.md), (H, W, 3)."""
+    """Library lat-long pixel centres (docs/conventions.md), (H, W, 3)."""
     theta = math.pi * (torch.arange(h, dtype=torch.float64) + 0.5) / h
     phi = 2 * math.pi * (torch.arange(w, dtype=torch.float64) + 0.5) / w
     t, p = torch.meshgrid(theta, phi, indexing="ij")
