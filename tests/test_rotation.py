@@ -689,3 +689,46 @@ def test_mixed_dtypes_are_type_errors():
         apply_blocks(torch.randn(2, 3, 16), rotation_matrices(R, 3))
     blocks = rotation_matrices(R.float(), 3)                  # same dtype: fine
     assert apply_blocks(torch.randn(2, 3, 16), blocks).dtype == torch.float32
+
+
+# --------------------------------------------------------------------------- issue 22
+@pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["f32", "f64"])
+def test_quaternion_scale_does_not_matter(dtype):
+    """Issue 22: kornia's eps-clamped norm gave diag(1, 0.98, 0.98) for (0, 1e-13, 0, 0) in
+    float64 and the identity for (0, 1e20, 0, 0) in float32 (its norm² overflowed)."""
+    g = g_seed(60)
+    u = torch.cat([torch.eye(4, dtype=F64), torch.randn(6, 4, generator=g, dtype=F64)])
+    u = u / u.norm(dim=-1, keepdim=True)
+    ref = rotation_from_quaternion(u)                                  # unit: float64
+    I = torch.eye(3, dtype=F64)
+    eps = torch.finfo(dtype).eps
+    scales = [10.0 ** k for k in range(-30, 31, 3)] + [1e-13, 1e20]
+    if dtype == F64:
+        scales += [1e-310, 1e300]                                      # subnormal, near max
+    for s in scales:
+        q = (u * s).to(dtype)
+        R = rotation_from_quaternion(q)
+        assert R.dtype == dtype
+        R64 = R.double()
+        assert (R64.mT @ R64 - I).abs().max() <= 8 * eps, s
+        assert (torch.linalg.det(R64) - 1).abs().max() <= 8 * eps, s
+        # a subnormal q is itself rounded (~44 bits): its reference is q scaled by 2^1060
+        want = ref if s > 1e-300 else rotation_from_quaternion(q * 2.0 ** 600 * 2.0 ** 460)
+        assert (R64 - want).abs().max() <= 8 * eps, s
+
+
+def test_rotate_zero_channels(monkeypatch):
+    """Issue 22: rotate with C = 0 raised IndexError (fused, eager, autograd, high bands)."""
+    R = random_rotations(2, seed=61)
+    for no_ext in ("", "1"):
+        monkeypatch.setenv("TORCH_SH_NO_EXT", no_ext)
+        for shape in [(2, 0, 9), (1, 0, 9), (2, 0, 400), (1, 0, 400)]:
+            for grad_c, grad_R in [(False, False), (True, False), (False, True)]:
+                c = torch.zeros(shape, dtype=F64, requires_grad=grad_c)
+                out = rotate(c, R.clone().requires_grad_(grad_R))
+                assert out.shape == (2, 0, shape[-1])
+                if grad_c:
+                    out.sum().backward()
+                    assert c.grad.shape == shape
+        with pytest.raises(ValueError, match="rotation"):
+            rotate(torch.zeros(2, 0, 9, dtype=F64), 2 * R)             # R is still checked

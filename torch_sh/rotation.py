@@ -889,8 +889,8 @@ def rotate(coeffs: Tensor, R: Tensor, *, orthonormalize: bool = False,
     x = coeffs[..., (low + 1) ** 2:].expand(*batch, C, K - (low + 1) ** 2)
     with torch.set_grad_enabled(_needs_grad(coeffs, R)):
         D1 = _band1(R.expand(*batch, 3, 3).reshape(N, 3, 3), cdt, atol)[0]
-        high = _rotate_high(x.reshape(N, C, -1).to(cdt), D1, low + 1).to(coeffs.dtype)
-    return torch.cat((out, high.view(*batch, C, -1)), -1)
+        high = _rotate_high(x.reshape(N, C, x.shape[-1]).to(cdt), D1, low + 1).to(coeffs.dtype)
+    return torch.cat((out, high.view(*batch, C, x.shape[-1])), -1)
 
 
 def _rotate_fused(coeffs: Tensor, R: Tensor, atol: float, cdt: torch.dtype) -> Tensor:
@@ -899,14 +899,14 @@ def _rotate_fused(coeffs: Tensor, R: Tensor, atol: float, cdt: torch.dtype) -> T
     L = l_max_of(coeffs.shape[-1])
     C, K = coeffs.shape[-2:]
     batch = torch.broadcast_shapes(coeffs.shape[:-2], R.shape[:-2])
-    N, N_c = math.prod(batch), coeffs[..., 0, 0].numel()
+    N, N_c = math.prod(batch), math.prod(coeffs.shape[:-2])   # C may be 0
     Rf = R.reshape(N, 3, 3)
     shared = N_c == 1
     cf = coeffs.reshape(C, K) if shared else coeffs.expand(*batch, C, K).reshape(N, C, K)
     out = coeffs.new_empty(N, C, K)
     if _fusable(R, cdt):   # blocks made and applied per lane block, in one kernel
         margin = _fused.ops("rotation").rotation_rotate(
-            cf.reshape(-1, C, K).contiguous(), Rf.contiguous(), atol, cdt, out)
+            cf.reshape(1 if shared else N, C, K).contiguous(), Rf.contiguous(), atol, cdt, out)
         if not margin > 0:
             check_rotation(R, atol)
         return out.view(*batch, C, K)
@@ -1074,9 +1074,12 @@ def rotation_from_quaternion(q: Tensor) -> Tensor:
     """Rotation matrices ``(*, 3, 3)`` from quaternions ``(*, 4)`` in **(w, x, y, z)** order.
 
     Hamilton convention, real part first (kornia's
-    :func:`kornia.geometry.conversions.quaternion_to_rotation_matrix`, which normalises ``q``;
-    ``q`` and ``−q`` give the same matrix). A quaternion in (x, y, z, w) order is not
-    detected and gives a wrong rotation. A zero, infinite or NaN norm is a ``ValueError``.
+    :func:`kornia.geometry.conversions.quaternion_to_rotation_matrix`; ``q`` and ``−q`` give
+    the same matrix). ``q`` is normalised first, scale-safely: divided by its largest
+    ``|component|`` in float64, then by its length, so that any finite non-zero scale
+    (1e-30 … 1e30 in float32, subnormal or near float64's limit) gives the same rotation;
+    the result is in ``q``'s dtype. A quaternion in (x, y, z, w) order is not detected and
+    gives a wrong rotation. A zero, infinite or NaN quaternion is a ``ValueError``.
 
     Example: ``(cos 45°, 0, 0, sin 45°)`` is a quarter turn about ``+z`` (x to y); ``−q`` and
     ``2q`` give the same matrix:
@@ -1092,16 +1095,18 @@ def rotation_from_quaternion(q: Tensor) -> Tensor:
     check_float_tensor(q, "q")
     if q.ndim == 0 or q.shape[-1] != 4:
         raise ValueError(f"q must have shape (*, 4) in (w, x, y, z) order, got {tuple(q.shape)}")
-    if q.numel():
-        with torch.no_grad():
-            norm = torch.linalg.vector_norm(q.reshape(-1, 4).double(), dim=-1)
-            bad = ~(norm.isfinite() & (norm > 0))
-            if bool(bad.any()):
-                i = int(bad.nonzero()[0])
-                raise ValueError(f"q must have a finite, non-zero norm (it is normalised), got "
-                                 f"norm {norm[i].item():g} at flat batch index {i}: a zero or "
-                                 f"NaN quaternion is no rotation")
-    return quaternion_to_rotation_matrix(q)
+    q64 = q.double()
+    big = q64.detach().abs().amax(-1, keepdim=True)   # kornia's eps-clamped norm would
+    if q.numel():                                     # under/overflow outside ~[1e-12, 1e154]
+        bad = ~(big.isfinite() & (big > 0)).reshape(-1)
+        if bool(bad.any()):
+            i = int(bad.nonzero()[0])
+            raise ValueError(f"q must have a finite, non-zero norm (it is normalised), got "
+                             f"{q.reshape(-1, 4)[i].tolist()} at flat batch index {i}: a zero, "
+                             f"infinite or NaN quaternion is no rotation")
+    u = q64 / big                                     # largest |component| 1: norm in [1, 2]
+    u = u / torch.linalg.vector_norm(u, dim=-1, keepdim=True)
+    return quaternion_to_rotation_matrix(u).to(q.dtype)
 
 
 def rotation_from_axis_angle(axis_angle: Tensor) -> Tensor:
