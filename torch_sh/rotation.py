@@ -19,7 +19,7 @@ can (many rotations of shared coefficients, the shader's case).
 **Algorithms.** Low bands: the recursion of Ivanic & Ruedenberg, "Rotation matrices for real
 spherical harmonics. Direct determination by recursion", J. Phys. Chem. 100 (1996) 6342, with
 the errata of J. Phys. Chem. A 102 (1998) 9099: ``D_l`` is a bilinear function of ``D_1`` and
-``D_{l-1}``,
+``D_{l-1}``, ::
 
     D_l[m, n] = u P(0, m, n) + v V(m, n) + w W(m, n),   P(i, a, n) = D_1[i, 0] D_{l-1}[a, n]
     (|n| < l), with the two boundary columns n = ±l mixing D_{l-1}[a, ±(l-1)] by D_1[i, ±1],

@@ -61,7 +61,9 @@ _ROT_ATOL = 1e-5
 class Splats:
     """A Gaussian-splat scene: per-Gaussian tensors by role, plus the file they came from.
 
-    Attributes (``N`` Gaussians, floating tensors; the names of the PLY fields in brackets):
+    ``N`` Gaussians, floating tensors; the names of the PLY fields in brackets.
+
+    Attributes:
         means: ``(N, 3)`` [x y z].
         features_dc: ``(N, 3)`` [f_dc_0..2], 3DGS convention (colour = SH_C0·f_dc + 0.5 + …).
         features_rest: ``(N, 3·(K−1))`` [f_rest_0…], channel-major, ``K = (degree+1)²``;
