@@ -756,3 +756,131 @@ def test_fused_huge_finite_values_pass(splats_kernel, monkeypatch):
         assert bool(torch.isfinite(a.means).all()) and a.means.abs().max() > size
         ulps = _norm_ulps(a.means / size, b.means / size, [slice(0, 3)])
         assert math.isfinite(ulps) and ulps <= 4
+
+
+# ----------------------------------------------------------------------------- issue 22
+def test_cached_set_up_keeps_no_reference_to_t():
+    """Issue 22: the set-up cached under t's values kept the caller's t, so ``t += 100``
+    after one call moved a later call's means by 100."""
+    s = random_splats(20, 1, torch.float64, seed=90)
+    t = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    first = transform(s, random_rotation(91), t).means
+    t += 100
+    again = transform(s, random_rotation(91), torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+    assert torch.equal(again.means, first)
+    torch.testing.assert_close(transform(s, random_rotation(91), t).means,
+                               s.means @ random_rotation(91).T + t, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("chunk, error", [(-1, ValueError), (0, ValueError), (-5, ValueError),
+                                          (2.5, TypeError), (True, TypeError), ("8", TypeError)])
+def test_chunk_is_validated(monkeypatch, tmp_path, chunk, error):
+    """Issue 22: chunk=-1 returned uninitialised memory on the eager path, transform_file with
+    chunk=-5 wrote the file untransformed, chunk=0 raised range()'s error, and the fused path
+    ignored chunk: now both paths refuse it alike and write nothing."""
+    s = random_splats(30, 1, torch.float32, seed=92)
+    R = random_rotation(93)
+    src = write_graphdeco(tmp_path / "a.ply", graphdeco_table(30, 1))
+    for no_ext in ("", "1"):
+        monkeypatch.setenv("TORCH_SH_NO_EXT", no_ext)
+        for kw in ({}, {"compute_dtype": torch.float32}):
+            with pytest.raises(error, match="chunk must be a positive int"):
+                transform(s, R, chunk=chunk, **kw)
+        with pytest.raises(error, match="chunk must be a positive int"):
+            transform_file(src, tmp_path / "b.ply", R, chunk=chunk)
+        assert not (tmp_path / "b.ply").exists()
+
+
+def test_chunk_sizes_agree_on_both_paths(splats_kernel, monkeypatch):
+    """Valid chunks (one Gaussian, an odd size, more than the scene): the fused and eager
+    paths give the same float32 values."""
+    s = random_splats(100, 2, torch.float32, seed=94)
+    R, t = random_rotation(95), torch.tensor([0.5, 0.0, -1.0], dtype=torch.float64)
+    ref = transform(s, R, t, 1.5)
+    for chunk in (1, 7, 1000):
+        for out in (transform(s, R, t, 1.5, chunk=chunk),
+                    _eager(monkeypatch, transform, s, R, t, 1.5, chunk=chunk)):
+            for role in ROLES:
+                assert torch.equal(getattr(out, role), getattr(ref, role)), (chunk, role)
+
+
+def _reordered_table(N, degree, order):
+    """graphdeco records with the properties in ``order`` (names), plus a list property
+    ``idx`` when ``order`` ends with it (then an object field)."""
+    base = graphdeco_table(N, degree, seed=96)
+    dt = [(n, "O") if n == "idx" else (n, "<f4") for n in order]
+    data = np.empty(N, dtype=dt)
+    for n in order:
+        if n == "idx":
+            for i in range(N):
+                data["idx"][i] = np.arange(i % 4, dtype=np.int32)
+        else:
+            data[n] = base[n]
+    return data
+
+
+@pytest.mark.parametrize("kind", ["descending", "list property"])
+def test_transform_file_reads_every_valid_layout(splats_kernel, monkeypatch, tmp_path, kind):
+    """Issue 22: properties in descending order (z y x, rot_3 … rot_0) made a negative-stride
+    view (torch's raw error), a list property in 'vertex' numpy's TypeError. Now the file
+    comes out as read_ply + transform + write_ply give it, the list kept, on both paths."""
+    names = graphdeco_names(2)
+    order = names[::-1] if kind == "descending" else names + ["idx"]
+    data = _reordered_table(50, 2, order)
+    el = plyfile.PlyElement.describe(data, "vertex", val_types={"idx": "i4"},
+                                     len_types={"idx": "u1"})
+    src = tmp_path / "src.ply"
+    plyfile.PlyData([el], text=False, byte_order="<").write(str(src))
+    R, t = random_rotation(97), torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    want = transform(read_ply(src), R, t, 2.0)
+    for no_ext in ("", "1"):
+        monkeypatch.setenv("TORCH_SH_NO_EXT", no_ext)
+        dst = transform_file(src, tmp_path / f"out{no_ext}.ply", R, t, 2.0)
+        got = read_ply(dst)
+        for role in ROLES:
+            assert torch.equal(getattr(got, role), getattr(want, role)), (kind, no_ext, role)
+        v = plyfile.PlyData.read(str(dst))["vertex"]
+        assert [p.name for p in v.properties] == order
+        if kind == "list property":
+            assert all(np.array_equal(a, b) for a, b in zip(v["idx"], data["idx"]))
+
+
+def test_negative_vertex_count_names_the_file(tmp_path):
+    """Issue 22: ``element vertex -5`` gave numpy's "negative dimensions are not allowed"."""
+    src = write_graphdeco(tmp_path / "ok.ply", graphdeco_table(5, 1))
+    bad = tmp_path / "neg.ply"
+    bad.write_bytes(src.read_bytes().replace(b"element vertex 5", b"element vertex -5"))
+    msg = r"neg\.ply: not a readable PLY file \(element 'vertex' has the negative count -5"
+    with pytest.raises(ValueError, match=msg):
+        read_ply(bad)
+    with pytest.raises(ValueError, match=msg):
+        transform_file(bad, tmp_path / "out.ply", scale=2.0)
+    assert not (tmp_path / "out.ply").exists()
+
+
+def test_fused_overflow_message_counts_the_whole_batch(splats_kernel, monkeypatch):
+    """Issue 22: the kernel stops at its first bad tile, and the message counted the rows it
+    had not written ("117 Gaussian(s)" where the eager path says 3334): now word for word
+    the eager message."""
+    big = random_splats(10000, 1, torch.float32, seed=98)
+    big.means[::3] = torch.tensor([3e38, 1.0, 2.0])
+    for chunk in (None, 4096):
+        with pytest.raises(ValueError) as fused:
+            transform(big, scale=2.0, chunk=chunk)
+        with pytest.raises(ValueError) as eager:
+            _eager(monkeypatch, transform, big, scale=2.0, chunk=chunk)
+        assert str(fused.value) == str(eager.value)
+        n = 3334 if chunk is None else 1366                          # rows 0, 3, … below 4096
+        assert f"overflow when transformed in {n} Gaussian(s)" in str(fused.value)
+
+
+def test_from_3dgs_refuses_mixed_dtypes():
+    """Issue 22: float32 f_dc with float64 f_rest was promoted silently (dtype policy (a));
+    Splats from a file that stores them apart still gives coefficients (the wider dtype)."""
+    with pytest.raises(TypeError, match="features_dc and features_rest must share one dtype"):
+        from_3dgs(torch.zeros(2, 3), torch.zeros(2, 9, dtype=torch.float64))
+    with pytest.raises(TypeError, match="must share one dtype"):
+        from_3dgs(torch.zeros(2, 1, 3, dtype=torch.float64), torch.zeros(2, 3, 3),
+                  channels_last=True)
+    s = Splats(torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(2, 9, dtype=torch.float64))
+    assert s.coeffs().dtype == torch.float64

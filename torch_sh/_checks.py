@@ -1,6 +1,6 @@
 """Input validation and batch-shape helpers shared by every module.
 
-Errors say what was expected and what came (STYLE.md §6). Batch dimensions are
+Errors say what was expected and what came (:ref:`conventions-errors`). Batch dimensions are
 flattened and restored in one place (``flatten_batch``) rather than in every function.
 
 Dtype policy (the "Dtypes" paragraph of :mod:`torch_sh`): (a) the floating tensors of one

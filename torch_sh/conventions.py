@@ -24,7 +24,8 @@ import math
 import torch
 from torch import Tensor
 
-from ._checks import check_choice, check_coeffs, check_dirs, check_float_tensor, l_max_of
+from ._checks import (check_choice, check_coeffs, check_dirs, check_float_tensor,
+                      check_same_dtype, l_max_of)
 from .basis import band_index
 
 __all__ = ["condon_shortley_sign", "to_condon_shortley", "from_condon_shortley",
@@ -273,6 +274,7 @@ def from_3dgs(features_dc: Tensor, features_rest: Tensor, channels_last: bool = 
     """
     check_float_tensor(features_dc, "features_dc")
     check_float_tensor(features_rest, "features_rest")
+    check_same_dtype(("features_dc", features_dc), ("features_rest", features_rest))
     if channels_last:
         if features_dc.ndim < 2 or features_dc.shape[-2:] != (1, 3):
             raise ValueError(f"features_dc must have shape (*, 1, 3) with channels_last, got "

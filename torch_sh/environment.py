@@ -15,7 +15,7 @@ a linear function of the map. Cached products are keyed by the map's version cou
 an in-place optimiser step invalidates them; while autograd records through a map that
 requires grad nothing is kept between calls (each call builds its own graph).
 
-Convention: the library's (DESIGN.md): z up; lat-long pixel ``(i, j)`` ↔
+Convention: the library's (:doc:`/conventions`): z up; lat-long pixel ``(i, j)`` ↔
 ``θ = π(i + ½)/H``, ``φ = 2π(j + ½)/W``; angular and cube layouts as in
 :mod:`torch_sh.projection`. Maps are ``(C, H, W)`` / ``(B, C, H, W)`` (cube:
 ``(6, C, S, S)`` / ``(B, 6, C, S, S)``); linear radiance.

@@ -3,7 +3,7 @@
 Every reader returns channels-first ``float32`` tensors on the CPU in the file's own
 linear units. Errors name the file and the problem.
 
-Convention (library frame, DESIGN.md)
+Convention (library frame, :ref:`conventions-frame`)
     Right-handed, ``+z`` up; θ from ``+z``, φ from ``+x`` toward ``+y``. A lat-long map
     ``(..., C, H, W)`` has pixel centre ``(i, j)`` at ``θ = π(i + ½)/H``,
     ``φ = 2π(j + ½)/W`` (also pbrt-v2/v3's convention for its ``infinite`` light).
@@ -514,7 +514,7 @@ def load_envmap(path, layout: str | None = None, *, convention: str | None = Non
           by default the file is taken to be in the library convention already.
           OpenEXR files with an ``envmap`` attribute follow ``"openexr"``; Poly Haven
           ``.hdr`` files are made for Blender: ``"blender"``.
-        - ``"angular"`` ``(3, S, S)``: the library's angular convention (DESIGN.md) is
+        - ``"angular"`` ``(3, S, S)``: the library's angular convention (:ref:`conventions-angular`) is
           Debevec's probe mapping, so library ``+z`` is the probe's centre direction,
           ``+x`` image right, ``+y`` image up (the scene's up; see ``frame_change``).
         - ``"cube"`` ``(6, 3, S, S)``: OpenEXR's vertical strip ``S x 6S`` split into the

@@ -1,6 +1,6 @@
 """Projection of environment maps and samples onto real SH, and reconstruction.
 
-Convention (DESIGN.md): real orthonormal SH without the Condon–Shortley phase, polar axis
+Convention (:doc:`/conventions`): real orthonormal SH without the Condon–Shortley phase, polar axis
 ``+z``, flat index ``i = l(l+1) + m`` in the order (l, m) = (0,0), (1,-1), (1,0), (1,1),
 (2,-2), …; coefficients ``(*, C, K)``, ``K = (l_max+1)²``; radiance linear. Every
 projection is the quadrature ``c_i = Σ_p f(p) Y_i(d_p) ω_p`` over pixels ``p`` with centre

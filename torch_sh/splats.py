@@ -26,6 +26,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import numbers
 import os
 import re
 import tempfile
@@ -125,8 +126,10 @@ class Splats:
 
     def coeffs(self) -> Tensor:
         """``(N, 3, K)`` SH of the rendered colour in torch_sh's convention
-        (``sh_eval(coeffs, d)`` = the rasteriser's colour before its clamp)."""
-        return from_3dgs(self.features_dc, self.features_rest)
+        (``sh_eval(coeffs, d)`` = the rasteriser's colour before its clamp), in the wider
+        dtype of ``features_dc`` and ``features_rest`` (a file may store them apart)."""
+        dt = torch.promote_types(self.features_dc.dtype, self.features_rest.dtype)
+        return from_3dgs(self.features_dc.to(dt), self.features_rest.to(dt))
 
 
 # ----------------------------------------------------------------------------- file layout
@@ -170,16 +173,20 @@ def _vertex(ply):
 
 def _columns(data: np.ndarray, fields: tuple[str, ...]) -> np.ndarray:
     """``(n, k)`` array of the fields of a structured array in native byte order (a view
-    where the fields are evenly spaced with one dtype and aligned strides, else a copy)."""
+    where the fields are evenly spaced in ascending order with one dtype and aligned
+    strides, else a copy)."""
     from numpy.lib.recfunctions import structured_to_unstructured
 
     if not fields:
         return np.empty((len(data), 0), np.float32)
-    cols = structured_to_unstructured(data[list(fields)], copy=False)
+    if data.dtype.hasobject:        # a list property in the records: no view of them exists
+        cols = np.stack([data[f] for f in fields], 1)
+    else:
+        cols = structured_to_unstructured(data[list(fields)], copy=False)
     if not cols.dtype.isnative:
         return cols.astype(cols.dtype.newbyteorder("="))
-    if any(st % cols.itemsize for st in cols.strides):     # packed records (a uchar field)
-        return np.ascontiguousarray(cols)
+    if any(st < 0 or st % cols.itemsize for st in cols.strides):  # descending order (z y x),
+        return np.ascontiguousarray(cols)                          # packed records (a uchar)
     return cols
 
 
@@ -218,15 +225,31 @@ def read_ply(path) -> Splats:
         >>> len(r), r.degree, r.means.dtype, bool(torch.equal(r.features_rest, s.features_rest))
         (3, 1, torch.float32, True)
     """
-    from plyfile import PlyData
-
-    ply = PlyData.read(str(path), mmap="r")
+    ply = _read_file(Path(path), "r")
     v = _vertex(ply)
     layout = _layout(v)
     tensors = {role: _batch_last(v.data, fields) for role, fields in layout.items()}
     if "opacities" in tensors:
         tensors["opacities"] = tensors["opacities"][:, 0]
     return Splats(**tensors, ply=ply)
+
+
+def _read_file(path: Path, mmap: str):
+    """``plyfile.PlyData.read(path, mmap)``; a header that numpy cannot lay out (a negative
+    element count) is a ValueError naming the file (plyfile's own PlyParseError passes)."""
+    from plyfile import PlyData
+
+    try:
+        return PlyData.read(str(path), mmap=mmap)
+    except ValueError as e:
+        why = str(e)
+        with open(path, "rb") as f:
+            header = f.read(1 << 16).split(b"end_header")[0]
+        for w in (line.split() for line in header.splitlines()):
+            if len(w) == 3 and w[0] == b"element" and w[2].startswith(b"-"):
+                why = (f"element {w[1][:64].decode(errors='replace')!r} has the negative count "
+                       f"{w[2][:24].decode(errors='replace')} in its header")
+        raise ValueError(f"{path}: not a readable PLY file ({why})") from None
 
 
 def _numpy(t: Tensor) -> np.ndarray:
@@ -358,8 +381,10 @@ class _Map:
         if bad >= 0:
             if out.data_ptr() == x.data_ptr():
                 raise _Overwritten(label)
-            i0 = bad // chunk * chunk
-            _report_nonfinite(label, x[i0:i0 + chunk], out[i0:i0 + chunk], offset + i0)
+            i0 = bad // chunk * chunk      # the kernel stops early: rows after it are unwritten,
+            xc, oc = x[i0:i0 + chunk], out[i0:i0 + chunk]     # so the chunk is redone eagerly
+            self.chunked(xc, oc, chunk, label, offset + i0, cdt)   # for the message (raises)
+            _report_nonfinite(label, xc, oc, offset + i0)
 
     def fused(self, x: Tensor, out: Tensor) -> int | None:
         """``out[:] = self(x)`` by the fused kernel: the first row with a non-finite result,
@@ -452,7 +477,7 @@ class _Similarity:
                 raise ValueError(f"t must have shape (3,), got {tuple(t.shape)}")
             if not bool(torch.isfinite(t).all()):
                 raise ValueError(f"t must be finite, got {t.tolist()}")
-            self.t = t.to(torch.float64)
+            self.t = t.to(torch.float64, copy=True)   # kept: the caller's t may change later
         if scale is not None:
             self.s = check_real(scale, "scale", low=0.0, low_open=True)
 
@@ -521,6 +546,16 @@ def _similarity(R, t, scale) -> _Similarity:
     return op
 
 
+def _check_chunk(chunk) -> int:
+    """``chunk`` (Gaussians per chunk) as a positive int, else TypeError/ValueError."""
+    if isinstance(chunk, bool) or not isinstance(chunk, numbers.Integral):
+        raise TypeError(f"chunk must be a positive int (Gaussians per chunk), got "
+                        f"{type(chunk).__name__} {chunk!r}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be a positive int (Gaussians per chunk), got {chunk}")
+    return int(chunk)
+
+
 def _report_nonfinite(label: str, x: Tensor, y: Tensor, offset: int = 0) -> None:
     """Raise a ValueError naming the first non-finite input (or output) of a role."""
     bad_in = ~torch.isfinite(x.reshape(len(x), -1)).all(1)
@@ -577,13 +612,14 @@ def transform(splats: Splats, R=None, t=None, scale=None, *, chunk: int | None =
     if not (isinstance(cdt, torch.dtype) and cdt.is_floating_point):
         raise TypeError(f"compute_dtype must be a floating torch.dtype or None, got "
                         f"{compute_dtype!r}")
+    chunk = None if chunk is None else _check_chunk(chunk)
     op = _similarity(R, t, scale)
     changes = {}
     for role, m in op.maps(splats.features_rest.shape[1]).items():
         x = getattr(splats, role)
         if x is None:
             continue
-        rows = int(chunk) if chunk is not None else max(1, CHUNK // (m.groups * m.k))
+        rows = chunk if chunk is not None else max(1, CHUNK // (m.groups * m.k))
         label = f"Splats.{role}"
         params = [B for _, B in m.blocks] + ([] if m.shift is None else [m.shift])
         if torch.is_grad_enabled() and any(p.requires_grad for p in [x, *params]):
@@ -621,6 +657,7 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
         >>> out.means, out.log_scales
         (tensor([[2., 4., 6.]]), tensor([[0.6931, 0.6931, 0.6931]]))
     """
+    chunk = _check_chunk(chunk)
     src, dst = Path(src), Path(dst)
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file")
@@ -639,10 +676,9 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
 def _transform_table(src: Path, op: _Similarity, chunk: int, progress, fused: bool):
     """The PlyData of ``src`` with its vertex table transformed in place, chunk by chunk
     (``fused``: the fused kernel where it serves, else the eager :meth:`_Map.chunked`)."""
-    from plyfile import PlyData
     from tqdm import tqdm
 
-    ply = PlyData.read(str(src), mmap="c")            # private pages: src is never written
+    ply = _read_file(src, "c")                        # private pages: src is never written
     v = _vertex(ply)
     layout = _layout(v)
     N, data = len(v.data), v.data

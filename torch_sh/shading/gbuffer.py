@@ -24,7 +24,7 @@ _THREE = ("normal", "view", "position")
 class GBuffer:
     """A G-buffer: per-pixel tensors ``(B, C, H, W)``, every field optional.
 
-    Fields (DESIGN.md): ``normal`` ``(B, 3, H, W)`` in the lighting's frame; ``albedo``
+    Fields (:ref:`conventions-gbuffer`): ``normal`` ``(B, 3, H, W)`` in the lighting's frame; ``albedo``
     ``(B, C, H, W)`` linear diffuse reflectance; ``mask`` ``(B, 1, H, W)`` bool, False =
     not shaded (output 0, never evaluated); ``specular``, ``roughness``, ``material``
     ``(B, *, H, W)``; ``view`` ``(B, 3, H, W)`` from the surface toward the eye;
