@@ -17,7 +17,7 @@ Conventions
   degree 0 (the CUDA code divides 0 by 0) and are rejected.
 * Flat index ``k = l (l + 1) + m``, ``K = (degree + 1)^2``.  ``gs_basis(dirs)[:, k]`` is the
   factor the rasteriser multiplies with ``sh[k]``: the real orthonormal SH **with** the
-  Condon-Shortley phase, i.e. ``(-1)^m`` times the no-phase basis of DESIGN.md
+  Condon-Shortley phase, i.e. ``(-1)^m`` times the no-phase basis of docs/conventions.md
   (``basis[:, 1] = -SH_C1 y``, ``basis[:, 2] = SH_C1 z``, ``basis[:, 3] = -SH_C1 x``).
 * Per-Gaussian coefficients ``sh (N, K, 3)``: k-major, RGB last (the CUDA code reads
   ``sh[k]`` as a ``glm::vec3``).  Colour ``= sum_k basis[:, k] sh[:, k] + 0.5``; the
