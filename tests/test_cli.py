@@ -317,8 +317,13 @@ def test_unwritable_folder_is_refused_before_writing(sky_exr, tmp_path, capsys, 
     assert not any(locked.iterdir())
 
 
-def test_a_failure_while_writing_removes_what_the_run_wrote(sky_exr, tmp_path, capsys,
-                                                            monkeypatch):
+@pytest.mark.parametrize("fail_at", [1, 2])
+def test_a_disk_full_keeps_the_recorded_renders_and_the_rerun_resumes(fail_at, sky_exr,
+                                                                       tmp_path, capsys,
+                                                                       monkeypatch):
+    """A run-level error (disk full on write ``fail_at``) is one line, exit 2. Renders
+    completed before it stay, journalled, so that the same command resumes; a failure on
+    the first write leaves the tree as it was found."""
     import torch_sh.io
 
     g = _gbuffer_pt(tmp_path / "g.pt", batch=2)
@@ -327,16 +332,26 @@ def test_a_failure_while_writing_removes_what_the_run_wrote(sky_exr, tmp_path, c
 
     def flaky(path, *a, **k):
         calls.append(path)
-        if len(calls) == 2:
+        if len(calls) == fail_at:
             raise OSError(28, "No space left on device")
         return real(path, *a, **k)
 
     monkeypatch.setattr(torch_sh.io, "write_png", flaky)
     before = _tree(tmp_path)
-    code, _, err = _run(["relight", g, "--envmap", sky_exr, "--out", tmp_path / "o" / "p"],
-                        capsys)
+    argv = ["relight", g, "--envmap", sky_exr, "--out", tmp_path / "o" / "p"]
+    code, _, err = _run(argv, capsys)
     _one_line_error(code, err, "No space left")
-    assert len(calls) == 2 and _tree(tmp_path) == before
+    out = tmp_path / "o" / "p"
+    if fail_at == 1:
+        assert _tree(tmp_path) == before
+        return
+    assert "resume" in err
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == \
+        [".torch_sh/rank-0.jsonl", "sky/g_b0.exr", "sky/g_b0.png"]
+    monkeypatch.setattr(torch_sh.io, "write_png", real)
+    code, stdout, err = _run(argv + ["--quiet"], capsys)
+    assert code == 0, err
+    assert "wrote 1 render(s)" in stdout and "1 already complete" in stdout
 
 
 @pytest.mark.parametrize("exc", [OSError(5, "Input/output error"), pickle.UnpicklingError("x"),

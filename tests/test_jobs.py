@@ -204,11 +204,15 @@ def test_killed_run_restarted_finishes_the_rest_without_rewriting(tmp_path, caps
     journal = out / ".torch_sh" / "rank-0.jsonl"
     lines = journal.read_text().splitlines()
     # the third render was replaced but its record lost (killed in between), and a
-    # temporary file of a write in flight was left behind
+    # temporary file of a write in flight was left behind in the run's staging folder
     journal.write_text("\n".join(lines[:-1]) + "\n")
     unrecorded = out / json.loads(lines[-1])["written"]["exr"]
-    stale = unrecorded.parent / ".g9.exr.0123456789ab.tmp"
+    (stage,) = (out / ".torch_sh").glob("tmp-*")
+    stale = stage / ".4.exr.0123456789ab.tmp"
     stale.write_bytes(b"half")
+    # a file that merely looks like a temporary file is not the run's: it stays
+    lookalike = unrecorded.parent / ".g9.exr.0123456789ab.tmp"
+    lookalike.write_bytes(b"mine")
     code, stdout, err = _run(argv, capsys)
     assert code == 0, err
     assert "2 already complete" in stdout and "wrote 6 render(s)" in stdout
@@ -217,6 +221,8 @@ def test_killed_run_restarted_finishes_the_rest_without_rewriting(tmp_path, caps
     for p, t in first.items():  # kept, not rendered twice; the unrecorded one re-rendered
         assert (p.stat().st_mtime_ns == t) == (p != unrecorded)
     assert not stale.exists() and not (out / ".torch_sh").exists()
+    assert lookalike.read_bytes() == b"mine"
+    lookalike.unlink()
     for rec in m["written"]:
         assert rec["sha256"] == jobs._sha256(out / rec["exr"])
     # a third run has nothing to do; a changed input is rendered again (its old renders,
@@ -505,3 +511,136 @@ def test_mixed_sizes_batch_by_size_and_match_one_by_one(tmp_path, monkeypatch):
         for k, name in enumerate(names):
             got = read_exr(tmp_path / "o" / "sky" / f"{name}.exr").pixels
             assert torch.equal(got, shader(gb, env)[k]), name
+
+
+# ----------------------------------------------------------------------------- data safety
+def _good_pts(folder, n=6):
+    """``n`` sphere G-buffers ``folder/g{i}.pt`` (1, C, 8, 12)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    s = sphere_scene(8, 12)
+    for i in range(n):
+        torch.save({"normal": s["normal"], "albedo": s["albedo"] * (1 + 0.1 * i)},
+                   folder / f"g{i}.pt")
+    return s
+
+
+def test_outputs_never_escape_out_and_cleanup_spares_other_files(tmp_path, capsys):
+    """Maps named ``...exr`` (stem ``..``), ``manifest.json.exr`` and ``.torch_sh.exr`` and a
+    G-buffer ``..pt`` (stem ``.``) get the names ``map-N`` / ``gbuffer-N``: every render
+    lies inside OUT, and files beside OUT (one named like a temporary file) are untouched."""
+    _good_pts(tmp_path / "g", n=1)
+    (tmp_path / "g" / "g0.pt").rename(tmp_path / "g" / "..pt")
+    _good_pts(tmp_path / "g", n=1)
+    (tmp_path / "m").mkdir()
+    for name in ("...exr", "manifest.json.exr", ".torch_sh.exr"):
+        write_exr(tmp_path / "m" / name, procedural_sky(8, 16), envmap="latlong")
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / ".g0.exr.0123456789ab.tmp").write_bytes(b"not a torch_sh file")
+    (work / "notes.txt").write_text("keep")
+    before = _files(work)
+    out = work / "o"
+    code, _, err = _run(["relight", tmp_path / "g", "--envmap", tmp_path / "m", "--out", out,
+                         "--quiet"], capsys)
+    assert code == 0, err
+    assert {k: v for k, v in _files(work).items() if not k.startswith("o/")} == before
+    renders = sorted(p.relative_to(out).as_posix() for p in out.rglob("*.exr"))
+    assert renders == [f"{m}/{g}.exr" for m in ("map-1", "map-2", "map-3")
+                       for g in ("g0", "gbuffer-1")]
+    assert sorted(p.name for p in out.iterdir()) == [jobs.MANIFEST, "map-1", "map-2", "map-3"]
+    assert jobs.output_stems(["a/..", "b/.x.pt", "c/.pt", "m/manifest.json.hdr:angular"],
+                             "map", jobs._RESERVED) == ["map-1", ".x", ".pt", "map-4"]
+
+
+def test_a_symlinked_folder_in_out_pointing_outside_is_refused(tmp_path, capsys):
+    _good_pts(tmp_path / "g", n=1)
+    write_exr(tmp_path / "m0.exr", procedural_sky(8, 16), envmap="latlong")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "g0.exr").write_bytes(b"someone else's")
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "m0").symlink_to(elsewhere, target_is_directory=True)
+    before = _files(tmp_path)
+    code, _, err = _run(["relight", tmp_path / "g", "--envmap", tmp_path / "m0.exr", "--out",
+                         out, "--overwrite"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "outside --out" in err and "m0" in err
+    assert _files(tmp_path) == before and sorted(os.listdir(out)) == ["m0"]
+
+
+@pytest.mark.parametrize("bad", ["albedo_2_channels", "height_0", "empty_batch"])
+def test_one_gbuffer_that_cannot_be_shaded_fails_only_its_job(bad, tmp_path, capsys):
+    """Six good ``.pt`` G-buffers and one bad: the six are rendered, the bad one's job is
+    recorded as failed (with its file name) in the manifest, exit 1."""
+    s = _good_pts(tmp_path / "g")
+    n, a = s["normal"], s["albedo"]
+    data = {"albedo_2_channels": {"normal": n, "albedo": a[:, :2]},
+            "height_0": {"normal": n[:, :, :0], "albedo": a[:, :, :0]},
+            "empty_batch": {"normal": n[:0], "albedo": a[:0]}}[bad]
+    torch.save(data, tmp_path / "g" / "bad.pt")
+    write_exr(tmp_path / "sky.exr", procedural_sky(8, 16), envmap="latlong")
+    out = tmp_path / "o"
+    code, stdout, err = _run(["relight", tmp_path / "g", "--envmap", tmp_path / "sky.exr",
+                              "--out", out, "--quiet"], capsys)
+    assert code == 1, err
+    assert "Traceback" not in err and "wrote 6 render(s)" in stdout
+    assert sorted(p.name for p in (out / "sky").glob("*.exr")) == [f"g{i}.exr"
+                                                                  for i in range(6)]
+    (f,) = _manifest(out)["failed"]
+    assert f["gbuffer"] == str(tmp_path / "g" / "bad.pt") and "bad.pt" in f["error"]
+    assert f["outputs"] == ["sky/bad.exr"]
+    assert [line for line in err.splitlines() if "failed" in line] == \
+        [f"torch-sh relight: failed under {tmp_path / 'sky.exr'}: {f['error']}"]
+
+
+def _hold_lock(out):
+    """A process holding the lock of ``out`` (``flock`` on ``OUT/.torch_sh.lock``, naming
+    itself) until its stdin closes."""
+    code = ("import fcntl, json, os, socket, sys\n"
+            "fd = os.open(os.path.join(sys.argv[1], '.torch_sh.lock'), os.O_RDWR | os.O_CREAT)\n"
+            "fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)\n"
+            "os.write(fd, json.dumps({'pid': os.getpid(), 'host': socket.gethostname(),\n"
+            "                         'since': 'now'}).encode())\n"
+            "print('locked', flush=True)\n"
+            "sys.stdin.read()\n")
+    p = subprocess.Popen([sys.executable, "-c", code, str(out)], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert p.stdout.readline().strip() == "locked"
+    return p
+
+
+def test_a_second_run_into_a_locked_out_is_refused(tmp_path, capsys):
+    """While another process holds OUT's lock, relight says who holds it (one line, exit
+    2) and touches nothing; once that process has ended, the lock file it left is
+    stale and the next run proceeds (and removes it)."""
+    _good_pts(tmp_path / "g", n=2)
+    write_exr(tmp_path / "sky.exr", procedural_sky(8, 16), envmap="latlong")
+    out = tmp_path / "o"
+    out.mkdir()
+    holder = _hold_lock(out)
+    argv = ["relight", tmp_path / "g", "--envmap", tmp_path / "sky.exr", "--out", out,
+            "--quiet"]
+    try:
+        before = _files(out)
+        code, _, err = _run(argv, capsys)
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert f"pid {holder.pid}" in err and jobs.LOCK in err and "in use" in err
+        assert _files(out) == before
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)
+    assert (out / jobs.LOCK).is_file()  # left by the holder, which no longer runs
+    code, stdout, err = _run(argv, capsys)
+    assert code == 0 and "wrote 2 render(s)" in stdout, err
+    assert not (out / jobs.LOCK).exists()
+
+
+@pytest.mark.parametrize("name", ["../../escape", "/abs/escape", "a/b", "..", ""])
+def test_estimate_name_is_a_file_stem_not_a_path(name, tmp_path, capsys):
+    _estimation_set(tmp_path, n=1)
+    before = sorted(tmp_path.rglob("*"))
+    code, _, err = _run(["estimate", tmp_path / "shared", "--gbuffer", tmp_path / "gb",
+                         "--shared", "--name", name, "--out", tmp_path / "e" / "f"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--name" in err, err
+    assert sorted(tmp_path.rglob("*")) == before

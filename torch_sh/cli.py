@@ -667,8 +667,12 @@ def cmd_relight(args) -> int:
 def cmd_estimate(args) -> int:
     """Fit SH lighting to linear images of known G-buffers
     (:func:`torch_sh.jobs.estimate_lighting`)."""
-    from .jobs import GBUFFER_SUFFIXES, estimate_lighting, expand_inputs
+    from .jobs import GBUFFER_SUFFIXES, check_stem, estimate_lighting, expand_inputs
 
+    try:
+        check_stem(args.name, "--name")
+    except ValueError as e:
+        raise UserError(_first_line(e)) from None
     channels, camera = _gbuffer_reading(args)
     try:
         images = expand_inputs(args.image, (".exr",), "image")

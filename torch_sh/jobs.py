@@ -27,16 +27,24 @@ are planned once per ``(map, material)`` on the first of the first ``plan_sample
 (in input order) that holds the material, on every rank alike; a material found in none of
 them is planned on each G-buffer that holds it.
 
-Resumability. Outputs are written atomically (temporary name, then ``os.replace``); each
+Safety. A run holds an exclusive lock on ``OUT`` (``OUT/.torch_sh.lock``, naming its
+holder; a second run into it is refused). Output names are input stems (:func:`output_stems`:
+``..``, ``.``, empty and OUT's own bookkeeping names become ``map-N`` / ``gbuffer-N``), and
+every output folder is checked to resolve inside ``OUT`` before anything is written.
+
+Resumability. Outputs are written atomically: into a staging folder of the run
+(``OUT/.torch_sh/tmp-RUN-R``), then renamed into place; each
 rank appends a record per output (paths, sizes, mtimes, sha256 of the EXR, parameters) to
 ``OUT/.torch_sh/rank-R.jsonl``, and rank 0 merges them into ``OUT/manifest.json`` once every
-rank is done. A restarted run skips every output whose record matches its job, parameters,
+rank is done. A killed run's staging folder (named in its journal) is emptied by the next
+run; nothing else is removed but files and empty folders a run made itself. A restarted run skips every output whose record matches its job, parameters,
 inputs and file (sizes and mtimes) and renders the rest. An existing file is replaced when
 these parameters wrote it and it is as its record left it (stale: its inputs changed), when
 no record names it but a run with these parameters wrote into ``OUT`` before (killed
 between the write and the record), or with ``overwrite``; otherwise (other parameters,
 changed since written, not ours) it is refused. Inputs that cannot be read or shaded are
-failures of their jobs: recorded, reported, the rest completed (exit status 1). Set
+failures of their jobs: recorded with the file's name, reported, the rest completed (exit
+status 1). A run-level error (disk full) keeps the renders journalled so far. Set
 ``TORCH_SH_FAIL_AFTER=k`` to stop a process after ``k`` outputs as if it had been killed
 (tests).
 """
@@ -44,14 +52,15 @@ failures of their jobs: recorded, reported, the rest completed (exit status 1). 
 from __future__ import annotations
 
 import atexit
+import fcntl
 import glob as _glob
 import hashlib
 import json
 import math
 import os
-import re
 import resource
 import secrets
+import socket
 import stat
 import time
 from contextlib import contextmanager, nullcontext
@@ -64,11 +73,10 @@ from torch import Tensor
 
 from ._checks import check_choice, check_l_max
 
-__all__ = ["expand_inputs", "unique_names", "read_job_list", "relight_dataset",
-           "RelightSummary", "estimate_lighting", "EstimateSummary", "diffuse_design",
-           "normal_equations", "solve_lighting", "choose_maps_per_pass", "SimulatedKill",
-           "FAIL_AFTER_ENV",
-           "MANIFEST", "KERNELS"]
+__all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "read_job_list",
+           "relight_dataset", "RelightSummary", "estimate_lighting", "EstimateSummary",
+           "diffuse_design", "normal_equations", "solve_lighting", "choose_maps_per_pass",
+           "SimulatedKill", "FAIL_AFTER_ENV", "MANIFEST", "LOCK", "KERNELS"]
 
 LAYOUTS = ("latlong", "angular", "cube")
 GBUFFER_SUFFIXES = (".exr", ".pt")
@@ -78,7 +86,10 @@ FAIL_AFTER_ENV = "TORCH_SH_FAIL_AFTER"
 #: The merged manifest, in the output folder; per-rank journals live in ``.torch_sh/``.
 MANIFEST = "manifest.json"
 _STATE = ".torch_sh"
-_TMP = re.compile(r"^\..+\.[0-9a-f]{12}\.tmp(\.png)?$")  # io.write_exr's and ours
+#: The lock file of a relight run in its output folder (:class:`_Lock`).
+LOCK = ".torch_sh.lock"
+#: Names no map folder may take: the output folder's own bookkeeping.
+_RESERVED = frozenset(n.casefold() for n in (MANIFEST, _STATE, LOCK))
 #: Irradiance kernels of :func:`estimate_lighting`: ``"exact"`` (the clamped cosine, as
 #: ``shade_diffuse``, the shader with SH coefficients and, to every band, its default under
 #: an Environment) or ``"nonnegative"`` (the shader's SH path with that window).
@@ -148,6 +159,26 @@ def unique_names(names: list[str]) -> list[str]:
         names = [f"{n}-{i + 1}" if counts[k] > 1 else n for i, (n, k) in enumerate(zip(names,
                                                                                       keys))]
     return [str(i + 1) for i in range(len(names))]  # unreachable in practice
+
+
+def output_stems(paths, kind: str, reserved=frozenset()) -> list[str]:
+    """Output names of input files: each path's stem, except that a stem no file name can
+    safely carry — empty, ``.`` or ``..`` (the files ``..exr``, ``...exr``), or one of
+    ``reserved`` (case folded) — becomes ``{kind}-{i}``, ``i`` its 1-based position. Not
+    yet distinct: :func:`unique_names` does that."""
+    stems = [Path(_split_layout(str(p))[0]).stem for p in paths]
+    return [f"{kind}-{i}" if s in ("", ".", "..") or s.casefold() in reserved else s
+            for i, s in enumerate(stems, 1)]
+
+
+def check_stem(name, what: str = "name") -> str:
+    """``name`` if it can be a file stem inside an output folder: a non-empty str, not
+    ``.`` or ``..``, without a path separator or NUL. Raises ValueError otherwise."""
+    seps = {"/", "\0", os.sep} | ({os.altsep} if os.altsep else set())
+    if not isinstance(name, str) or name in ("", ".", "..") or any(c in name for c in seps):
+        raise ValueError(f"{what} must be a file stem (a name, not a path; not '', '.' or "
+                         f"'..'), got {name!r}")
+    return name
 
 
 def read_job_list(csv_path, gbuffers=()) -> tuple[list[str], list[str], list[tuple]]:
@@ -367,6 +398,91 @@ def _remove(files, folders) -> None:
             pass
 
 
+def _outside(out: Path, d: Path) -> str | None:
+    """Why folder ``d`` (inside ``out`` by name) cannot hold outputs: it resolves (through
+    a symbolic link) outside ``out``. None where it stays inside."""
+    root, real = os.path.realpath(out), os.path.realpath(d)
+    if os.path.commonpath([root, real]) == root:
+        return None
+    return (f"{d} resolves to {real}, outside --out {out} (a symbolic link?); every "
+            f"output must lie inside --out: remove the link or choose another --out")
+
+
+class _Lock:
+    """An exclusive lock on an output folder: ``flock`` on ``FOLDER/.torch_sh.lock``, which
+    names its holder (pid, host, start). The kernel drops the lock when the holder's
+    process ends, however it ends, so the file a killed run leaves never blocks the next
+    one. Raises ValueError naming the holder while another process holds it."""
+
+    def __init__(self, folder: Path):
+        self.path = folder / LOCK
+        for _ in range(100):
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                holder = _lock_holder(fd)
+                os.close(fd)
+                if isinstance(e, BlockingIOError):
+                    raise ValueError(
+                        f"{folder} is in use by another torch-sh run ({holder}); wait for it "
+                        f"to end or choose another --out (the lock goes with its process; "
+                        f"if that process is gone, delete {self.path})") from None
+                raise ValueError(f"{self.path}: cannot lock the output folder "
+                                 f"({e.strerror}); choose an --out on a file system with "
+                                 f"file locks") from None
+            try:  # the holder may have removed the file between our open and our lock
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        else:
+            raise ValueError(f"{self.path}: could not take the lock (it keeps changing)")
+        self.fd = fd
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                 "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}).encode())
+
+    def release(self, remove: bool = True) -> None:
+        """Unlock; ``remove``: delete the lock file first (while still holding it)."""
+        if self.fd is None:
+            return
+        if remove:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+        os.close(self.fd)
+        self.fd = None
+
+
+def _lock_holder(fd: int) -> str:
+    """``pid N on HOST since T`` from a lock file's text (only its fields, never raw bytes)."""
+    try:
+        info = json.loads(os.pread(fd, 4096, 0).decode())
+        pid, host, since = int(info["pid"]), str(info["host"]), str(info["since"])
+    except (ValueError, KeyError, TypeError, OSError):
+        return "holder unknown"
+    clean = "".join(c for c in f"{host} since {since}" if c.isprintable())[:120]
+    return f"pid {pid} on {clean}"
+
+
+def _clear_stage(d: Path | None) -> None:
+    """Remove a relight staging folder and the files in it: every one of them is this
+    package's (a render before its rename into place, a writer's temporary file)."""
+    if d is None or d.is_symlink() or not d.is_dir():
+        return
+    try:
+        for q in os.scandir(d):
+            if not q.is_dir(follow_symlinks=False):
+                os.unlink(q.path)
+        os.rmdir(d)
+    except OSError:
+        pass
+
+
 def _auto_exposure(img: Tensor) -> float:
     """Exposure putting the median of the lit pixels at about 0.18 (mid grey)."""
     lum = img.mean(0)
@@ -380,19 +496,6 @@ def _sha256(path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def _write_png(path: Path, img: Tensor) -> None:
-    """``io.write_png`` made atomic: a temporary ``.png`` beside it, then ``os.replace``."""
-    from . import io
-
-    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp.png"
-    try:
-        io.write_png(tmp, img, exposure=_auto_exposure(img))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -565,7 +668,8 @@ class _Relight:
         self.jobs = jobs if jobs is not None else [
             (gi, mi, None, None) for gi in range(len(gbuffers)) for mi in range(len(maps))]
         self.timer = _Timer()
-        self.written, self.failures, self.new_files = 0, [], []
+        self.written, self.failures, self.staged = 0, [], 0
+        self.lock, self.stage, self.old_stages = None, None, []
         self.maps_cache: dict = {}
         self._stamps: dict = {}
         self.fail_after = _fail_after()
@@ -578,10 +682,11 @@ class _Relight:
         for part in self.g.gather(mine):
             for i, b in part.items():
                 self.B[i] = b
-        g_names = unique_names([Path(p).stem for p in self.gbuffers])
-        self.m_names = unique_names([Path(_split_layout(m)[0]).stem for m in self.maps])
-        items = [(gi, k) for gi in range(G) for k in range(self.B[gi])]
-        names = unique_names([g_names[gi] if self.B[gi] == 1 else f"{g_names[gi]}_b{k}"
+        g_names = unique_names(output_stems(self.gbuffers, "gbuffer"))
+        self.m_names = unique_names(output_stems(self.maps, "map", _RESERVED))
+        # an empty batch still gets a name: its jobs fail, named, when it is read
+        items = [(gi, k) for gi in range(G) for k in range(max(self.B[gi], 1))]
+        names = unique_names([g_names[gi] if self.B[gi] <= 1 else f"{g_names[gi]}_b{k}"
                               for gi, k in items])
         self.item_names = {}
         for (gi, _), n in zip(items, names):
@@ -637,6 +742,7 @@ class _Relight:
                     continue  # a line cut by a kill
                 if "start" in entry:
                     same |= entry["start"].get("params") == self.phash
+                    self.old_stages.append(entry["start"].get("stage"))
                 elif "written" in entry:
                     rec = entry["written"]
                     old = records.get(rec["stem"])
@@ -695,7 +801,10 @@ class _Relight:
                     self.out, rec, rel.rsplit(".", 1)[1])
             return resumed
 
-        error = _check_folder(self.out, self.out / MANIFEST)
+        error = _check_folder(self.out, self.out / MANIFEST) or _outside(self.out,
+                                                                         self.out / _STATE)
+        folders: dict = {}  # map folder -> why it cannot hold outputs (None: it can)
+        reals: dict = {}  # resolved path -> the first map folder there
         skipped = 0
         for u in units:
             u.pending = []
@@ -706,6 +815,15 @@ class _Relight:
                         skipped += 1
                         continue
                     todo.append(k)
+                    d = s.split("/")[0]
+                    if d not in folders:
+                        folders[d] = _outside(self.out, self.out / d)
+                        real = os.path.realpath(self.out / d)
+                        twin = reals.setdefault(real, d)
+                        if twin != d and folders[d] is None:
+                            folders[d] = (f"{self.out / d} and {self.out / twin} are one "
+                                          f"folder ({real}): their outputs would collide")
+                    error = error or folders[d]
                     for ext in exts:
                         error = error or _check_target(self.out / f"{s}.{ext}", replaceable)
                 u.pending.append(todo)
@@ -713,7 +831,36 @@ class _Relight:
 
     # -- the run
     def run(self) -> RelightSummary:
+        """Lock OUT (rank 0), plan and check every output, render. An error before the
+        first write leaves OUT as it was found; after it, the renders journalled so far are
+        kept, so that a restart resumes them. Empty folders this run made are removed."""
+        made: list = []
+        killed = False
+        try:
+            return self._run(made)
+        except SimulatedKill:
+            killed = True  # as if killed: nothing is cleaned up (the kernel drops a lock)
+            raise
+        finally:
+            if self.lock is not None:
+                self.lock.release(remove=not killed)
+            if self.g.rank == 0 and not killed:
+                _remove([], made)
+
+    def _run(self, made: list) -> RelightSummary:
         t0 = time.perf_counter()
+        error = None
+        if self.g.rank == 0:  # one lock per run, held by rank 0 until every rank is done
+            error = _check_folder(self.out, self.out / LOCK)
+            if error is None:
+                try:
+                    _makedirs(self.out, made)
+                    self.lock = _Lock(self.out)
+                except (ValueError, OSError) as e:
+                    error = _first_line(e)
+        errors = [e for e in self.g.gather(error) if e]
+        if errors:
+            raise ValueError(errors[0])
         self._names()
         units = self._units()
         mine = self._shard(units)
@@ -727,34 +874,41 @@ class _Relight:
         if errors:
             raise ValueError(errors[0])
         self.run_id = info[0]["run"]
-        made: list = []
         if self.g.rank == 0:  # one rank makes the folders, the others wait for them
+            for name in self.old_stages:  # staging folders of earlier (killed) runs
+                if isinstance(name, str) and name.startswith("tmp-") and \
+                        Path(name).name == name:
+                    _clear_stage(self.out / _STATE / name)
             _makedirs(self.out / _STATE, made)
             for name in sorted({f for i in info for f in i["folders"]}):
-                d = self.out / name
-                if d.is_dir():
-                    for q in os.scandir(d):  # temporary files of a killed run
-                        if _TMP.match(q.name) and q.is_file():
-                            os.unlink(q.path)
-                _makedirs(d, made)
+                _makedirs(self.out / name, made)
         self.g.barrier()
         journal = self.out / _STATE / f"rank-{self.g.rank}.jsonl"
         new_journal = not journal.exists()
+        self.stage = self.out / _STATE / f"tmp-{self.run_id}-{self.g.rank}"
         try:
             with open(journal, "a") as self.log:
                 self._log({"start": {"run": self.run_id, "rank": self.g.rank,
                                      "world": self.g.world, "params": self.phash,
-                                     "parameters": self.params}})
+                                     "parameters": self.params, "stage": self.stage.name}})
+                self.stage.mkdir()
                 bar = self.progress(todo) if self.progress and self.g.rank == 0 else \
                     nullcontext()
                 with bar as self.bar:
                     for chunk in sorted({u.chunk for u in mine}):
                         self._pass([u for u in mine if u.chunk == chunk
                                     and any(u.pending)])
-        except Exception:
-            _remove(self.new_files + ([journal] if new_journal else []),
-                    made if self.g.rank == 0 else [])
+        except Exception as e:  # a run-level error (disk full, ...): keep what is recorded
+            _clear_stage(self.stage)
+            if not self.written:
+                if new_journal:
+                    journal.unlink(missing_ok=True)
+            elif isinstance(e, OSError):
+                raise OSError(f"{_first_line(e)}; the {self.written} render(s) written are "
+                              f"kept and journalled in {self.out / _STATE}: run the same "
+                              f"command again to resume") from e
             raise
+        _clear_stage(self.stage)
         stats = {"rank": self.g.rank, "outputs": self.written, "wall": time.perf_counter() - t0,
                  "peak_rss_mib": round(_peak_rss_mib(), 1), "cpu": round(_cpu_seconds(), 3),
                  **{k: round(v, 4) for k, v in self.timer.items()}}
@@ -765,8 +919,8 @@ class _Relight:
         skipped = sum(p["skipped"] for p in parts)
         failed = sorted((f for p in parts for f in p["failed"]), key=lambda f: f["order"])
         if failed and not written and not skipped:  # nothing could be done: a failed run
-            if self.g.rank == 0:  # leaves OUT as it found it
-                _remove([p["journal"] for p in parts if p["journal"]], made)
+            if self.g.rank == 0:  # leaves OUT as it found it (its folders: by run())
+                _remove([p["journal"] for p in parts if p["journal"]], [])
             raise ValueError(failed[0]["error"])
         summary = RelightSummary(self.out, written + skipped + sum(len(f["outputs"])
                                                                   for f in failed),
@@ -820,8 +974,13 @@ class _Relight:
         self.log.flush()
 
     def _fail(self, u: _Unit, jobs: list, error: str) -> None:
+        """Record the failure of ``jobs`` of unit ``u``; the message names the G-buffer
+        where it names no input."""
         for mi, rot, row, stems, todo in jobs:
-            f = {"gbuffer": self.gbuffers[u.g], "map": None if mi is None else self.maps[mi],
+            g, m = self.gbuffers[u.g], None if mi is None else self.maps[mi]
+            if not any(x and _split_layout(x)[0] in error for x in (g, m)):
+                error = f"{g}: {error}"
+            f = {"gbuffer": g, "map": m,
                  "rotation": None if rot is None else rot.tolist(),
                  "outputs": [f"{stems[k]}.exr" for k in todo], "error": error,
                  "order": (u.chunk, u.g, -1 if mi is None else mi, row or 0)}
@@ -862,7 +1021,11 @@ class _Relight:
     def _check(self, u: _Unit, data: dict) -> str | None:
         from .shading import GBuffer
 
-        b = data["normal"].shape[0] if "normal" in data else 0
+        n = data["normal"]
+        if n.shape[0] == 0 or n.shape[-1] == 0 or n.shape[-2] == 0:
+            return (f"{self.gbuffers[u.g]}: nothing to render (normal of shape "
+                    f"{tuple(n.shape)}: an empty batch or image)")
+        b = n.shape[0]
         if b != self.B[u.g]:
             return (f"{self.gbuffers[u.g]}: holds {b} item(s), {self.B[u.g]} when the run "
                     f"was planned (the file changed)")
@@ -974,11 +1137,19 @@ class _Relight:
         from .rotation import rotation_from_axis_angle
         from .shading import GBuffer
 
-        fields_ = collate_gbuffers([{"gbuffer": d, "path": self.gbuffers[u.g], "name": ""}
-                                    for u, _, d in batch])["gbuffer"]
-        gb = GBuffer(**{k: v.to(self.device) for k, v in fields_.items()})
-        with self.timer("plan"):
-            plan = self.shader.plan(gb)
+        try:
+            fields_ = collate_gbuffers([{"gbuffer": d, "path": self.gbuffers[u.g], "name": ""}
+                                        for u, _, d in batch])["gbuffer"]
+            gb = GBuffer(**{k: v.to(self.device) for k, v in fields_.items()})
+            with self.timer("plan"):
+                plan = self.shader.plan(gb)
+        except Exception as e:  # a G-buffer that cannot be shaded: find which, one by one
+            if len(batch) > 1:
+                for one in batch:
+                    self._shade_batch([one])
+            else:
+                self._fail(batch[0][0], batch[0][1], _first_line(e))
+            return
         groups: dict = {}  # jobs by (map, rotation): the rows each needs
         r0 = 0
         for u, jobs, d in batch:
@@ -997,7 +1168,7 @@ class _Relight:
             sel = [r0 + k for _, job, r0 in members for k in job[4]]
             try:  # a material without a canonical plan is planned per G-buffer: row by row
                 per_row = self._method_missing(plan, mi)
-            except (ValueError, TypeError) as e:
+            except Exception as e:
                 for u, job, _ in members:
                     self._fail(u, [job], _first_line(e))
                 continue
@@ -1006,8 +1177,8 @@ class _Relight:
                 rs = chunks.pop(0)
                 try:
                     done.update(zip(rs, self._shade(gb, plan, rs, mi, env, R)))
-                except (ValueError, TypeError) as e:  # a G-buffer that cannot be shaded
-                    if len(rs) > 1:  # find which: one row at a time
+                except Exception as e:  # a G-buffer that cannot be shaded: its jobs'
+                    if len(rs) > 1:  # failure; find which, one row at a time
                         chunks = [[r] for r in rs] + chunks
                         continue
                     for u, job, r0 in members:
@@ -1045,28 +1216,38 @@ class _Relight:
             return self.shader(gb, env, plan=plan).cpu()
 
     def _write(self, u: _Unit, job, k: int, img: Tensor) -> None:
+        """Write one render: to this rank's staging folder, then renamed into place (so a
+        killed run leaves temporary files only there), then journalled. An image the
+        writers refuse is the job's failure; anything else (disk full) is the run's."""
         from . import io
 
         mi, rot, row, stems, _ = job
-        stem = self.out / stems[k]
-        exr, png = Path(f"{stem}.exr"), Path(f"{stem}.png")
+        exts = ("exr", "png") if self.png else ("exr",)
+        self.staged += 1
+        staged = {e: self.stage / f"{self.staged}.{e}" for e in exts}
         with self.timer("write"):
-            for f in (exr, png) if self.png else (exr,):
-                if not f.exists():
-                    self.new_files.append(f)
-            io.write_exr(exr, img)
-            if self.png:
-                _write_png(png, img)
+            try:
+                io.write_exr(staged["exr"], img)
+                if self.png:
+                    io.write_png(staged["png"], img, exposure=_auto_exposure(img))
+            except ValueError as e:
+                for f in staged.values():
+                    f.unlink(missing_ok=True)
+                self._fail(u, [job[:4] + ([k],)], _first_line(e))
+                return
+            sha = _sha256(staged["exr"])
+            for e in exts:
+                os.replace(staged[e], self.out / f"{stems[k]}.{e}")
             g, m = self.gbuffers[u.g], self.maps[mi]
             rec = {"stem": stems[k], "exr": f"{stems[k]}.exr", "gbuffer": g,
                    "gbuffer_stamp": self._stamp(g), "item": k, "map": m,
                    "map_stamp": self._stamp(m),
-                   "rotation": None if rot is None else rot.tolist(), "sha256": _sha256(exr),
+                   "rotation": None if rot is None else rot.tolist(), "sha256": sha,
                    "params": self.phash, "rank": self.g.rank, "run": self.run_id}
-            for key, f in (("exr", exr), ("png", png)) if self.png else (("exr", exr),):
-                st = os.stat(f)
-                rec[key], rec[f"{key}_bytes"], rec[f"{key}_mtime_ns"] = \
-                    f"{stems[k]}.{key}", st.st_size, st.st_mtime_ns
+            for e in exts:
+                st = os.stat(self.out / f"{stems[k]}.{e}")
+                rec[e], rec[f"{e}_bytes"], rec[f"{e}_mtime_ns"] = \
+                    f"{stems[k]}.{e}", st.st_size, st.st_mtime_ns
             self._log({"written": rec})
         self.written += 1
         if hasattr(self.bar, "update"):
@@ -1223,7 +1404,9 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
                          f"image(s), {len(gbuffers)} G-buffer(s)")
     pair_gb = gbuffers * len(images) if len(gbuffers) == 1 else gbuffers
     out = Path(out)
-    names = unique_names([Path(p).stem for p in images])
+    if shared:
+        check_stem(name)
+    names = unique_names(output_stems(images, "image"))
     files = [out / f"{n}.residual.exr" for n in names]
     if shared:
         files += [out / f"{name}.sh.pt", out / f"{name}.sh.json"]
