@@ -5,7 +5,8 @@
 //     (environment.latlong_coords), the fractional level (PrefilteredChain.level_position)
 //     and a bilinear read of the two bracketing levels (grid_sample's align_corners=False
 //     coordinate, border clamp, φ-padded levels), blended linearly; the split-sum path.
-//   * fis_forward: filtered importance sampling (prefiltered._lobe_samples, Křivánek &
+//   * fis_forward: split-sum (k = 0: the chain at the mirror direction) or filtered
+//     importance sampling (prefiltered._lobe_samples, Křivánek &
 //     Colbert 2008) — per pixel its k lobe samples in the local frame (GGX visible
 //     normals, Heitz 2018; Blinn–Phong cosˢ θh; Phong cosˢ about the mirror), turned to
 //     the world by Fᵀ, each read from the chain at the footprint α_f = √(bias/(4π k pdf)),
@@ -29,6 +30,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 #include "common.h"
@@ -52,14 +54,60 @@ struct Chain {
   int64_t n;
 };
 
+// float32 atan2 and log in a few multiply-adds (Cephes' atanf and logf: range reduction
+// and a minimax polynomial, relative error < 2e-7, about float32's rounding): glibc's
+// atan2f costs ~80 ns here, and a chain read needs two; float64 keeps the libm calls.
+TSH_INLINE float fast_atan2(float y, float x) {
+  const float ax = std::abs(x), ay = std::abs(y);
+  const float hi = std::max(ax, ay), lo = std::min(ax, ay);
+  float t = hi > 0.0f ? lo / hi : 0.0f;
+  float base = 0.0f;
+  if (t > 0.41421356237f) {  // tan(π/8): reduce to [−tan(π/8), tan(π/8)]
+    base = 0.78539816340f;
+    t = (t - 1.0f) / (t + 1.0f);
+  }
+  const float z = t * t;
+  float a = base + ((((8.05374449538e-2f * z - 1.38776856032e-1f) * z + 1.99777106478e-1f) * z -
+                     3.33329491539e-1f) * z * t + t);
+  if (ay > ax) a = 1.57079632679f - a;
+  if (x < 0.0f) a = 3.14159265359f - a;
+  if (y < 0.0f) a = -a;
+  return (x != x || y != y) ? x + y : a;  // NaN in, NaN out
+}
+TSH_INLINE double fast_atan2(double y, double x) { return std::atan2(y, x); }
+
+TSH_INLINE float fast_log(float x) {  // x > 0 finite
+  uint32_t u;
+  std::memcpy(&u, &x, sizeof u);
+  int e = static_cast<int>((u >> 23) & 0xff) - 126;  // x = m · 2^e, m in [0.5, 1)
+  u = (u & 0x807fffffu) | 0x3f000000u;
+  float m;
+  std::memcpy(&m, &u, sizeof m);
+  if (m < 0.70710678118f) {
+    e -= 1;
+    m = m + m - 1.0f;
+  } else {
+    m = m - 1.0f;
+  }
+  const float z = m * m;
+  float y = ((((((((7.0376836292e-2f * m - 1.1514610310e-1f) * m + 1.1676998740e-1f) * m -
+                  1.2420140846e-1f) * m + 1.4249322787e-1f) * m - 1.6668057665e-1f) * m +
+               2.0000714765e-1f) * m - 2.4999993993e-1f) * m + 3.3333331174e-1f) * m * z;
+  const float fe = static_cast<float>(e);
+  y += -2.12194440e-4f * fe;
+  y += -0.5f * z;
+  return (m + y) + 0.693359375f * fe;
+}
+TSH_INLINE double fast_log(double x) { return std::log(x); }
+
 // PrefilteredChain.level_position: α/α₁ below α₁, 1 + log_√2(α/α₁) up to the last ladder
 // step, linear in log α over the last step; clamped to [0, n − 1]
 template <typename T>
 TSH_INLINE T level_position(const Chain<T>& ch, T alpha) {
   const T a = std::min(std::max(alpha, T(0)), T(1));
-  const T mid = T(1) + std::log(std::max(a, ch.a1) / ch.a1) * ch.inv_log_step;
+  const T mid = T(1) + fast_log(std::max(a, ch.a1) / ch.a1) * ch.inv_log_step;
   T pos = a > ch.a1 ? mid : a / ch.a1;
-  const T last = T(ch.n - 2) + std::log(std::max(a, ch.top) / ch.top) * ch.inv_log_top;
+  const T last = T(ch.n - 2) + fast_log(std::max(a, ch.top) / ch.top) * ch.inv_log_top;
   pos = a > ch.top ? last : pos;
   return std::min(std::max(pos, T(0)), T(ch.n - 1));
 }
@@ -92,8 +140,8 @@ TSH_INLINE void latlong(T x, T y, T z, T& theta, T& phi) {
   const T rho2 = x * x + y * y;
   const bool ok = rho2 > T(1e-30);
   const T rho = ok ? std::sqrt(rho2) : T(0);
-  theta = std::atan2(rho, z);
-  T p = std::atan2(ok ? y : T(0), ok ? x : T(1));
+  theta = fast_atan2(rho, z);
+  T p = fast_atan2(ok ? y : T(0), ok ? x : T(1));
   const T two_pi = T(2 * kPi);
   phi = p < T(0) ? p + two_pi : p;  // torch.remainder (fmod, then + 2π where negative)
 }
@@ -280,8 +328,8 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
               weights.is_contiguous(), "prefiltered kernel: weights (", N, ", ", C, ", ", P,
               ") contiguous, got ", weights.sizes());
   TORCH_CHECK(u.device().is_cpu() && u.scalar_type() == dt && u.dim() == 2 && u.size(1) == 2 &&
-              u.size(0) >= 1 && u.is_contiguous(), "prefiltered kernel: samples u (k >= 1, 2) "
-              "contiguous, got ", u.sizes());
+              u.is_contiguous(), "prefiltered kernel: samples u (k, 2) contiguous (k = 0: "
+              "split-sum), got ", u.sizes());
   const int64_t K = u.size(0);
   TORCH_CHECK(light_dirs.device().is_cpu() && light_phi.device().is_cpu() &&
               light_dirs.scalar_type() == dt && light_phi.scalar_type() == dt &&
@@ -313,7 +361,7 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
       st[k] = std::sqrt(std::max(T(1) - ct[k] * ct[k], T(0)));
       pdf_c[k] = (e + T(1)) / T(2 * kPi) * std::pow(ct[k], e);
     }
-    const T fp_scale = T(4 * kPi * K);
+    const T fp_scale = T(4 * kPi * double(K));
     const T fbias = T(bias);
     parallel_pixels(N, 256, [&](int64_t i0, int64_t i1) {
       T num[2][kMaxBC], L[kMaxBC], est[2][kMaxBC];
@@ -390,8 +438,9 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
             den[1] += w1;
           }
         }
-        // ratio estimate; where a part's weights vanish, the chain at the mirror direction
-        bool fallback = false;
+        // ratio estimate; where a part's weights vanish (and for split-sum, k = 0, every
+        // pixel), the chain at the mirror direction and the lobe's own α
+        bool fallback = K == 0;
         for (int64_t p = 0; p < P; ++p) fallback |= !(den[p] > T(0));
         if (fallback) {
           const T rx = T(2) * co * F[6] - (co * F[6] + so * F[0]);

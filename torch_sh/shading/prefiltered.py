@@ -255,7 +255,7 @@ def _fused_fis(env, chain, brdf, F: Tensor, sin_o: Tensor, cos_o: Tensor, alpha:
     else:
         B, C = args[3], chain.channels
         dirs, phi = F.new_zeros(B, 0, 3), F.new_zeros(B, 0, C)
-    u = _hammersley(k).to(dtype=cos_o.dtype)
+    u = _hammersley(k).to(dtype=cos_o.dtype) if k else F.new_zeros(0, 2)
     e = float(getattr(brdf, "exponent", 0.0))
     return _fused.ops("prefiltered").fis_forward(
         F.contiguous(), sin_o.contiguous(), cos_o.contiguous(), alpha.contiguous(),
@@ -354,12 +354,16 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     ``"phong"`` chain for Phong-type lobes; FIS footprints always read the compact chain
     (GGX's heavy-tailed kernel would leak bright lights into every sample).
 
-    ``lights`` (FIS only): take the map's brightest texels out as point lights
+    ``lights``: take the map's brightest texels out as point lights
     (:meth:`~torch_sh.environment.Environment.lights`, on a grid six cells across the
-    lobe), sum them exactly with the BRDF, and importance-sample only the residual map,
-    whose dynamic range is then small: what makes FIS converge under studio lights and
-    suns (a lobe narrower than a light cell would alias: keep ``lights`` for lobes the
-    grid resolves, as the planner does).
+    lobe), sum them exactly with the BRDF, and split-sum or importance-sample only the
+    residual map, whose dynamic range is then small: what makes both converge under studio
+    lights and suns (a lobe narrower than a light cell would alias: keep ``lights`` for
+    lobes the grid resolves, as the planner does).
+
+    CPU float32/float64 calls that record no gradient run the fused kernel
+    (``csrc/prefiltered.cpp``: one pass per pixel over its samples and lights); others,
+    and every call that needs a gradient, the eager code below (the same values).
 
     Example (the white furnace): under uniform radiance 1, split-sum and FIS both return
     the directional albedo, here 1 for a white Phong lobe seen along the normal:
@@ -385,18 +389,20 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     alpha = alpha if isinstance(alpha, Tensor) else torch.full_like(cos_o, alpha)
     alpha = alpha.to(cos_o.dtype)
     refl = 2 * cos_o[:, None] * n - (cos_o[:, None] * n + sin_o[:, None] * t)     # mirror of v
-    split = env.chain("ggx" if isinstance(brdf, GGX) else "phong")
-    if samples == 0:
-        L = split.sample(refl, alpha)                                              # (B, N, C)
-        return (W * dfg[:, None, :]).sum(-1)[None] * L
     k = int(samples)
-    chain = env.chain("phong", residual=lights)
+    # split-sum reads GGX's own (Karis) chain for GGX; FIS footprints the compact one
+    chain = env.chain("ggx" if k == 0 and isinstance(brdf, GGX) else "phong", residual=lights)
     fused = _fused_fis(env, chain, brdf, F, sin_o, cos_o, alpha, W, dfg, k, lights)
     if fused is not None:
         return fused
     extra = None
     if lights:
         extra = _light_sum(env, brdf, F, sin_o, cos_o, alpha, light_rows(brdf, alpha))
+    if k == 0:
+        L = chain.sample(refl, alpha)                                              # (B, N, C)
+        if extra is None:
+            return (W * dfg[:, None, :]).sum(-1)[None] * L
+        return (W * (dfg[:, None, :] * L[..., None] + extra)).sum(-1)
     u = _hammersley(k).to(dtype=cos_o.dtype, device=cos_o.device)
     out = []
     step = max(1, _POINTS_PER_CHUNK // k)
