@@ -17,6 +17,8 @@ sum of the tensor storage held by its entries instead::
   Public functions hand out copies of cached tensors.
 * Keys are the positional and keyword arguments (hashable, as for ``lru_cache``).
   Thread-safe: a lock guards the table (the function itself runs outside it).
+* While ``torch.compile`` traces, the function is called directly (traced into the graph,
+  as Dynamo treats ``functools.lru_cache``): no lock, no cache.
 * The wrapper has ``cache_clear()``, ``cache_info()`` (``hits, misses, entries, nbytes,
   max_bytes``), ``nbytes()`` and a writable ``max_bytes`` attribute (read at each
   insertion; lowering it evicts at the next insertion or at ``cache_clear()``).
@@ -74,6 +76,8 @@ def byte_lru_cache(max_bytes: int):
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
+            if torch.compiler.is_compiling():  # traced into the graph, as Dynamo does
+                return fn(*args, **kwargs)     # with functools.lru_cache (no lock there)
             key = args + (_KWARGS, *sorted(kwargs.items())) if kwargs else args
             with lock:
                 hit = table.get(key)

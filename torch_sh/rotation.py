@@ -707,11 +707,7 @@ def _blocks_ir(R: Tensor, l_max: int, cdt: torch.dtype, atol: float) -> list[Ten
     if N == 0:
         return [R.new_empty(*batch, 2 * l + 1, 2 * l + 1) for l in range(l_max + 1)]
     if not _needs_grad(R) and _fusable(R, cdt):   # the same recursion in one C++ kernel
-        out = [R.new_empty(N, 2 * l + 1, 2 * l + 1) for l in range(l_max + 1)]
-        margin = _fused.ops("rotation").rotation_blocks(Rf.contiguous(), l_max, False, atol,
-                                                        cdt, out)
-        if not margin > 0:
-            check_rotation(R, atol)
+        out = _fused.rotation_blocks(Rf.contiguous(), l_max, atol, cdt)  # checks R
         return [o.view(*batch, *o.shape[1:]) for o in out]
     tables = _tables_as(l_max, cdt, R.device)
     if _needs_grad(R):
@@ -903,13 +899,11 @@ def _rotate_fused(coeffs: Tensor, R: Tensor, atol: float, cdt: torch.dtype) -> T
     Rf = R.reshape(N, 3, 3)
     shared = N_c == 1
     cf = coeffs.reshape(C, K) if shared else coeffs.expand(*batch, C, K).reshape(N, C, K)
-    out = coeffs.new_empty(N, C, K)
-    if _fusable(R, cdt):   # blocks made and applied per lane block, in one kernel
-        margin = _fused.ops("rotation").rotation_rotate(
-            cf.reshape(1 if shared else N, C, K).contiguous(), Rf.contiguous(), atol, cdt, out)
-        if not margin > 0:
-            check_rotation(R, atol)
+    if _fusable(R, cdt):   # blocks made and applied per lane block, in one kernel (checks R)
+        out = _fused.rotation_rotate(cf.reshape(1 if shared else N, C, K).contiguous(),
+                                     Rf.contiguous(), atol, cdt)
         return out.view(*batch, C, K)
+    out = coeffs.new_empty(N, C, K)
     tables = _tables_as(L, cdt, R.device)
     c_shared = [cf[:, band].to(cdt) for band in _bands(L)] if shared else None
     margins = []

@@ -398,7 +398,7 @@ class _Map:
                             None if shift is None else shift.contiguous(),
                             [B.shape[0] for _, B in self.blocks])
         M, shift, sizes = self._packed
-        return _fused.ops("splats").affine(x, M, shift, sizes, self.groups, out)
+        return _fused.splats_affine(x, M, shift, sizes, self.groups, out)
 
     def chunked(self, x: Tensor, out: Tensor, chunk: int, label: str, offset: int = 0,
                 cdt=torch.float64) -> None:

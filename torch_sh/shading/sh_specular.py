@@ -379,8 +379,8 @@ def _shade_fused(texture, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     else:
         _check_roughness(roughness, texture.roughness_values)
         rv, r = texture.roughness_values.to(dt), roughness.to(dt)
-    return _fused.ops("glossy").glossy_forward(normal, view, r, w.expand(N, C, P), tab, rv,
-                                               lighting[..., :(L + 1) ** 2], _block_table(L))
+    return _fused.glossy(normal, view, r, w.expand(N, C, P), tab, rv,
+                         lighting[..., :(L + 1) ** 2], _block_table(L))
 
 
 def _shade_eager(texture, brdf, normal: Tensor, view: Tensor, specular: Tensor,
