@@ -33,7 +33,8 @@ import sys
 from pathlib import Path
 
 __all__ = ["SCHEMA", "load_results", "build_report", "render_html", "generated_tables",
-           "readme_tables", "figure", "gallery_figure", "glossy_rings_figure", "plots_figure", "main"]
+           "readme_tables", "figure", "gallery_figure", "glossy_rings_figure", "plots_figure",
+           "main"]
 
 SCHEMA = "torch_sh.bench/1"
 _OPEN_ROWS = 30   # longer tables start folded (but a section's first)
