@@ -354,6 +354,49 @@ def test_a_disk_full_keeps_the_recorded_renders_and_the_rerun_resumes(fail_at, s
     assert "wrote 1 render(s)" in stdout and "1 already complete" in stdout
 
 
+def _glossy_pt(path):
+    """A sphere G-buffer with specular, view and material channels (materials 1, 2, 3)."""
+    s = sphere_scene(12, 20)
+    torch.save({k: s[k] for k in ("normal", "albedo", "specular", "view", "material")}, path)
+    return path
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--device", f"cuda:{torch.cuda.device_count()}"], "CUDA device"),  # one too many
+    (["--device", "meta"], "cpu, cuda or cuda:N, got 'meta'"),
+    (["--device", "nonsense"], "cpu, cuda or cuda:N, got 'nonsense'"),
+    (["--material", "99999999999999999999=ggx:0.3"], "[0, 2**63 - 1]"),
+    (["--material=-1=ggx:0.3"], "[0, 2**63 - 1]"),
+])
+def test_relight_bad_device_or_material_id_is_one_line(argv, needle, sky_exr, tmp_path,
+                                                        capsys):
+    g = _glossy_pt(tmp_path / "g.pt")
+    before = _tree(tmp_path)
+    code, _, err = _run(["relight", g, "--envmap", sky_exr, "--out", tmp_path / "o", *argv],
+                        capsys)
+    _one_line_error(code, err, needle)
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("camera, needle", [
+    ('{"fx": 20, "fy": 20, "cx": 9.5, "cy": 5.5, "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], '
+     '"t": [NaN, 0, 0]}', "pose must be finite"),
+    ('{"fx": 20, "fy": 20, "cx": 9.5, "cy": 5.5, "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], '
+     '"t": [0, 0, 0], "width": 1e999, "height": 12}', "width must be an integer"),
+    ("[" * 100000 + "]" * 100000, "nested too deeply"),
+])
+def test_relight_bad_camera_json_is_one_line(camera, needle, sky_exr, tmp_path, capsys):
+    """A camera with a NaN centre made every view NaN (NaN renders, exit 0); an infinite
+    width and deep nesting gave OverflowError and RecursionError tracebacks."""
+    torch.save({"depth": torch.full((1, 1, 12, 20), 3.0)}, tmp_path / "d.pt")
+    (tmp_path / "cam.json").write_text(camera)
+    before = _tree(tmp_path)
+    code, _, err = _run(["relight", tmp_path / "d.pt", "--camera", tmp_path / "cam.json",
+                         "--envmap", sky_exr, "--out", tmp_path / "o"], capsys)
+    _one_line_error(code, err, "--camera", needle)
+    assert _tree(tmp_path) == before
+
+
 @pytest.mark.parametrize("exc", [OSError(5, "Input/output error"), pickle.UnpicklingError("x"),
                                  MemoryError(), RuntimeError("DefaultCPUAllocator: can't "
                                                              "allocate memory: 1 GB")])

@@ -355,6 +355,39 @@ def test_camera_errors(change, needle):
         read_camera(cam)
 
 
+_IDENTITY = '"R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]'
+
+
+@pytest.mark.parametrize("text, needle", [
+    ('{"fx": 2, "fy": 2, "cx": 1, "cy": 1, %s, "t": [NaN, 0, 0]}' % _IDENTITY,
+     "pose must be finite"),
+    ('{"fx": 2, "fy": 2, "cx": 1, "cy": 1, %s, "t": [0, Infinity, 0]}' % _IDENTITY,
+     "pose must be finite"),
+    ('{"fx": 2, "fy": 2, "cx": 1, "cy": 1, "cam_to_world": [[1, 0, 0, 0], [0, 1, 0, NaN], '
+     '[0, 0, 1, 0], [0, 0, 0, 1]]}', "pose must be finite"),
+    ('{"fx": 2, "fy": 2, "cx": 1, "cy": 1, %s, "t": [0, 0, 0], "width": 1e999, '
+     '"height": 4}' % _IDENTITY, r"width must be an integer in \[1, 2\*\*31 - 1\], got inf"),
+    ('{"fx": 2, "fy": 2, "cx": 1, "cy": 1, %s, "t": [0, 0, 0], "width": 6.5, '
+     '"height": 4}' % _IDENTITY, "width must be an integer"),
+    ('{"fx": 2, "fy": 2, "cx": 1, "cy": 1, %s, "t": [0, 0, 0], "width": 6, '
+     '"height": 0}' % _IDENTITY, "height must be an integer"),
+    ('{"fx": 1%s, "fy": 2, "cx": 1, "cy": 1, %s, "t": [0, 0, 0]}' % ("0" * 400, _IDENTITY),
+     "fx is out of the float range"),
+    ('{"fx": true, "fy": 2, "cx": 1, "cy": 1, %s, "t": [0, 0, 0]}' % _IDENTITY,
+     "fx must be a number"),
+    ("[" * 100000 + "]" * 100000, "nested too deeply"),
+    ('{"fx": 1%s}' % ("0" * 5000), "thousands of digits"),
+])
+def test_camera_json_non_finite_overflowing_and_deep_are_refused(tmp_path, text, needle):
+    """Each is one ValueError naming the file: never a camera with a NaN centre (every view
+    NaN), an OverflowError or a RecursionError."""
+    (tmp_path / "c.json").write_text(text)
+    with pytest.raises(ValueError, match=needle) as e:
+        read_camera(tmp_path / "c.json")
+    assert str(e.value).startswith(str(tmp_path / "c.json"))
+    assert "set_int_max_str_digits" not in str(e.value)  # advice a user cannot follow
+
+
 def test_camera_size_must_match_the_depth_map():
     cam = camera(4, 5, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0), width=5, height=4)
     with pytest.raises(ValueError, match="camera is for 5 x 4 images, the depth map is 6 x 4"):

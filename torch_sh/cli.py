@@ -40,6 +40,8 @@ from pathlib import Path
 
 import torch
 
+from . import build as _build
+
 __all__ = ["main"]
 
 LAYOUTS = ("latlong", "angular", "cube")
@@ -105,6 +107,17 @@ def _int_arg(lo: int, hi: int | None = None):
             raise argparse.ArgumentTypeError(f"must be an integer {bound}, got {value}")
         return value
     return parse
+
+
+def _device(text: str) -> str:
+    """argparse ``type`` for a device the jobs can shade on (:func:`torch_sh.jobs.check_device`)."""
+    from .jobs import check_device
+
+    try:
+        check_device(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(_first_line(e)) from None
+    return text
 
 
 def _fraction(text: str) -> float:
@@ -558,9 +571,9 @@ def _parse_materials(items: list[str] | None) -> dict:
             mid = int(key)
         except ValueError:
             mid = None
-        if not sep or mid is None or mid < 0:
-            raise UserError(f"--material must be ID=BRDF with an integer ID >= 0, e.g. "
-                            f"2=ggx:0.3, got {text!r}")
+        if not sep or mid is None or not 0 <= mid < 2 ** 63:  # ids are int64
+            raise UserError(f"--material must be ID=BRDF with an integer ID in [0, 2**63 - 1]"
+                            f", e.g. 2=ggx:0.3, got {text[:80]!r}")
         if mid in table:
             raise UserError(f"--material {mid} is given twice")
         table[mid] = _parse_brdf(spec, f"--material {mid}")
@@ -855,6 +868,7 @@ _LAYOUT_HELP = ("layout of maps without a :LAYOUT suffix (default: the file's EX
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="torch-sh", description="Real spherical harmonics for lighting: "
                  "projection, irradiance, relighting.")
+    _build.add_logging_options(ap)                # --version, -v / --log-level
     sub = ap.add_subparsers(dest="command", required=True)
 
     def command(name, help, fn):
@@ -956,8 +970,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "once per pass (default: 16 on one process; under torchrun fewer where "
                    "every rank would otherwise set up every map: "
                    "torch_sh.jobs.choose_maps_per_pass)")
-    p.add_argument("--device", default="cpu", help="device to shade on (cuda: one GPU per "
-                   "torchrun process, LOCAL_RANK)")
+    p.add_argument("--device", type=_device, default="cpu", help="device to shade on: cpu, "
+                   "cuda or cuda:N (cuda: one GPU per torchrun process, LOCAL_RANK)")
     p.add_argument("--no-png", action="store_true", help="write EXR only (default: EXR and "
                    "an auto-exposed PNG preview)")
     p.add_argument("--out", default="out/relight",
@@ -1006,6 +1020,7 @@ def build_parser() -> argparse.ArgumentParser:
     overwrite(p)
 
     _add_splat_parser(command, overwrite)
+    _build.add_build_command(command)
     return ap
 
 

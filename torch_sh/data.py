@@ -209,6 +209,30 @@ class Camera(NamedTuple):
 _CAMERA_KEYS = ("fx", "fy", "cx", "cy", "cam_to_world", "R", "t", "depth", "width", "height")
 
 
+def _first_line_of(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _number(v, key: str) -> float:
+    """A camera number: an int or float (not a bool or str), as a float."""
+    if isinstance(v, (bool, str)):
+        raise ValueError(f"{key} must be a number, got {v!r}")
+    try:
+        return float(v)
+    except OverflowError:
+        raise ValueError(f"{key} is out of the float range") from None
+
+
+def _size(v, key: str) -> int:
+    """A camera image size: an integer in ``[1, 2**31 - 1]`` (JSON may write it ``64.0``)."""
+    ok = isinstance(v, int) or (isinstance(v, float) and v.is_integer())
+    if isinstance(v, bool) or not ok or not 1 <= v <= 2 ** 31 - 1:
+        shown = repr(v) if not isinstance(v, int) or abs(v) < 10 ** 20 else "a huge integer"
+        raise ValueError(f"{key} must be an integer in [1, 2**31 - 1], got {shown}")
+    return int(v)
+
+
 def read_camera(camera) -> Camera:
     """A :class:`Camera` from a dict, a JSON file holding one, or a :class:`Camera`.
 
@@ -235,11 +259,19 @@ def read_camera(camera) -> Camera:
     if isinstance(camera, (str, Path)):
         what = str(camera)
         try:
-            camera = json.loads(Path(camera).read_text())
+            text = Path(camera).read_bytes().decode("utf-8-sig")
+            camera = json.loads(text)
         except FileNotFoundError:
             raise FileNotFoundError(f"{what}: no such camera file") from None
-        except json.JSONDecodeError as e:
+        except UnicodeDecodeError:
+            raise ValueError(f"{what}: not a JSON camera (not UTF-8 text)") from None
+        except RecursionError:
+            raise ValueError(f"{what}: not a JSON camera (nested too deeply)") from None
+        except json.JSONDecodeError as e:  # says where, not what, the text is
             raise ValueError(f"{what}: not a JSON camera ({e})") from None
+        except ValueError:  # Python's cap on the digits of an int
+            raise ValueError(f"{what}: not a JSON camera (a number with thousands of "
+                             f"digits)") from None
     if not isinstance(camera, dict):
         raise TypeError(f"{what}: a camera must be a dict, a JSON file path or a Camera, "
                         f"got {type(camera).__name__}")
@@ -254,7 +286,7 @@ def read_camera(camera) -> Camera:
                          f"{list(_CAMERA_KEYS)} (fx, fy, cx, cy and a pose required)")
     f64 = dict(dtype=torch.float64)
     try:
-        fx, fy, cx, cy = (float(camera[k]) for k in ("fx", "fy", "cx", "cy"))
+        fx, fy, cx, cy = (_number(camera[k], k) for k in ("fx", "fy", "cx", "cy"))
         if "cam_to_world" in camera and ("R" in camera or "t" in camera):
             raise ValueError("give either cam_to_world or R and t, not both")
         if "cam_to_world" in camera:
@@ -272,9 +304,12 @@ def read_camera(camera) -> Camera:
         else:
             raise ValueError("the pose is missing: give cam_to_world (4 x 4) or R (3 x 3) "
                              "and t (3)")
-        size = (int(camera["height"]), int(camera["width"])) if "width" in camera else None
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{what}: {e}") from None
+        if not bool(torch.isfinite(M).all()):
+            raise ValueError(f"the pose must be finite, got cam_to_world {M.tolist()}")
+        size = (_size(camera["height"], "height"), _size(camera["width"], "width")) \
+            if "width" in camera else None
+    except (TypeError, ValueError, OverflowError) as e:
+        raise ValueError(f"{what}: {_first_line_of(e)}") from None
     R = M[:3, :3]
     if not (torch.allclose(R @ R.T, torch.eye(3, **f64), atol=1e-4)
             and abs(float(torch.linalg.det(R)) - 1) < 1e-4):

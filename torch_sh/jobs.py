@@ -32,19 +32,20 @@ holder; a second run into it is refused). Output names are input stems (:func:`o
 ``..``, ``.``, empty and OUT's own bookkeeping names become ``map-N`` / ``gbuffer-N``), and
 every output folder is checked to resolve inside ``OUT`` before anything is written.
 
-Resumability. Outputs are written atomically: into a staging folder of the run
-(``OUT/.torch_sh/tmp-RUN-R``), then renamed into place; each
-rank appends a record per output (paths, sizes, mtimes, sha256 of the EXR, parameters) to
+Resumability. Outputs are written atomically: into the run's staging folder
+(``OUT/.torch_sh/tmp-RUN-R``), then renamed into place. Each rank appends a record per
+output (paths, sizes, mtimes, sha256 of the EXR, parameters) to
 ``OUT/.torch_sh/rank-R.jsonl``, and rank 0 merges them into ``OUT/manifest.json`` once every
 rank is done. A killed run's staging folder (named in its journal) is emptied by the next
-run; nothing else is removed but files and empty folders a run made itself. A restarted run skips every output whose record matches its job, parameters,
-inputs and file (sizes and mtimes) and renders the rest. An existing file is replaced when
-these parameters wrote it and it is as its record left it (stale: its inputs changed), when
-no record names it but a run with these parameters wrote into ``OUT`` before (killed
-between the write and the record), or with ``overwrite``; otherwise (other parameters,
-changed since written, not ours) it is refused. Inputs that cannot be read or shaded are
-failures of their jobs: recorded with the file's name, reported, the rest completed (exit
-status 1). A run-level error (disk full) keeps the renders journalled so far. Set
+run; nothing else is removed but files and empty folders a run made itself. A restarted
+run skips every output whose record matches its job, parameters, inputs and file (sizes
+and mtimes) and renders the rest. An existing file is replaced when these parameters
+wrote it and it is as its record left it (stale: its inputs changed), when no record
+names it but a run with these parameters wrote into ``OUT`` before (killed between the
+write and the record), or with ``overwrite``; otherwise (other parameters, changed since
+written, not ours) it is refused. Inputs that cannot be read or shaded are failures of
+their jobs: recorded with the file's name, reported, the rest completed (exit status 1).
+A run-level error (disk full) keeps the renders journalled so far. Set
 ``TORCH_SH_FAIL_AFTER=k`` to stop a process after ``k`` outputs as if it had been killed
 (tests).
 """
@@ -73,8 +74,9 @@ from torch import Tensor
 
 from ._checks import check_choice, check_l_max
 
-__all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "read_job_list",
-           "relight_dataset", "RelightSummary", "estimate_lighting", "EstimateSummary",
+__all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "check_device",
+           "read_job_list", "relight_dataset", "RelightSummary", "estimate_lighting",
+           "EstimateSummary",
            "diffuse_design", "normal_equations", "solve_lighting", "choose_maps_per_pass",
            "SimulatedKill", "FAIL_AFTER_ENV", "MANIFEST", "LOCK", "KERNELS"]
 
@@ -169,6 +171,27 @@ def output_stems(paths, kind: str, reserved=frozenset()) -> list[str]:
     stems = [Path(_split_layout(str(p))[0]).stem for p in paths]
     return [f"{kind}-{i}" if s in ("", ".", "..") or s.casefold() in reserved else s
             for i, s in enumerate(stems, 1)]
+
+
+def check_device(device) -> torch.device:
+    """``device`` as a :class:`torch.device` the jobs can shade on: ``cpu``, or ``cuda`` /
+    ``cuda:N`` where this torch has CUDA and that device. Raises ValueError otherwise."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be cpu, cuda or cuda:N, got {str(device)!r}")
+    if dev.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0:
+            built = "with" if torch.backends.cuda.is_built() else "without"
+            raise ValueError(f"device {str(device)!r}: no CUDA device here (this torch "
+                             f"{torch.__version__} is built {built} CUDA); use cpu")
+        if dev.index is not None and dev.index >= n:
+            raise ValueError(f"device {str(device)!r}: this machine has {n} CUDA "
+                             f"device(s), cuda:0 to cuda:{n - 1}")
+    return dev
 
 
 def check_stem(name, what: str = "name") -> str:
@@ -617,6 +640,7 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
             raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
     if not gbuffers or not maps:
         raise ValueError(f"nothing to relight: {len(gbuffers)} G-buffer(s), {len(maps)} map(s)")
+    device = check_device(device)
     shader = DeferredShader(brdf=brdf, l_max=l_max, tolerance=tolerance)
     # l_max caps the planner's SH orders only: the diffuse term keeps the shader's default
     # under an Environment, the map's irradiance (exact clamped cosine, clamped at 0)
@@ -627,7 +651,7 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
         maps_per_pass = choose_maps_per_pass(n_g, len(maps), group.world)
     run = _Relight(group, [str(g) for g in gbuffers], [str(m) for m in maps], Path(out),
                    shader, jobs, load_map, validate, channels, camera, parameters or {},
-                   workers, batch_size, maps_per_pass, overwrite, png, torch.device(device),
+                   workers, batch_size, maps_per_pass, overwrite, png, device,
                    progress, plan_sample, brdf)
     return run.run()
 
