@@ -216,6 +216,21 @@ def test_command_line_page_covers_every_subcommand():
         assert re.search(rf"^\| `{re.escape(name)}[ `]", page, re.M), f"{name} not in cli.md"
 
 
+def test_command_line_examples_parse():
+    """The ``torch-sh ...`` lines of every page parse with the installed parser."""
+    from tests.test_readme import command_lines
+    from torch_sh.cli import build_parser
+
+    ap = build_parser()
+    lines = [argv for p in PAGES for argv in command_lines(p.read_text())]
+    assert len(lines) >= 10
+    for argv in lines:
+        try:
+            ap.parse_args(argv)
+        except SystemExit:
+            pytest.fail(f"`torch-sh {' '.join(argv)}` does not parse")
+
+
 # ----------------------------------------------------------------------------- references
 def _labels() -> set[str]:
     return {m for p in PAGES for m in re.findall(r"^\(([\w-]+)\)=$", p.read_text(), re.M)}

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import importlib
 import importlib.util
 import inspect
@@ -33,7 +34,8 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 
 # ----------------------------------------------------------------------------- API
-def public_modules() -> list[str]:
+@functools.lru_cache(maxsize=1)
+def public_modules() -> tuple[str, ...]:
     """Dotted names of torch_sh's public modules: the package and every submodule without
     a leading underscore in its path; deprecated aliases (a module docstring starting with
     "Deprecated") left out."""
@@ -42,7 +44,7 @@ def public_modules() -> list[str]:
     names = ["torch_sh"] + sorted(
         m.name for m in pkgutil.walk_packages(torch_sh.__path__, "torch_sh.")
         if not any(p.startswith("_") for p in m.name.split(".")[1:]))
-    return [n for n in names if not _is_deprecated(n)]
+    return tuple(n for n in names if not _is_deprecated(n))
 
 
 def _is_deprecated(name: str) -> bool:
@@ -68,30 +70,25 @@ def _assigned(modname: str) -> set[str]:
 
 def home(modname: str, name: str) -> tuple[str, str]:
     """``(kind, module)`` of ``modname.name``: kind ``module``, ``function``, ``class`` or
-    ``data``; module: where it is documented (where it is defined)."""
+    ``data``; module: where it is documented: where it is defined, or ``modname`` for
+    what an internal module defines."""
     mod = importlib.import_module(modname)
     obj = getattr(mod, name)
     if inspect.ismodule(obj):
         return "module", obj.__name__
     if inspect.isclass(obj) or inspect.isfunction(obj) or inspect.isbuiltin(obj):
+        kind = "class" if inspect.isclass(obj) else "function"
         where = getattr(obj, "__module__", modname)
-        if getattr(sys.modules.get(where), name, None) is obj:
-            return ("class" if inspect.isclass(obj) else "function"), where
-        return ("class" if inspect.isclass(obj) else "function"), modname
+        if where in public_modules() and getattr(sys.modules.get(where), name, None) is obj:
+            return kind, where
+        return kind, modname  # defined in an internal module: documented where exported
     if name in _assigned(modname):
         return "data", modname
-    for other in public_modules() + _private_modules():
+    for other in public_modules():
         if other != modname and name in _assigned(other) and \
                 getattr(importlib.import_module(other), name, None) is obj:
             return "data", other
     return "data", modname
-
-
-def _private_modules() -> list[str]:
-    import torch_sh
-
-    return sorted(m.name for m in pkgutil.walk_packages(torch_sh.__path__, "torch_sh.")
-                  if any(p.startswith("_") for p in m.name.split(".")[1:]))
 
 
 _DIRECTIVE = {"function": "autofunction", "class": "autoclass", "data": "autodata"}
