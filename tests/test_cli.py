@@ -397,6 +397,30 @@ def test_relight_bad_camera_json_is_one_line(camera, needle, sky_exr, tmp_path, 
     assert _tree(tmp_path) == before
 
 
+def test_relight_depth_with_an_inf_background_and_non_finite_maps(sky_exr, tmp_path,
+                                                                    capsys):
+    """An EXR of depth ``Z`` that is ``inf`` where nothing was hit (what renderers write)
+    relights with --camera (it was refused, with advice to pass allow_nonfinite=True, which
+    the CLI has no option for); a map with a NaN pixel is refused with advice it can take."""
+    z = torch.full((1, 12, 20), 3.0)
+    z[:, :4] = float("inf")
+    write_exr(tmp_path / "z.exr", z, ["Z"])
+    (tmp_path / "cam.json").write_text(json.dumps(
+        {"fx": 20, "fy": 20, "cx": 9.5, "cy": 5.5, "t": [0, 0, 3],
+         "R": [[1, 0, 0], [0, -1, 0], [0, 0, -1]]}))  # looking down at the floor z = 0
+    code, _, err = _run(["relight", tmp_path / "z.exr", "--camera", tmp_path / "cam.json",
+                         "--envmap", sky_exr, "--out", tmp_path / "o", "--quiet"], capsys)
+    assert code == 0, err
+    img = read_exr(tmp_path / "o" / "sky" / "z.exr").pixels
+    assert torch.isfinite(img).all() and img[:, 6:10].min() > 0 and (img[:, :4] == 0).all()
+    bad = procedural_sky(16, 32)
+    bad[1, 3, 5] = float("nan")
+    write_exr(tmp_path / "nan.exr", bad, envmap="latlong")
+    code, _, err = _run(["project", tmp_path / "nan.exr", "--out", tmp_path / "p/"], capsys)
+    line = _one_line_error(code, err, "nan.exr", "not finite", "repair or clamp")
+    assert "allow_nonfinite" not in line
+
+
 @pytest.mark.parametrize("exc", [OSError(5, "Input/output error"), pickle.UnpicklingError("x"),
                                  MemoryError(), RuntimeError("DefaultCPUAllocator: can't "
                                                              "allocate memory: 1 GB")])

@@ -319,6 +319,48 @@ def test_read_gbuffer_masks_what_depth_cannot_give(tmp_path):
     assert torch.equal(gb.mask[0, 0], hit) and torch.equal(gb.normal[0], n.float())
 
 
+def test_inf_depth_background_is_read_as_background(tmp_path):
+    """Renderers write ``inf`` depth where no surface is hit: read_gbuffer takes it as
+    background, the same G-buffer as with Cycles' 1e10, and every field is finite."""
+    h = w = 24
+    cam = camera(h, w, (1.5, -2.0, 1.2), (0.1, 0.0, 0.2))
+    depth, _, _, hit = sphere_scene(h, w, cam, (0.1, 0.0, 0.2), 1.0, "z")
+    far = read_gbuffer(write(tmp_path / "far.exr", {"Z": depth.numpy()}), camera=cam)
+    inf = torch.where(hit, depth, torch.tensor(float("inf"), dtype=depth.dtype))
+    gb = read_gbuffer(write(tmp_path / "inf.exr", {"Z": inf.numpy()}), camera=cam)
+    assert torch.equal(gb.mask[0, 0], erode(hit))
+    for f in ("normal", "view", "position", "mask"):
+        assert torch.equal(getattr(gb, f), getattr(far, f)), f
+
+
+def test_nonfinite_values_outside_the_mask_are_zeroed_inside_refused(tmp_path):
+    """NaN normals (not covered) and NaN/inf colours of background pixels read as 0; a
+    covered pixel that is not finite is refused, naming the field and the pixel, with
+    advice a reader of a file can follow (no ``allow_nonfinite``)."""
+    s = scene()
+    names = PRESETS["torch_sh"]
+    p = planes(s, {k: names[k][0] for k in ("normal", "albedo")})
+    p["N.x"][1, 2] = np.nan  # the normal of pixel (1, 2) is junk: not covered
+    p["albedo.R"][1, 2] = np.inf
+    p["albedo.G"][0, 0] = np.nan  # (0, 0) is background
+    gb = read_gbuffer(write(tmp_path / "bg.exr", p))
+    assert not gb.mask[0, 0, 1, 2] and not gb.mask[0, 0, 0, 0]
+    assert torch.isfinite(gb.normal).all() and torch.isfinite(gb.albedo).all()
+    assert gb.albedo[0, :, 1, 2].tolist() == [0.0, s["albedo"][1, 1, 2].item(),
+                                              s["albedo"][2, 1, 2].item()]
+    p["albedo.B"][3, 4] = np.nan  # covered
+    with pytest.raises(ValueError, match=r"albedo is not finite .* 1 covered pixel\(s\), "
+                                         r"the first at row 3, column 4; fix the file") as e:
+        read_gbuffer(write(tmp_path / "fg.exr", p))
+    assert "allow_nonfinite" not in str(e.value)
+    # .pt files alike: a NaN albedo on the surface was read as is (NaN renders)
+    albedo = s["albedo"].clone()
+    albedo[0, 2, 2] = float("nan")
+    torch.save({"normal": s["normal"], "albedo": albedo}, tmp_path / "g.pt")
+    with pytest.raises(ValueError, match="albedo is not finite"):
+        read_gbuffer(tmp_path / "g.pt")
+
+
 def test_geometry_from_depth_gradcheck():
     cam = camera(5, 6, (0.0, -3.0, 1.0), (0.0, 0.0, 0.0), depth="distance")
     depth = (3 + torch.rand(1, 1, 5, 6, dtype=torch.float64)).requires_grad_()

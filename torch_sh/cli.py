@@ -204,6 +204,8 @@ def _rephrase(message: str, where: str | None) -> str:
     """A library message in the CLI's words: ``--layout X`` / ``MAP:X``, not ``layout=``."""
     message = re.sub(r"pass layout=.*$", f"give it as MAP:LAYOUT or with --layout "
                      f"({', '.join(LAYOUTS)})", message)
+    message = re.sub(r"pass allow_nonfinite=True to read them anyway$", "a map must be finite "
+                     "everywhere: repair or clamp those pixels", message)
     return re.sub(r"layout=('?)(\w+)\1", where if where else r"layout \2", message)
 
 

@@ -424,6 +424,28 @@ def _material_ids(t: Tensor, path) -> Tensor:
     return r.long()
 
 
+def _zero_nonfinite_outside(data: dict, p) -> None:
+    """Non-finite values of the float fields (``inf`` or NaN where a renderer hit nothing):
+    set to 0 outside the mask, where nothing reads them; inside it, a ValueError naming
+    the field and the first such pixel."""
+    mask = data.get("mask")
+    for k, v in data.items():
+        if k == "mask" or not v.is_floating_point():
+            continue
+        bad = ~torch.isfinite(v)
+        if not bool(bad.any()):
+            continue
+        inside = bad.any(1, keepdim=True) if mask is None else bad.any(1, keepdim=True) & mask
+        if bool(inside.any()):
+            b, _, i, j = inside.nonzero()[0].tolist()
+            raise ValueError(f"{p}: {k} is not finite (NaN or inf) at {int(inside.sum())} "
+                             f"covered pixel(s), the first at row {i}, column {j}"
+                             f"{f' of item {b}' if v.shape[0] > 1 else ''}; fix the file or "
+                             f"leave those pixels out of the mask (a zero normal, or a mask "
+                             f"or alpha channel of 0 there)")
+        data[k] = torch.where(bad, torch.zeros((), dtype=v.dtype), v)
+
+
 def _read_pt(p: Path) -> dict:
     try:
         data = torch.load(p, map_location="cpu", weights_only=True)
@@ -445,8 +467,7 @@ def _read_pt(p: Path) -> dict:
 
 
 def _read_exr_fields(p: Path, spec: _Spec) -> tuple[dict, dict]:
-
-    img = read_exr(p)
+    img = read_exr(p, allow_nonfinite=True)  # judged per field, against the mask
     idx = {n: i for i, n in enumerate(img.channels)}
     out, missing = {}, {}
     for field, alts in spec.fields.items():
@@ -538,7 +559,8 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
         how = f"normal channels {tried}" if tried else "no normal channels in the mapping"
         raise ValueError(f"{p}: missing {how}; the file has {info['channels']}. Without "
                          f"normals, give depth {depth or 'channels'} and a camera")
-    data.pop("depth", None)
+    data.pop("depth", None)  # geometry_from_depth took its non-finite values as background
+    _zero_nonfinite_outside(data, p)
     if "material" in data:
         data["material"] = _material_ids(data["material"], p)
     try:
