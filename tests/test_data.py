@@ -567,6 +567,28 @@ def test_read_manifest_errors(tmp_path, text, needle):
         read_manifest(tmp_path / "jobs.csv")
 
 
+def test_read_manifest_utf8_bom_and_non_ascii_digits(tmp_path):
+    """A header after a UTF-8 BOM (Excel's "CSV UTF-8") is a header; '²' is a file name,
+    not an index (int('²') raised)."""
+    (tmp_path / "jobs.csv").write_bytes("\ufeffgbuffer,map,rotation\n0,sky.hdr,\n²,sky.hdr,\n"
+                                        .encode())
+    assert read_manifest(tmp_path / "jobs.csv") == [
+        (0, str(tmp_path / "sky.hdr"), None), (str(tmp_path / "²"), str(tmp_path / "sky.hdr"),
+                                               None)]
+
+
+@pytest.mark.parametrize("data, needle", [
+    (b"\xff\xfe0\x00,\x00s\x00", "not UTF-8 text; a manifest is a CSV file"),  # UTF-16
+    (b"0,sky.hdr,\n0,s\x00ky.hdr,\n", r"jobs.csv:2: a NUL byte"),
+    (b"0,sky.hdr,\n" + b"1" * 30 + b",sky.hdr,\n", "index must be a small integer"),
+])
+def test_read_manifest_binary_is_one_clear_error(tmp_path, data, needle):
+    (tmp_path / "jobs.csv").write_bytes(data)
+    with pytest.raises(ValueError, match=needle) as e:
+        read_manifest(tmp_path / "jobs.csv")
+    assert "codec" not in str(e.value) and "0xff" not in str(e.value)
+
+
 def test_fields_are_the_gbuffer_fields_plus_depth():
     from dataclasses import fields
 

@@ -235,6 +235,11 @@ def test_load_envmap_errors(tmp_path):
     (tmp_path / "pic.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(64))
     with pytest.raises(ValueError, match=r"pic\.png: not an OpenEXR or Radiance"):
         tio.load_envmap(tmp_path / "pic.png")
+    (tmp_path / "passwd").write_bytes(b"SECRET:x:0:0\n")
+    with pytest.raises(ValueError, match=r"expected a file starting with the OpenEXR magic "
+                                         r"number 76 2f 31 01 or '#\?'") as e:
+        tio.load_envmap(tmp_path / "passwd")
+    assert "SECR" not in str(e.value)  # the expected format, never the file's first bytes
     _write_raw_exr(tmp_path / "rg.exr", {c: np.ones((4, 8), np.float32) for c in "RGZ"})
     with pytest.raises(ValueError, match=r"rg\.exr: no R, G, B .*\['R', 'G', 'Z'\]"):
         tio.load_envmap(tmp_path / "rg.exr")

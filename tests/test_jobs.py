@@ -644,3 +644,21 @@ def test_estimate_name_is_a_file_stem_not_a_path(name, tmp_path, capsys):
                          "--shared", "--name", name, "--out", tmp_path / "e" / "f"], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "--name" in err, err
     assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_failures_name_the_expected_format_not_the_files_bytes(tmp_path, capsys):
+    """A job list naming a file that is no image (a password file, say): its job fails
+    with the format expected; nothing of the file's content reaches stderr or
+    manifest.json (``magic bytes b'root'`` did)."""
+    _good_pts(tmp_path / "g", n=1)
+    write_exr(tmp_path / "sky.exr", procedural_sky(8, 16), envmap="latlong")
+    (tmp_path / "passwd").write_bytes(b"SECRET:x:0:0:admin\n")
+    (tmp_path / "jobs.csv").write_text("gbuffer,map,rotation\n0,sky.exr,\n0,passwd,\n"
+                                       "passwd,sky.exr,\n")
+    out = tmp_path / "o"
+    code, _, err = _run(["relight", tmp_path / "g" / "g0.pt", "--manifest",
+                         tmp_path / "jobs.csv", "--out", out, "--quiet"], capsys)
+    assert code == 1, err
+    failed = _manifest(out)["failed"]
+    assert len(failed) == 2 and "76 2f 31 01" in failed[0]["error"] + failed[1]["error"]
+    assert "SECR" not in err and "SECR" not in (out / jobs.MANIFEST).read_text()

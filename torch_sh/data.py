@@ -768,9 +768,20 @@ def read_manifest(csv_path) -> list:
         return f"{q}:{lay}" if lay else str(q)
 
     jobs = []
-    with open(p, newline="") as f:
-        for n, row in enumerate(csv.reader(f), 1):
+    with open(p, newline="", encoding="utf-8-sig") as f:  # "-sig": a BOM before the header
+        try:
+            rows = list(csv.reader(f))
+        except UnicodeDecodeError:
+            raise ValueError(f"{p}: not UTF-8 text; a manifest is a CSV file of "
+                             f"gbuffer,map,rotation rows") from None
+        except csv.Error as e:  # e.g. a field beyond csv's size limit
+            raise ValueError(f"{p}: not a readable CSV file of gbuffer,map,rotation rows "
+                             f"({e})") from None
+        for n, row in enumerate(rows, 1):
             row = [c.strip() for c in row]
+            if any("\0" in c for c in row):
+                raise ValueError(f"{p}:{n}: a NUL byte; a manifest is text, one "
+                                 f"gbuffer,map,rotation row per line")
             if not any(row) or row[0].startswith("#"):
                 continue
             if not jobs and [c.lower() for c in row[:2]] == ["gbuffer", "map"]:
@@ -780,7 +791,12 @@ def read_manifest(csv_path) -> list:
             if len(row) != 3 or not row[0] or not row[1]:
                 raise ValueError(f"{p}:{n}: expected 'gbuffer,map,rotation' (rotation may be "
                                  f"empty), got {row}")
-            g = int(row[0]) if row[0].lstrip("-").isdigit() else resolve(row[0])
+            digits = row[0][1:] if row[0].startswith("-") else row[0]
+            index = digits.isascii() and digits.isdigit()  # an index; else a path
+            if index and len(digits) > 18:
+                raise ValueError(f"{p}:{n}: a G-buffer index must be a small integer, got "
+                                 f"{len(digits)} digits")
+            g = int(row[0]) if index else resolve(row[0])
             if isinstance(g, int) and g < 0:
                 raise ValueError(f"{p}:{n}: a G-buffer index must be >= 0, got {g}")
             rot = None

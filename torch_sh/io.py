@@ -550,7 +550,8 @@ def load_envmap(path, layout: str | None = None, *, convention: str | None = Non
     elif magic[:2] == b"#?":
         img = read_hdr(p, allow_nonfinite=allow_nonfinite, max_pixels=max_pixels)
     else:
-        raise ValueError(f"{p}: not an OpenEXR or Radiance .hdr image (magic bytes {magic!r})")
+        raise ValueError(f"{p}: not an OpenEXR or Radiance .hdr image (expected a file "
+                         f"starting with the OpenEXR magic number 76 2f 31 01 or '#?')")
     if not all(c in img.channels for c in "RGB"):
         raise ValueError(f"{p}: no R, G, B colour channels; found {img.channels}")
     pixels = img.pixels[:3]
