@@ -202,7 +202,7 @@ def test_tightening_the_tolerance_never_increases_the_predicted_error():
         mp = torch_sh.DeferredShader(brdf=GGX(0.4, 1.0), tolerance=tol).plan(gb, env)
         mp = mp.specular.methods[None]
         errors.append(mp.predicted_error)
-        costs.append(mp.cost)
+        costs.append(mp.time_ms)  # measured once per process: one ranking for all four
     assert all(b <= a for a, b in zip(errors, errors[1:])), errors
     assert all(b >= a for a, b in zip(costs, costs[1:])), costs
 

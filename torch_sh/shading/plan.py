@@ -11,7 +11,7 @@ probe pixels of the material against a converged reference, meets the tolerance.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -19,7 +19,8 @@ from torch import Tensor
 from .gbuffer import GBuffer, _view_dirs
 
 __all__ = ["ShadingPlan", "SpecularPlan", "SpecularGroup", "MaterialPlan", "method_cost",
-           "mean_relative_error", "choose_method", "SH_ORDERS", "SH_ORDER_CAP", "FIS_SAMPLES"]
+           "mean_relative_error", "choose_method", "plan_material", "measure_ms", "SH_ORDERS",
+           "SH_ORDER_CAP", "FIS_SAMPLES"]
 
 
 @dataclass(frozen=True, repr=False, eq=False)
@@ -292,7 +293,8 @@ class MaterialPlan:
     cost: float = 0.0
     meets_tolerance: bool = True
     candidates: tuple = ()
-    lights: bool = False  # FIS of the residual map plus its brightest texels as point lights
+    lights: bool = False  # the residual map plus its brightest texels as point lights
+    time_ms: float | None = None  # measured ms per megapixel (:func:`measure_ms`)
 
     @property
     def label(self) -> str:
@@ -300,18 +302,22 @@ class MaterialPlan:
         ``"FIS k=256"`` (``" + lights"`` with point lights)."""
         if self.method == "sh":
             return f"SH l={self.l_max}" + (" Hann" if self.window else "")
+        lights = " + lights" if self.lights else ""
         if self.method == "split_sum":
-            return "split-sum"
-        return f"FIS k={self.samples}" + (" + lights" if self.lights else "")
+            return "split-sum" + lights
+        return f"FIS k={self.samples}" + lights
 
     def __repr__(self) -> str:
         m = "all" if self.material is None else self.material
-        detail = {"sh": f"l_max={self.l_max}, window={self.window}", "split_sum": "",
+        detail = {"sh": f"l_max={self.l_max}, window={self.window}",
+                  "split_sum": "lights" if self.lights else "",
                   "fis": f"samples={self.samples}" + (", lights" if self.lights else "")
                   }[self.method]
         err = "?" if self.predicted_error is None else f"{100 * self.predicted_error:.2f}%"
+        speed = (f"~{self.cost:.0f} madds/pixel" if self.time_ms is None
+                 else f"{self.time_ms:.3g} ms/Mpixel")
         return (f"(material={m}: {self.method}{'(' + detail + ')' if detail else ''}, "
-                f"predicted error {err}, ~{self.cost:.0f} madds/pixel"
+                f"predicted error {err}, {speed}"
                 + ("" if self.meets_tolerance else ", TOLERANCE NOT MET") + ")")
 
 
@@ -334,7 +340,7 @@ def method_cost(method: str, *, l_max: int = 0, samples: int = 0, parts: int = 1
         rot = 2 * sum((2 * l + 1) ** 2 for l in range(l_max + 1)) + 6 * K
         return float(parts * (rot + K * channels + 4 * K))
     if method == "split_sum":
-        return float(60 + 8 * channels)
+        return float(60 + 8 * channels + lights * (40 + parts * channels))
     return float(60 + samples * (80 + 8 * channels) + lights * (40 + parts * channels))
 
 
@@ -359,9 +365,10 @@ def mean_relative_error(pred: Tensor, ref: Tensor) -> float:
 
 
 def choose_method(candidates: list, tolerance: float, material) -> MaterialPlan:
-    """The cheapest candidate whose predicted error meets ``tolerance``; else the most
-    accurate (flagged ``meets_tolerance=False``). ``candidates``: ``(MaterialPlan, …)``
-    with errors and costs filled.
+    """The fastest candidate whose predicted error meets ``tolerance`` (by measured
+    ``time_ms`` where every such candidate has one, else by estimated ``cost``); else the
+    most accurate (flagged ``meets_tolerance=False``). ``candidates``: ``(MaterialPlan, …)``
+    with errors (and costs or times) filled.
 
     Example: SH at order 4 (5 %) misses a 2 % tolerance, split-sum (1 %) meets it; at
     0.1 % nothing does and the most accurate is flagged:
@@ -375,9 +382,10 @@ def choose_method(candidates: list, tolerance: float, material) -> MaterialPlan:
     """
     ok = [c for c in candidates if c.predicted_error is not None
           and c.predicted_error <= tolerance]
-    table = tuple((_name(c), c.predicted_error, c.cost) for c in candidates)
+    table = tuple((_name(c), c.predicted_error, c.cost, c.time_ms) for c in candidates)
     if ok:
-        best = min(ok, key=lambda c: (c.cost, c.predicted_error))
+        timed = all(c.time_ms is not None for c in ok)
+        best = min(ok, key=lambda c: (c.time_ms if timed else c.cost, c.predicted_error))
         met = True
     else:
         scored = [c for c in candidates if c.predicted_error is not None]
@@ -385,12 +393,125 @@ def choose_method(candidates: list, tolerance: float, material) -> MaterialPlan:
             c.predicted_error if c.predicted_error is not None else 0, c.cost))
         met = best.predicted_error is None
     return MaterialPlan(material, best.method, best.l_max, best.window, best.samples,
-                        best.predicted_error, best.cost, met, table, best.lights)
+                        best.predicted_error, best.cost, met, table, best.lights, best.time_ms)
 
 
 def _name(c) -> str:
     if c.method == "sh":
         return f"sh(l={c.l_max}{', ' + c.window if c.window else ''})"
     if c.method == "split_sum":
-        return "split_sum"
+        return "split_sum" + ("(lights)" if c.lights else "")
     return f"fis({c.samples}{', lights' if c.lights else ''})"
+
+
+# ----------------------------------------------------------------------------- planner
+#: Pixels each candidate is timed on (the probes, replicated), and runs (the fastest
+#: counts: the least disturbed by other work on the machine).
+TIMING_PIXELS, TIMING_RUNS = 1024, 2
+_TIMES: dict = {}  # candidate's cost key → ms per megapixel, once per process
+
+
+def _light_count(px) -> int:
+    """Point lights the map's light grid holds for these pixels' sharpest lobe."""
+    from .prefiltered import equivalent_alpha, light_rows
+
+    a = equivalent_alpha(px.brdf, px.roughness)
+    a = a if isinstance(a, Tensor) else torch.full((1,), a)
+    return px.lighting.lights(light_rows(px.brdf, a))[0].shape[1]
+
+
+def _timing_key(mp: MaterialPlan, px) -> tuple:
+    tex, env = px.texture, px.lighting
+    lights = _light_count(px) if mp.lights else 0
+    batch = env.batch if hasattr(env, "batch") and not isinstance(env, Tensor) else env.shape[0]
+    return (mp.method, mp.l_max, mp.window, mp.samples, lights, type(px.brdf).__name__,
+            tex.parts, tex.roughness_values is not None, px.specular.shape[1], batch,
+            px.normal.dtype, px.normal.device.type, torch.get_num_threads())
+
+
+def measure_ms(mp: MaterialPlan, px) -> float:
+    """Measured time of a candidate, ms per megapixel: its method shading ``px`` (a
+    :class:`~torch_sh.shading.methods.Pixels`) replicated to :data:`TIMING_PIXELS`, the
+    fastest of :data:`TIMING_RUNS` runs after a warm-up (which builds what the method
+    reads: chains, SH, textures). Cached per process by what the time depends on (method,
+    order, samples, light count, BRDF family, channels, batch, dtype, threads), not by
+    the map or the pixels.
+
+    Example: split-sum is timed once; a second material of the same kind reuses it:
+        >>> import torch, torch_sh
+        >>> from torch_sh.shading.methods import Pixels
+        >>> env = torch_sh.Environment(torch.ones(3, 16, 32))
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> px = Pixels(n, n, torch.ones(1, 3), None,
+        ...             torch_sh.BRDFTexture(torch_sh.GGX(0.3), 2, resolution=4), env, 2)
+        >>> mp = MaterialPlan(None, "split_sum")
+        >>> t = measure_ms(mp, px)
+        >>> t > 0, measure_ms(mp, px) == t
+        (True, True)
+    """
+    import time
+
+    from .methods import shade
+
+    key = _timing_key(mp, px)
+    if key not in _TIMES:
+        N = px.normal.shape[0]
+        big = px.take(torch.arange(TIMING_PIXELS, device=px.normal.device) % max(N, 1))
+        with torch.no_grad():
+            shade(mp, big)
+            best = math.inf
+            for _ in range(TIMING_RUNS):
+                t0 = time.perf_counter()
+                shade(mp, big)
+                best = min(best, time.perf_counter() - t0)
+        if len(_TIMES) > 4096:
+            _TIMES.clear()
+        _TIMES[key] = best * 1e3 * 1e6 / TIMING_PIXELS
+    return _TIMES[key]
+
+
+def plan_material(px, tolerance: float) -> tuple[MaterialPlan, bool]:
+    """The :class:`MaterialPlan` of one material from its probe pixels ``px``
+    (:class:`~torch_sh.shading.methods.Pixels`): every method's candidates
+    (:func:`torch_sh.shading.methods.candidates`) scored by :func:`mean_relative_error`
+    against a converged reference — FIS with :data:`REFERENCE_SAMPLES` samples (lights
+    apart where the light grid resolves the lobe) under an Environment, else SH at the
+    full order — then those within ``tolerance`` timed (:func:`measure_ms`), and the
+    fastest chosen (:func:`choose_method`). Returns the plan and whether the lobe needs
+    more SH bands than SH-coefficient lighting holds.
+
+    Example: a GGX 0.3 lobe under a sky map, 2 % tolerance:
+        >>> import torch, torch_sh
+        >>> from torch_sh.shading.methods import Pixels
+        >>> sky = torch_sh.Environment(torch_sh.scenes.procedural_sky(32, 64))
+        >>> n = torch.nn.functional.normalize(torch.randn(16, 3), dim=-1)
+        >>> tex = torch_sh.BRDFTexture(torch_sh.GGX(0.3), 8, resolution=8)
+        >>> mp, _ = plan_material(Pixels(n, n, torch.ones(16, 3), None, tex, sky, 8), 0.02)
+        >>> mp.meets_tolerance, mp.time_ms > 0
+        (True, True)
+    """
+    from .methods import candidates, shade
+    from .prefiltered import shade_prefiltered, supports
+
+    env_like = not isinstance(px.lighting, Tensor)
+    beyond = False
+    with torch.no_grad():
+        if env_like and supports(px.brdf):
+            ref = shade_prefiltered(px.lighting, px.brdf, px.normal, px.view, px.specular,
+                                    px.roughness, REFERENCE_SAMPLES, lights=px.lights_ok)[:1]
+        else:
+            from .methods import sh
+
+            top = px.cap if env_like else min(px.cap, sh.lighting_order(px.lighting))
+            ref = sh.shade(MaterialPlan(px.material, "sh", top), px)[:1]
+            beyond = not env_like and px.texture.band_limit(tolerance ** 2) > top
+        scored = []
+        for c in candidates(px):
+            err = mean_relative_error(shade(c, px)[:1], ref)
+            P, C = px.texture.parts, px.specular.shape[1]
+            cost = method_cost(c.method, l_max=c.l_max or 0, samples=c.samples, parts=P,
+                               channels=C, lights=_light_count(px) if c.lights else 0)
+            scored.append(replace(c, predicted_error=err, cost=cost))
+        scored = [replace(c, time_ms=measure_ms(c, px)) if c.predicted_error <= tolerance
+                  else c for c in scored]
+    return choose_method(scored, tolerance, px.material), beyond

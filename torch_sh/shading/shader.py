@@ -27,19 +27,13 @@ from ..basis import normalize_dirs
 from ..brdf import BRDF, GGX, BRDFTexture
 from ..convolution import irradiance
 from ..environment import Environment
-from ..window import window as apply_window
 from . import plan as _plan
 from .diffuse import BACKENDS, _bcast, _shade
 from .gbuffer import GBuffer, _check_origin, _view_dirs
-from .plan import MaterialPlan, ShadingPlan, _make_plan, _make_specular_plan
-from .prefiltered import (
-    equivalent_alpha,
-    light_rows,
-    lights_resolve,
-    shade_prefiltered,
-    supports,
-)
-from .sh_specular import shade_specular
+from .methods import Pixels
+from .methods import shade as shade_method
+from .methods.sh import lighting_order as l_max_of_lighting
+from .plan import ShadingPlan, _make_plan, _make_specular_plan
 
 #: Roughness nodes of the SH texture of a GGX material with a per-pixel roughness map.
 TEXTURE_ROUGHNESS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
@@ -77,12 +71,6 @@ def _in_compute_dtype(gbuffer: GBuffer, lighting):
     elif light is not None:
         lighting = lighting.to(cdt)
     return gbuffer, lighting, dt
-
-
-def l_max_of_lighting(coeffs: Tensor) -> int:
-    """SH order of radiance coefficients ``(B, C, K)``."""
-
-    return math.isqrt(coeffs.shape[-1]) - 1
 
 
 class DeferredShader(nn.Module):
@@ -248,7 +236,7 @@ class DeferredShader(nn.Module):
             spec = replace(spec, methods=self._plan_methods(gbuffer, spec, lighting))
         return replace(plan, terms=plan.terms + ("specular",), specular=spec)
 
-    # -- the accuracy planner
+    # -- the accuracy planner (plan.plan_material chooses; the shader gathers the probes)
     def _plan_methods(self, gb: GBuffer, spec, lighting) -> dict:
 
         env = lighting if isinstance(lighting, Environment) else None
@@ -258,53 +246,21 @@ class DeferredShader(nn.Module):
             groups = [g for g in spec.groups if g.material == key]
             if not groups:
                 continue
-            n, v, sp, r = self._probes(gb, view, groups, lighting)
-            brdf = tex.brdf
-            C = sp.shape[1]
             cap = tex.l_max if self.l_max is None else min(tex.l_max, self.l_max)
             if env is not None:  # no SH order the map cannot resolve (it would alias)
                 cap = min(cap, env.resolved_l_max)
-            cands = []
-            with torch.no_grad():
-                if env is not None and supports(brdf):
-                    a = equivalent_alpha(brdf, r)
-                    a = a if isinstance(a, Tensor) else torch.full((n.shape[0],), a)
-                    sep = lights_resolve(a, env.latlong().shape[-2])  # lights apart where resolved
-                    ref = shade_prefiltered(env, brdf, n, v, sp, r, _plan.REFERENCE_SAMPLES,
-                                            lights=sep)[:1]
-                    n_lights = env.lights(light_rows(brdf, a))[0].shape[1] if sep else 0
-                else:
-                    top = cap if env is not None else min(cap, l_max_of_lighting(lighting))
-                    ref = self._sh_term(tex, n, v, sp, r, lighting, top, None)[:1]
-                    if env is None and tex.band_limit(self.tolerance ** 2) > top:
-                        self._warn(("coeffs", key), f"material {key}: its lobe needs SH "
-                                   f"beyond l = {top}, which the lighting coefficients hold; "
-                                   "pass a torch_sh.Environment for the prefiltered path")
-                Lsh = l_max_of_lighting(lighting) if env is None else cap
-                for L in _plan.SH_ORDERS:
-                    if L > min(cap, Lsh):
-                        continue
-                    for w in (None, "hann"):
-                        pred = self._sh_term(tex, n, v, sp, r, lighting, L, w)[:1]
-                        cands.append(MaterialPlan(
-                            key, "sh", L, w, 0, _plan.mean_relative_error(pred, ref),
-                            _plan.method_cost("sh", l_max=L, parts=tex.parts, channels=C)))
-                if env is not None and supports(brdf):
-                    runs = [(0, False)] + [(k, False) for k in _plan.FIS_SAMPLES]
-                    runs += [(k, True) for k in _plan.FIS_SAMPLES if sep]
-                    for k, li in runs:
-                        pred = shade_prefiltered(env, brdf, n, v, sp, r, k, lights=li)[:1]
-                        m = "split_sum" if k == 0 else "fis"
-                        cands.append(MaterialPlan(
-                            key, m, None, None, k, _plan.mean_relative_error(pred, ref),
-                            _plan.method_cost(m, samples=k, channels=C, parts=tex.parts,
-                                              lights=n_lights if li else 0), lights=li))
-            methods[key] = _plan.choose_method(cands, self.tolerance, key)
+            px = self._probes(gb, view, groups, lighting, tex, cap, key)
+            methods[key], beyond = _plan.plan_material(px, self.tolerance)
+            if beyond:
+                top = min(cap, l_max_of_lighting(lighting))
+                self._warn(("coeffs", key), f"material {key}: its lobe needs SH beyond "
+                           f"l = {top}, which the lighting coefficients hold; pass a "
+                           "torch_sh.Environment for the prefiltered path")
         return methods
 
-    def _probes(self, gb: GBuffer, view: Tensor, groups, lighting):
-        """Up to ``PROBES`` glossy pixels of a material, evenly spread over its groups:
-        normal, view, specular colour ``(N, C)``, roughness ``(N,)`` or None."""
+    def _probes(self, gb: GBuffer, view: Tensor, groups, lighting, tex, cap: int, key
+                ) -> Pixels:
+        """Up to ``PROBES`` glossy pixels of a material, evenly spread over its groups."""
         per = max(1, _plan.PROBES // len(groups))
         cols = []
         for g in groups:
@@ -321,28 +277,7 @@ class DeferredShader(nn.Module):
         C = lighting.channels if hasattr(lighting, "channels") else lighting.shape[1]
         sp = torch.cat([c[2] for c in cols]).detach().expand(-1, C)
         r = None if cols[0][3] is None else torch.cat([c[3] for c in cols]).detach()
-        return n, v, sp, r
-
-    def _sh_term(self, tex, n, v, sp, r, lighting, L: int, window) -> Tensor:
-        """The SH glossy term ``(B_l, N, C)`` at order ``L``, lighting windowed, ≥ 0."""
-
-        if isinstance(lighting, Environment):
-            coeffs = lighting.sh(L, window)
-        else:
-            coeffs = lighting[..., :(L + 1) ** 2]
-            if window is not None:
-                coeffs = apply_window(coeffs, window)
-        rough = None
-        if tex.roughness_values is not None:
-            if r is None:
-                raise ValueError("the BRDF texture has a roughness axis: GBuffer.roughness "
-                                 "is required")
-            lo, hi = float(tex.roughness_values[0]), float(tex.roughness_values[-1])
-            rough = r.clamp(lo, hi)
-        out = shade_specular(tex, tex.brdf, n, v, sp, coeffs.to(n.dtype), rough, None, l_max=L)
-        # truncated SH lobes ring; the planner only picks SH where its error is within the
-        # tolerance, and the clamp keeps the picture non-negative where it rings anyway
-        return out.clamp_min(0)
+        return Pixels(n, v, sp, r, tex, lighting, cap, key)
 
     def _warn(self, key, message: str) -> None:
         if key not in self._warned:
@@ -455,20 +390,16 @@ class DeferredShader(nn.Module):
             n, v = nf[b][:, idx].T, vf[b if vf.shape[0] > 1 else 0][:, idx].T
             s = sf[b][:, idx].T.expand(-1, C)
             r = None if rf is None else rf[b][idx]
+            L = lighting if B == 1 or Bl == 1 or not isinstance(lighting, Tensor) \
+                else lighting[b:b + 1]
+            contrib = shade_method(mp, Pixels(n, v, s, r, tex, L, mp.l_max or 0, g.material))
+            if B > 1 and Bl > 1 and not isinstance(lighting, Tensor):
+                contrib = contrib[b:b + 1]
+            self.stats["specular_pixels"] += idx.numel()
             if mp.method == "sh":
-                L = lighting if B == 1 or Bl == 1 or not isinstance(lighting, Tensor) \
-                    else lighting[b:b + 1]
-                contrib = self._sh_term(tex, n, v, s, r, L, mp.l_max, mp.window)
-                if not isinstance(lighting, Tensor) and B > 1 and Bl > 1:
-                    contrib = contrib[b:b + 1]
-                for key in ("specular_pixels", "texture_lookups", "rotated_pixels"):
+                for key in ("texture_lookups", "rotated_pixels"):
                     self.stats[key] += idx.numel()
             else:
-                contrib = shade_prefiltered(lighting, tex.brdf, n, v, s, r, mp.samples,
-                                            lights=mp.lights)
-                if B > 1 and Bl > 1:
-                    contrib = contrib[b:b + 1]
-                self.stats["specular_pixels"] += idx.numel()
                 self.stats["prefiltered_pixels"] += idx.numel()
                 self.stats["fis_samples"] += idx.numel() * mp.samples
             for j, row in enumerate(range(Bout) if B == 1 else (b,)):

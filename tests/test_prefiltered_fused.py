@@ -1,0 +1,189 @@
+"""The fused prefiltered kernel (csrc/prefiltered.cpp) against the eager prefiltered path:
+chain reads (split-sum), FIS with k samples, and the point-light sum."""
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+import torch_sh
+from tests.conftest import require_family
+from torch_sh.brdf import GGX, BlinnPhong, Phong
+from torch_sh.environment import PrefilteredChain
+from torch_sh.shading import prefiltered
+from torch_sh.shading.prefiltered import shade_prefiltered
+
+F64 = torch.float64
+#: float32 agreement, relative to the largest value: the lat-long angles and level
+#: positions are float32 (polynomial atan2/log in the kernel, libm's in torch), so a
+#: sample lands a rounding away (~1e-7 texel) on maps with texel-to-texel jumps of 1e3
+F32_REL = 2e-4
+
+
+@pytest.fixture(scope="module")
+def kernel(fused):
+    return require_family(fused, "prefiltered")
+
+
+def _env(dtype, B=2, C=3, rows=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    img = torch.rand(B, C, rows, 2 * rows, generator=g, dtype=dtype) ** 8 * 100  # lights
+    return torch_sh.Environment(img)
+
+
+def _pixels(dtype, N=400, C=3, seed=1):
+    """Random normals and views, plus the hard ones: view along the normal, exactly
+    opposite it (below the horizon), grazing, and normals at ±z."""
+    g = torch.Generator().manual_seed(seed)
+    n = torch.nn.functional.normalize(torch.randn(N, 3, generator=g, dtype=dtype), dim=-1)
+    v = torch.nn.functional.normalize(n + 0.8 * torch.randn(N, 3, generator=g, dtype=dtype),
+                                      dim=-1)
+    n[:4] = torch.tensor([[0, 0, 1.0], [0, 0, -1], [0, 0, 1], [1, 0, 0]], dtype=dtype)
+    v[:4] = torch.tensor([[0, 0, 1.0], [0, 0, 1], [1, 0, 1e-3], [-1, 0, 0]], dtype=dtype)
+    v[4:8] = n[4:8]
+    v[8:12] = -n[8:12]
+    spec = torch.rand(N, C, generator=g, dtype=dtype)
+    rough = torch.rand(N, generator=g, dtype=dtype)
+    return n, v, spec, rough
+
+
+def _eager(monkeypatch, fn):
+    with monkeypatch.context() as m:
+        m.setenv("TORCH_SH_NO_EXT", "1")
+        return fn()
+
+
+BRDFS = {"ggx": (GGX(0.3), False), "ggx_map": (GGX(0.3), True), "phong": (Phong(60.0), False),
+         "blinn": (BlinnPhong(30.0), False)}
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("name", list(BRDFS))
+@pytest.mark.parametrize("samples,lights", [(0, False), (0, True), (1, False), (16, False),
+                                            (16, True)])
+def test_fused_equals_eager(kernel, monkeypatch, dtype, name, samples, lights):
+    brdf, per_pixel = BRDFS[name]
+    env = _env(dtype)
+    n, v, spec, rough = _pixels(dtype)
+    r = rough if per_pixel else None
+    fused = shade_prefiltered(env, brdf, n, v, spec, r, samples, lights=lights)
+    eager = _eager(monkeypatch, lambda: shade_prefiltered(env, brdf, n, v, spec, r, samples,
+                                                          lights=lights))
+    assert fused.shape == eager.shape == (2, n.shape[0], 3)
+    rel = 1e-11 if dtype == F64 else F32_REL
+    torch.testing.assert_close(fused, eager, rtol=0, atol=rel * float(eager.abs().max()))
+    assert float(fused.min()) >= 0
+
+
+def test_chain_sample_equals_eager(kernel, monkeypatch):
+    for dtype in (F64, torch.float32):
+        chain = PrefilteredChain(_env(dtype).image, "phong")
+        g = torch.Generator().manual_seed(3)
+        d = torch.nn.functional.normalize(torch.randn(2000, 3, generator=g, dtype=dtype), dim=-1)
+        d[:3] = torch.tensor([[0, 0, 1.0], [0, 0, -1], [1e-20, 0, 1]], dtype=dtype)  # poles
+        a = torch.rand(2000, generator=g, dtype=dtype) ** 2
+        a[:3] = torch.tensor([0.0, 1.0, 0.5])
+        fused = chain.sample(d, a)
+        eager = _eager(monkeypatch, lambda: chain.sample(d, a))
+        rel = 1e-12 if dtype == F64 else F32_REL
+        torch.testing.assert_close(fused, eager, rtol=0, atol=rel * float(eager.abs().max()))
+
+
+def test_one_channel_one_map_and_empty(kernel, monkeypatch):
+    env = _env(F64, B=1, C=1)
+    n, v, spec, _ = _pixels(F64, C=1)
+    for k, li in ((0, False), (4, True)):
+        fused = shade_prefiltered(env, Phong(20.0), n, v, spec, None, k, lights=li)
+        eager = _eager(monkeypatch, lambda: shade_prefiltered(env, Phong(20.0), n, v, spec,
+                                                              None, k, lights=li))
+        torch.testing.assert_close(fused, eager, rtol=1e-11, atol=1e-11)
+        empty = shade_prefiltered(env, Phong(20.0), n[:0], v[:0], spec[:0], None, k, lights=li)
+        assert empty.shape == (1, 0, 1)
+
+
+def test_nan_normal_gives_nan(kernel, monkeypatch):
+    env = _env(F64)
+    n, v, spec, _ = _pixels(F64, N=8)
+    n[0] = float("nan")
+    for k in (0, 8):
+        out = shade_prefiltered(env, GGX(0.3), n, v, spec, None, k)
+        assert torch.isnan(out[:, 0]).all() and torch.isfinite(out[:, 1:]).all()
+
+
+def test_fused_on_two_threads_equals_one(kernel):
+    """Chunks of pixels shared by two threads give the one-thread result exactly."""
+    env = _env(F64)
+    n, v, spec, rough = (t.repeat(20, *([1] * (t.ndim - 1))) for t in _pixels(F64))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = shade_prefiltered(env, GGX(0.3), n, v, spec, rough, 8, lights=True)
+        torch.set_num_threads(2)
+        two = shade_prefiltered(env, GGX(0.3), n, v, spec, rough, 8, lights=True)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one, two)
+
+
+def test_fused_path_is_taken_without_grad_and_eager_with(kernel, monkeypatch):
+    env = _env(F64)
+    n, v, spec, _ = _pixels(F64, N=16)
+    calls = []
+    real = prefiltered._light_sum
+    monkeypatch.setattr(prefiltered, "_light_sum", lambda *a: calls.append(1) or real(*a))
+    shade_prefiltered(env, GGX(0.3), n, v, spec, None, 4, lights=True)
+    assert calls == []  # one fused pass: the eager light sum never ran
+    out = shade_prefiltered(env, GGX(0.3), n.requires_grad_(), v, spec, None, 4, lights=True)
+    assert calls == [1] and out.grad_fn is not None
+
+
+def test_gradcheck_through_the_eager_path(kernel):
+    """With inputs that require grad the eager path runs; its float64 gradients w.r.t. the
+    map, the normal and the roughness are right (FIS with lights: every piece)."""
+    img = torch.rand(1, 1, 8, 16, dtype=F64) + 0.1
+    n = torch.nn.functional.normalize(torch.randn(3, 3, dtype=F64), dim=-1)
+    v = torch.nn.functional.normalize(n + 0.3, dim=-1)
+    spec = torch.ones(3, 1, dtype=F64)
+
+    def f(image, normal, rough):
+        env = torch_sh.Environment(image)
+        return shade_prefiltered(env, GGX(0.5), normal, v, spec, rough, 4, lights=True)
+
+    rough = torch.full((3,), 0.5, dtype=F64)
+    assert gradcheck(f, (img.requires_grad_(), n.requires_grad_(), rough.requires_grad_()),
+                     eps=1e-6, atol=1e-5)
+
+
+def test_registered_ops_check_their_inputs(kernel):
+    """Bad shapes reach the C++ op only through user code or torch.compile: each is a
+    RuntimeError naming what was expected, never a read out of bounds."""
+    ops = kernel.ops("prefiltered")
+    chain = PrefilteredChain(_env(F64).image, "phong")
+    levels, a1, top, B = chain.fused_args(torch.zeros(1, dtype=F64))
+    d, a = torch.zeros(4, 3, dtype=F64), torch.zeros(4, dtype=F64)
+    with pytest.raises(RuntimeError, match="alpha must be"):
+        ops.chain_sample(d, a[:3], levels, a1, top, B)
+    with pytest.raises(RuntimeError, match="at least 2 chain levels"):
+        ops.chain_sample(d, a, levels[:1], a1, top, B)
+    with pytest.raises(RuntimeError, match="levels"):
+        ops.chain_sample(d, a, [levels[0], levels[1][:, :, :2]], a1, top, B)
+    with pytest.raises(RuntimeError, match="dtype"):
+        ops.chain_sample(d.float(), a.float(), levels, a1, top, B)
+    with pytest.raises(RuntimeError, match="must divide"):
+        ops.chain_sample(d, a, levels, a1, top, 4)
+    F = torch.eye(3, dtype=F64).expand(4, 3, 3).contiguous()
+    args = (F, a, a + 1, a, torch.ones(4, 3, 2, dtype=F64), torch.ones(4, 2, dtype=F64),
+            torch.zeros(2, 2, dtype=F64), levels, a1, top, B, 0, 0.0, 1.0,
+            torch.zeros(B, 0, 3, dtype=F64), torch.zeros(B, 0, 3, dtype=F64))
+    ops.fis_forward(*args)  # the valid call
+    bad = list(args)
+    bad[11] = 7
+    with pytest.raises(RuntimeError, match="lobe"):
+        ops.fis_forward(*bad)
+    bad = list(args)
+    bad[5] = torch.ones(4, 1, dtype=F64)  # GGX has two parts
+    with pytest.raises(RuntimeError, match="dfg"):
+        ops.fis_forward(*bad)
+    bad = list(args)
+    bad[15] = torch.zeros(B, 5, 3, dtype=F64)  # 5 light powers for 0 directions
+    with pytest.raises(RuntimeError, match="lights"):
+        ops.fis_forward(*bad)
