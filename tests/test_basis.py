@@ -346,19 +346,19 @@ def test_memory_budget_is_checked_before_allocating(monkeypatch):
     import torch_sh.basis as basis
 
     monkeypatch.setattr(basis, "MEMORY_BUDGET", 1 << 20)  # 1 MiB
-    d = random_dirs(1000, seed=17)
-    with pytest.raises(MemoryError, match=r"l_max=8 for 1000 directions .* GiB.*"
+    d = random_dirs(3000, seed=17)                       # the result alone is 1.9 MB
+    with pytest.raises(MemoryError, match=r"l_max=8 for 3000 directions .* GiB.*"
                                           r"pass at most \d+ directions per call"):
         sh_basis(d, 8)
     n = int(str(pytest.raises(MemoryError, sh_basis, d, 8).value).split("at most ")[1].split()[0])
-    assert 0 < n < 1000
+    assert 0 < n < 3000
     sh_basis(d[:n], 8)                                             # the advice works
     with pytest.raises(MemoryError):
         sh_basis(d[:n + 1], 8)
     with pytest.raises(MemoryError, match="lower l_max"):
         sh_basis(d[:1], 400)                                       # K alone is over
     with torch.no_grad():  # a given out= is not counted: only the scratch
-        sh_basis(d, 8, out=torch.empty(1000, 81, dtype=torch.float64))
+        sh_basis(d[:1000], 8, out=torch.empty(1000, 81, dtype=torch.float64))
 
 
 def test_table_caches_are_bounded_by_bytes(monkeypatch):
@@ -449,3 +449,16 @@ def test_band_index_values_and_cache_bounded_by_bytes(monkeypatch):
         assert _band_index.nbytes() <= 64 << 10
     assert 0 < _band_index.cache_info().entries < 20
     _band_index.cache_clear()
+
+
+@pytest.mark.parametrize("N", [1000, 300000], ids=["one chunk", "many chunks"])
+def test_out_may_overlap_dirs(N):
+    """Issue 22: sh_basis(x, L, out=buf) with x a view of buf was wrong in 744 of 1000 rows
+    on the fused path, and on the eager one wherever a chunk's output overwrote a later
+    chunk's input: dirs is now read from a copy."""
+    buf = torch.randn(N * 9, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    x = buf[:3 * N].view(N, 3)
+    ref = sh_basis(x.clone(), 2)
+    with torch.no_grad():
+        assert sh_basis(x, 2, out=buf.view(N, 9)).data_ptr() == buf.data_ptr()
+    assert torch.equal(buf.view(N, 9), ref)

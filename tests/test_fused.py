@@ -15,9 +15,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch import Tensor
 from torch.autograd import gradcheck, gradgradcheck
 
-from tests.conftest import random_dirs
+from tests.conftest import random_dirs, require_family
 from torch_sh import _fused, sh_basis
 
 #: max |fused − eager| relative to the band's scale sqrt((2l+1)/4π)
@@ -352,3 +353,242 @@ def test_extension_names_cover_the_shared_headers(monkeypatch, tmp_path):
     with_header = _fused._name("rotation")
     header.write_text("// two\n")
     assert len({before, with_header, _fused._name("rotation")}) == 3
+
+
+# --------------------------------------------------------------------------- every C++ op
+def _valid_op_calls():
+    """op name → (function of the argument list, a valid argument list): small calls of every
+    C++ op registered by the families of ``torch_sh/csrc`` (the lead's prefiltered family
+    excepted). A family loaded here that adds an op without an entry fails the test."""
+    g = torch.Generator().manual_seed(5)
+
+    def r(*shape, dtype=torch.float64):
+        return torch.randn(*shape, generator=g, dtype=torch.float64).to(dtype)
+
+    sh, rot = _fused.ops("sh"), _fused.ops("rotation")
+    glossy, splats = _fused.ops("glossy"), _fused.ops("splats")
+    N, L, K = 37, 3, 16
+    R = torch.linalg.qr(r(5, 3, 3))[0]
+    R = (R * torch.linalg.det(R)[:, None, None]).contiguous()        # rotations (det +1)
+    S = sum((2 * l + 1) ** 2 for l in range(3))
+    return {
+        "torch_sh::sh_forward": (lambda a: sh.sh_forward(*a), [r(N, 3), L, True, r(N, K)]),
+        "torch_sh::sh_backward": (lambda a: sh.sh_backward(*a), [r(N, 3), L, True, r(N, K)]),
+        "torch_sh::diffuse_quad": (lambda a: sh.diffuse_quad(*a),
+                                   [r(2, 3, 300), r(2, 3, 300), r(2, 3, 10), True,
+                                    r(2, 3, 300)]),
+        "torch_sh_glossy::glossy_forward": (
+            lambda a: glossy.glossy_forward(*a),
+            [r(40, 3), r(40, 3), r(40).abs(), r(40, 3, 2), r(2, 9, 3, 8),
+             torch.tensor([0.1, 0.5, 1.0], dtype=torch.float64), r(2, 3, 9), r(2, S)]),
+        "torch_sh_rotation::rotation_blocks": (
+            lambda a: rot.rotation_blocks(*a),
+            [R, 2, False, 1e-5, torch.float64, [r(5, 2 * l + 1, 2 * l + 1) for l in range(3)]]),
+        "torch_sh_rotation::rotation_rotate": (
+            lambda a: rot.rotation_rotate(*a), [r(5, 3, 9), R, 1e-5, torch.float64, r(5, 3, 9)]),
+        "torch_sh_splats::affine": (
+            lambda a: splats.affine(*a),
+            [r(50, 6), r(3, 3), r(3), [1, 2], 2, r(50, 6)]),
+    }
+
+
+def _tensor_variants(t):
+    """Bad (or odd but valid) stand-ins for one tensor argument: every size ±1 and 0, one
+    dimension more and less, other dtypes, strided, transposed and expanded layouts, meta."""
+    out = {}
+    for d in range(t.ndim):
+        for new in {t.shape[d] + 1, max(t.shape[d] - 1, 0), 0} - {t.shape[d]}:
+            shape = list(t.shape)
+            shape[d] = new
+            out[f"size{d}={new}"] = torch.randn(shape, dtype=torch.float64).to(t.dtype)
+    out["unsqueezed"] = t[None]
+    if t.ndim:
+        out["flattened"] = t.reshape(-1) if t.ndim > 1 else t[0]
+        out["strided"] = torch.stack([t, t], -1)[..., 0]
+        out["expanded"] = t[:1].expand(t.shape) if t.shape[0] else t
+    if t.ndim >= 2:
+        out["transposed"] = t.mT.contiguous().mT
+    for dt in (torch.float32, torch.float64, torch.float16, torch.int64):
+        if dt != t.dtype:
+            out[str(dt)] = t.to(dt)
+    out["meta"] = t.to("meta")
+    return out
+
+
+def _consistent_variants(op, args):
+    """Variants that change several arguments together (an empty axis everywhere it
+    appears, the issue's table of 0 roughness nodes with 0 node values)."""
+    z = torch.zeros
+    f64 = torch.float64
+    if op == "torch_sh::sh_forward":
+        return {"N=0": [z(0, 3, dtype=f64), 3, True, z(0, 16, dtype=f64)],
+                "l_max=0": [args[0], 0, True, z(37, 1, dtype=f64)]}
+    if op == "torch_sh::sh_backward":
+        return {"N=0": [z(0, 3, dtype=f64), 3, True, z(0, 16, dtype=f64)]}
+    if op == "torch_sh::diffuse_quad":
+        n, a, w, c, o = args
+        buf = torch.randn(2100, dtype=f64)
+        return {"N=0": [n[..., :0], a[..., :0], w, c, o[..., :0]],
+                "C=0": [n, a[:, :0], w[:, :0], c, o[:, :0]],
+                "G=0": [n[:0], a[:0], w[:1], c, o[:0]],
+                "out is albedo": [n, a, w, c, a],
+                "out overlaps albedo": [n, buf[:1800].view(2, 3, 300), w, c,
+                                        buf[300:].view(2, 3, 300)]}
+    if op == "torch_sh_glossy::glossy_forward":
+        nv, v, rg, w, t, rv, li, b = args
+        return {"n_r=0": [nv, v, rg, w, t[:, :, :0], rv[:0], li, b],
+                "n_r=1": [nv, v, rg, w, t[:, :, :1], rv[:0], li, b],
+                "R=1": [nv, v, rg, w, t[..., :1], rv, li, b],
+                "P=0": [nv, v, rg, w[..., :0], t[:0], rv, li, b],
+                "C=0": [nv, v, rg, w[:, :0], t, rv, li[:, :0], b],
+                "N=0": [nv[:0], v[:0], rg[:0], w[:0], t, rv, li, b],
+                "K=0": [nv, v, rg, w, t[:, :0], rv, li[..., :0], b[:, :0]]}
+    if op == "torch_sh_rotation::rotation_blocks":
+        R, L, tr, atol, cdt, out = args
+        return {"N=0": [R[:0], L, tr, atol, cdt, [o[:0] for o in out]]}
+    if op == "torch_sh_rotation::rotation_rotate":
+        c, R, atol, cdt, o = args
+        return {"C=0": [c[:, :0].contiguous(), R, atol, cdt, o[:, :0].contiguous()],
+                "N=0": [c[:0], R[:0], atol, cdt, o[:0]],
+                "shared": [c[:1], R, atol, cdt, o],
+                "in place": [c, R, atol, cdt, c]}
+    if op == "torch_sh_splats::affine":
+        x, M, b, sizes, groups, o = args
+        return {"k=0": [x[:, :0], M[:0, :0], b[:0], [], groups, o[:, :0]],
+                "N=0": [x[:0], M, b, sizes, groups, o[:0]],
+                "no shift": [x, M, None, sizes, groups, o]}
+    return {}
+
+
+def _op_cases():
+    """(case name, op name, thunk) over every single-argument variant of every op's call,
+    and the consistent variants."""
+    for op, (fn, args) in _valid_op_calls().items():
+        yield f"{op} valid", op, (lambda fn=fn, a=args: fn(a))
+        for k, v in _consistent_variants(op, args).items():
+            yield f"{op} {k}", op, (lambda fn=fn, b=v: fn(b))
+        for i, a in enumerate(args):
+            if isinstance(a, Tensor):
+                variants = _tensor_variants(a)
+            elif isinstance(a, list) and a and isinstance(a[0], Tensor):
+                variants = {"shorter": a[:-1], "longer": a + [a[-1]]}
+                for j, t in enumerate(a):
+                    variants.update({f"[{j}] {k}": a[:j] + [v] + a[j + 1:]
+                                     for k, v in _tensor_variants(t).items()})
+            elif isinstance(a, list):
+                variants = {"empty": [], "zero": [0] + a, "longer": a + [1], "negative": [-1] * 2}
+            elif isinstance(a, bool) or isinstance(a, float):
+                continue
+            elif isinstance(a, int):
+                variants = {str(v): v for v in (-1, 0, a + 1, 5000, 1 << 40)}
+            elif isinstance(a, torch.dtype):
+                variants = {str(v): v for v in (torch.float16, torch.int64, torch.float32)}
+            else:
+                continue
+            for k, v in variants.items():
+                bad = args[:i] + [v] + args[i + 1:]
+                yield f"{op} arg{i} {k}", op, (lambda fn=fn, b=bad: fn(b))
+
+
+def _run_op_cases():
+    """The subprocess side of the test below: each case's name before it runs (a crash names
+    it), then how it ended."""
+    warnings.simplefilter("ignore")
+    n = 0
+    for name, _, thunk in _op_cases():
+        print("CASE", name, flush=True)
+        try:
+            thunk()
+            print("RETURNED", name, flush=True)
+        except (RuntimeError, TypeError, ValueError, NotImplementedError) as e:
+            print("RAISED", name, "|", type(e).__name__, str(e).splitlines()[0][:200],
+                  flush=True)
+        n += 1
+    registered = sorted(o for o in torch._C._dispatch_get_all_op_names()
+                        if o.split("::")[0] in ("torch_sh", "torch_sh_glossy",
+                                                "torch_sh_rotation", "torch_sh_splats"))
+    print("REGISTERED", " ".join(registered), flush=True)
+    print("ALL", n, flush=True)
+
+
+#: (op, case) → the start of the message each of these bad calls must raise (the rest of the
+#: variants must raise or return, never crash)
+MUST_RAISE = {
+    ("torch_sh_glossy::glossy_forward", "n_r=0"): "glossy fused kernel: table",
+    ("torch_sh_glossy::glossy_forward", "R=1"): "glossy fused kernel: table",
+    ("torch_sh::diffuse_quad", "arg4 expanded"): "unsupported operation",
+    ("torch_sh_rotation::rotation_rotate", "in place"): "unsupported operation",
+    ("torch_sh::diffuse_quad", "out overlaps albedo"): "unsupported operation",
+    ("torch_sh::diffuse_quad", "arg2 meta"): "",
+    ("torch_sh::sh_forward", "arg0 size0=38"): "sh_basis fused kernel: expected out",
+    ("torch_sh::sh_forward", "arg3 size1=17"): "sh_basis fused kernel: expected out",
+    ("torch_sh::sh_backward", "arg3 size1=15"): "sh_basis fused kernel: expected grad",
+    ("torch_sh::diffuse_quad", "arg1 size2=299"): "diffuse fused kernel: expected albedo",
+    ("torch_sh::diffuse_quad", "arg4 size2=299"): "diffuse fused kernel: expected out",
+    ("torch_sh_glossy::glossy_forward", "arg3 size2=1"): "glossy fused kernel: weights",
+    ("torch_sh_glossy::glossy_forward", "arg7 size1=34"): "glossy fused kernel: blocks",
+    ("torch_sh_rotation::rotation_blocks", "arg5 [2] size1=4"): "rotation_blocks: expected out",
+    ("torch_sh_rotation::rotation_rotate", "arg4 size2=8"): "rotation_rotate: expected out",
+    ("torch_sh_splats::affine", "arg5 size0=49"): "splats affine kernel: expected out",
+    ("torch_sh_splats::affine", "arg1 size1=2"): "splats affine kernel: expected M",
+}
+
+
+def test_every_registered_op_checks_its_arguments(fused):
+    """Issue 22: glossy_forward with a table of 0 roughness nodes read past its buffers
+    (SIGSEGV, exit 139). Every registered C++ op is called with every one-argument variant
+    of a valid call (sizes ±1 and 0, ranks, dtypes, layouts, the meta device, lists and
+    integers), in a subprocess so that a crash fails this test instead of killing pytest:
+    no crash, the named bad calls raise their op's own message, and no op goes untested."""
+    for ext in ("sh", "glossy", "rotation", "splats"):
+        require_family(fused, ext)
+    code = "from tests.test_fused import _run_op_cases; _run_op_cases()"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=600, cwd=Path(__file__).resolve().parents[1])
+    lines = res.stdout.splitlines()
+    cases = [ln[5:] for ln in lines if ln.startswith("CASE ")]
+    assert res.returncode == 0, (f"exit {res.returncode} in case {cases[-1] if cases else '?'}"
+                                 f": {res.stderr[-2000:]}")
+    assert lines[-1] == f"ALL {len(cases)}"
+    registered = next(ln for ln in lines if ln.startswith("REGISTERED")).split()[1:]
+    assert sorted(_valid_op_calls()) == registered
+    raised = {ln[7:].split(" | ")[0]: ln.split(" | ", 1)[1] for ln in lines
+              if ln.startswith("RAISED ")}
+    for op in registered:
+        assert f"{op} valid" not in raised, raised.get(f"{op} valid")
+    for (op, case), msg in MUST_RAISE.items():
+        assert f"{op} {case}" in cases, (op, case)
+        assert f"{op} {case}" in raised and msg in raised[f"{op} {case}"], (op, case)
+
+
+def test_scratch_is_sized_by_the_work_and_budgeted(fused, monkeypatch):
+    """Issue 22: each thread's scratch held (l_max+1)² rows of 16 points, and the tables
+    a (l_max+1)² square each, outside MEMORY_BUDGET: one direction at l_max 3000 (float64,
+    69 MB of result) peaked at 1445 MiB (eager: 510). Now the peak RSS growth of a fresh
+    process is within 10 % of the result plus the scratch the budget counts (140 MiB), and
+    a budget just below that sum is refused before anything is allocated."""
+    from torch_sh import basis
+
+    L, K = 3000, 3001 ** 2
+    code = ("import resource, torch\n"
+            "from torch_sh import sh_basis\n"
+            "from torch_sh.basis import _fused_scratch_bytes\n"
+            "d = torch.tensor([[0.3, 0.4, 0.866]], dtype=torch.float64)\n"
+            "sh_basis(d, 8)\n"
+            "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+            f"Y = sh_basis(d, {L})\n"
+            "grown = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024\n"
+            f"print(grown, Y.numel() * 8 + _fused_scratch_bytes(1, {L}, 8, False))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    grown, counted = map(int, res.stdout.split())
+    assert grown <= 1.1 * counted, f"peak RSS grew by {grown / 2**20:.0f} MiB"
+    need = K * 8 + basis._fused_scratch_bytes(1, L, 8, False)
+    d = torch.tensor([[0.3, 0.4, 0.866]], dtype=torch.float64)
+    monkeypatch.setattr(basis, "MEMORY_BUDGET", need - 1)
+    with pytest.raises(MemoryError, match="lower l_max"):
+        sh_basis(d, L)
+    monkeypatch.setattr(basis, "MEMORY_BUDGET", K * 8 + 1)       # the result alone fits
+    with pytest.raises(MemoryError):
+        sh_basis(d, L)

@@ -58,8 +58,9 @@ Y00 = 0.5 / math.sqrt(math.pi)
 # stays cache-friendly; n is at least _MIN_CHUNK directions (rows of a high band are
 # long anyway) and never more than the call has.
 _MIN_CHUNK = 64
-#: Bytes one :func:`sh_basis` call may allocate (result, scratch and, with autograd, the
-#: backward's scratch), checked before anything is allocated: above it, MemoryError.
+#: Bytes one :func:`sh_basis` call may allocate (result, scratch — the fused kernel's
+#: tables and per-thread rows included — and, with autograd, the backward's scratch),
+#: checked before anything is allocated: above it, MemoryError.
 MEMORY_BUDGET = 8 << 30
 #: Highest order computed in float32 for float32 (and float16/bfloat16) input: above it
 #: the rows Q̄ near the poles approach float32's range (1e38 at l ≈ 186), so float64.
@@ -294,17 +295,40 @@ def _chunks(N: int, K: int):
     return chunk, [(i0, min(chunk, N - i0)) for i0 in range(0, N, chunk)]
 
 
+def _fused_scratch_bytes(N: int, l_max: int, item: int, backward: bool) -> int:
+    """Bytes the fused kernel (``csrc/sh_basis.cpp``) allocates for ``N`` directions besides
+    its result: the recurrence tables (triangles of ``L(L+1)/2`` entries: ``a, b``, and
+    ``γ, β`` for the backward) and one scratch per task (rows of ``P = 16`` lanes: ``7·16 +
+    4 + 5(L+1)`` and the band rows, ``K`` where ``K ≤ 1024`` in the forward, else ``2L+1``;
+    as many tasks as threads, fewer for small ``N``). Mirrors the kernel's ``Tables``,
+    ``Work`` and ``grain_for``."""
+    if N == 0:
+        return 0
+    L, K, P = l_max, (l_max + 1) ** 2, 16
+    tables = (4 if backward else 2) * (L * (L + 1) // 2) + L + 1
+    rows = K if K <= 1024 and not backward else 2 * L + 1
+    grain = max(1, (1 << 16) // (P * (4 * K if backward else K)))
+    tasks = max(1, min(torch.get_num_threads(), -(-N // P) // grain))
+    return item * (tables + tasks * P * (7 * 16 + 4 + 5 * (L + 1) + rows))
+
+
 def _check_memory(N: int, l_max: int, dtype: torch.dtype, result: bool, backward: bool,
-                  out_dtype: torch.dtype) -> None:
+                  out_dtype: torch.dtype, fused: bool = False) -> None:
     """MemoryError, before any allocation, if the call would need more than
     :data:`MEMORY_BUDGET` bytes: the ``(N, K)`` result in the compute ``dtype`` (unless
-    given) and its copy in ``out_dtype`` if that differs, the ``(K, n)`` scratch and phase
-    rows of a chunk, and with ``backward`` the backward's two blocks."""
+    given) and its copy in ``out_dtype`` if that differs, and the scratch: of the ``fused``
+    kernel (:func:`_fused_scratch_bytes`, with ``backward`` its backward's too), else the
+    ``(K, n)`` scratch and phase rows of a chunk and with ``backward`` the backward's two
+    blocks."""
     K = (l_max + 1) ** 2
     item = torch.empty((), dtype=dtype).element_size()
     copy = torch.empty((), dtype=out_dtype).element_size() if out_dtype != dtype else 0
 
     def need(n: int) -> int:
+        if fused:
+            scratch = (_fused_scratch_bytes(n, l_max, item, False)
+                       + backward * _fused_scratch_bytes(n, l_max, item, True))
+            return item * n * K * result + scratch + copy * n * K
         scratch = (K + 2 * l_max + 1) * (_chunks(n, K)[0] if n else 0)
         return item * (n * K * result + scratch + backward * (2 * scratch)) + copy * n * K
 
@@ -474,7 +498,8 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
             With ``normalize=False`` the solid harmonics
             ``|d|^l Y_lm(d/|d|)`` are returned (equal to ``Y_lm`` for unit input), which
             skips one pass for callers whose directions are already unit.
-        out: optional preallocated ``(*, K)`` contiguous tensor to fill (no autograd).
+        out: optional preallocated ``(*, K)`` contiguous tensor to fill (no autograd); it
+            may share memory with ``dirs`` (``dirs`` is then read from a copy).
 
     Differentiable (first and second order) w.r.t. ``dirs``; values and gradients are
     finite at the poles and on every axis.
@@ -498,6 +523,7 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
     cdt = compute_dtype(dirs.dtype)
     if cdt == torch.float32 and l_max > FLOAT32_MAX_L:
         cdt = torch.float64
+    fused = _fused.usable(flat.new_empty(0, dtype=cdt))  # (allocates nothing)
     if out is not None:
         expected = (*dirs.shape[:-1], K)
         if tuple(out.shape) != expected or out.dtype != dirs.dtype or not out.is_contiguous():
@@ -507,17 +533,19 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
             raise RuntimeError("sh_basis(out=...) does not support autograd; "
                                "call it under torch.no_grad() or without out=")
         half = cdt != dirs.dtype  # half input or a high order: computed apart, then copied
-        _check_memory(flat.shape[0], l_max, cdt, half, False, cdt)
+        _check_memory(flat.shape[0], l_max, cdt, half, False, cdt, fused)
         target = out.view(-1, K) if not half else flat.new_empty(flat.shape[0], K, dtype=cdt)
         x = flat.to(cdt)  # fused C++ kernel for CPU float32/float64 where it is built
-        (_fused.fill if _fused.usable(x) else _solid_fast)(x, l_max, target, normalize)
+        if x.untyped_storage().data_ptr() == target.untyped_storage().data_ptr():
+            x = x.clone()  # out shares memory with dirs: chunks written before others are read
+        (_fused.fill if fused else _solid_fast)(x, l_max, target, normalize)
         if half:
             out.view(-1, K).copy_(target)
         return out
     _check_memory(flat.shape[0], l_max, cdt, True,
-                  torch.is_grad_enabled() and flat.requires_grad, dirs.dtype)
+                  torch.is_grad_enabled() and flat.requires_grad, dirs.dtype, fused)
     x = flat.to(cdt)
-    kernel = _fused.FusedSH if _fused.usable(x) else _SolidHarmonics
+    kernel = _fused.FusedSH if fused else _SolidHarmonics
     return restore(kernel.apply(x, l_max, normalize).to(dirs.dtype))
 
 

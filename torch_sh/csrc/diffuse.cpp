@@ -14,6 +14,7 @@
 // Loaded with sh_basis.cpp into one extension by torch_sh/_fused.py.
 
 #include <ATen/ATen.h>
+#include <ATen/MemoryOverlap.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -119,7 +120,8 @@ __attribute__((target("avx2"))) void run_avx2(const Args& A, const T* n, const T
 
 void diffuse_quad(const at::Tensor& n, const at::Tensor& alb, const at::Tensor& w_in,
                   bool clamp, at::Tensor out) {
-  TORCH_CHECK(n.device().is_cpu() && alb.device().is_cpu() && out.device().is_cpu(),
+  TORCH_CHECK(n.device().is_cpu() && alb.device().is_cpu() && w_in.device().is_cpu() &&
+                  out.device().is_cpu(),
               "diffuse fused kernel: expected CPU tensors");
   TORCH_CHECK(n.scalar_type() == at::kFloat || n.scalar_type() == at::kDouble,
               "diffuse fused kernel: expected float32 or float64, got ", n.scalar_type());
@@ -143,6 +145,9 @@ void diffuse_quad(const at::Tensor& n, const at::Tensor& alb, const at::Tensor& 
               out.sizes());
   TORCH_CHECK((N <= 1 || (n.stride(2) == 1 && alb.stride(2) == 1 && out.stride(2) == 1)),
               "diffuse fused kernel: expected unit pixel strides");
+  at::assert_no_internal_overlap(out);  // an expanded out: one value written twice
+  at::assert_no_partial_overlap(out, n);
+  at::assert_no_partial_overlap(out, alb);
   if (N == 0 || C == 0 || Bout == 0) return;
   const at::Tensor w = w_in.contiguous();
   const Args A{G, Bl, Bout, C, N, n.stride(0), n.stride(1), alb.stride(0), alb.stride(1),

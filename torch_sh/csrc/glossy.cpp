@@ -436,6 +436,8 @@ at::Tensor glossy_forward(const at::Tensor& normal, const at::Tensor& view,
   TORCH_CHECK(table.dim() == 4 && table.size(1) >= K && table.size(3) >= 2,
               "glossy fused kernel: table (P, >= ", K, ", n_r, R >= 2), got ", table.sizes());
   const int64_t P = table.size(0), nr = table.size(2), R = table.size(3);
+  TORCH_CHECK(nr >= 1, "glossy fused kernel: table (P, K, n_r, R) needs n_r >= 1 roughness "
+              "nodes, got ", table.sizes());
   TORCH_CHECK(weights.dim() == 3 && weights.size(0) == N && weights.size(1) == C &&
                   weights.size(2) == P,
               "glossy fused kernel: weights (", N, ", ", C, ", ", P, "), got ", weights.sizes());

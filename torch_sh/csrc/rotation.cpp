@@ -22,6 +22,7 @@
 // Loaded by torch_sh/_fused.py (family "rotation").
 
 #include <ATen/ATen.h>
+#include <ATen/MemoryOverlap.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -532,6 +533,7 @@ double rotation_blocks(const at::Tensor& R, int64_t l_max, bool transpose, doubl
                 "rotation_blocks: expected out[", l, "] to be a contiguous ", R.scalar_type(),
                 " tensor of shape (", N, ", ", r, ", ", r, "), got ", out[l].scalar_type(), " ",
                 out[l].sizes());
+    at::assert_no_overlap(out[l], R);
   }
   if (N == 0) return std::numeric_limits<double>::infinity();
   const bool fma = use_fma();
@@ -571,6 +573,8 @@ double rotation_rotate(const at::Tensor& coeffs, const at::Tensor& R, double ato
               "rotation_rotate: expected out to be a contiguous ", R.scalar_type(),
               " tensor of shape (", N, ", ", C, ", ", K, "), got ", out.scalar_type(), " ",
               out.sizes());
+  at::assert_no_overlap(out, coeffs);  // blocks of out are written while coeffs is read
+  at::assert_no_overlap(out, R);
   if (N == 0) return std::numeric_limits<double>::infinity();
   const bool fma = use_fma();
   const bool shared = coeffs.size(0) == 1;

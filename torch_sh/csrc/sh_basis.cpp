@@ -21,6 +21,7 @@
 // Loaded by torch_sh/_fused.py (torch.utils.cpp_extension.load).
 
 #include <ATen/ATen.h>
+#include <ATen/MemoryOverlap.h>
 #include <ATen/Parallel.h>
 #include <ATen/Version.h>
 #include <torch/library.h>
@@ -49,42 +50,72 @@ constexpr int P = 16;  // lanes (points) per block
 constexpr double kY00 = 0.28209479177387814;  // 1/√(4π)
 #define LANES for (int p = 0; p < P; ++p)
 
-// Recurrence constants, computed in double as in basis.py and cast; rows of stride W.
+// Recurrence constants, computed in double as in basis.py and cast: band l (1 … L) holds
+// m = 0 … l−1 from row(l) (a triangle, L(L+1)/2 entries per table); gamma and beta (the
+// backward's) only with grad. torch_sh.basis._fused_scratch_bytes counts these bytes.
 template <typename T>
 struct Tables {
-  int L, W;
+  int L;
   std::vector<T> a, b, gamma, beta, edge;
+  static size_t row(int l) { return static_cast<size_t>(l) * (l - 1) / 2; }
 
-  explicit Tables(int L_) : L(L_), W(L_ + 1) {
-    const size_t n = static_cast<size_t>(W) * W;
-    a.assign(n, 0); b.assign(n, 0); gamma.assign(n, 0); beta.assign(n, 0); edge.assign(W, 0);
+  Tables(int L_, bool grad) : L(L_) {
+    const size_t n = row(L + 1);
+    a.assign(n, 0); b.assign(n, 0); edge.assign(L + 1, 0);
+    if (grad) { gamma.assign(n, 0); beta.assign(n, 0); }
     for (int l = 1; l <= L; ++l) {
       const double c = (2.0 * l + 1) / (2.0 * l - 1), l2 = double(l) * l;
+      const size_t r = row(l);
       for (int m = 0; m < l; ++m) {
         const double m2 = double(m) * m;
-        a[l * W + m] = T(std::sqrt((4.0 * l2 - 1) / (l2 - m2)));
+        a[r + m] = T(std::sqrt((4.0 * l2 - 1) / (l2 - m2)));
         if (m <= l - 2) {
           const double num = ((l - 1.0) * (l - 1.0) - m2) * (2.0 * l + 1);
-          b[l * W + m] = T(std::sqrt(num / ((2.0 * l - 3) * (l2 - m2))));
-          const double bt = std::sqrt(c * (l - m) * (l - m - 1));
-          beta[l * W + m] = T(m == 0 ? bt / std::sqrt(2.0) : bt);  // Q̃_{l-1}^1 holds a √2
+          b[r + m] = T(std::sqrt(num / ((2.0 * l - 3) * (l2 - m2))));
         }
-        gamma[l * W + m] = T(std::sqrt(c * (l - m) * (l + m)));
+        if (!grad) continue;
+        if (m <= l - 2) {
+          const double bt = std::sqrt(c * (l - m) * (l - m - 1));
+          beta[r + m] = T(m == 0 ? bt / std::sqrt(2.0) : bt);  // Q̃_{l-1}^1 holds a √2
+        }
+        gamma[r + m] = T(std::sqrt(c * (l - m) * (l + m)));
       }
       const double e = std::sqrt((2.0 * l + 1) / (2.0 * l));
       edge[l] = T(l == 1 ? e * std::sqrt(2.0) : e);  // band 0 → 1 gains the √2 of m ≠ 0
     }
   }
+  size_t bytes() const {
+    return sizeof(T) * (a.size() + b.size() + gamma.size() + beta.size() + edge.size());
+  }
 };
 
+// Tables of recent orders, kCacheBytes in all (all dropped when a new one would pass it, so
+// a sweep over orders keeps a bounded set); larger tables are built per call (≈ 30 ms at
+// l_max = 3000) and freed with it.
+constexpr size_t kCacheBytes = size_t(32) << 20;
+
 template <typename T>
-std::shared_ptr<const Tables<T>> tables(int L) {  // built once per (dtype, l_max)
+std::shared_ptr<const Tables<T>> tables(int L, bool grad) {
   static std::mutex mutex;
-  static std::map<int, std::shared_ptr<const Tables<T>>> cache;
-  std::lock_guard<std::mutex> guard(mutex);
-  auto& slot = cache[L];
-  if (!slot) slot = std::make_shared<const Tables<T>>(L);
-  return slot;
+  static std::map<std::pair<int, bool>, std::shared_ptr<const Tables<T>>> cache;
+  static size_t total = 0;
+  const std::pair<int, bool> key{L, grad};
+  {
+    std::lock_guard<std::mutex> guard(mutex);
+    const auto it = cache.find(key);
+    if (it != cache.end()) return it->second;
+  }
+  auto t = std::make_shared<const Tables<T>>(L, grad);
+  const size_t nb = t->bytes();
+  if (nb <= kCacheBytes) {
+    std::lock_guard<std::mutex> guard(mutex);
+    if (total + nb > kCacheBytes) {
+      cache.clear();
+      total = 0;
+    }
+    if (cache.emplace(key, t).second) total += nb;
+  }
+  return t;
 }
 
 template <typename T> struct Bits;
@@ -180,8 +211,8 @@ template <bool F, typename T>
 SH_INLINE void legendre_band(const Tables<T>& t, int l, const T* __restrict z,
                              const T* __restrict r2, const T* __restrict p2,
                              const T* __restrict p1, T* __restrict q) {
-  const T* A = &t.a[l * t.W];
-  const T* B = &t.b[l * t.W];
+  const T* A = t.a.data() + Tables<T>::row(l);
+  const T* B = t.b.data() + Tables<T>::row(l);
   for (int m = 0; m <= l - 2; ++m) {
     const T am = A[m], bm = B[m];
     LANES q[m * P + p] = madd<F>(-(p2[m * P + p] * r2[p]), bm, (p1[m * P + p] * z[p]) * am);
@@ -344,7 +375,12 @@ SH_INLINE void store_rows(const T* __restrict y, int width, T* __restrict o, int
 // Per-thread scratch: rows of P lanes; the per-point rows (x … s2) hold SB blocks, which
 // are normalised in one go so that the divisions pipeline. (GCC honours __restrict on
 // function parameters only, so the helpers below take their rows as parameters.)
+// torch_sh.basis._fused_scratch_bytes counts its size: keep the two in step.
 constexpr int SB = 16;
+// The forward keeps a block's K rows and stores them at once where K <= kWholeRows, else
+// each band's 2l+1 rows as soon as they are made: the scratch is O(l_max), not O(K) (at
+// l_max = 3000 the K rows were 1.15 GB of float64 per thread for any N).
+constexpr int64_t kWholeRows = 1024;
 
 template <typename T>
 struct Work {
@@ -352,9 +388,9 @@ struct Work {
   T *x, *y, *z, *r2, *len, *s1, *s2;  // SB·P each
   T *gx, *gy, *gz, *t1;               // one row each
   T *C, *S, *q0, *q1, *q2;            // (L+1) rows each
-  T* band;                            // (L+1)² rows
-  explicit Work(int L)
-      : buf(static_cast<size_t>(P) * (7 * SB + 4 + 5 * (L + 1) + (L + 1) * (L + 1)), T(0)) {
+  T* band;                            // band_rows rows
+  Work(int L, int64_t band_rows)
+      : buf(static_cast<size_t>(P) * (7 * SB + 4 + 5 * (L + 1) + band_rows), T(0)) {
     T* p = buf.data();
     for (T** r : {&x, &y, &z, &r2, &len, &s1, &s2}) { *r = p; p += SB * P; }
     for (T** r : {&gx, &gy, &gz, &t1}) { *r = p; p += P; }
@@ -389,7 +425,8 @@ SH_INLINE void forward_blocks(const Tables<T>& t, const T* v, int64_t N, bool no
     for (int64_t i = blk0 * P; i < std::min(N, blk1 * P); ++i) out[i] = T(kY00);
     return;
   }
-  Work<T> w(L);
+  const bool whole = K <= kWholeRows;  // known at compile time for the unrolled orders
+  Work<T> w(L, whole ? K : 2 * L + 1);
   for (int64_t sb = blk0; sb < blk1; sb += SB) {
     const int nb = static_cast<int>(std::min<int64_t>(SB, blk1 - sb));
     w.template prepare<F>(v, N, sb, nb, normalize);
@@ -400,16 +437,22 @@ SH_INLINE void forward_blocks(const Tables<T>& t, const T* v, int64_t N, bool no
       phases<F>(L, x, y, w.C, w.S);
       T *p2 = w.q0, *p1 = w.q1, *q = w.q2;
       LANES p1[p] = T(kY00);
-      LANES w.band[p] = T(kY00);
+      if (whole) LANES w.band[p] = T(kY00);
+      else for (int p = 0; p < n; ++p) out[(i0 + p) * K] = T(kY00);
       for (int l = 1; l <= L; ++l) {
         legendre_band<F>(t, l, z, r2, p2, p1, q);
-        band_values(l, q, w.C, w.S, w.band + l * l * P);
+        if (whole) {
+          band_values(l, q, w.C, w.S, w.band + l * l * P);
+        } else {
+          band_values(l, q, w.C, w.S, w.band);  // rows 0 … 2l
+          store_rows<F>(w.band, 2 * l + 1, out + i0 * K + l * l, n, K);
+        }
         T* tmp = p2;
         p2 = p1;
         p1 = q;
         q = tmp;
       }
-      store_rows<F>(w.band, int(K), out + i0 * K, n, K);
+      if (whole) store_rows<F>(w.band, int(K), out + i0 * K, n, K);
     }
   }
 }
@@ -454,8 +497,8 @@ SH_INLINE void backward_band(const Tables<T>& t, int l, const T* __restrict gb,
                              const T* __restrict p1, const T* __restrict q,
                              T* __restrict gx, T* __restrict gy, T* __restrict gz,
                              T* __restrict t1) {
-  const T* G = &t.gamma[l * t.W];
-  const T* Bt = &t.beta[l * t.W];  // 0 at m = l - 1
+  const T* G = t.gamma.data() + Tables<T>::row(l);
+  const T* Bt = t.beta.data() + Tables<T>::row(l);  // 0 at m = l - 1
   // through Q̃_l^m, whose grad is h_m = g_{l,m} C_m + g_{l,-m} S_m (h_0 = g_{l,0})
   {
     const T gm = G[0], bm = Bt[0];
@@ -518,7 +561,7 @@ SH_INLINE void backward_blocks(const Tables<T>& t, const T* v, int64_t N, bool n
                                const T* g, int64_t g0, int64_t g1, T* res, int64_t blk0,
                                int64_t blk1) {
   const int L = t.L;
-  Work<T> w(L);
+  Work<T> w(L, 2 * L + 1);  // one band of grads at a time
   for (int64_t sb = blk0; sb < blk1; sb += SB) {
     const int nb = static_cast<int>(std::min<int64_t>(SB, blk1 - sb));
     w.template prepare<F>(v, N, sb, nb, normalize);
@@ -624,9 +667,13 @@ void sh_forward(const at::Tensor& xyz_in, int64_t l_max, bool normalize, at::Ten
               " CPU tensor of shape (", N, ", ", K, "), got ", out.scalar_type(), " ",
               out.sizes());
   if (N == 0) return;
-  const at::Tensor xyz = xyz_in.contiguous();
+  // out may share memory with xyz (sh_basis(x, L, out=buf), x a view of buf): the blocks
+  // are written while later ones are still to be read, so read a copy
+  const at::Tensor xyz = at::get_overlap_status(xyz_in, out) == at::MemOverlapStatus::No
+                             ? xyz_in.contiguous()
+                             : xyz_in.clone(at::MemoryFormat::Contiguous);
   AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "sh_forward", [&] {
-    const auto t = tables<scalar_t>(static_cast<int>(l_max));
+    const auto t = tables<scalar_t>(static_cast<int>(l_max), false);
     const scalar_t* v = xyz.data_ptr<scalar_t>();
     scalar_t* o = out.data_ptr<scalar_t>();
     const bool fma = use_fma();
@@ -654,7 +701,7 @@ at::Tensor sh_backward(const at::Tensor& xyz_in, int64_t l_max, bool normalize,
   const at::Tensor grad = grad_in.stride(1) >= 0 && grad_in.stride(0) >= 0 ? grad_in
                                                                             : grad_in.contiguous();
   AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "sh_backward", [&] {
-    const auto t = tables<scalar_t>(static_cast<int>(l_max));
+    const auto t = tables<scalar_t>(static_cast<int>(l_max), true);
     const scalar_t* v = xyz.data_ptr<scalar_t>();
     const scalar_t* g = grad.data_ptr<scalar_t>();
     const int64_t g0 = grad.stride(0), g1 = grad.stride(1);
