@@ -27,9 +27,12 @@ bench: setup
 	$(BIN)/pip install -q -e '.[bench]'
 	$(BIN)/torch-sh bench --overwrite
 
-# The documentation site → docs/_build/html (warnings are errors).
+# The documentation site → docs/_build/html (warnings are errors). Installs the `docs`
+# extra's packages alone: reinstalling the project would rebuild it.
+DOCS_DEPS = $(BIN)/python -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', \
+	'rb'))['project']['optional-dependencies']['docs']))"
 docs: setup
-	$(BIN)/pip install -q -e '.[docs]'
+	$(BIN)/pip install -q $$($(DOCS_DEPS))
 	$(BIN)/python -m sphinx -W --keep-going -q -b html docs docs/_build/html
 
 lint: setup
