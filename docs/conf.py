@@ -23,7 +23,8 @@ release = version = torch_sh.__version__
 extensions = ["myst_parser", "sphinx.ext.autodoc", "sphinx.ext.napoleon",
               "sphinx.ext.mathjax"]
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
-exclude_patterns = ["_build", "_generated/tables", "_generated/*.md"]
+exclude_patterns = ["_build", "_generated/tables", "_generated/summaries",
+                    "_generated/*.md"]
 myst_enable_extensions = ["colon_fence", "dollarmath"]
 myst_heading_anchors = 3
 

@@ -157,16 +157,19 @@ def test_generated_tables_are_the_committed_json():
     assert seen >= 5, seen
 
 
-def test_performance_page_shows_every_generated_table_and_figure():
+def test_performance_page_shows_every_generated_table_and_figure(tmp_path):
     page = (DOCS / "performance.md").read_text()
     for name in generate.tables_by_result():
         assert f"_generated/tables/{name}.md" in page, name
     shown = "".join(p.read_text() for p in PAGES)
     for png in DOCS.glob("*.png"):
         assert png.name in shown, f"docs/{png.name} is on no page"
-    for md in RESULTS.glob("*.md"):
-        if md.stat().st_size < 20000:  # the benchmarks' short summaries are included
-            assert f"benchmarks/results/{md.name}" in page, md.name
+    summaries = generate.write_summaries(tmp_path)  # the benchmarks' short summaries
+    assert "relight_scale" in summaries
+    for name in summaries:
+        assert f"_generated/summaries/{name}.md" in page, name
+        text = (tmp_path / f"{name}.md").read_text()
+        assert not re.search(r"^#", text, re.M) and text.startswith("**"), name
 
 
 def test_figures_quoted_in_prose_are_the_json_s():

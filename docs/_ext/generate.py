@@ -7,6 +7,7 @@
   page shows (``benchmarks/report.py``'s :func:`generated_tables`), each with its source.
 * figures quoted in the Performance page's prose come from the JSON through
   :func:`performance_facts` and the ``{perf}`` role (``docs/conf.py``).
+* ``summaries/NAME.md``: the benchmarks' short Markdown summaries, headings made captions.
 * ``presets.md``: the G-buffer channel presets of :data:`torch_sh.data.PRESETS`.
 * ``commands.md``: the ``torch-sh`` subcommands and their options, from the parser.
 * ``imports.png``: the import graph of the package (``docs/_ext/imports.py``).
@@ -194,6 +195,29 @@ def write_tables(out: Path = OUT / "tables", results: Path = RESULTS) -> dict[st
     return tables
 
 
+def summary_markdown(path: Path) -> str:
+    """A benchmark's own Markdown summary (``benchmarks/results/NAME.md``) for inclusion
+    in a page: its headings become bold paragraphs (they are no sections of the page)."""
+    out = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        m = re.match(r"^#+ (.*)$", line)
+        out.append(f"**{m.group(1).strip()}**" if m else line)
+    return "\n".join(out).strip() + "\n"
+
+
+def write_summaries(out: Path = OUT / "summaries", results: Path = RESULTS,
+                    max_bytes: int = 20000) -> list[str]:
+    """``summaries/NAME.md`` for each short ``NAME.md`` of the results (longer ones are
+    logs, linked rather than shown)."""
+    out.mkdir(parents=True, exist_ok=True)
+    names = []
+    for md in sorted(results.glob("*.md")):
+        if md.stat().st_size <= max_bytes:
+            _write(out / md.name, summary_markdown(md))
+            names.append(md.stem)
+    return names
+
+
 def performance_facts(results: Path = RESULTS) -> dict[str, str]:
     """Figures the Performance page quotes in its prose, read from the JSON (role
     ``{perf}`name```)."""
@@ -262,6 +286,7 @@ def generate() -> None:
 
     write_api()
     write_tables()
+    write_summaries()
     _write(OUT / "presets.md", presets_markdown())
     _write(OUT / "commands.md", commands_markdown())
     imports.draw(OUT / "imports.png")
