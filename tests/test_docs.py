@@ -99,6 +99,17 @@ def test_the_built_site_documents_every_public_name():
             assert (where if kind == "module" else f"{where}.{name}") in names, (m, name)
 
 
+def test_architecture_table_names_every_module():
+    """Each top-level module and subpackage of torch_sh has a row on the Architecture page
+    (``brdf/`` for a package; the deprecated alias and ``__main__`` excepted)."""
+    page = (DOCS / "architecture.md").read_text()
+    rows = " ".join(re.findall(r"^\| ([^|]+) \|", page, re.M))
+    tops = {m.split(".")[1] for m in generate.public_modules() if m != "torch_sh"}
+    for top in sorted(tops):
+        is_pkg = (ROOT / "torch_sh" / top).is_dir()
+        assert f"`{top}/`" in rows if is_pkg else f"`{top}`" in rows, top
+
+
 # ----------------------------------------------------------------------------- code blocks
 @pytest.mark.parametrize("page", PAGES, ids=[p.stem for p in PAGES])
 def test_code_blocks_run(page, tmp_path, monkeypatch):

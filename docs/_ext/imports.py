@@ -22,7 +22,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[2] / "torch_sh"
 
 #: Groups by the first matching prefix of a module's name (without ``torch_sh.``).
-GROUPS = [("tools", ("cli", "jobs", "__main__"), "#f4cccc"),
+GROUPS = [("tools", ("cli", "jobs", "build", "__main__"), "#f4cccc"),
           ("internals", ("_",), "#eeeeee"),
           ("lighting, shading and BRDFs", ("shading", "brdf", "environment", "estimate"),
            "#d9ead3"),
