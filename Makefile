@@ -8,11 +8,13 @@ BIN := $(VENV)/bin
 $(BIN)/activate:
 	$(PY) -m venv $(VENV)
 
-# torch==2.13.0 first: a bare `torch` requirement would pull a multi-GB CUDA build.
-$(VENV)/.installed: pyproject.toml | $(BIN)/activate
+# torch==2.13.0 first: a bare `torch` requirement would pull a multi-GB CUDA build. The
+# install compiles the fused kernels against it (setup.py; a few minutes): no build isolation,
+# which would fetch a fresh torch. `.[dev]` includes every extra (io, cli, splats).
+$(VENV)/.installed: pyproject.toml setup.py | $(BIN)/activate
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q torch==2.13.0 'setuptools>=77'
+	$(BIN)/pip install -q --no-build-isolation -e '.[dev]'
 	touch $@
 
 setup: $(VENV)/.installed
@@ -24,7 +26,7 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 bench: setup
-	$(BIN)/pip install -q -e '.[bench]'
+	$(BIN)/pip install -q --no-build-isolation -e '.[bench]'
 	$(BIN)/torch-sh bench --overwrite
 
 # The documentation site → docs/_build/html (warnings are errors). Installs the `docs`

@@ -12,7 +12,10 @@ integer ``dtype=`` arguments, raise TypeError listing float16, bfloat16, float32
 Scalars (Python numbers) and ``dtype=`` arguments set no dtype of their own.
 """
 
+from importlib import metadata as _metadata
+
 from . import brdf, conventions, io, rotation, scenes, splats  # glossy: deprecated
+from ._fused import kernels
 from .basis import (
     SphericalHarmonics,
     index_lm,
@@ -79,5 +82,10 @@ __all__ = [
     # shading and BRDFs
     "DeferredShader", "GBuffer", "ShadingPlan", "normals_from_depth", "shade_diffuse",
     "BRDFTexture", "Lambert", "Phong", "BlinnPhong", "GGX", "CustomBRDF",
+    # which fused kernels run
+    "kernels",
 ]
-__version__ = "0.1.0"
+try:  # one source: the installed distribution's metadata (pyproject's version)
+    __version__ = _metadata.version("torch_sh")
+except _metadata.PackageNotFoundError:  # a checkout on sys.path, not installed
+    __version__ = "0+unknown"

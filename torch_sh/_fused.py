@@ -18,8 +18,9 @@ Where all fail (no compiler, a build error) torch_sh warns once and keeps the ea
 the failure is recorded in the cache (``build_failed.txt`` in the family's folder, keyed by
 sources, flags and torch version), so later processes (every torchrun rank) do not retry:
 they warn once and run eager. ``python -m torch_sh.build`` (``torch-sh build``) clears the
-record and builds again. ``TORCH_SH_NO_EXT=1`` forces the eager path. :func:`kernels` says
-which path each family takes, and why.
+record and builds again. ``TORCH_SH_NO_EXT=1`` forces the eager path,
+``TORCH_SH_NO_PREBUILT=1`` skips step 1. :func:`kernels` says which path each family takes,
+and why.
 
 **torch.compile**: every kernel is also a ``torch.library`` custom op (namespace
 ``torch.ops.torch_sh_fused``) with a fake (meta-shape) kernel and, where it has one, its
@@ -105,7 +106,9 @@ def _name(ext: str) -> str:
 # ----------------------------------------------------------------------------- loading
 def _prebuilt(ext: str) -> tuple[Path | None, str]:
     """The package's prebuilt library of ``ext`` if it matches this torch and these sources
-    (else None), and why."""
+    (else None), and why. ``TORCH_SH_NO_PREBUILT=1`` ignores it (the JIT path)."""
+    if os.environ.get("TORCH_SH_NO_PREBUILT", "") not in ("", "0"):
+        return None, "TORCH_SH_NO_PREBUILT is set"
     try:
         record = json.loads(PREBUILT_RECORD.read_text())
     except (OSError, ValueError):
@@ -275,6 +278,8 @@ def build(ext: str, force: bool = False) -> dict:
         if ext in _states:
             raise RuntimeError(f"fused kernel {ext!r} is already loaded in this process")
         _states[ext] = _load(ext)
+        _log.info("torch_sh: fused kernel %r: %s (%s)", ext, _states[ext]["how"],
+                  _states[ext]["path"])
         return dict(_states[ext])
 
 

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import torch
 
+from . import _extras
 from . import build as _build
 
 __all__ = ["main"]
@@ -88,7 +89,7 @@ def _size(nbytes: float) -> str:
 
 def _progress(items, desc: str, quiet: bool, total: int | None = None):
     """A tqdm bar on stderr (off with ``--quiet``, and where stderr is not a terminal)."""
-    from tqdm import tqdm
+    tqdm = _extras.require("tqdm", "cli", "show progress bars").tqdm
 
     return tqdm(items, desc=desc, total=total, unit="item", disable=True if quiet else None,
                 file=sys.stderr)

@@ -494,6 +494,18 @@ class Environment:
     def device(self) -> torch.device:
         return self.image.device
 
+    def to(self, device=None, dtype: torch.dtype | None = None, *,
+           non_blocking: bool = False) -> Environment:
+        """This light with its map on ``device`` in ``dtype``, as :meth:`torch.Tensor.to`
+        (``env.to(torch.float32)`` too); its caches are rebuilt there on use. ``self`` where
+        nothing changes."""
+        if isinstance(device, torch.dtype):
+            device, dtype = None, device
+        image = self.image.to(device, dtype, non_blocking=non_blocking)
+        if image is self.image:
+            return self
+        return type(self)(image, self.layout, chain_height=self.chain_height)
+
     def __repr__(self) -> str:
         return (f"Environment(layout={self.layout!r}, shape={tuple(self.image.shape)}, "
                 f"dtype={self.dtype}, cached={sorted(map(str, self._cache))})")

@@ -28,6 +28,7 @@ from torch import Tensor
 
 from ._checks import check_choice as _choice
 from ._checks import check_float_tensor
+from ._extras import require
 from .projection import cube_directions
 
 __all__ = ["Image", "EnvMap", "LAYOUTS", "LATLONG_CONVENTIONS", "FRAMES", "read_exr",
@@ -47,16 +48,12 @@ def _cv2():
     """OpenCV, imported on first use (``import torch_sh`` stays light). OpenCV, not
     imageio, reads Radiance files: imageio's HDR reader goes through FreeImage, a binary
     it downloads at run time; OpenCV's RGBE decoder ships in a wheel."""
-    import cv2
-
-    return cv2
+    return require("cv2", "io", "read .hdr and write PNG files")
 
 
 def _exr():
     """The OpenEXR bindings, imported on first use."""
-    import OpenEXR
-
-    return OpenEXR
+    return require("OpenEXR", "io", "read and write EXR files")
 
 
 class Image(NamedTuple):

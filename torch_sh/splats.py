@@ -38,6 +38,7 @@ from torch import Tensor
 
 from . import _fused
 from ._checks import check_float_tensor, check_real
+from ._extras import require
 from .conventions import condon_shortley_sign, from_3dgs, gs_degree
 from .rotation import nearest_rotation, rotation_matrices
 
@@ -118,6 +119,20 @@ class Splats:
 
     def __len__(self) -> int:
         return self.means.shape[0]
+
+    def to(self, device=None, dtype: torch.dtype | None = None, *,
+           non_blocking: bool = False) -> Splats:
+        """These Gaussians with every tensor on ``device`` in ``dtype``, as
+        :meth:`torch.Tensor.to` (``s.to(torch.float64)`` too); ``ply`` is shared. ``self``
+        where nothing changes."""
+        if isinstance(device, torch.dtype):
+            device, dtype = None, device
+        moved = {f.name: t.to(device, dtype, non_blocking=non_blocking)
+                 for f in dataclasses.fields(self)
+                 if isinstance(t := getattr(self, f.name), Tensor)}
+        if all(t is getattr(self, k) for k, t in moved.items()):
+            return self
+        return dataclasses.replace(self, **moved)
 
     @property
     def degree(self) -> int:
@@ -237,7 +252,7 @@ def read_ply(path) -> Splats:
 def _read_file(path: Path, mmap: str):
     """``plyfile.PlyData.read(path, mmap)``; a header that numpy cannot lay out (a negative
     element count) is a ValueError naming the file (plyfile's own PlyParseError passes)."""
-    from plyfile import PlyData
+    PlyData = require("plyfile", "splats", "read PLY files").PlyData
 
     try:
         return PlyData.read(str(path), mmap=mmap)
@@ -258,7 +273,8 @@ def _numpy(t: Tensor) -> np.ndarray:
 
 def _graphdeco_ply(splats: Splats):
     """A fresh graphdeco PLY (binary little endian, float32) of ``splats``."""
-    from plyfile import PlyData, PlyElement
+    plyfile = require("plyfile", "splats", "write PLY files")
+    PlyData, PlyElement = plyfile.PlyData, plyfile.PlyElement
 
     missing = [r for r in ("opacities", "log_scales", "quats") if getattr(splats, r) is None]
     if missing:
@@ -294,7 +310,7 @@ def write_ply(path, splats: Splats) -> Path:
         >>> b.opacities, bool(torch.equal(b.means, s.means))
         (tensor([1., 1.]), True)
     """
-    from plyfile import PlyData
+    PlyData = require("plyfile", "splats", "write PLY files").PlyData
 
     template = splats.ply if splats.ply is not None else _graphdeco_ply(splats)
     v = _vertex(template)
@@ -676,7 +692,7 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
 def _transform_table(src: Path, op: _Similarity, chunk: int, progress, fused: bool):
     """The PlyData of ``src`` with its vertex table transformed in place, chunk by chunk
     (``fused``: the fused kernel where it serves, else the eager :meth:`_Map.chunked`)."""
-    from tqdm import tqdm
+    tqdm = require("tqdm", "cli", "show progress bars").tqdm
 
     ply = _read_file(src, "c")                        # private pages: src is never written
     v = _vertex(ply)

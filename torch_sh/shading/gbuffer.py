@@ -7,7 +7,7 @@ was rotated), ``view`` pointing from the surface toward the eye.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import Tensor
@@ -101,6 +101,27 @@ class GBuffer:
         if self._bhw is None:
             raise ValueError("GBuffer has no fields")
         return self._bhw
+
+    def to(self, device=None, dtype: torch.dtype | None = None, *,
+           non_blocking: bool = False) -> GBuffer:
+        """This G-buffer on ``device`` with its floating fields in ``dtype``, as
+        :meth:`torch.Tensor.to` (``g.to(torch.float32)``, ``g.to("cuda", torch.float16)``);
+        ``mask`` and ``material`` keep their dtypes. ``self`` where nothing changes.
+
+        Example:
+            >>> g = GBuffer(normal=torch.ones(1, 3, 2, 2), mask=torch.ones(1, 1, 2, 2).bool())
+            >>> h = g.to(torch.float64)
+            >>> h.normal.dtype, h.mask.dtype, g.to("cpu") is g
+            (torch.float64, torch.bool, True)
+        """
+        if isinstance(device, torch.dtype):
+            device, dtype = None, device
+        moved = {f.name: t.to(device, dtype if t.is_floating_point() else None,
+                              non_blocking=non_blocking)
+                 for f in fields(self) if (t := getattr(self, f.name)) is not None}
+        if all(t is getattr(self, k) for k, t in moved.items()):
+            return self
+        return replace(self, **moved)
 
     @classmethod
     def from_depth(cls, depth: Tensor, camera_matrix: Tensor, cam_to_light: Tensor | None = None,
