@@ -1,6 +1,7 @@
 """Shared fixtures: dtypes, devices, the tolerance table and the real-data folder."""
 
 import os
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -14,6 +15,11 @@ TOL = {torch.float64: 1e-12, torch.float32: 1e-5}
 #: checkout's ``data/envmaps/`` (not committed; the tests skip where it is absent).
 ENVMAPS = Path(os.environ.get("TORCH_SH_ENVMAPS",
                               Path(__file__).resolve().parents[1] / "data" / "envmaps"))
+
+
+# The on-disk cache of chains and DFG tables (torch_sh._diskcache) of this test session: a
+# fresh folder, so that no test reads what another run (or older code) wrote.
+os.environ.setdefault("TORCH_SH_CACHE_DIR", tempfile.mkdtemp(prefix="torch_sh_cache_"))
 
 
 def _devices():

@@ -187,3 +187,35 @@ def test_registered_ops_check_their_inputs(kernel):
     bad[15] = torch.zeros(B, 5, 3, dtype=F64)  # 5 light powers for 0 directions
     with pytest.raises(RuntimeError, match="lights"):
         ops.fis_forward(*bad)
+
+
+def test_chains_and_dfg_tables_are_kept_on_disk(tmp_path, monkeypatch):
+    """A second Environment of the same map reads its chain back from the disk cache
+    (no level is recomputed), equal to the first; a damaged file is rebuilt; the cache
+    can be turned off."""
+    from torch_sh import environment
+
+    monkeypatch.setenv("TORCH_SH_CACHE_DIR", str(tmp_path))
+    img = _env(F64, B=1, rows=16).image
+    first = torch_sh.Environment(img.clone()).chain("phong", residual=True)
+    files = sorted(tmp_path.glob("chain-*.pt"))
+    assert len(files) == 1
+    calls = []
+    real = environment._prefilter_level
+    monkeypatch.setattr(environment, "_prefilter_level",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    second = torch_sh.Environment(img.clone()).chain("phong", residual=True)
+    assert calls == [] and all(torch.equal(a, b) for a, b in zip(first.levels, second.levels))
+    other = img.clone()
+    other[0, 0, 0, 0] += 1  # another map: another key
+    torch_sh.Environment(other).chain("phong", residual=True)
+    assert calls and len(list(tmp_path.glob("chain-*.pt"))) == 2
+    files[0].write_bytes(b"not a tensor file")
+    calls.clear()
+    third = torch_sh.Environment(img.clone()).chain("phong", residual=True)
+    assert calls and all(torch.equal(a, b) for a, b in zip(first.levels, third.levels))
+    monkeypatch.setenv("TORCH_SH_CACHE_DIR", "off")
+    for f in tmp_path.glob("*.pt"):
+        f.unlink()
+    torch_sh.Environment(img.clone()).chain("ggx")
+    assert not list(tmp_path.glob("*.pt"))

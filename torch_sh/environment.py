@@ -30,7 +30,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from . import _fused
+from . import _diskcache, _fused
+from ._cache import byte_lru_cache
 from ._checks import check_choice, check_float_tensor, check_l_max
 from .convolution import irradiance
 from .io import load_envmap
@@ -211,6 +212,40 @@ def _area_downsample(img: Tensor, H: int) -> Tensor:
     return img
 
 
+@byte_lru_cache(256 << 20)
+def _kernel_spectra(kernel: str, alpha: float, H: int, W: int, out_rows: int,
+                    dt: torch.dtype, dev: torch.device) -> tuple:
+    """The map-independent half of :func:`_prefilter_level`: per chunk of output rows, the
+    source rows in reach, the conjugate spectra of their kernel rows (real and imaginary
+    parts, ``(F, h, o)`` contiguous) and the normalisation ``(o, 1)``. Cached across maps
+    and chains of the same size (a map's plain and residual chains share them, and so do
+    the maps of a dataset)."""
+    f = H // out_rows
+    th_src = math.pi * (torch.arange(H, dtype=dt, device=dev) + 0.5) / H
+    th_out = math.pi * (torch.arange(out_rows, dtype=dt, device=dev) + 0.5) / out_rows
+    omega = latlong_solid_angles(H, W, dtype=dt, device=dev)[:, 0]              # (H,)
+    # output centre j sits at fine position f·j + s, s = (f − 1)/2: the kernel is read at
+    # Δφ = 2π(k − s)/W, and out[j] = Σ_k L[f·j + k] K[k] is a circular correlation
+    dphi = 2 * math.pi * (torch.arange(W, dtype=dt, device=dev) - (f - 1) / 2) / W
+    cos_dphi = torch.cos(dphi)
+    reach = _TAIL_ALPHAS[kernel] * alpha + 2 * math.pi / H
+    st, ct = torch.sin(th_src), torch.cos(th_src)
+    step = max(1, _PREFILTER_ELEMENTS // (H * W))
+    chunks = []
+    for i0 in range(0, out_rows, step):
+        to = th_out[i0:i0 + step]                                               # (o,)
+        near = ((th_src[None] - to[:, None]).abs() <= reach).any(0)
+        rows = near.nonzero().squeeze(1)                                        # (h,)
+        cos_rl = (torch.sin(to)[:, None, None] * st[rows, None] * cos_dphi
+                  + torch.cos(to)[:, None, None] * ct[rows, None])              # (o, h, W)
+        kern = KERNELS[kernel](cos_rl, alpha) * omega[rows, None]
+        k = torch.fft.rfft(kern, dim=-1).conj().permute(2, 1, 0)                # (F, h, o)
+        # contiguous operands: bmm copies strided ones matrix by matrix (F copies each)
+        chunks.append((i0, rows, k.real.contiguous(), k.imag.contiguous(),
+                       kern.sum((1, 2))[:, None]))
+    return tuple(chunks)
+
+
 def _prefilter_level(src: Tensor, alpha: float, out_rows: int, kernel: str = "ggx") -> Tensor:
     """GGX-prefiltered lat-long maps ``(B, C, h, 2h)`` (``h = out_rows``, dividing the
     source's ``H``) from source maps ``(B, C, H, W)``, over every source texel t with its
@@ -226,38 +261,18 @@ def _prefilter_level(src: Tensor, alpha: float, out_rows: int, kernel: str = "gg
     B, C, H, W = src.shape
     f = H // out_rows
     dt, dev = (torch.float64 if src.dtype == torch.float64 else torch.float32), src.device
-    th_src = math.pi * (torch.arange(H, dtype=dt, device=dev) + 0.5) / H
-    th_out = math.pi * (torch.arange(out_rows, dtype=dt, device=dev) + 0.5) / out_rows
-    omega = latlong_solid_angles(H, W, dtype=dt, device=dev)[:, 0]              # (H,)
-    # output centre j sits at fine position f·j + s, s = (f − 1)/2: the kernel is read at
-    # Δφ = 2π(k − s)/W, and out[j] = Σ_k L[f·j + k] K[k] is a circular correlation
-    dphi = 2 * math.pi * (torch.arange(W, dtype=dt, device=dev) - (f - 1) / 2) / W
-    cos_dphi = torch.cos(dphi)
-    reach = _TAIL_ALPHAS[kernel] * alpha + 2 * math.pi / H
     spec = torch.fft.rfft(src.to(dt), dim=-1)                                  # (B, C, H, F)
     out = torch.empty(B, C, out_rows, W // f, dtype=dt, device=dev)
-    st, ct = torch.sin(th_src), torch.cos(th_src)
-    step = max(1, _PREFILTER_ELEMENTS // (H * W))
-    for i0 in range(0, out_rows, step):
-        to = th_out[i0:i0 + step]                                               # (o,)
-        near = ((th_src[None] - to[:, None]).abs() <= reach).any(0)
-        rows = near.nonzero().squeeze(1)                                        # (h,)
-        cos_rl = (torch.sin(to)[:, None, None] * st[rows, None] * cos_dphi
-                  + torch.cos(to)[:, None, None] * ct[rows, None])              # (o, h, W)
-        kern = KERNELS[kernel](cos_rl, alpha) * omega[rows, None]
-        kf = torch.fft.rfft(kern, dim=-1).conj()                                # (o, h, F)
+    for i0, rows, kr, ki, norm in _kernel_spectra(kernel, float(alpha), H, W, out_rows, dt,
+                                                  dev):
         # one GEMM per frequency, (F, B·C, h) @ (F, h, o), in real arithmetic (complex
         # bmm has no fast CPU kernel: ~100× slower here)
         a = spec[:, :, rows].permute(3, 0, 1, 2).reshape(spec.shape[-1], B * C, -1)
-        k = kf.permute(2, 1, 0)
-        # contiguous operands: bmm copies strided ones matrix by matrix (F copies each)
         ar, ai = a.real.contiguous(), a.imag.contiguous()
-        kr, ki = k.real.contiguous(), k.imag.contiguous()
         acc = torch.complex(torch.bmm(ar, kr) - torch.bmm(ai, ki),
                             torch.bmm(ar, ki) + torch.bmm(ai, kr))
-        acc = acc.reshape(-1, B, C, kf.shape[0]).permute(1, 2, 3, 0)            # (B, C, o, F)
-        norm = kern.sum((1, 2))[:, None]                                        # (o, 1)
-        out[:, :, i0:i0 + step] = torch.fft.irfft(acc, n=W, dim=-1)[..., ::f] / norm
+        acc = acc.reshape(-1, B, C, kr.shape[-1]).permute(1, 2, 3, 0)           # (B, C, o, F)
+        out[:, :, i0:i0 + kr.shape[-1]] = torch.fft.irfft(acc, n=W, dim=-1)[..., ::f] / norm
     return out.to(src.dtype)
 
 
@@ -338,6 +353,14 @@ class PrefilteredChain:
         self.alphas = torch.tensor(alphas, dtype=torch.float64)
         self.levels = levels
         self._texel_major = None
+
+    @classmethod
+    def from_levels(cls, levels: list, alphas: Tensor, kernel: str = "ggx") -> PrefilteredChain:
+        """A chain from its φ-padded levels and their ``α`` (e.g. read back from disk)."""
+        chain = cls.__new__(cls)
+        chain.kernel, chain.levels, chain.alphas = kernel, list(levels), alphas
+        chain._texel_major = None
+        return chain
 
     @property
     def channels(self) -> int:
@@ -581,12 +604,23 @@ class Environment:
         """The prefiltered chain (:class:`PrefilteredChain`) of a kernel (``"ggx"``:
         Karis's split-sum lobe; ``"phong"``: a compact lobe of equal width, for filtered
         importance sampling and Phong-type BRDFs), of the map or, with ``residual``, of the
-        map less its lights (:meth:`lights`); built once per map, kernel and kind."""
+        map less its lights (:meth:`lights`); built once per map, kernel and kind, and kept
+        on disk by the map's content hash (:mod:`torch_sh._diskcache`: a later process
+        reads it back instead of rebuilding; ``rm -r ~/.cache/torch_sh`` clears it)."""
         check_choice(kernel, tuple(KERNELS), "kernel")
-        if residual:
-            return self._cached(("chain", kernel, "residual"), lambda: PrefilteredChain(
-                self.latlong() - self._excess(), kernel))
-        return self._cached(("chain", kernel), lambda: PrefilteredChain(self.latlong(), kernel))
+
+        def build():
+            base = self.latlong()
+            make = (lambda: PrefilteredChain(base - self._excess(), kernel)) if residual else \
+                (lambda: PrefilteredChain(base, kernel))
+            if (base.requires_grad and torch.is_grad_enabled()) or base.device.type != "cpu":
+                return make()
+            # the chain depends on the base map only: kept on disk by its content hash
+            key = f"{kernel}|{residual}|{_diskcache.content_hash(base)}"
+            stored = _diskcache.cached("chain", key, __file__, lambda: (
+                lambda c: {"alphas": c.alphas, "levels": c.levels})(make()))
+            return PrefilteredChain.from_levels(stored["levels"], stored["alphas"], kernel)
+        return self._cached(("chain", kernel, "residual" if residual else "map"), build)
 
     def _excess(self) -> Tensor:
         """Per texel of the lat-long base, the radiance above the light threshold τ

@@ -37,7 +37,7 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from .. import _fused
+from .. import _diskcache, _fused
 from ..basis import normalize_dirs
 from ..brdf import GGX, BlinnPhong, Phong, project_brdf
 from .sh_specular import local_frames
@@ -111,7 +111,8 @@ def dfg_table(brdf) -> tuple[Tensor, Tensor | None]:
     """Directional albedo ``∫ f_p(l, v) cos θl dl`` per part: ``(R, T, P)`` float64 over
     roughness nodes ``(R,)`` (GGX; ``R = 1`` and None otherwise) × ``θo`` uniform on
     ``[0, π/2]`` (T nodes; ``cos θo ≥ 1e-4``), by the lobe-aligned quadrature of
-    :func:`torch_sh.brdf.project_brdf` (band 0). Cached per BRDF.
+    :func:`torch_sh.brdf.project_brdf` (band 0). Cached per BRDF, in memory and on disk
+    (:mod:`torch_sh._diskcache`).
 
     Example: the normalised Phong lobe reflects all light at normal view (1.0) and 8.8 %
     at grazing, where the horizon cuts most of the lobe:
@@ -125,7 +126,11 @@ def dfg_table(brdf) -> tuple[Tensor, Tensor | None]:
     if key not in _DFG_CACHE:
         if len(_DFG_CACHE) >= 32:
             _DFG_CACHE.pop(next(iter(_DFG_CACHE)))
-        _DFG_CACHE[key] = _dfg_build(GGX(1.0) if isinstance(brdf, GGX) else brdf)
+        from ..brdf import models, quadrature
+
+        _DFG_CACHE[key] = tuple(_diskcache.cached(
+            "dfg", key, (__file__, models.__file__, quadrature.__file__),
+            lambda: _dfg_build(GGX(1.0) if isinstance(brdf, GGX) else brdf)))
     return _DFG_CACHE[key]
 
 
