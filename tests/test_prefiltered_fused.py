@@ -83,7 +83,7 @@ def test_chain_sample_equals_eager(kernel, monkeypatch):
         a = torch.rand(2000, generator=g, dtype=dtype) ** 2
         a[:3] = torch.tensor([0.0, 1.0, 0.5])
         fused = chain.sample(d, a)
-        eager = _eager(monkeypatch, lambda: chain.sample(d, a))
+        eager = _eager(monkeypatch, lambda c=chain, d=d, a=a: c.sample(d, a))
         rel = 1e-12 if dtype == F64 else F32_REL
         torch.testing.assert_close(fused, eager, rtol=0, atol=rel * float(eager.abs().max()))
 
@@ -93,8 +93,8 @@ def test_one_channel_one_map_and_empty(kernel, monkeypatch):
     n, v, spec, _ = _pixels(F64, C=1)
     for k, li in ((0, False), (4, True)):
         fused = shade_prefiltered(env, Phong(20.0), n, v, spec, None, k, lights=li)
-        eager = _eager(monkeypatch, lambda: shade_prefiltered(env, Phong(20.0), n, v, spec,
-                                                              None, k, lights=li))
+        eager = _eager(monkeypatch, lambda k=k, li=li: shade_prefiltered(
+            env, Phong(20.0), n, v, spec, None, k, lights=li))
         torch.testing.assert_close(fused, eager, rtol=1e-11, atol=1e-11)
         empty = shade_prefiltered(env, Phong(20.0), n[:0], v[:0], spec[:0], None, k, lights=li)
         assert empty.shape == (1, 0, 1)
