@@ -20,7 +20,14 @@ unloaded machine from above when divided by the thread count.
 Op counts per call are the profiler's event counts; the extension's build time is
 ``_fused.info("glossy")`` (measured at its first build, kept beside the library).
 
+4. ``--whole-frame``: one all-glossy frame (``--frame-size``, default 135×240 scaled to
+   1920×1080 by the pixel count) at the shader's defaults under an ``Environment``, GGX
+   0.1/0.3/0.6 and Phong 60 under studio_small_03 and grace_latlong; each cell in a fresh
+   process with an empty disk cache, so the plan time includes the chains; with
+   ``--contended`` beside 1 and 2 busy processes too. Targets ≤ 2 s per frame and per plan.
+
     python benchmarks/glossy_speed.py [--quick] [--contended] [--threads 2] [--json PATH]
+    python benchmarks/glossy_speed.py --whole-frame [--contended] [--json PATH]
 """
 
 from __future__ import annotations
@@ -141,6 +148,98 @@ def frame(path: str, repeats: int, threads: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+WHOLE_FRAME_CODE = r"""
+import json, math, sys, time, warnings, torch
+sys.path.insert(0, {root!r})
+import torch_sh
+torch.set_num_threads({threads})
+H, W = {H}, {W}
+# every pixel glossy: normals over the whole visible hemisphere of a sphere seen from +x
+# (the frame's corners reach its silhouette: grazing views included), z up
+y = (torch.arange(H) + 0.5) / H * 2 - 1
+x = (torch.arange(W) + 0.5) / W * 2 - 1
+yy, xx = torch.meshgrid(y, x, indexing="ij")
+nz = (1 - (xx ** 2 + yy ** 2) / 2).clamp_min(0).sqrt()
+n = torch.stack([nz, xx / math.sqrt(2), -yy / math.sqrt(2)])[None]
+v = torch.zeros_like(n); v[:, 0] = 1
+gb = torch_sh.GBuffer(normal=n, view=v, specular=torch.ones(1, 3, H, W))
+kind, value = {brdf!r}.split(":")
+brdf = torch_sh.GGX(float(value)) if kind == "ggx" else torch_sh.Phong(float(value))
+t0, c0 = time.perf_counter(), time.process_time()
+env = torch_sh.Environment.load({path!r})
+env = torch_sh.Environment(env.image.float(), env.layout)
+shader = torch_sh.DeferredShader(brdf=brdf)
+with torch.no_grad(), warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    plan = shader.plan(gb, env)
+    plan_s, plan_cpu = time.perf_counter() - t0, time.process_time() - c0
+    t1, c1 = time.perf_counter(), time.process_time()
+    img = shader(gb, env, plan=plan)
+    frame_s, frame_cpu = time.perf_counter() - t1, time.process_time() - c1
+mp = plan.specular.methods[None]
+print(json.dumps({{"plan_s": plan_s, "plan_cpu": plan_cpu, "frame_s": frame_s,
+                  "frame_cpu": frame_cpu, "method": mp.label,
+                  "predicted_error": mp.predicted_error, "time_ms": mp.time_ms,
+                  "candidates": [list(c) for c in mp.candidates], "min": float(img.min()),
+                  "finite": bool(torch.isfinite(img).all())}}))
+"""
+CELL_MAPS = ("studio_small_03_1k.hdr", "grace_latlong.exr")
+CELL_BRDFS = ("ggx:0.1", "ggx:0.3", "ggx:0.6", "phong:60")
+
+
+def whole_frame(a) -> int:
+    """Issue 19's targets: one all-glossy frame at the shader's defaults under an
+    Environment per cell (2 maps × 4 BRDFs), each in a fresh process with an empty disk
+    cache (plan time includes the chains), beside 0 / 1 / 2 busy processes."""
+    import tempfile
+
+    from _timing import ENVMAPS, busy
+
+    H, W = a.frame_size
+    scale = 1920 * 1080 / (H * W)
+    root = str(Path(__file__).resolve().parents[1])
+    rows, data = [], []
+    for k in ((0, 1, 2) if a.contended else (0,)):
+        with busy(k):
+            for m in CELL_MAPS:
+                path = ENVMAPS / m
+                if not path.is_file():
+                    print(f"skipping {m}: not in {ENVMAPS}")
+                    continue
+                for b in CELL_BRDFS:
+                    env = dict(os.environ, TORCH_SH_CACHE_DIR=tempfile.mkdtemp())
+                    code = WHOLE_FRAME_CODE.format(root=root, threads=a.threads, H=H, W=W,
+                                                   brdf=b, path=str(path))
+                    out = subprocess.run([sys.executable, "-c", code], env=env, text=True,
+                                         capture_output=True, check=True)
+                    r = json.loads(out.stdout.strip().splitlines()[-1])
+                    r.update(map=path.stem, brdf=b, busy=k)
+                    data.append(r)
+                    rows.append([path.stem, b, k, r["method"], r["predicted_error"],
+                                 r["plan_s"], r["frame_s"] * scale, r["frame_cpu"] * scale,
+                                 r["min"] >= 0 and r["finite"]])
+                    print(" | ".join(f"{x:.4g}" if isinstance(x, float) else str(x)
+                                     for x in rows[-1]), flush=True)
+    worst = max((r[6] for r in rows if r[2] == 0), default=float("nan"))
+    worst_plan = max((r[5] for r in rows if r[2] == 0), default=float("nan"))
+    tables = [table(f"All-glossy frame at the shader's defaults under an Environment, "
+                    f"{W}×{H} pixels scaled to 1920×1080, float32, {a.threads} threads, fresh "
+                    "process and disk cache per cell (glossy_speed.py --whole-frame)",
+                    ["map", "BRDF", "busy processes", "method (planner)", "predicted error",
+                     "plan s (chains included)", "s per 1080p frame", "CPU s per 1080p frame",
+                     "non-negative, finite"], rows,
+                    note=f"worst frame {worst:.3g} s (target ≤ 2 s, moonshot ≤ 0.5 s); "
+                         f"worst plan {worst_plan:.3g} s (target ≤ 2 s)", readme=True)]
+    notes = [f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"]
+    out = json_path(__file__, a.json)
+    if out:
+        write_json(out, {"name": "glossy_frame", "title": "All-glossy frames at the defaults",
+                         "run": run_info(False), "notes": notes, "tables": tables,
+                         "data": {"cells": data, "frame_size": [H, W]}})
+        print(f"wrote {out}")
+    return 0
+
+
 def verdict(value: float, target: float) -> str:
     return "met" if value <= target else "missed"
 
@@ -151,8 +250,15 @@ def main(argv=None) -> int:
     ap.add_argument("--contended", action="store_true", help="also with 1 and 2 busy processes")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None, help="write the result JSON here")
+    ap.add_argument("--whole-frame", action="store_true",
+                    help="issue 19's cells: all-glossy frames at the shader's defaults under "
+                         "studio and grace, GGX 0.1/0.3/0.6 and Phong 60")
+    ap.add_argument("--frame-size", type=lambda t: tuple(int(x) for x in t.split("x")),
+                    default=(135, 240), help="HxW of the --whole-frame frame")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    if a.whole_frame:
+        return whole_frame(a)
     t0 = time.perf_counter()
     ok = _fused.load_extension("glossy")
     build = _fused.info("glossy")

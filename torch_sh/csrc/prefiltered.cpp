@@ -31,6 +31,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <vector>
 
 #include "common.h"
@@ -151,6 +152,10 @@ template <typename T>
 TSH_INLINE void chain_read(const Chain<T>& ch, T x, T y, T z, T alpha, T* out) {
   T theta, phi;
   latlong(x, y, z, theta, phi);
+  if (theta != theta || phi != phi || alpha != alpha) {  // NaN in, NaN out
+    for (int64_t i = 0; i < ch.BC; ++i) out[i] = std::numeric_limits<T>::quiet_NaN();
+    return;
+  }
   const T pos = level_position(ch, alpha);
   const int64_t j0 = std::min<int64_t>(std::max<int64_t>(static_cast<int64_t>(std::floor(pos)), 0),
                                        ch.n - 2);
