@@ -421,6 +421,55 @@ def test_relight_depth_with_an_inf_background_and_non_finite_maps(sky_exr, tmp_p
     assert "allow_nonfinite" not in line
 
 
+def test_camera_and_manifest_that_are_no_regular_file_are_refused_unread(sky_exr, tmp_path,
+                                                                          capsys):
+    """A FIFO (or /dev/zero, which never ends) as --camera was read to its end; as
+    --manifest it was 'no such manifest'. Both are one line naming what is expected."""
+    import threading
+
+    g = _gbuffer_pt(tmp_path / "g.pt")
+    fifo = tmp_path / "cam.fifo"
+    os.mkfifo(fifo)
+
+    def writer():  # feeds "{}" to whoever opens the FIFO for reading
+        with open(fifo, "w") as f:
+            f.write("{}")
+
+    t = threading.Thread(target=writer, daemon=True)
+    t.start()
+    try:
+        for flag in ("--camera", "--manifest"):
+            argv = ["relight", g, "--out", tmp_path / "o", flag, fifo] + (
+                ["--envmap", sky_exr] if flag == "--camera" else [])
+            code, _, err = _run(argv, capsys)
+            _one_line_error(code, err, "cam.fifo: not a regular file")
+    finally:
+        fd = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)  # let the writer finish
+        t.join(10)
+        os.close(fd)
+    assert not (tmp_path / "o").exists()
+
+
+def test_workers_and_estimate_l_max_beyond_reason_are_one_line(sky_exr, tmp_path, capsys):
+    """--workers 100000 forked 100000 DataLoader workers; estimate --l-max 10^20 raised
+    a raw 'Storage size calculation overflowed' traceback."""
+    from torch_sh.jobs import max_workers
+
+    g = _gbuffer_pt(tmp_path / "g.pt")
+    code, _, err = _run(["relight", g, "--envmap", sky_exr, "--out", tmp_path / "o",
+                         "--workers", "100000"], capsys)
+    _one_line_error(code, err, "--workers", f"[0, {max_workers()}]")
+    with pytest.raises(ValueError, match="workers must be an int in"):
+        from torch_sh.jobs import relight_dataset
+        relight_dataset([str(g)], [str(sky_exr)], tmp_path / "o", workers=max_workers() + 1)
+    write_exr(tmp_path / "img.exr", torch.ones(3, 12, 20))
+    for l_max in ("100000000000000000000", "300"):
+        code, _, err = _run(["estimate", tmp_path / "img.exr", "--gbuffer", g, "--out",
+                             tmp_path / "e", "--l-max", l_max], capsys)
+        _one_line_error(code, err, f"--l-max {l_max}", "of memory")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "e").exists()
+
+
 @pytest.mark.parametrize("exc", [OSError(5, "Input/output error"), pickle.UnpicklingError("x"),
                                  MemoryError(), RuntimeError("DefaultCPUAllocator: can't "
                                                              "allocate memory: 1 GB")])

@@ -82,7 +82,8 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 def _size(nbytes: float) -> str:
     for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
         if nbytes < 1024 or unit == "TiB":
-            return f"{nbytes:.0f} {unit}" if unit == "B" else f"{nbytes:.1f} {unit}"
+            return f"{nbytes:.0f} {unit}" if unit == "B" else f"{nbytes:.4g} {unit}" \
+                if nbytes >= 1e4 else f"{nbytes:.1f} {unit}"
         nbytes /= 1024
     return ""
 
@@ -689,6 +690,10 @@ def cmd_estimate(args) -> int:
         check_stem(args.name, "--name")
     except ValueError as e:
         raise UserError(_first_line(e)) from None
+    K = (args.l_max + 1) ** 2  # float64 normal equations (3, K, K): sums, a pair's, lstsq's
+    _check_memory(4 * 3 * 8 * K * K, f"--l-max {args.l_max} (normal equations of {K} "
+                  f"coefficients per channel)", "use a smaller --l-max (2 to 8 suit diffuse "
+                  "images)")
     channels, camera = _gbuffer_reading(args)
     try:
         images = expand_inputs(args.image, (".exr",), "image")
@@ -931,7 +936,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="camera JSON (fx fy cx cy, cam_to_world or R t, depth z|distance; "
                        "OpenCV axes) to derive normals and views from a depth channel "
                        "(default: the G-buffer's own normals and views)")
-        p.add_argument("--workers", type=_int_arg(0), default=0,
+        from .jobs import max_workers
+
+        p.add_argument("--workers", type=_int_arg(0, max_workers()), default=0,
                        help="DataLoader worker processes decoding the inputs (0: the main "
                        "process)")
 

@@ -41,7 +41,7 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from ._checks import check_choice, check_float_tensor
-from .io import load_envmap, read_exr
+from .io import _existing_file, load_envmap, read_exr
 from .shading.gbuffer import GBuffer, normals_from_depth
 
 __all__ = ["PRESETS", "FIELDS", "parse_channels", "read_gbuffer", "Camera", "read_camera",
@@ -206,6 +206,7 @@ class Camera(NamedTuple):
     size: tuple | None = None
 
 
+_CAMERA_BYTES = 1 << 20  # a camera JSON is a few hundred bytes
 _CAMERA_KEYS = ("fx", "fy", "cx", "cy", "cam_to_world", "R", "t", "depth", "width", "height")
 
 
@@ -259,10 +260,14 @@ def read_camera(camera) -> Camera:
     if isinstance(camera, (str, Path)):
         what = str(camera)
         try:
-            text = Path(camera).read_bytes().decode("utf-8-sig")
-            camera = json.loads(text)
+            f = _existing_file(camera)  # not a FIFO or device: /dev/zero never ends
         except FileNotFoundError:
             raise FileNotFoundError(f"{what}: no such camera file") from None
+        if f.stat().st_size > _CAMERA_BYTES:
+            raise ValueError(f"{what}: {f.stat().st_size} bytes, more than a camera JSON "
+                             f"holds ({_CAMERA_BYTES} at most)")
+        try:
+            camera = json.loads(f.read_bytes().decode("utf-8-sig"))
         except UnicodeDecodeError:
             raise ValueError(f"{what}: not a JSON camera (not UTF-8 text)") from None
         except RecursionError:
@@ -527,9 +532,7 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
         >>> gb.normal.shape, int(gb.mask.sum()), gb.specular
         (torch.Size([1, 3, 4, 6]), 20, None)
     """
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such file")
+    p = _existing_file(path)
     spec = _spec(channels)
     cam = None if camera is None else read_camera(camera)
     if p.suffix == ".pt":
@@ -757,9 +760,10 @@ def read_manifest(csv_path) -> list:
         (0, 'sky.exr', None)
         (1, 'probe.exr:angular', tensor([0.0000, 0.0000, 1.5708], dtype=torch.float64))
     """
-    p = Path(csv_path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such manifest")
+    try:
+        p = _existing_file(csv_path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{csv_path}: no such manifest") from None
     base = p.parent
 
     def resolve(s: str) -> str:

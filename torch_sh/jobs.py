@@ -75,7 +75,7 @@ from torch import Tensor
 from ._checks import check_choice, check_l_max
 
 __all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "check_device",
-           "read_job_list", "relight_dataset", "RelightSummary", "estimate_lighting",
+           "read_job_list", "relight_dataset", "RelightSummary", "estimate_lighting", "max_workers",
            "EstimateSummary",
            "diffuse_design", "normal_equations", "solve_lighting", "choose_maps_per_pass",
            "SimulatedKill", "FAIL_AFTER_ENV", "MANIFEST", "LOCK", "KERNELS"]
@@ -284,6 +284,19 @@ class _Reader(torch.utils.data.Dataset):
         except Exception as e:  # an unreadable input is its job's failure
             item["error"] = _first_line(e)
         return item
+
+
+def max_workers() -> int:
+    """The most DataLoader workers a job starts: ``max(32, 4 × CPUs)`` (decoding may wait
+    on I/O; beyond that, processes only cost memory)."""
+    return max(32, 4 * (os.cpu_count() or 1))
+
+
+def _check_workers(workers) -> None:
+    if isinstance(workers, bool) or not isinstance(workers, int) or \
+            not 0 <= workers <= max_workers():
+        raise ValueError(f"workers must be an int in [0, {max_workers()}] (4 per CPU, at "
+                         f"least 32), got {workers!r}")
 
 
 def _identity(x):
@@ -638,6 +651,7 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
                         ("plan_sample", plan_sample, 0)):
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
             raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+    _check_workers(workers)
     if not gbuffers or not maps:
         raise ValueError(f"nothing to relight: {len(gbuffers)} G-buffer(s), {len(maps)} map(s)")
     device = check_device(device)
@@ -1420,6 +1434,7 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
     """
     check_choice(kernel, KERNELS, "kernel")
     L = check_l_max(l_max)
+    _check_workers(workers)
     images, gbuffers = [str(p) for p in images], [str(p) for p in gbuffers]
     if not images:
         raise ValueError("no images to fit")
