@@ -884,3 +884,18 @@ def test_from_3dgs_refuses_mixed_dtypes():
                   channels_last=True)
     s = Splats(torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(2, 9, dtype=torch.float64))
     assert s.coeffs().dtype == torch.float64
+
+
+def test_single_packed_record_and_empty_template(tmp_path):
+    """Found attacking issue 22: one Gaussian in records packed by a uchar property kept its
+    odd row stride (numpy's ascontiguousarray leaves a single row as it is; torch refuses
+    it), and write_ply of an empty scene read from a file raised torch's reshape error."""
+    data = graphdeco_table(1, 1, extra=[("red", "u1")])
+    src = write_graphdeco(tmp_path / "one.ply", data)
+    R = random_rotation(99)
+    want = transform(read_ply(src), R, scale=2.0)
+    got = read_ply(transform_file(src, tmp_path / "out.ply", R, scale=2.0))
+    for role in ROLES:
+        assert torch.equal(getattr(got, role), getattr(want, role)), role
+    empty = read_ply(write_graphdeco(tmp_path / "empty.ply", graphdeco_table(0, 1)))
+    assert len(read_ply(write_ply(tmp_path / "empty2.ply", transform(empty, R)))) == 0

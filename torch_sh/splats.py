@@ -201,8 +201,8 @@ def _columns(data: np.ndarray, fields: tuple[str, ...]) -> np.ndarray:
     if not cols.dtype.isnative:
         return cols.astype(cols.dtype.newbyteorder("="))
     if any(st < 0 or st % cols.itemsize for st in cols.strides):  # descending order (z y x),
-        return np.ascontiguousarray(cols)                          # packed records (a uchar)
-    return cols
+        return cols.copy()          # packed records (a uchar; ascontiguousarray would keep
+    return cols                     # a single row's odd stride, which torch refuses)
 
 
 def _batch_last(data: np.ndarray, fields: tuple[str, ...]) -> Tensor:
@@ -331,7 +331,7 @@ def write_ply(path, splats: Splats) -> Path:
         if role == "features_rest" and t.shape[1] != len(layout[role]):
             raise ValueError(f"Splats.features_rest has {t.shape[1]} columns, the PLY template "
                              f"{len(layout[role])} f_rest_* properties")
-        _put(out, layout[role], _numpy(t.reshape(len(splats), -1)))
+        _put(out, layout[role], _numpy(t if t.ndim == 2 else t[:, None]))
     el = copy.copy(v)
     el.data = out
     ply = PlyData([el if e is v else e for e in template.elements], text=template.text,
