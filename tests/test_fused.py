@@ -295,7 +295,7 @@ def test_no_compiler_warns_and_computes_eagerly(tmp_path):
             "assert 'fused CPU kernel' in str(w[0].message)\n"
             "assert abs(y[0, 2].item() - (3 / (4 * 3.141592653589793)) ** 0.5) < 1e-6\n")
     env = dict(os.environ, TORCH_EXTENSIONS_DIR=str(tmp_path), CXX=str(tmp_path / "no-cxx"),
-               OMP_NUM_THREADS="1")
+               OMP_NUM_THREADS="1", TORCH_SH_NO_PREBUILT="1")   # the JIT path, not the wheel's
     env.pop("TORCH_SH_NO_EXT", None)
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                        timeout=300)
