@@ -662,3 +662,66 @@ def test_failures_name_the_expected_format_not_the_files_bytes(tmp_path, capsys)
     failed = _manifest(out)["failed"]
     assert len(failed) == 2 and "76 2f 31 01" in failed[0]["error"] + failed[1]["error"]
     assert "SECR" not in err and "SECR" not in (out / jobs.MANIFEST).read_text()
+
+
+def test_records_of_one_output_in_several_journals_keep_the_newest(tmp_path, capsys,
+                                                                   monkeypatch):
+    """A render recorded by rank 1 of a killed run and rendered again (stale) by rank 0
+    of the next: the merged manifest keeps the record of the file on disk, so the run
+    after that has nothing to do (the older record won: 'exists; pass --overwrite')."""
+    data = _dataset(tmp_path / "data", n=1, corrupt=(), maps=1)
+    out = tmp_path / "o"
+    argv = [str(a) for a in ("relight", data / "g", "--envmap", data / "m", "--out", out,
+                             "--quiet", "--no-png")]
+    monkeypatch.setenv(jobs.FAIL_AFTER_ENV, "1")
+    with pytest.raises(jobs.SimulatedKill):
+        main(argv)
+    monkeypatch.delenv(jobs.FAIL_AFTER_ENV)
+    state = out / ".torch_sh"
+    (state / "rank-0.jsonl").rename(state / "rank-1.jsonl")  # as if rank 1 wrote it
+    write_exr(data / "m" / "m0.exr", procedural_sky(8, 16) * 2, envmap="latlong")
+    code, stdout, err = _run(argv, capsys)
+    assert code == 0 and "wrote 1 render(s)" in stdout, err
+    (rec,) = _manifest(out)["written"]
+    assert rec["sha256"] == jobs._sha256(out / rec["exr"])
+    code, stdout, err = _run(argv, capsys)
+    assert code == 0 and "1 already complete" in stdout, err
+
+
+@pytest.mark.parametrize("text", ['{"runs": [], "written": [1]}',
+                                  '{"runs": [{"params": "x"}], "written": []}',
+                                  '{"runs": [], "written": [{"stem": ["a"]}]}', "[" * 10 ** 5])
+def test_a_manifest_that_is_not_ours_is_refused_before_rendering(text, tmp_path, capsys):
+    """Malformed manifests gave a TypeError before, or a KeyError after, rendering."""
+    _good_pts(tmp_path / "g", n=1)
+    write_exr(tmp_path / "sky.exr", procedural_sky(8, 16), envmap="latlong")
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / jobs.MANIFEST).write_text(text)
+    code, _, err = _run(["relight", tmp_path / "g", "--envmap", tmp_path / "sky.exr", "--out",
+                         out], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "not a torch_sh relight manifest" in err and os.listdir(out) == [jobs.MANIFEST]
+
+
+def test_an_output_that_is_an_input_is_refused_even_with_overwrite(tmp_path, capsys):
+    """relight OUT/sky/g0.exr --envmap sky.exr --out OUT --overwrite replaced its own
+    input G-buffer by its render; estimate alike with a G-buffer named like a residual."""
+    s = sphere_scene(8, 12)
+    g = tmp_path / "o" / "sky" / "g0.exr"
+    g.parent.mkdir(parents=True)
+    write_exr(g, torch.cat([s["normal"][0], s["albedo"][0]]), NAMES[:6])
+    write_exr(tmp_path / "sky.exr", procedural_sky(8, 16), envmap="latlong")
+    before = _files(tmp_path)
+    code, _, err = _run(["relight", g, "--envmap", tmp_path / "sky.exr", "--out",
+                         tmp_path / "o", "--overwrite"], capsys)
+    assert code == 2 and "is one of the inputs" in err and len(err.strip().splitlines()) == 1
+    assert _files(tmp_path) == before
+    write_exr(tmp_path / "img.exr", torch.ones(3, 8, 12))
+    g2 = tmp_path / "img.residual.exr"
+    g.rename(g2)
+    before = _files(tmp_path)
+    code, _, err = _run(["estimate", tmp_path / "img.exr", "--gbuffer", g2, "--out", tmp_path,
+                         "--overwrite"], capsys)
+    assert code == 2 and "is one of the inputs" in err and len(err.strip().splitlines()) == 1
+    assert _files(tmp_path) == before

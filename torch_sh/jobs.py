@@ -505,6 +505,57 @@ def _lock_holder(fd: int) -> str:
     return f"pid {pid} on {clean}"
 
 
+def _is_record(rec) -> bool:
+    """A journal or manifest record of one output (as :meth:`_Relight._write` makes)."""
+    return isinstance(rec, dict) and isinstance(rec.get("stem"), str) and all(
+        isinstance(rec.get(k), (str, type(None))) for k in ("exr", "png")) and isinstance(
+        rec.get("exr_mtime_ns", 0), int)
+
+
+def _keep_newer(records: dict, rec) -> None:
+    """Put ``rec`` in ``records`` (by stem) unless one there names a newer EXR: journals
+    of ranks of several runs may each hold a record of one output."""
+    if _is_record(rec):
+        old = records.get(rec["stem"])
+        if old is None or old.get("exr_mtime_ns", 0) <= rec.get("exr_mtime_ns", 0):
+            records[rec["stem"]] = rec
+
+
+def _read_manifest(man: Path) -> tuple[list, dict]:
+    """``(runs, records by stem)`` of a relight manifest (none there: empty). Raises
+    ValueError for a file that is not one."""
+    if not man.is_file():
+        return [], {}
+    try:
+        data = json.loads(man.read_text())
+        runs, written = data["runs"], data["written"]
+        ok = isinstance(runs, list) and isinstance(written, list) and all(
+            isinstance(r, dict) and isinstance(r.get("id"), str) for r in runs) and all(
+            map(_is_record, written))
+    except (ValueError, KeyError, TypeError, RecursionError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{man} is not a torch_sh relight manifest; remove it or choose "
+                         f"another --out")
+    records: dict = {}
+    for rec in written:
+        _keep_newer(records, rec)
+    return runs, records
+
+
+def _journal_entries(state: Path):
+    """The entries (dicts) of the journals ``state/rank-*.jsonl``; lines a kill cut, or
+    that are no entry, are skipped."""
+    for j in sorted(state.glob("rank-*.jsonl")) if state.is_dir() else []:
+        for line in j.read_text(errors="replace").splitlines():
+            try:
+                entry = json.loads(line)
+            except (ValueError, RecursionError):
+                continue
+            if isinstance(entry, dict):
+                yield entry
+
+
 def _clear_stage(d: Path | None) -> None:
     """Remove a relight staging folder and the files in it: every one of them is this
     package's (a render before its rename into place, a writer's temporary file)."""
@@ -759,33 +810,15 @@ class _Relight:
     def _read_state(self) -> tuple[dict, bool]:
         """Records of earlier runs by output stem, and whether a run with these parameters
         wrote into OUT before."""
-        records, same = {}, False
-        man = self.out / MANIFEST
-        if man.is_file():
-            try:
-                data = json.loads(man.read_text())
-                runs, written = data["runs"], data["written"]
-            except (ValueError, KeyError, TypeError):
-                raise ValueError(f"{man} is not a torch_sh relight manifest; remove it or "
-                                 f"choose another --out") from None
-            same = any(r.get("params") == self.phash for r in runs)
-            for rec in written:
-                records[rec["stem"]] = rec
-        state = self.out / _STATE
-        for j in sorted(state.glob("rank-*.jsonl")) if state.is_dir() else []:
-            for line in j.read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                except ValueError:
-                    continue  # a line cut by a kill
-                if "start" in entry:
-                    same |= entry["start"].get("params") == self.phash
-                    self.old_stages.append(entry["start"].get("stage"))
-                elif "written" in entry:
-                    rec = entry["written"]
-                    old = records.get(rec["stem"])
-                    if old is None or old.get("mtime_ns", 0) <= rec.get("mtime_ns", 0):
-                        records[rec["stem"]] = rec
+        runs, records = _read_manifest(self.out / MANIFEST)
+        same = any(r.get("params") == self.phash for r in runs)
+        for entry in _journal_entries(self.out / _STATE):
+            start = entry.get("start")
+            if isinstance(start, dict):
+                same |= start.get("params") == self.phash
+                self.old_stages.append(start.get("stage"))
+            else:
+                _keep_newer(records, entry.get("written"))
         return records, same
 
     def _stamp(self, text: str) -> list | None:
@@ -843,6 +876,8 @@ class _Relight:
                                                                          self.out / _STATE)
         folders: dict = {}  # map folder -> why it cannot hold outputs (None: it can)
         reals: dict = {}  # resolved path -> the first map folder there
+        real_of: dict = {}  # map folder -> its resolved path
+        inputs = {os.path.realpath(_split_layout(x)[0]) for x in self.gbuffers + self.maps}
         skipped = 0
         for u in units:
             u.pending = []
@@ -853,17 +888,21 @@ class _Relight:
                         skipped += 1
                         continue
                     todo.append(k)
-                    d = s.split("/")[0]
+                    d, name = s.split("/")
                     if d not in folders:
                         folders[d] = _outside(self.out, self.out / d)
-                        real = os.path.realpath(self.out / d)
+                        real_of[d] = real = os.path.realpath(self.out / d)
                         twin = reals.setdefault(real, d)
                         if twin != d and folders[d] is None:
                             folders[d] = (f"{self.out / d} and {self.out / twin} are one "
                                           f"folder ({real}): their outputs would collide")
                     error = error or folders[d]
                     for ext in exts:
-                        error = error or _check_target(self.out / f"{s}.{ext}", replaceable)
+                        f = self.out / f"{s}.{ext}"
+                        if os.path.join(real_of[d], f"{name}.{ext}") in inputs:
+                            error = error or (f"{f} is one of the inputs; choose another "
+                                              f"--out")
+                        error = error or _check_target(f, replaceable)
                 u.pending.append(todo)
         return skipped, error
 
@@ -974,23 +1013,10 @@ class _Relight:
         """Rank 0: earlier manifest + every journal → ``OUT/manifest.json``; journals
         removed once merged."""
         man = self.out / MANIFEST
-        runs, records = [], {}
-        if man.is_file():
-            old = json.loads(man.read_text())
-            runs = old["runs"]
-            records = {r["stem"]: r for r in old["written"]}
+        runs, records = _read_manifest(man)
         journals = sorted((self.out / _STATE).glob("rank-*.jsonl"))
-        for j in journals:
-            for line in j.read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                except ValueError:
-                    continue
-                if "written" in entry:
-                    rec = entry["written"]
-                    old = records.get(rec["stem"])
-                    if old is None or old.get("mtime_ns", 0) <= rec.get("mtime_ns", 0):
-                        records[rec["stem"]] = rec
+        for entry in _journal_entries(self.out / _STATE):
+            _keep_newer(records, entry.get("written"))
         runs = [r for r in runs if r["id"] != self.run_id] + [{
             "id": self.run_id, "params": self.phash, "parameters": self.params,
             "world_size": s.world_size, "written": s.written, "skipped": s.skipped,
@@ -1451,7 +1477,10 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
         files += [out / f"{name}.sh.pt", out / f"{name}.sh.json"]
     else:
         files += [out / f"{n}.sh.{e}" for n in names for e in ("pt", "json")]
+    inputs = {os.path.realpath(p) for p in images + gbuffers}
     error = _check_folder(out, files[0]) or next(
+        (f"{f} is one of the inputs; choose another --out" for f in files
+         if os.path.realpath(f) in inputs), None) or next(
         (e for e in (_check_target(f, lambda f: overwrite) for f in files) if e), None)
     if error:
         raise ValueError(error)
