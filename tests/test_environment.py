@@ -1,6 +1,7 @@
 """Environment: layouts, caching, validation, and the prefiltered chain vs brute force."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -203,3 +204,90 @@ def test_default_diffuse_on_the_real_maps(envmaps):
         ref = cos @ img.reshape(3, -1).T / math.pi
         err = float(((out - ref).abs().sum(-1) / ref.abs().sum(-1)).mean())
         assert err <= 0.01, (name, err)
+
+
+# ----------------------------------------------------------------------------- hardening
+@pytest.mark.parametrize("path", ["fused", "eager"])
+def test_nan_directions_give_nan_on_every_lookup(path, monkeypatch):
+    """NaN in, NaN out: a NaN direction (any component) or α is never read as the zenith,
+    on the fused chain read and the eager one (TORCH_SH_NO_EXT=1)."""
+    if path == "eager":
+        monkeypatch.setenv("TORCH_SH_NO_EXT", "1")
+    else:
+        monkeypatch.delenv("TORCH_SH_NO_EXT", raising=False)
+    nan = float("nan")
+    d = torch.tensor([[nan, 0, 0], [0, nan, 0], [0, 0, nan], [nan] * 3, [0, 0, 1],
+                      [0, 0, 1]], dtype=torch.float64)
+    a = torch.tensor([0.3, 0.3, 0.3, 0.3, nan, 0.3], dtype=torch.float64)
+    for layout, img in [("latlong", _sky(16)),
+                        ("angular", torch.rand(3, 16, 16, dtype=torch.float64)),
+                        ("cube", torch.rand(6, 3, 8, 8, dtype=torch.float64))]:
+        env = Environment(img, layout)
+        for out in (env.radiance(d[:5]), env.irradiance(d[:5])):
+            assert out[0, :4].isnan().all() and out[0, 4].isfinite().all(), layout
+    env = Environment(_sky(16))
+    for kernel in ("ggx", "phong"):
+        out = env.chain(kernel).sample(d, a)[0]                        # (N, C)
+        assert out[:5].isnan().all() and out[5].isfinite().all(), kernel
+
+
+def test_nan_normals_shade_nan_under_an_environment():
+    """Through the shader, NaN normals are NaN pixels under an Environment (as under SH
+    coefficients), diffuse and glossy alike, never lit."""
+    n = torch.zeros(1, 3, 2, 2, dtype=torch.float64)
+    n[:, 2] = 1
+    n[0, 0, 0, 0] = float("nan")
+    env = Environment(_sky(16))
+    g = torch_sh.GBuffer(normal=n, albedo=torch.ones_like(n), view=n.nan_to_num(0.0) + 0.1,
+                         specular=torch.ones_like(n))
+    for shader in (torch_sh.DeferredShader(),
+                   torch_sh.DeferredShader(brdf=torch_sh.GGX(0.1), tolerance=0.5,
+                                           texture_resolution=4, texture_l_max=2)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a loose tolerance, on purpose
+            img = shader(g, env)
+        assert img[0, :, 0, 0].isnan().all() and img[0, :, 1].isfinite().all()
+
+
+def test_chain_sample_and_lights_check_their_arguments():
+    env = Environment(_sky(16))
+    chain = env.chain()
+    d = torch.tensor([[0.0, 0, 1], [1, 0, 0]], dtype=torch.float64)
+    for alpha in (torch.full((1,), 0.3, dtype=torch.float64),
+                  torch.full((3,), 0.3, dtype=torch.float64),
+                  torch.full((2, 1), 0.3, dtype=torch.float64)):
+        with pytest.raises(ValueError, match=r"alpha must have shape \(2,\)"):
+            chain.sample(d, alpha)
+    with pytest.raises(ValueError, match=r"dirs must have shape \(N, 3\)"):
+        chain.sample(d[None], torch.full((2,), 0.3, dtype=torch.float64))
+    for rows in (0, -4):
+        with pytest.raises(ValueError, match=f"rows must be an int >= 1, got {rows}"):
+            env.lights(rows)
+    with pytest.raises(TypeError, match="rows must be an int"):
+        env.lights(2.5)
+    assert env.lights(1)[0].shape[:1] == (1,)
+
+
+@pytest.mark.parametrize("shape", [(0, 16, 32), (0, 3, 16, 32), (2, 0, 16, 32)])
+def test_empty_maps_are_refused_clearly(shape):
+    with pytest.raises(ValueError, match="needs at least one map, one channel and one pixel"):
+        Environment(torch.zeros(shape))
+
+
+def test_small_maps_and_load_take_chain_height(tmp_path):
+    """A 4×8 map has a chain (its base resampled to the 8 rows a chain needs), not an error
+    about an argument never passed; ``load`` takes ``chain_height`` as the constructor."""
+    env = Environment(torch.ones(3, 4, 8, dtype=torch.float64))
+    assert env.chain_height == 8
+    up = torch.tensor([[0.0, 0, 1]], dtype=torch.float64)
+    torch.testing.assert_close(env.chain().sample(up, torch.tensor([0.2], dtype=torch.float64)),
+                               torch.ones(1, 1, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="chain_height must be >= 8, got 4"):
+        Environment(torch.ones(3, 16, 32), chain_height=4)
+    with pytest.raises(TypeError, match="chain_height must be an int"):
+        Environment(torch.ones(3, 16, 32), chain_height=16.5)
+    pytest.importorskip("OpenEXR")
+    path = tmp_path / "sky.exr"
+    torch_sh.io.write_exr(path, torch.ones(3, 16, 32))
+    env = Environment.load(path, chain_height=8)
+    assert env.chain_height == 8 and env.latlong().shape[-2:] == (8, 16)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import numbers
 
 import torch
 from torch import Tensor
@@ -102,6 +103,24 @@ def latlong_coords(dirs: Tensor) -> tuple[Tensor, Tensor]:
     return theta, torch.remainder(phi, 2 * math.pi)
 
 
+def _check_dirs_n(dirs, name: str = "dirs") -> Tensor:
+    """``dirs`` must be a floating ``(N, 3)`` tensor (else our error, not torch's)."""
+    check_float_tensor(dirs, name)
+    if dirs.ndim != 2 or dirs.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {tuple(dirs.shape)}")
+    return dirs
+
+
+def _nan_rows(out: Tensor, dirs: Tensor, alpha: Tensor | None = None) -> Tensor:
+    """``out`` ``(B, N, C)`` with NaN in the rows whose direction ``(N, 3)`` (or ``α``
+    ``(N,)``) holds a NaN: NaN in, NaN out (the angle maths and ``grid_sample`` would read
+    such a direction as a real texel, the zenith for ``(NaN, 0, 0)``)."""
+    bad = dirs.isnan().any(-1)
+    if alpha is not None:
+        bad = bad | alpha.isnan()
+    return torch.where(bad[None, :, None], float("nan"), out)
+
+
 def _pad_phi(img: Tensor) -> Tensor:
     """One wrapped column on each side: ``(..., H, W) → (..., H, W + 2)``."""
     return torch.cat([img[..., -1:], img, img[..., :1]], -1)
@@ -122,7 +141,11 @@ def _sample_padded(padded: Tensor, theta: Tensor, phi: Tensor) -> Tensor:
 
 def _sample_layout(image: Tensor, layout: str, dirs: Tensor) -> Tensor:
     """Bilinear read of ``(B, C, H, W)`` (cube ``(B, 6, C, S, S)``) maps at unit dirs
-    ``(N, 3)`` → ``(B, N, C)``."""
+    ``(N, 3)`` → ``(B, N, C)``; NaN where a direction holds a NaN."""
+    return _nan_rows(_sample_layout_finite(image, layout, dirs), dirs)
+
+
+def _sample_layout_finite(image: Tensor, layout: str, dirs: Tensor) -> Tensor:
     if layout == "latlong":
         theta, phi = latlong_coords(dirs)
         return _sample_padded(_pad_phi(image), theta, phi)
@@ -401,16 +424,21 @@ class PrefilteredChain:
 
     def sample(self, dirs: Tensor, alpha: Tensor) -> Tensor:
         """Prefiltered radiance at unit dirs ``(N, 3)`` and GGX ``α`` ``(N,)`` →
-        ``(B, N, C)``. Differentiable w.r.t. the map, ``dirs`` and ``alpha`` (the fused
-        kernel serves CPU float32/float64 calls that record no gradient)."""
-        N = dirs.shape[0]
+        ``(B, N, C)``; NaN where a direction or ``α`` is NaN. Differentiable w.r.t. the map,
+        ``dirs`` and ``alpha`` (the fused kernel serves CPU float32/float64 calls that
+        record no gradient)."""
+        N = _check_dirs_n(dirs).shape[0]
+        check_float_tensor(alpha, "alpha")
+        if alpha.shape != (N,):
+            raise ValueError(f"alpha must have shape ({N},), one α per direction of dirs "
+                             f"{tuple(dirs.shape)}, got {tuple(alpha.shape)}")
         B, C = self.levels[0].shape[:2]
         if N == 0:
             return dirs.new_zeros(B, 0, C)
         fused = self.fused_args(dirs, alpha)
         if fused is not None:
-            return _fused.ops("prefiltered").chain_sample(
-                dirs.contiguous(), alpha.contiguous(), *fused)
+            return _nan_rows(_fused.ops("prefiltered").chain_sample(
+                dirs.contiguous(), alpha.contiguous(), *fused), dirs, alpha)
         pos = self.level_position(alpha)
         j0 = pos.detach().floor().long().clamp(0, self.num_levels - 2)
         t = (pos - j0.to(pos.dtype))[None, :, None]
@@ -431,7 +459,7 @@ class PrefilteredChain:
         out = torch.cat(pieces, 1)
         inverse = torch.empty_like(order)
         inverse[order] = torch.arange(N, device=order.device)
-        return out.index_select(1, inverse)
+        return _nan_rows(out.index_select(1, inverse), dirs, alpha)
 
 
 # ----------------------------------------------------------------------------- environment
@@ -444,9 +472,10 @@ class Environment:
             ``(B, 6, C, S, S)``), linear radiance, finite, in the library's frame.
         layout: ``"latlong"``, ``"angular"``, ``"cube"`` or None (guessed where the shape
             tells: ``W = 2H`` → lat-long, a leading 6 of square faces → cube).
-        chain_height: rows of the lat-long base of the prefiltered chain (default: the
-            map's own — lat-long ``H``, angular ``S/2``, cube ``2S`` — rounded down to a
-            multiple of 8, at most 512).
+        chain_height: rows of the lat-long base of the prefiltered chain, an int >= 8
+            (default: the map's own — lat-long ``H``, angular ``S/2``, cube ``2S`` — at most
+            512 and at least 8, a smaller map's base resampled up); rounded down to a
+            multiple of 8.
 
     Example: a uniform sky of radiance 1 has ``c_00 = √(4π) = 3.5449``, and every
     prefiltered level (a normalised lobe) still reads 1:
@@ -480,6 +509,9 @@ class Environment:
             raise ValueError(f"an {layout} map must be square, got {H} x {W}")
         if layout == "cube" and image.shape[1] != 6:
             raise ValueError(f"a cube map must have 6 faces in dim -4, got {tuple(image.shape)}")
+        if image.numel() == 0:
+            raise ValueError("an environment map needs at least one map, one channel and one "
+                             f"pixel, got shape {tuple(image.shape)}")
         if not bool(torch.isfinite(image.detach()).all()):
             raise ValueError("the environment map holds NaN or inf pixels")
         if bool((image.detach() < 0).any()):
@@ -487,18 +519,26 @@ class Environment:
                              f"(min {float(image.detach().min()):g}); radiance is >= 0")
         self.image, self.layout = image, layout
         native = {"latlong": H, "angular": H // 2, "cube": 2 * H}[layout]
-        h = min(512, native) if chain_height is None else int(chain_height)
-        if h < 8:
-            raise ValueError(f"chain_height must be >= 8, got {h}")
+        if chain_height is None:
+            h = max(8, min(512, native))
+        elif isinstance(chain_height, bool) or not isinstance(chain_height, numbers.Integral):
+            raise TypeError(f"chain_height must be an int >= 8, got "
+                            f"{type(chain_height).__name__} {chain_height!r}")
+        elif chain_height < 8:
+            raise ValueError(f"chain_height must be >= 8, got {chain_height}")
+        else:
+            h = int(chain_height)
         self.chain_height = h - h % 8
         self._cache: dict = {}
 
     @classmethod
-    def load(cls, path, layout: str | None = None, **kwargs) -> Environment:
-        """Read an EXR or Radiance ``.hdr`` map (:func:`torch_sh.io.load_envmap`)."""
+    def load(cls, path, layout: str | None = None, *, chain_height: int | None = None,
+             **kwargs) -> Environment:
+        """Read an EXR or Radiance ``.hdr`` map (:func:`torch_sh.io.load_envmap`, which
+        takes ``kwargs``); ``chain_height`` as in the constructor."""
 
         env = load_envmap(path, layout, **kwargs)
-        return cls(env.pixels, env.layout)
+        return cls(env.pixels, env.layout, chain_height=chain_height)
 
     # -- properties
     @property
@@ -562,14 +602,14 @@ class Environment:
         The kernel's tail is small (``A_32/A_0 ≈ 3e-4``): within 0.8 % of brute-force
         integration on the six real maps at 64×128 (studio lights the worst), where order 2
         (R&H's 9 terms) is 4–48 % off and its non-negative kernel 18–186 % (the benchmark
-        gallery); the shader's default diffuse term reads this map. Differentiable in the
-        normals and the map."""
+        gallery); the shader's default diffuse term reads this map. NaN where a normal holds
+        a NaN. Differentiable in the normals and the map."""
         def build():
             L = max(2, min(IRRADIANCE_L, self.resolved_l_max))
             E = render_latlong(irradiance(self.sh(L), L), IRRADIANCE_ROWS, 2 * IRRADIANCE_ROWS)
             return E.clamp_min(0)
         return _sample_layout(self._cached(("irradiance",), build), "latlong",
-                              normals.to(self.dtype))
+                              _check_dirs_n(normals, "normals").to(self.dtype))
 
     def sh(self, l_max: int, window: str | None = None) -> Tensor:
         """Radiance SH ``(B, C, K)`` to ``l_max`` (exact texel solid angles of the layout),
@@ -647,7 +687,12 @@ class Environment:
         """The map's bright part as point lights on a ``rows × 2 rows`` grid: the excess of
         :meth:`_excess` summed per cell with its solid angle, placed at its energy-weighted
         centroid. Returns directions ``(B, M, 3)`` and ``Φ = Σ E Ω`` ``(B, M, C)`` of the M
-        cells lit in any map, so that ``L = residual + Σ_m Φ_m δ(ω − ω_m)``."""
+        cells lit in any map, so that ``L = residual + Σ_m Φ_m δ(ω − ω_m)``; ``rows`` an
+        int >= 1 (at most the base's rows are used)."""
+        if isinstance(rows, bool) or not isinstance(rows, numbers.Integral):
+            raise TypeError(f"rows must be an int >= 1, got {type(rows).__name__} {rows!r}")
+        if rows < 1:
+            raise ValueError(f"rows must be an int >= 1, got {rows}")
         rows = int(rows)
 
         def build():
@@ -673,5 +718,6 @@ class Environment:
         return self._cached(("lights", rows), build)
 
     def radiance(self, dirs: Tensor) -> Tensor:
-        """Bilinear radiance of the map at unit dirs ``(N, 3)`` → ``(B, N, C)``."""
-        return _sample_layout(self.image, self.layout, dirs.to(self.dtype))
+        """Bilinear radiance of the map at unit dirs ``(N, 3)`` → ``(B, N, C)`` (NaN where a
+        direction holds a NaN)."""
+        return _sample_layout(self.image, self.layout, _check_dirs_n(dirs).to(self.dtype))
