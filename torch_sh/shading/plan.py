@@ -164,7 +164,8 @@ class SpecularPlan:
     Example: the demo scene's plastic sphere (material 2) with a Phong lobe under order-6
     SH lighting. Its 16 glossy pixels are grouped at the order of the texture's band limit
     (6; ``saturated``: that is the texture's own ``l_max``), and the planner then picks
-    order 4, the cheapest whose predicted error (0.39 %) is within the 2 % tolerance:
+    order 4, the fastest whose predicted error (0.39 %) is within the 2 % tolerance (its
+    measured time, ms per megapixel, follows):
 
         >>> import torch_sh
         >>> s = torch_sh.scenes.sphere_scene(12, 16, dtype=torch.float64)
@@ -174,7 +175,7 @@ class SpecularPlan:
         >>> shader.plan(g, torch_sh.scenes.random_bandlimited(6)[None]).specular
         SpecularPlan(pixels=16, orders={2: 6}, grazing=0,
                      groups=[(b=0, material=2, l_max=6, pixels=16)], saturated=[2])
-            (material=2: sh(l_max=4, window=None), predicted error 0.39%, ~655 madds/pixel)
+            (material=2: sh(l_max=4, window=None), predicted error 0.39%, ... ms/Mpixel)
     """
 
     groups: tuple

@@ -34,7 +34,16 @@ class Pixels:
     ``specular`` ``(N, C)``, ``roughness`` ``(N,)`` or None, the material's BRDF texture
     ``texture`` (its ``brdf`` drives the prefiltered methods), the ``lighting`` (an
     :class:`~torch_sh.environment.Environment` or SH ``(B_l, C, K)``) and ``cap``, the
-    highest SH order the planner may use."""
+    highest SH order the planner may use.
+
+    Example (one pixel facing up, as the planner and the shader pass it to a method):
+        >>> import torch, torch_sh
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> tex = torch_sh.BRDFTexture(torch_sh.Phong(4.0), 2, resolution=4)
+        >>> px = Pixels(n, n, torch.ones(1, 3), None, tex, torch.zeros(1, 3, 9), 2)
+        >>> px.brdf, px.take(torch.tensor([0, 0])).normal.shape, px.lights_ok
+        (Phong(exponent=4), torch.Size([2, 3]), False)
+    """
 
     normal: Tensor
     view: Tensor
@@ -72,10 +81,29 @@ METHODS = {"sh": sh, "split_sum": split_sum, "fis": fis}
 
 
 def candidates(px: Pixels) -> list:
-    """Every method's candidate configurations for these pixels' material."""
+    """Every method's candidate configurations for these pixels' material.
+
+    Example (SH coefficients of order 2 as lighting: SH at order 2, plain and windowed):
+        >>> import torch, torch_sh
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> tex = torch_sh.BRDFTexture(torch_sh.GGX(0.3), 2, resolution=4)
+        >>> [c.label for c in candidates(Pixels(n, n, torch.ones(1, 3), None, tex,
+        ...                                     torch.zeros(1, 3, 9), 2))]
+        ['SH l=2', 'SH l=2 Hann']
+    """
     return [c for m in METHODS.values() for c in m.candidates(px)]
 
 
 def shade(mp, px: Pixels) -> Tensor:
-    """The glossy term ``(B_l, N, C)`` of ``px`` by the method of ``mp``."""
+    """The glossy term ``(B_l, N, C)`` of ``px`` by the method of ``mp``.
+
+    Example (no light, no glossy term):
+        >>> import torch, torch_sh
+        >>> from torch_sh.shading.plan import MaterialPlan
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> tex = torch_sh.BRDFTexture(torch_sh.GGX(0.3), 2, resolution=4)
+        >>> px = Pixels(n, n, torch.ones(1, 3), None, tex, torch.zeros(1, 3, 9), 2)
+        >>> shade(MaterialPlan(None, "sh", 2), px)
+        tensor([[[0., 0., 0.]]])
+    """
     return METHODS[mp.method].shade(mp, px)

@@ -17,6 +17,17 @@ SAMPLES = (4, 16, 64, 256)
 
 
 def candidates(px) -> list:
+    """FIS with each of :data:`SAMPLES`, of the map, and of its residual plus point lights
+    where the light grid resolves the lobe (under an Environment, GGX and the Phong family).
+
+    Example (SH coefficients as lighting: no map to sample, no candidate):
+        >>> import torch, torch_sh
+        >>> from torch_sh.shading.methods import Pixels
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> tex = torch_sh.BRDFTexture(torch_sh.GGX(0.3), 2, resolution=4)
+        >>> candidates(Pixels(n, n, torch.ones(1, 3), None, tex, torch.zeros(1, 3, 9), 2))
+        []
+    """
     from ..plan import MaterialPlan
 
     if not (isinstance(px.lighting, Environment) and supports(px.brdf)):
@@ -26,5 +37,19 @@ def candidates(px) -> list:
 
 
 def shade(mp, px) -> Tensor:
+    """The FIS glossy term ``(B_e, N, C)`` of ``px`` with ``mp.samples`` samples
+    (``mp.lights``: of the residual map, plus the lights).
+
+    Example (the white furnace, 16 samples of a Phong lobe seen along the normal):
+        >>> import torch, torch_sh
+        >>> from torch_sh.shading.methods import Pixels
+        >>> from torch_sh.shading.plan import MaterialPlan
+        >>> env = torch_sh.Environment(torch.ones(3, 16, 32, dtype=torch.float64))
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+        >>> tex = torch_sh.BRDFTexture(torch_sh.Phong(20.0), 2, resolution=4)
+        >>> px = Pixels(n, n, torch.ones(1, 3, dtype=torch.float64), None, tex, env, 2)
+        >>> shade(MaterialPlan(None, "fis", samples=16), px)
+        tensor([[[1.0000, 1.0000, 1.0000]]], dtype=torch.float64)
+    """
     return shade_prefiltered(px.lighting, px.brdf, px.normal, px.view, px.specular,
                              px.roughness, mp.samples, lights=mp.lights)

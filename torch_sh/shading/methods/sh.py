@@ -4,26 +4,44 @@ Hann-windowed, against the BRDF's SH vector turned into each pixel's frame
 
 from __future__ import annotations
 
+import math
+
 from torch import Tensor
 
 from ...environment import Environment
 from ...window import window as apply_window
 from ..sh_specular import shade_specular
 
-__all__ = ["ORDERS", "candidates", "shade", "lighting_order"]
+__all__ = ["ORDERS", "candidates", "shade", "term", "lighting_order"]
 
 #: SH orders offered to the planner (up to the texture's order and the map's resolution).
 ORDERS = (2, 4, 6, 8, 12, 16)
 
 
 def lighting_order(coeffs: Tensor) -> int:
-    """SH order of radiance coefficients ``(B, C, K)``."""
-    import math
+    """SH order of radiance coefficients ``(B, C, K)``.
 
+    Example:
+        >>> import torch
+        >>> lighting_order(torch.zeros(1, 3, 25))
+        4
+    """
     return math.isqrt(coeffs.shape[-1]) - 1
 
 
 def candidates(px) -> list:
+    """SH at each order of :data:`ORDERS` up to ``px.cap`` (and the lighting's own order
+    for SH coefficients), plain and Hann-windowed.
+
+    Example (order-4 coefficients: orders 2 and 4, each plain and windowed):
+        >>> import torch, torch_sh
+        >>> from torch_sh.shading.methods import Pixels
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> tex = torch_sh.BRDFTexture(torch_sh.Phong(4.0), 8, resolution=4)
+        >>> px = Pixels(n, n, torch.ones(1, 3), None, tex, torch.zeros(1, 3, 25), 8)
+        >>> [c.label for c in candidates(px)]
+        ['SH l=2', 'SH l=2 Hann', 'SH l=4', 'SH l=4 Hann']
+    """
     from ..plan import MaterialPlan
 
     top = px.cap
@@ -34,7 +52,16 @@ def candidates(px) -> list:
 
 
 def term(px, L: int, window) -> Tensor:
-    """The SH glossy term ``(B_l, N, C)`` at order ``L``, lighting windowed, ≥ 0."""
+    """The SH glossy term ``(B_l, N, C)`` at order ``L``, lighting windowed, ≥ 0.
+
+    Example (no light, no glossy term):
+        >>> import torch, torch_sh
+        >>> from torch_sh.shading.methods import Pixels
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> tex = torch_sh.BRDFTexture(torch_sh.Phong(4.0), 2, resolution=4)
+        >>> term(Pixels(n, n, torch.ones(1, 3), None, tex, torch.zeros(1, 3, 9), 2), 2, None)
+        tensor([[[0., 0., 0.]]])
+    """
     lighting, tex = px.lighting, px.texture
     if isinstance(lighting, Environment):
         coeffs = lighting.sh(L, window)
@@ -58,4 +85,18 @@ def term(px, L: int, window) -> Tensor:
 
 
 def shade(mp, px) -> Tensor:
+    """:func:`term` at the plan's order and window.
+
+    Example (a constant sky: a white Phong lobe seen along the normal reflects it all):
+        >>> import math, torch, torch_sh
+        >>> from torch_sh.shading.methods import Pixels
+        >>> from torch_sh.shading.plan import MaterialPlan
+        >>> n = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+        >>> tex = torch_sh.BRDFTexture(torch_sh.Phong(4.0), 2, resolution=8, dtype=torch.float64)
+        >>> sky = torch.zeros(1, 1, 9, dtype=torch.float64)
+        >>> sky[..., 0] = math.sqrt(4 * math.pi)  # radiance 1 everywhere
+        >>> px = Pixels(n, n, torch.ones(1, 1, dtype=torch.float64), None, tex, sky, 2)
+        >>> round(float(shade(MaterialPlan(None, "sh", 2), px)), 3)
+        1.0
+    """
     return term(px, mp.l_max, mp.window)
