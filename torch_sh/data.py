@@ -438,8 +438,9 @@ def _zero_nonfinite_outside(data: dict, p) -> None:
         if k == "mask" or not v.is_floating_point():
             continue
         bad = ~torch.isfinite(v)
-        if not bool(bad.any()):
-            continue
+        if not bool(bad.any()) or (mask is not None and (v.shape[0], *v.shape[2:]) != (
+                mask.shape[0], *mask.shape[2:])):
+            continue  # (sizes that differ: GBuffer's error, which names them)
         inside = bad.any(1, keepdim=True) if mask is None else bad.any(1, keepdim=True) & mask
         if bool(inside.any()):
             b, _, i, j = inside.nonzero()[0].tolist()
