@@ -48,6 +48,15 @@ def public_modules() -> tuple[str, ...]:
     return tuple(n for n in names if not _is_deprecated(n))
 
 
+def deprecated_modules() -> list[str]:
+    """Public modules whose docstring starts with "Deprecated" (kept working, warned)."""
+    import torch_sh
+
+    return [m.name for m in pkgutil.walk_packages(torch_sh.__path__, "torch_sh.")
+            if not any(p.startswith("_") for p in m.name.split(".")[1:])
+            and _is_deprecated(m.name)]
+
+
 def _is_deprecated(name: str) -> bool:
     spec = importlib.util.find_spec(name)
     src = Path(spec.origin).read_text(encoding="utf-8")
@@ -112,19 +121,34 @@ def api_page(modname: str) -> str:
             target = where if kind == "module" else f"{where}.{name}"
             lines.append(f"* ``{modname}.{name}``: :{_ROLE[kind]}:`{target}`")
         lines.append("")
-    for name, kind, _ in own:
+    for name, kind, _ in own + [(n, "data", modname) for n in referenced_constants(modname)]:
         lines.append(f".. {_DIRECTIVE[kind]}:: {modname}.{name}")
         if kind == "class":
             lines += ["   :members:", "   :show-inheritance:"]
-        if kind == "data":
+        value = getattr(mod, name)
+        if kind == "data" and not (isinstance(value, (int, float, str)) and
+                                   len(repr(value)) <= 60):
             lines.append("   :no-value:")
         lines.append("")
     return "\n".join(lines)
 
 
+def referenced_constants(modname: str) -> list[str]:
+    """Top-level constants of a module that are not in its ``__all__`` but that its own
+    docstrings refer to (``:data:`NAME```): documented too, so the references resolve."""
+    mod = importlib.import_module(modname)
+    src = Path(importlib.util.find_spec(modname).origin).read_text(encoding="utf-8")
+    names = dict.fromkeys(re.findall(r":data:`~?(?:\.)?([A-Za-z]\w*)`", src))
+    return [n for n in names if n not in getattr(mod, "__all__", []) and
+            n in _assigned(modname) and hasattr(mod, n)]
+
+
 def _first_line(modname: str) -> str:
+    """A module docstring's first paragraph, its roles made literals (the index has no
+    module context in which short names resolve)."""
     doc = inspect.getdoc(importlib.import_module(modname)) or ""
-    return doc.split("\n\n")[0].replace("\n", " ")
+    text = doc.split("\n\n")[0].replace("\n", " ")
+    return re.sub(r":\w+:`~?([^`]+)`", r"``\1``", text)
 
 
 def write_api(out: Path = OUT / "api") -> list[str]:
@@ -132,11 +156,14 @@ def write_api(out: Path = OUT / "api") -> list[str]:
     mods = public_modules()
     for m in mods:
         _write(out / f"{m}.rst", api_page(m))
+    for m in deprecated_modules():
+        _write(out / f"{m}.rst", f"{m}\n{'=' * len(m)}\n\n.. automodule:: {m}\n"
+               "   :no-members:\n")
     index = ["API reference", "=============", "",
              "Every public module of ``torch_sh`` (no leading underscore) and every name in "
              "its ``__all__``, from the docstrings. Shapes and conventions follow "
              ":doc:`/conventions`.", "", ".. toctree::", "   :hidden:", ""]
-    index += [f"   {m}" for m in mods]
+    index += [f"   {m}" for m in (*mods, *deprecated_modules())]
     index += ["", ".. list-table::", "   :header-rows: 1", "   :widths: 30 70", "",
               "   * - module", "     - what it holds"]
     for m in mods:
