@@ -462,3 +462,21 @@ def test_out_may_overlap_dirs(N):
     with torch.no_grad():
         assert sh_basis(x, 2, out=buf.view(N, 9)).data_ptr() == buf.data_ptr()
     assert torch.equal(buf.view(N, 9), ref)
+
+
+def test_orders_above_the_fused_kernels_bound(backend, monkeypatch):
+    """Found attacking issue 22: l_max 4097 raised the fused kernel's own RuntimeError
+    ("expected 0 <= l_max <= 4096") although l_max may be any int: above the kernel's bound
+    (checked here against the kernel itself) the eager path serves it."""
+    import torch_sh.basis as basis
+    from torch_sh import _fused
+
+    if backend == "fused" and _fused.available():
+        L, empty = basis._FUSED_MAX_L, torch.empty(0, 3, dtype=torch.float64)
+        _fused.fill(empty, L, empty.new_empty(0, (L + 1) ** 2))     # the bound itself serves
+        with pytest.raises(RuntimeError, match=f"l_max <= {L}"):
+            _fused.fill(empty, L + 1, empty.new_empty(0, (L + 2) ** 2))
+    d = random_dirs(40, seed=31)
+    ref = sh_basis(d, 10)
+    monkeypatch.setattr(basis, "_FUSED_MAX_L", 9)                  # a bound below the call
+    torch.testing.assert_close(sh_basis(d, 10), ref, rtol=0, atol=1e-13)

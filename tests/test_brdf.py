@@ -556,3 +556,41 @@ def test_ggx_near_mirror_roughness_is_raised_to_the_documented_minimum():
     assert torch.isfinite(tex.table).all()
     torch.testing.assert_close(tex.table, BRDFTexture(GGX(r0, 1.0), 6, resolution=8,
                                                       dtype=F64).table, rtol=0, atol=0)
+
+
+# ----------------------------------------------------------------------------- issue 22
+@pytest.mark.parametrize("cls", [Phong, BlinnPhong])
+def test_power_lobe_exponent_is_bounded_like_ggx_roughness(cls):
+    """Exponents above MAX_EXPONENT (1e6, documented) are lowered to it, as GGX raises
+    roughness to MIN_ROUGHNESS: a finite exponent never renders NaN (1e20 gave 39 NaN
+    values through the shader, 1e18 an albedo of 30 instead of 1). At the bound the
+    projection is still accurate: the directional albedo at normal view is 1 (Phong;
+    Blinn–Phong's approximate normalisation: within 1e-5)."""
+    import torch_sh
+
+    top = cls.MAX_EXPONENT
+    assert top == 1e6 and "1e6" in cls.__doc__
+    up = wo_at(0.0)
+    ref = project_brdf(cls(top), up, 4)
+    assert abs(float(ref[0, 0, 0]) / Y00 - 1) < 1e-5
+    for e in (2e6, 1e18, 1e20, 1e308):
+        b = cls(e)
+        assert b.exponent == top and repr(b) == repr(cls(top))
+        torch.testing.assert_close(project_brdf(b, up, 4), ref, rtol=0, atol=0)
+    s = torch_sh.scenes.sphere_scene(6, 6, dtype=F64)
+    g = torch_sh.GBuffer(**{k: s[k] for k in ("normal", "mask", "view", "specular")})
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(8, 16, dtype=F64))
+    for dt in (F64, torch.float32):
+        for lighting in (env.to(dt), env.to(dt).sh(4)):
+            shader = torch_sh.DeferredShader(brdf=cls(1e308), tolerance=0.9,
+                                             texture_l_max=4, texture_resolution=4)
+            assert torch.isfinite(shader(g.to(dt), lighting)).all()
+    from torch_sh.shading.prefiltered import shade_prefiltered
+
+    n = torch.nn.functional.normalize(torch.randn(8, 3, dtype=F64), dim=-1)
+    v = torch.nn.functional.normalize(n + 0.3, dim=-1)
+    for k in (0, 4, 64):
+        for lights in (False, True):
+            out = shade_prefiltered(env, cls(1e308), n, v, torch.ones(8, 3, dtype=F64), None,
+                                    k, lights=lights)
+            assert torch.isfinite(out).all(), (k, lights)

@@ -62,6 +62,9 @@ _MIN_CHUNK = 64
 #: tables and per-thread rows included — and, with autograd, the backward's scratch),
 #: checked before anything is allocated: above it, MemoryError.
 MEMORY_BUDGET = 8 << 30
+#: Highest order the fused kernel serves (``csrc/sh_basis.cpp`` refuses more); above it the
+#: eager path runs.
+_FUSED_MAX_L = 4096
 #: Highest order computed in float32 for float32 (and float16/bfloat16) input: above it
 #: the rows Q̄ near the poles approach float32's range (1e38 at l ≈ 186), so float64.
 FLOAT32_MAX_L = 160
@@ -523,7 +526,7 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
     cdt = compute_dtype(dirs.dtype)
     if cdt == torch.float32 and l_max > FLOAT32_MAX_L:
         cdt = torch.float64
-    fused = _fused.usable(flat.new_empty(0, dtype=cdt))  # (allocates nothing)
+    fused = l_max <= _FUSED_MAX_L and _fused.usable(flat.new_empty(0, dtype=cdt))
     if out is not None:
         expected = (*dirs.shape[:-1], K)
         if tuple(out.shape) != expected or out.dtype != dirs.dtype or not out.is_contiguous():

@@ -29,6 +29,8 @@ from .quadrature import (
 __all__ = ["BRDF", "Lambert", "Phong", "BlinnPhong", "GGX", "CustomBRDF", "as_brdf"]
 
 _INV_PI = 1.0 / math.pi
+#: Largest Phong / Blinn–Phong exponent evaluated (larger ones are lowered to it).
+_MAX_EXPONENT = 1e6
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -136,6 +138,13 @@ class Phong(BRDF):
     frame (Phong 1975; energy-normalised as in Lafortune & Willems 1994: ``∫ f cos θi dωi
     = 1`` at normal view, less elsewhere). P = 1, isotropic; ``exponent`` s ≥ 0.
 
+    Near-mirror lobes: an exponent above :attr:`MAX_EXPONENT` = 1e6 is lowered to it
+    (``Phong(1e308).exponent == 1e6``), as :class:`GGX` raises roughness to its
+    ``MIN_ROUGHNESS``. At 1e6 the lobe's half-maximum width (2.4 mrad) is below any SH
+    band the textures hold and any map texel (6 mrad at 512 rows), so the picture does not
+    change, while float64 cannot place much sharper lobes: the directional albedo, 1 to
+    1e-11 at 1e6, drifted by 2e-5 at 1e12 and was 30 at 1e18, where renders turned NaN.
+
     Example: the peak, at the mirror direction, is ``(s+2)/(2π) = 3.5014`` for s = 20; the
     directional albedo ``∫ f cos θi dωi = √(4π) b_00`` is 1 at normal view:
 
@@ -145,8 +154,11 @@ class Phong(BRDF):
         (tensor([3.5014], dtype=torch.float64), tensor([[1.0000]], dtype=torch.float64))
     """
 
+    #: Largest exponent evaluated (larger ones are lowered to it).
+    MAX_EXPONENT = _MAX_EXPONENT
+
     def __init__(self, exponent: float):
-        self.exponent = check_real(exponent, "exponent", 0.0)
+        self.exponent = min(check_real(exponent, "exponent", 0.0), self.MAX_EXPONENT)
 
     def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
         s = self.exponent
@@ -179,7 +191,9 @@ class Phong(BRDF):
 class BlinnPhong(BRDF):
     """Normalised Blinn–Phong BRDF ``f = (s + 8)/(8π) · max(n·h, 0)^s``,
     ``h = normalize(wi + wo)`` (Blinn 1977; normalisation of Akenine-Möller et al.,
-    "Real-Time Rendering"). P = 1, isotropic; ``exponent`` s ≥ 0.
+    "Real-Time Rendering"). P = 1, isotropic; ``exponent`` s ≥ 0, lowered to
+    :attr:`MAX_EXPONENT` = 1e6 above it (``BlinnPhong(1e308).exponent == 1e6``; a lobe of
+    4.7 mrad half-maximum width there, for the reasons given under :class:`Phong`).
 
     Example: that normalisation is approximate: at normal view the directional albedo
     ``√(4π) b_00`` of s = 20 is 1.06, not 1:
@@ -190,8 +204,11 @@ class BlinnPhong(BRDF):
         tensor([[1.0607]], dtype=torch.float64)
     """
 
+    #: Largest exponent evaluated (larger ones are lowered to it).
+    MAX_EXPONENT = _MAX_EXPONENT
+
     def __init__(self, exponent: float):
-        self.exponent = check_real(exponent, "exponent", 0.0)
+        self.exponent = min(check_real(exponent, "exponent", 0.0), self.MAX_EXPONENT)
 
     def _eval(self, wi: Tensor, wo: Tensor) -> Tensor:
         s = self.exponent
