@@ -502,3 +502,50 @@ def test_shading_dtype_mismatch_names_both():
         with pytest.raises(TypeError, match=r"GBuffer.normal and lighting must share one dtype, "
                                             r"got torch.float64 and torch.float32"):
             DeferredShader()(GBuffer(normal=n, albedo=alb), light)
+
+
+# ----------------------------------------------------------------------------- issue 22
+@pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
+def test_half_environment_follows_changes_of_its_map(half):
+    """Issue 22 item 5: the float32 twin of a half Environment was made once and kept, so
+    the render ignored in-place changes of the map: SGD steps on a half map left the loss
+    unchanged (0.028598 for 5 steps) and ``img *= 2`` under no_grad the image. Now every
+    render equals that of a fresh Environment of the map as it is (diffuse and glossy
+    terms), through an optimiser's steps and in-place edits."""
+    import torch_sh
+    from torch_sh.brdf import GGX
+
+    s = torch_sh.scenes.sphere_scene(6, 8)
+    gb = GBuffer(**{k: s[k] for k in ("normal", "albedo", "mask", "view", "specular")}).to(half)
+    img = torch_sh.scenes.procedural_sky(8, 16).to(half).requires_grad_()
+    env = torch_sh.Environment(img)
+    shader = DeferredShader(brdf=GGX(0.5, 1.0), texture_l_max=4, texture_resolution=4,
+                            tolerance=0.5)
+    plan = shader.plan(gb, env)
+
+    def fresh():
+        with torch.no_grad():
+            return shader(gb, torch_sh.Environment(img.detach().clone()), plan=plan)
+
+    opt = torch.optim.SGD([img], lr=50.0)
+    losses = []
+    for _ in range(3):
+        out = shader(gb, env, plan=plan)
+        torch.testing.assert_close(out.detach(), fresh(), rtol=0, atol=0)
+        loss = out.float().square().mean()
+        losses.append(float(loss.detach()))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            img.clamp_(min=0)
+    assert losses[0] > losses[1] > losses[2], losses
+    with torch.no_grad():
+        before = shader(gb, env, plan=plan)
+        img.mul_(2)
+        after = shader(gb, env, plan=plan)
+        torch.testing.assert_close(after, fresh(), rtol=0, atol=0)
+        assert not torch.equal(after, before)
+        env.image = img.detach() / 2                                  # another tensor
+        ref = shader(gb, torch_sh.Environment(img.detach() / 2), plan=plan)
+        torch.testing.assert_close(shader(gb, env, plan=plan), ref, rtol=0, atol=0)

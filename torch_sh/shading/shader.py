@@ -49,7 +49,8 @@ def _in_compute_dtype(gbuffer: GBuffer, lighting):
     """Dtype policy of a shader call: the G-buffer's float fields and the lighting (SH
     coefficients or an Environment's map) share one dtype, else TypeError naming both.
     Returns ``(gbuffer, lighting, dtype)``, with float32 copies for float16/bfloat16 (a
-    half Environment's float32 twin is kept while the Environment lives)."""
+    half Environment's float32 twin is kept while the Environment lives, rebuilt when its
+    map changes: another tensor, or the same one changed in place)."""
 
     env = isinstance(lighting, Environment)
     light = lighting.image if env else lighting if isinstance(lighting, Tensor) else None
@@ -60,14 +61,16 @@ def _in_compute_dtype(gbuffer: GBuffer, lighting):
     cdt = compute_dtype(dt)
     gbuffer = replace(gbuffer, **{k: getattr(gbuffer, k).to(cdt) for k in _FLOAT_FIELDS
                                   if getattr(gbuffer, k) is not None})
-    if env:
+    if env:  # the twin is kept by the map it copies and its version counter, as the
+        image = lighting.image  # Environment's own caches; with a graph, one per call
+        live = image.requires_grad and torch.is_grad_enabled()
         with _ENVIRONMENTS_LOCK:
-            twin = _ENVIRONMENTS_F32.get(lighting)
-            if twin is None:
-                twin = Environment(lighting.image.to(cdt), lighting.layout,
-                                   chain_height=lighting.chain_height)
-                _ENVIRONMENTS_F32[lighting] = twin
-        lighting = twin
+            held = None if live else _ENVIRONMENTS_F32.get(lighting)
+            if held is None or held[0] is not image or held[1] != image._version:
+                held = (image, image._version, lighting.to(cdt))
+                if not live:
+                    _ENVIRONMENTS_F32[lighting] = held
+        lighting = held[2]
     elif light is not None:
         lighting = lighting.to(cdt)
     return gbuffer, lighting, dt
