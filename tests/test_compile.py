@@ -138,3 +138,20 @@ def test_splats_affine_op_compiles(fused):
     x[7, 0] = math.inf
     out, bad = torch.compile(f, fullgraph=True)(x)
     assert int(bad) == 7
+
+
+def test_prefiltered_chain_sample_op_compiles(fused):
+    """The prefiltered C++ ops are called directly, with fake kernels registered at load.
+    (PrefilteredChain.sample itself reads its α ladder from a tensor, a data-dependent
+    float while compiling.)"""
+    from torch_sh import Environment
+
+    require_family(fused, "prefiltered")
+    chain = Environment(torch.rand(3, 16, 32, dtype=F64, generator=torch.Generator()
+                                   .manual_seed(12))).chain()
+    d, a = random_dirs(40, seed=13), torch.rand(40, dtype=F64)
+    levels, a1, top, B = chain.fused_args(d, a)
+    op = torch.ops.torch_sh_prefiltered.chain_sample
+    f = torch.compile(lambda d, a: op(d, a, levels, a1, top, B), fullgraph=True)
+    torch.testing.assert_close(f(d, a), chain.sample(d, a), rtol=0, atol=0)
+    assert kernel_calls(events(f, d, a), "torch_sh_prefiltered::chain_sample") == 1

@@ -186,6 +186,31 @@ def _compile(ext: str, why: str) -> dict:
             "path": path, "built": True, "build_seconds": seconds, "load_seconds": seconds}
 
 
+def _prefiltered_fakes() -> None:
+    """Fake kernels of the ``prefiltered`` C++ ops (functional, called directly: a compiled
+    graph calls them too): ``(B, N, C)`` with ``levels`` ``(H_j, W_j + 2, B·C)``."""
+    def out(rows: Tensor, levels: list[Tensor], batch: int) -> Tensor:
+        return rows.new_empty(batch, rows.shape[0], levels[0].shape[2] // batch)
+
+    torch.library.register_fake("torch_sh_prefiltered::chain_sample")(
+        lambda dirs, alpha, levels, a1, top, batch: out(dirs, levels, batch))
+    torch.library.register_fake("torch_sh_prefiltered::fis_forward")(
+        lambda frames, sin_o, cos_o, alpha, weights, dfg, u, levels, a1, top, batch, *rest:
+        out(frames, levels, batch))
+
+
+#: family → registration of fake kernels on its C++ ops, run once the library is loaded
+_FAKES = {"prefiltered": _prefiltered_fakes}
+
+
+def _loaded(ext: str, state: dict) -> dict:
+    """Record a loaded family (registering its C++ ops' fake kernels, if any)."""
+    if ext in _FAKES:
+        _FAKES[ext]()
+    _log.info("torch_sh: fused kernel %r: %s (%s)", ext, state["how"], state["path"])
+    return state
+
+
 def load_extension(ext: str = "sh") -> bool:
     """Load (or build, see the module docstring) the family's library once per process;
     False if impossible.
@@ -198,9 +223,7 @@ def load_extension(ext: str = "sh") -> bool:
     with _lock:
         if ext not in _states:
             try:
-                _states[ext] = _load(ext)
-                _log.info("torch_sh: fused kernel %r: %s (%s)", ext, _states[ext]["how"],
-                          _states[ext]["path"])
+                _states[ext] = _loaded(ext, _load(ext))
             except Exception as e:  # no compiler, no ninja, build or load error
                 msg = f"{type(e).__name__}: {' '.join(str(e).split())[:500]}"
                 warnings.warn(f"torch_sh: fused CPU kernel {ext!r} unavailable, using the eager "
@@ -223,6 +246,13 @@ def available(ext: str = "sh") -> bool:
 def _available_constant(ext: str) -> bool:
     """:func:`available` as a constant of a compiled graph (Dynamo does not trace the lock)."""
     return available(ext)
+
+
+@torch.compiler.assume_constant_result
+def threads() -> int:
+    """``torch.get_num_threads()``, also while compiling (a constant of the graph: Dynamo
+    does not trace a torch function returning an int); the kernels' task count."""
+    return torch.get_num_threads()
 
 
 def info(ext: str = "sh") -> dict:
@@ -277,9 +307,7 @@ def build(ext: str, force: bool = False) -> dict:
     with _lock:
         if ext in _states:
             raise RuntimeError(f"fused kernel {ext!r} is already loaded in this process")
-        _states[ext] = _load(ext)
-        _log.info("torch_sh: fused kernel %r: %s (%s)", ext, _states[ext]["how"],
-                  _states[ext]["path"])
+        _states[ext] = _loaded(ext, _load(ext))
         return dict(_states[ext])
 
 

@@ -311,7 +311,7 @@ def _fused_scratch_bytes(N: int, l_max: int, item: int, backward: bool) -> int:
     tables = (4 if backward else 2) * (L * (L + 1) // 2) + L + 1
     rows = K if K <= 1024 and not backward else 2 * L + 1
     grain = max(1, (1 << 16) // (P * (4 * K if backward else K)))
-    tasks = max(1, min(torch.get_num_threads(), -(-N // P) // grain))
+    tasks = max(1, min(_fused.threads(), -(-N // P) // grain))
     return item * (tables + tasks * P * (7 * 16 + 4 + 5 * (L + 1) + rows))
 
 
@@ -539,7 +539,8 @@ def sh_basis(dirs: Tensor, l_max: int, normalize: bool = True, out: Tensor | Non
         _check_memory(flat.shape[0], l_max, cdt, half, False, cdt, fused)
         target = out.view(-1, K) if not half else flat.new_empty(flat.shape[0], K, dtype=cdt)
         x = flat.to(cdt)  # fused C++ kernel for CPU float32/float64 where it is built
-        if x.untyped_storage().data_ptr() == target.untyped_storage().data_ptr():
+        if torch.compiler.is_compiling() or (  # (Dynamo cannot trace data_ptr: a copy)
+                x.untyped_storage().data_ptr() == target.untyped_storage().data_ptr()):
             x = x.clone()  # out shares memory with dirs: chunks written before others are read
         (_fused.fill if fused else _solid_fast)(x, l_max, target, normalize)
         if half:
