@@ -110,6 +110,26 @@ def test_architecture_table_names_every_module():
         assert f"`{top}/`" in rows if is_pkg else f"`{top}`" in rows, top
 
 
+def test_import_graph_shows_the_layout():
+    """The Architecture page's graph (``docs/_ext/imports.py``) is the layout's: the map
+    geometry (:mod:`torch_sh.maps`) sits below the projections and imports only internals
+    (a name imported through ``projection``'s re-exports is drawn to ``maps``, where it is
+    defined); no library module imports a tool (the command line,
+    the jobs, the build) at its top."""
+    import imports
+
+    es = imports.edges()
+    solid = {(a, b) for a, b, lazy in es if not lazy}
+    assert ("torch_sh.projection", "torch_sh.maps") in solid
+    assert ("torch_sh.io", "torch_sh.maps") in solid
+    below = {b for a, b in solid if a == "torch_sh.maps"}
+    assert below and all(imports.group(b)[0] == "internals" for b in below), below
+    assert imports.group("torch_sh.maps")[0] == "maths"
+    tools = {m for m in imports.modules() if imports.group(m)[0] == "tools"}
+    assert {"torch_sh.cli", "torch_sh.jobs"} <= tools
+    assert not [(a, b) for a, b in solid if b in tools and a not in tools]
+
+
 # ----------------------------------------------------------------------------- code blocks
 @pytest.mark.parametrize("page", PAGES, ids=[p.stem for p in PAGES])
 def test_code_blocks_run(page, tmp_path, monkeypatch):

@@ -14,7 +14,7 @@ Scalars (Python numbers) and ``dtype=`` arguments set no dtype of their own.
 
 from importlib import metadata as _metadata
 
-from . import brdf, conventions, io, rotation, scenes, splats  # glossy: deprecated
+from . import brdf, conventions, io, maps, rotation, scenes, splats  # glossy: deprecated
 from ._fused import kernels
 from .basis import (
     SphericalHarmonics,
@@ -63,7 +63,7 @@ from .window import dering_lambda, window, window_factors
 
 __all__ = [
     # submodules
-    "brdf", "conventions", "io", "rotation", "scenes",
+    "brdf", "conventions", "io", "maps", "rotation", "scenes",
     "splats",
     # basis
     "SphericalHarmonics", "index_lm", "lm_index", "normalize_dirs", "num_coeffs", "sh_basis",

@@ -17,7 +17,7 @@ requires grad nothing is kept between calls (each call builds its own graph).
 
 Convention: the library's (:doc:`/conventions`): z up; lat-long pixel ``(i, j)`` ↔
 ``θ = π(i + ½)/H``, ``φ = 2π(j + ½)/W``; angular and cube layouts as in
-:mod:`torch_sh.projection`. Maps are ``(C, H, W)`` / ``(B, C, H, W)`` (cube:
+:mod:`torch_sh.maps`. Maps are ``(C, H, W)`` / ``(B, C, H, W)`` (cube:
 ``(6, C, S, S)`` / ``(B, 6, C, S, S)``); linear radiance.
 """
 
@@ -158,7 +158,7 @@ def _sample_layout_finite(image: Tensor, layout: str, dirs: Tensor) -> Tensor:
         out = F.grid_sample(image, grid, mode="bilinear", padding_mode="border",
                             align_corners=False)
         return out[:, :, 0].transpose(1, 2)
-    # cube: face of the largest axis; face coordinates (a, b) from projection._cube_face
+    # cube: face of the largest axis; face coordinates (a, b) from maps._cube_face
     x, y, z = dirs.unbind(-1)
     ax, ay, az = x.abs(), y.abs(), z.abs()
     face = torch.where((ax >= ay) & (ax >= az), torch.where(x >= 0, 0, 1),

@@ -29,7 +29,7 @@ from torch import Tensor
 from ._checks import check_choice as _choice
 from ._checks import check_float_tensor
 from ._extras import require
-from .projection import cube_directions
+from .maps import cube_directions
 
 __all__ = ["Image", "EnvMap", "LAYOUTS", "LATLONG_CONVENTIONS", "FRAMES", "read_exr",
            "write_exr", "read_hdr", "load_envmap", "frame_change", "latlong_to_library",
@@ -693,7 +693,7 @@ def _openexr_face_pixel(d: Tensor, S: int) -> tuple[Tensor, Tensor, Tensor]:
 
 def cube_to_library(faces: Tensor, convention: str = "openexr") -> Tensor:
     """Resample OpenEXR cube faces ``(..., 6, C, S, S)`` (as :func:`load_envmap` returns
-    them) into the library's cube layout (:func:`torch_sh.projection.cube_directions`).
+    them) into the library's cube layout (:func:`torch_sh.maps.cube_directions`).
 
     Each library texel direction ``d`` is taken to the file's frame
     (``frame_change("openexr")ᵀ d``, y-up), located on OpenEXR's faces with ImfEnvmap's

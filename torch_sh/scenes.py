@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-from .projection import latlong_directions
+from .maps import latlong_directions
 
 __all__ = ["sky_radiance", "procedural_sky", "sphere_scene",
            "random_bandlimited"]
