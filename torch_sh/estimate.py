@@ -1,0 +1,619 @@
+"""Lighting estimation: an environment map from images of known G-buffers and BRDFs.
+
+:func:`fit_environment` fits a lat-long map ``(C, H, W)`` to linear images of G-buffers
+whose materials are known: it differentiates the :class:`~torch_sh.shading.DeferredShader`
+(diffuse and glossy terms) with respect to the map and descends on
+
+    mean_p Σ_c (w_p (I_p − Î_p(L)))² / C  +  λ_s E_smooth(log L)  +  λ_p E_prior(log L)
+
+* **parametrisation**: ``L = exp(θ)``, θ a lat-long image at the stage's size
+  (:func:`radiance_from_params`; non-negative, and steps are relative, which suits HDR maps
+  whose sun is 10⁴× the sky);
+* **data term**: relative residuals, ``w_p = 1/(Ī_p + 0.01 Ī)`` (``Ī_p`` the pixel's mean
+  over channels, ``Ī`` the mean over the fitted pixels); fitted pixels are those of the
+  G-buffer's mask with a non-zero normal, a finite value in every channel and something to
+  shade (albedo or specular);
+* **smoothness** ``E_smooth = (1/4π) ∫ |∇θ|² dΩ`` per channel (:func:`smoothness`: the
+  Dirichlet energy of the log map, the same at every resolution);
+* **prior** ``E_prior = (1/4π) Σ_t Ω_t u_t (θ_t − θ⁰_t)²`` (:func:`prior_energy`) toward
+  the diffuse l ≤ 2 least-squares solution θ⁰ (:func:`diffuse_lighting`, from the purely
+  diffuse pixels; a constant map where there are none), with ``u_t = 1`` on the texels no
+  glossy pixel constrains and 0 on the others (:func:`_constrained_texels`);
+* **coarse to fine**: the l ≤ 2 solution rendered at 8 rows, then each stage doubles the
+  rows up to ``size`` (the log map bilinearly upsampled), with fewer pixels at the coarse
+  stages (a regular subsample: about 16 per texel);
+* **glossy term**: differentiated per material as split-sum (the prefiltered chain,
+  linear in the map and cheap to differentiate; SH at the texture's order for BRDFs the
+  prefiltered path does not know), times a per-pixel correction ``ρ = Î_shader / Î_split``
+  (``method="corrected"``): the shader's own render at its defaults (its planner's
+  methods, e.g. FIS for sharp lobes, no gradient) over the split-sum one, both under the
+  current map, renewed ``CORRECTIONS`` times in the last stage. At the fixed
+  point the shader itself reproduces the images; split-sum alone is 5–10 % off at grazing
+  views, which the map would absorb. ``method="split_sum"``: no correction;
+* optionally a GGX roughness per material (``fit_roughness``), where the G-buffer has no
+  roughness map.
+
+Convention: the library's: lat-long ``(i, j)`` ↔ ``θ = π(i + ½)/H``, ``φ = 2π(j + ½)/W``,
+z up; images ``(B, C, H, W)`` linear radiance, in the G-buffer's (lighting's) frame.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+from ._checks import check_choice, check_float_tensor, check_real
+from .brdf import GGX, BRDFTexture
+from .environment import Environment, to_latlong
+from .projection import latlong_solid_angles, render_latlong
+from .shading import DeferredShader, GBuffer
+from .shading.gbuffer import _view_dirs
+from .shading.plan import MaterialPlan
+from .shading.prefiltered import equivalent_alpha, supports
+
+__all__ = ["fit_environment", "FittedEnvironment", "radiance_from_params",
+           "params_from_radiance", "smoothness", "prior_energy",
+           "diffuse_lighting", "resolved_rows", "METHODS", "MIN_ROWS"]
+
+METHODS = ("corrected", "split_sum")
+#: Rows of the first (coarsest) stage; Environment needs at least 8.
+MIN_ROWS = 8
+#: Pixels per texel kept at each stage (a regular subsample of the fitted pixels).
+PIXELS_PER_TEXEL = 16
+#: Relative floor of the data weights: ``w_p = 1/(Ī_p + WEIGHT_FLOOR · Ī)``.
+WEIGHT_FLOOR = 0.01
+#: A texel is constrained where the glossy pixels' lobe mass per steradian is at least this
+#: fraction of its mean over the sphere, and at least this much per mean texel; pixels
+#: seen at ``n·v < GRAZING`` (beyond 75.5°) are left out.
+COVERAGE_FRACTION, COVERAGE_PIXELS, GRAZING = 0.1, 0.5, 0.25
+#: Corrections of the split-sum model by the shader's own render in the last stage.
+CORRECTIONS = 4
+_ROUGH_LO = 0.02
+#: Bound of θ = log L in units of the images' mean radiance (e^30 ≈ 1e13).
+MAX_LOG = 30.0
+
+
+# ----------------------------------------------------------------------------- pieces
+def radiance_from_params(theta: Tensor) -> Tensor:
+    """The map ``L = exp(θ)`` of the parameters ``θ`` ``(C, H, W)`` (non-negative;
+    :func:`params_from_radiance` inverts it), θ clamped to ``±MAX_LOG`` (so that no step
+    of a line search overflows; the fit works in units of the images' mean radiance).
+    Differentiable (the gradient is 0 beyond the clamp).
+
+    Example: θ = 0 is the uniform map of radiance 1:
+        >>> radiance_from_params(torch.zeros(3, 8, 16)).unique()
+        tensor([1.])
+    """
+    return torch.exp(theta.clamp(-MAX_LOG, MAX_LOG))
+
+
+def params_from_radiance(radiance: Tensor, floor: float = 1e-6) -> Tensor:
+    """``θ = log max(L, floor · mean L)`` of a map ``(C, H, W)`` (zero and negative
+    texels raised to the floor). Not differentiated."""
+    m = float(radiance.detach().clamp_min(0).mean())
+    return torch.log(radiance.detach().clamp_min(max(floor * m, 1e-30)))
+
+
+def _edge_weights(H: int, W: int, dtype, device) -> tuple[Tensor, Tensor]:
+    """Weights of the Dirichlet energy's differences on a lat-long grid: between rows
+    ``(H − 1, 1)`` (edge length / distance ``sin θ_e Δφ / Δθ``) and along φ, periodic,
+    ``(H, 1)`` (``Δθ / (sin θ_i Δφ)``)."""
+    dth, dph = math.pi / H, 2 * math.pi / W
+    th_edge = dth * torch.arange(1, H, dtype=dtype, device=device)
+    th_row = dth * (torch.arange(H, dtype=dtype, device=device) + 0.5)
+    return (torch.sin(th_edge) * dph / dth)[:, None], (dth / (torch.sin(th_row) * dph))[:, None]
+
+
+def smoothness(theta: Tensor) -> Tensor:
+    """``(1/4π) ∫ |∇θ|² dΩ`` summed over channels, of lat-long parameters ``(C, H, W)``:
+    the Dirichlet energy by finite differences between neighbouring texels (periodic in
+    φ), each weighted by its edge's length over its length across; about the same value
+    for a smooth θ at every resolution. A scalar, differentiable.
+
+    Example: θ = cos ϑ (ϑ the polar angle) has ``∫|∇θ|² = ∫ sin²ϑ dΩ = 8π/3``, so 2/3:
+        >>> H = 64
+        >>> t = torch.cos(math.pi * (torch.arange(H, dtype=torch.float64) + 0.5) / H)
+        >>> round(float(smoothness(t[None, :, None].expand(1, H, 2 * H))), 3)
+        0.667
+    """
+    C, H, W = theta.shape
+    wv, wh = _edge_weights(H, W, theta.dtype, theta.device)
+    dv = theta[:, 1:] - theta[:, :-1]
+    dh = torch.roll(theta, -1, -1) - theta
+    return ((dv * dv * wv).sum() + (dh * dh * wh).sum()) / (4 * math.pi)
+
+
+def prior_energy(theta: Tensor, target: Tensor, weight: Tensor) -> Tensor:
+    """``(1/4π) Σ_t Ω_t u_t (θ_t − θ⁰_t)²`` summed over channels: parameters and target
+    ``(C, H, W)``, per-texel weights ``u`` ``(H, W)`` in ``[0, 1]``. A scalar."""
+    C, H, W = theta.shape
+    om = latlong_solid_angles(H, W, dtype=theta.dtype, device=theta.device)
+    return ((theta - target) ** 2 * (om * weight)).sum() / (4 * math.pi)
+
+
+def diffuse_lighting(normal: Tensor, albedo: Tensor, radiance: Tensor) -> Tensor:
+    """The l ≤ 2 least-squares radiance SH ``(C, 9)`` of diffuse pixels — normals
+    ``(N, 3)``, albedo and radiance ``(N, C)`` — with the exact clamped-cosine kernel
+    (:func:`torch_sh.jobs.normal_equations`, :func:`torch_sh.jobs.solve_lighting`)."""
+    from .jobs import normal_equations, solve_lighting
+
+    AtA, Atb, _ = normal_equations(normal, albedo, radiance, 2, "exact")
+    return solve_lighting(AtA, Atb)[0]
+
+
+def resolved_rows(pixels: int, brdfs) -> int:
+    """Rows of the finest lat-long map ``(H, 2H)`` that ``pixels`` glossy pixels of the
+    given BRDFs resolve: texels no smaller than a quarter of the sharpest lobe's
+    half-maximum width (≈ 2.57 α, GGX α), and at least one pixel per texel
+    (``2H² ≤ pixels``). 0 where nothing is glossy (diffuse images resolve l ≤ 2 only)."""
+    alphas = [float(equivalent_alpha(b.brdf if isinstance(b, BRDFTexture) else b))
+              for b in brdfs if supports(b.brdf if isinstance(b, BRDFTexture) else b)]
+    if pixels <= 0 or not brdfs:
+        return 0
+    lobe = min(alphas) if alphas else 0.5
+    by_lobe = math.ceil(math.pi / (2.57 * lobe / 4))
+    by_pixels = int(math.sqrt(pixels / 2))
+    return max(MIN_ROWS, min(by_lobe, by_pixels))
+
+
+@dataclass
+class _Pair:
+    """One image and its G-buffer as the fit uses them (the G-buffer's mask is the fit's)."""
+
+    gbuffer: GBuffer          # mask: fitted pixels only
+    image: Tensor             # (B, C, H, W), 0 where not fitted
+    weight: Tensor            # (B, 1, H, W), 0 where not fitted
+    glossy: Tensor            # (B, 1, H, W) bool
+    diffuse_only: Tensor      # (B, 1, H, W) bool
+
+
+class FittedEnvironment(Environment):
+    """An :class:`~torch_sh.environment.Environment` (the fitted lat-long map) with the
+    fit's report:
+
+    * ``residual``: relative RMS of image − model over the fitted pixels, ``‖r‖/‖I‖``;
+    * ``relative_error``: mean over fitted pixels of ``|Σ_c r| / Σ_c I``;
+    * ``constrained``: ``(H, W)`` bool, the texels the glossy pixels constrain
+      (:func:`_constrained_texels`); ``directions``: their number (the others come from the
+      prior and the diffuse pixels);
+    * ``pixels`` fitted, ``roughness`` (material → fitted GGX roughness), ``history``
+      (objective per step), ``stages`` (map sizes), ``seconds``.
+    """
+
+    residual: float
+    relative_error: float
+    constrained: Tensor
+    directions: int
+    pixels: int
+    roughness: dict
+    history: list
+    stages: list
+    seconds: float
+
+    def __repr__(self) -> str:
+        H, W = self.image.shape[-2:]
+        return (f"FittedEnvironment({H}x{W}, residual={self.residual:.4f}, relative_error="
+                f"{self.relative_error:.4f}, directions={self.directions}/{H * W}, "
+                f"pixels={self.pixels}, roughness={self.roughness}, "
+                f"seconds={self.seconds:.2f})")
+
+
+# ----------------------------------------------------------------------------- inputs
+def _pairs(images, gbuffers) -> tuple[list[_Pair], float]:
+    """The fit's pairs, images divided by the fitted pixels' mean radiance (returned)."""
+    imgs = [images] if isinstance(images, Tensor) else list(images)
+    gbs = [gbuffers] if isinstance(gbuffers, GBuffer) else list(gbuffers)
+    if not imgs:
+        raise ValueError("no images to fit")
+    if len(gbs) == 1:
+        gbs = gbs * len(imgs)
+    if len(gbs) != len(imgs):
+        raise ValueError(f"give one G-buffer per image, or one for all: {len(imgs)} image(s), "
+                         f"{len(gbs)} G-buffer(s)")
+    pairs, C = [], None
+    for i, (img, gb) in enumerate(zip(imgs, gbs)):
+        check_float_tensor(img, f"images[{i}]")
+        if not isinstance(gb, GBuffer):
+            raise TypeError(f"gbuffers[{i}] must be a GBuffer, got {type(gb).__name__}")
+        if img.ndim == 3:
+            img = img[None]
+        if img.ndim != 4:
+            raise ValueError(f"images[{i}] must have shape (B, C, H, W) or (C, H, W), "
+                             f"got {tuple(img.shape)}")
+        if gb.normal is None:
+            raise ValueError(f"gbuffers[{i}] has no normal; the shader needs it")
+        B, (H, W) = gb.batch, gb.size
+        if (img.shape[0], *img.shape[2:]) != (B, H, W):
+            raise ValueError(f"images[{i}] is {tuple(img.shape)}; its G-buffer has "
+                             f"(B, H, W) = {(B, H, W)}")
+        if C is None:
+            C = img.shape[1]
+        elif img.shape[1] != C:
+            raise ValueError(f"images[{i}] has {img.shape[1]} channels, images[0] {C}")
+        img = img.detach()
+        ok = torch.isfinite(img).all(1, keepdim=True) & (gb.normal.detach() != 0).any(1, True)
+        if gb.mask is not None:
+            ok &= gb.mask
+        alb = gb.albedo is not None
+        diff = (gb.albedo.detach() != 0).any(1, True) if alb else torch.zeros_like(ok)
+        gl = (gb.specular.detach() != 0).any(1, True) if gb.specular is not None \
+            else torch.zeros_like(ok)
+        ok &= diff | gl
+        pairs.append(_Pair(replace(gb, mask=ok), torch.where(ok, img, 0).to(img.dtype),
+                           ok.to(img.dtype), gl & ok, diff & ~gl & ok))
+    if not any(bool(p.weight.any()) for p in pairs):
+        raise ValueError("no pixel to fit: every pixel is masked, background, non-finite "
+                         "or has neither albedo nor specular")
+    total = sum(float((p.image.mean(1, keepdim=True) * p.weight).sum()) for p in pairs)
+    count = sum(float(p.weight.sum()) for p in pairs)
+    mean = total / count
+    if not mean > 0:
+        raise ValueError(f"the fitted pixels' mean radiance is {mean:g}; nothing to fit")
+    for p in pairs:  # in units of the mean: weights 1/(Ī_p + floor)
+        p.image = p.image / mean
+        p.weight = p.weight / (p.image.mean(1, keepdim=True).clamp_min(0) + WEIGHT_FLOOR)
+    return pairs, mean
+
+
+def _subsample(p: _Pair, stride: int) -> _Pair:
+    """Every ``stride``-th pixel in both axes (all fields, exactly)."""
+    if stride == 1:
+        return p
+    s = (slice(None), slice(None), slice(None, None, stride), slice(None, None, stride))
+    gb = replace(p.gbuffer, **{k: getattr(p.gbuffer, k)[s] for k in (
+        "normal", "albedo", "mask", "specular", "roughness", "view", "position", "tangent",
+        "material") if getattr(p.gbuffer, k) is not None})
+    return _Pair(gb, p.image[s], p.weight[s], p.glossy[s], p.diffuse_only[s])
+
+
+# ----------------------------------------------------------------------------- shading
+def _forced_plan(shader: DeferredShader, gb: GBuffer):
+    """The shader's plan of ``gb`` with every material's glossy method forced to split-sum
+    (SH at the texture's order for BRDFs the prefiltered path does not know): linear in the
+    map, cheap to differentiate."""
+    plan = shader.plan(gb)
+    if plan.specular is None:
+        return plan
+    methods = {}
+    for key, tex in plan.specular.textures.items():
+        methods[key] = (MaterialPlan(key, "split_sum") if supports(tex.brdf)
+                        else MaterialPlan(key, "sh", l_max=tex.l_max))
+    return replace(plan, specular=replace(plan.specular, methods=methods))
+
+
+def _correction(shader: DeferredShader, gb: GBuffer, plan, env: Environment, full=None):
+    """Per-pixel ratio ``(B, C, H, W)`` of the shader's own render (its planner's methods:
+    ``full``, planned here against ``env`` when None) to the forced split-sum one under
+    ``env``, in ``[1/8, 8]``, 1 where either is 0 (None where nothing is glossy); and
+    ``full``."""
+    if plan.specular is None:
+        return None, None
+    import warnings
+
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "tolerance cannot be met": the best is used
+        full = shader.plan(gb, env) if full is None else full
+        ref = shader(gb, env, plan=full)
+        fast = shader(gb, env, plan=plan)
+    ok = (fast > 0) & (ref > 0)
+    return torch.where(ok, ref / torch.where(ok, fast, 1), 1).clamp(0.125, 8.0), full
+
+
+def _roughness_map(gb: GBuffer, table: dict, values: dict) -> Tensor | None:
+    """Per-pixel GGX roughness ``(B, 1, H, W)`` from material → roughness (fitted values
+    as tensors, the others the BRDF's own); None when nothing is fitted."""
+    if not values:
+        return None
+    ref = next(iter(values.values()))
+    B, (H, W) = gb.batch, gb.size
+    out = torch.ones(B, 1, H, W, dtype=gb.normal.dtype, device=gb.normal.device)
+    for key, b in table.items():
+        b = b.brdf if isinstance(b, BRDFTexture) else b
+        if not isinstance(b, GGX):
+            continue
+        r = values[key].to(out.dtype) if key in values else ref.new_tensor(b.roughness)
+        if key is None:
+            out = out * 0 + r
+        else:
+            sel = gb.material.round().long() == key
+            out = torch.where(sel, r.to(out.dtype), out)
+    return out
+
+
+def _constrained_texels(pairs, shader: DeferredShader, size: tuple) -> Tensor:
+    """``(H, W)`` bool: the lat-long texels the glossy pixels constrain. Under a uniform
+    map, the gradient of ``Σ_p I_p^spec / I_p^spec(uniform)`` (split-sum) is the
+    density of lobe mass each texel receives, each glossy pixel putting 1 on the map, over
+    the pixels seen less obliquely than ``n·v = GRAZING`` (at grazing views the lobe is cut
+    and stretched: they say little about one direction); a texel counts where that mass
+    per steradian is at least
+    ``COVERAGE_FRACTION`` of its mean over the sphere (``Σ m / 4π``) and at least
+    ``COVERAGE_PIXELS`` per texel of mean size. A sphere seen from one side constrains all
+    but a cap of ~30° behind it. Diffuse pixels are left out: they constrain l ≤ 2 only."""
+    H, W = size
+    dt = pairs[0].image.dtype
+    flat = torch.zeros(1, H, W, dtype=dt, requires_grad=True)
+    total = 0.0
+    g = torch.zeros(H, W, dtype=dt)
+    for p in pairs:
+        if not bool(p.glossy.any()):
+            continue
+        gb = replace(p.gbuffer, albedo=None, mask=p.glossy)
+        plan = _forced_plan(shader, gb)
+        env = Environment(torch.exp(flat).expand(p.image.shape[1], H, W))
+        with torch.no_grad():
+            base = shader(gb, Environment(torch.ones(p.image.shape[1], H, W, dtype=dt)),
+                          plan=plan).sum(1, keepdim=True)
+        img = shader(gb, env, plan=plan).sum(1, keepdim=True)
+        ok = p.glossy & (base > 0)
+        nv = (F.normalize(gb.normal.detach(), dim=1) * F.normalize(
+            _view_dirs(gb, shader.camera_origin).detach(), dim=1)).sum(1, keepdim=True)
+        mass = (ok & (nv >= GRAZING)).to(img.dtype)
+        s = (img * mass / torch.where(ok, base, 1)).sum()
+        g = g + torch.autograd.grad(s, flat)[0][0]
+        total += float(mass.sum())
+    if total == 0:
+        return torch.zeros(H, W, dtype=torch.bool)
+    om = latlong_solid_angles(H, W, dtype=dt)
+    density = g / om
+    return (density >= COVERAGE_FRACTION * total / (4 * math.pi)) & (
+        density >= COVERAGE_PIXELS * H * W / (4 * math.pi))
+
+
+# ----------------------------------------------------------------------------- the fit
+def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_weight=1e-6,
+                    prior_weight=1e-3, steps: int = 200, optimizer: str = "adam",
+                    lr: float = 0.1, method: str = "corrected", fit_roughness=False,
+                    tolerance: float = 0.02, camera_origin=None,
+                    progress: bool = False) -> FittedEnvironment:
+    """Fit a lat-long environment map to linear images of known G-buffers (module
+    docstring for the objective and the stages).
+
+    Args:
+        images: a tensor ``(B, C, H, W)`` / ``(C, H, W)`` or a list of them, linear
+            radiance; NaN/inf pixels are left out.
+        gbuffers: a :class:`~torch_sh.shading.GBuffer` per image (or one for all), in the
+            frame of the map to recover; its ``mask`` is honoured.
+        brdf: the glossy materials, as :class:`~torch_sh.shading.DeferredShader` takes
+            them (None: diffuse only; a BRDF; or ``{material_id: BRDF}``).
+        size: ``(H, W)`` of the map, ``W = 2H``, ``H >= 8``.
+        smoothness_weight, prior_weight: λ_s, λ_p (>= 0).
+        steps: optimiser steps per stage (Adam) or iterations (L-BFGS).
+        optimizer: ``"adam"`` (lr ``lr`` on θ = log L, cosine-decayed per stage) or
+            ``"lbfgs"`` (strong-Wolfe line search).
+        method: ``"corrected"`` or ``"split_sum"`` (module docstring).
+        fit_roughness: False, True (every GGX material) or material ids (None for a
+            single BRDF): their roughness is fitted too, in [0.02, 1]; the G-buffer must
+            not carry a roughness map.
+        tolerance: of the shader's planner (the correction and the report).
+        camera_origin: the eye, for G-buffers with positions instead of views (as
+            :class:`~torch_sh.shading.DeferredShader` takes it).
+        progress: a tqdm bar over the steps (stderr).
+
+    Returns a :class:`FittedEnvironment` ``(1, C, H, W)`` (float64 maps for float64
+    images, else float32), with its report.
+    """
+    t0 = time.perf_counter()
+    check_choice(optimizer, ("adam", "lbfgs"), "optimizer")
+    check_choice(method, METHODS, "method")
+    lam_s = check_real(smoothness_weight, "smoothness_weight")
+    lam_p = check_real(prior_weight, "prior_weight")
+    lr = check_real(lr, "lr", low_open=True)
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+    try:
+        H, W = (int(s) for s in size)
+    except (TypeError, ValueError):
+        raise TypeError(f"size must be (H, W), got {size!r}") from None
+    if W != 2 * H or H < MIN_ROWS:
+        raise ValueError(f"size must be (H, 2H) with H >= {MIN_ROWS}, got {tuple(size)}")
+    pairs, scale = _pairs(images, gbuffers)
+    table = DeferredShader._brdf_table(brdf)
+    free = _free_materials(fit_roughness, table, pairs)
+    dt = pairs[0].image.dtype
+    if dt not in (torch.float32, torch.float64):
+        raise TypeError(f"images must be float32 or float64, got {dt}")
+    C = pairs[0].image.shape[1]
+    shader = DeferredShader(brdf=brdf, tolerance=tolerance, camera_origin=camera_origin,
+                            texture_l_max=2 if all(supports(_raw(b)) for b in table.values())
+                            else 8, texture_resolution=8)
+
+    # the diffuse l ≤ 2 solution: the prior's target and the first stage's start
+    coeffs = _diffuse_solution(pairs, C)
+    sizes = [H]
+    while sizes[0] // 2 >= MIN_ROWS:
+        sizes.insert(0, sizes[0] // 2)
+    sizes = sizes[-3:]
+    rough = {k: torch.logit(torch.tensor((_raw(table[k]).roughness - _ROUGH_LO) / (1 - _ROUGH_LO),
+                                         dtype=dt).clamp(1e-4, 1 - 1e-4)).requires_grad_(True)
+             for k in free}
+    theta = None
+    history: list = []
+    total_pixels = sum(int(p.weight.gt(0).sum()) for p in pairs)
+    bar = _bar(progress, steps * len(sizes))
+    try:
+        for i, h in enumerate(sizes):
+            w = 2 * h
+            target = _target(coeffs, pairs, shader, C, h, dt)
+            theta = (target.clone() if theta is None
+                     else to_latlong(theta.detach()[None], "latlong", h)[0]).requires_grad_(True)
+            stride = max(1, int(math.sqrt(total_pixels / (PIXELS_PER_TEXEL * h * w))))
+            stage = [_subsample(p, stride) for p in pairs]
+            u = (~_constrained_texels(stage, shader, (h, w))).to(dt)
+            plans = [_forced_plan(shader, p.gbuffer) for p in stage]
+            count = sum(float(p.weight.gt(0).sum()) for p in stage) * C
+            params = [theta, *rough.values()]
+            last = i == len(sizes) - 1
+            run = _optimizer(params, optimizer, lr, steps)
+            full = [None] * len(stage)  # the planner's plans of the last stage, made once
+            for n in _segments(steps, CORRECTIONS if last and method == "corrected" else 1):
+                gbs = [_with_rough(p.gbuffer, table, rough) if free else p.gbuffer
+                       for p in stage]
+                now = Environment(radiance_from_params(theta.detach()))
+                ratio = [None] * len(stage)
+                if last and method == "corrected":
+                    for j, (gb, plan) in enumerate(zip(gbs, plans)):
+                        ratio[j], full[j] = _correction(shader, gb, plan, now, full[j])
+
+                def objective():
+                    env = Environment(radiance_from_params(theta))
+                    data = 0.0
+                    for p, plan, rho in zip(stage, plans, ratio):
+                        gb = _with_rough(p.gbuffer, table, rough) if free else p.gbuffer
+                        pred = shader(gb, env, plan=plan)
+                        r = ((pred if rho is None else pred * rho) - p.image) * p.weight
+                        data = data + (r * r).sum()
+                    return (data / count + lam_s * smoothness(theta)
+                            + lam_p * prior_energy(theta, target, u))
+
+                run(objective, n, history, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    L = radiance_from_params(theta.detach())
+    fitted = {k: float(_ROUGH_LO + (1 - _ROUGH_LO) * torch.sigmoid(v.detach()))
+              for k, v in rough.items()}
+    with torch.no_grad():
+        res, rel = _report(pairs, shader, Environment(L), table, rough)
+    out = FittedEnvironment(L * scale)
+    out.roughness = fitted
+    out.constrained = _constrained_texels(pairs, shader, (H, W))
+    out.directions = int(out.constrained.sum())
+    out.residual, out.relative_error = res, rel
+    out.pixels = total_pixels
+    out.history, out.stages = history, [(h, 2 * h) for h in sizes]
+    out.seconds = time.perf_counter() - t0
+    return out
+
+
+def _raw(b):
+    return b.brdf if isinstance(b, BRDFTexture) else b
+
+
+def _free_materials(fit_roughness, table: dict, pairs) -> list:
+    if fit_roughness is False or fit_roughness is None:
+        return []
+    ggx = [k for k, b in table.items() if isinstance(_raw(b), GGX)]
+    keys = ggx if fit_roughness is True else list(fit_roughness)
+    for k in keys:
+        if k not in table or not isinstance(_raw(table[k]), GGX):
+            raise ValueError(f"fit_roughness: material {k!r} is not a GGX material of brdf "
+                             f"(GGX materials: {ggx})")
+    if keys and any(p.gbuffer.roughness is not None for p in pairs):
+        raise ValueError("fit_roughness: the G-buffer has a roughness map, which fixes the "
+                         "roughness; drop GBuffer.roughness to fit it per material")
+    return keys
+
+
+def _with_rough(gb: GBuffer, table: dict, rough: dict) -> GBuffer:
+    vals = {k: _ROUGH_LO + (1 - _ROUGH_LO) * torch.sigmoid(v) for k, v in rough.items()}
+    return replace(gb, roughness=_roughness_map(gb, table, vals))
+
+
+def _diffuse_solution(pairs, C: int) -> Tensor | None:
+    """l ≤ 2 radiance SH ``(C, 9)`` of the purely diffuse pixels, None where there are
+    none."""
+    n, a, b = [], [], []
+    for p in pairs:
+        sel = p.diffuse_only[:, 0]
+        if not bool(sel.any()):
+            continue
+        g = p.gbuffer
+        n.append(g.normal.detach().movedim(1, -1)[sel])
+        a.append(g.albedo.detach().movedim(1, -1)[sel].expand(-1, C))
+        b.append(p.image.movedim(1, -1)[sel])
+    if not n or sum(x.shape[0] for x in n) < 9:
+        return None
+    return diffuse_lighting(torch.cat(n), torch.cat(a), torch.cat(b))
+
+
+def _target(coeffs, pairs, shader, C: int, h: int, dt) -> Tensor:
+    """θ⁰ ``(C, h, 2h)``: the log of the l ≤ 2 solution rendered (floored), or of the
+    uniform map that fits the images best in the data term's weights."""
+    if coeffs is not None:
+        L = render_latlong(coeffs.to(dt), h, 2 * h)
+        if float(L.clamp_min(0).mean()) > 0:
+            return params_from_radiance(L, 1e-3)
+    one = Environment(torch.ones(C, h, 2 * h, dtype=dt))
+    num = den = 0.0
+    with torch.no_grad():
+        for p in pairs:
+            pred = shader(p.gbuffer, one, plan=_forced_plan(shader, p.gbuffer))
+            num += float((pred * p.image * p.weight ** 2).sum())
+            den += float((pred * pred * p.weight ** 2).sum())
+    s = num / den if den > 0 and num > 0 else 1.0
+    return torch.full((C, h, 2 * h), math.log(s), dtype=dt)
+
+
+def _segments(steps: int, k: int) -> list:
+    """``steps`` cut into ``k`` near-equal runs (each >= 1)."""
+    k = max(1, min(k, steps))
+    return [steps // k + (j < steps % k) for j in range(k)]
+
+
+def _optimizer(params, optimizer: str, lr: float, steps: int):
+    """``run(objective, n, history, bar)``: ``n`` more steps of one stage's optimiser (Adam
+    over the stage's ``steps`` with a cosine-decayed rate; L-BFGS restarted per run, as
+    its objective changes with each correction)."""
+    if optimizer == "adam":
+        adam = torch.optim.Adam(params, lr=lr)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(adam, steps, eta_min=0.05 * lr)
+
+    def run(objective, n: int, history: list, bar):
+        opt = adam if optimizer == "adam" else torch.optim.LBFGS(
+            params, lr=1.0, max_iter=n, history_size=20, line_search_fn="strong_wolfe",
+            tolerance_change=1e-12, tolerance_grad=1e-10)
+
+        def closure():
+            opt.zero_grad()
+            loss = objective()
+            loss.backward()
+            history.append(float(loss.detach()))
+            if bar is not None:
+                bar.update(1)
+            return loss
+        if optimizer == "lbfgs":
+            opt.step(closure)
+            return
+        for _ in range(n):
+            closure()
+            opt.step()
+            sched.step()
+    return run
+
+
+def _bar(progress: bool, total: int):
+    if not progress:
+        return None
+    import sys
+
+    from tqdm import tqdm
+    return tqdm(total=total, desc="fit_environment", unit="step", file=sys.stderr)
+
+
+def _report(pairs, shader, env, table, rough) -> tuple[float, float]:
+    """Relative RMS residual and mean relative error of the fitted pixels, the images
+    shaded by the shader at its defaults (its planner's methods)."""
+    import warnings
+
+    rr = ii = 0.0
+    err, count = 0.0, 0
+    for p in pairs:
+        gb = _with_rough(p.gbuffer, table, rough) if rough else p.gbuffer
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pred = shader(gb, env, plan=shader.plan(gb, env))
+        ok = p.weight > 0
+        r = (pred - p.image) * ok
+        rr += float((r * r).sum())
+        ii += float((p.image * p.image).sum())
+        s_ref = p.image.sum(1, keepdim=True)
+        good = ok & (s_ref > 0)
+        err += float((r.sum(1, keepdim=True).abs()[good] / s_ref[good]).sum())
+        count += int(good.sum())
+    return math.sqrt(rr / max(ii, 1e-300)), err / max(count, 1)
