@@ -641,9 +641,10 @@ def test_help_on_every_subcommand_shows_defaults(capsys):
                 assert "default" in (action.help or ""), (name, action.dest)
 
 
-def _blender_sphere_exr(path, cam_path, h=24, w=32):
+def _blender_sphere_exr(path, cam_path, h=24, w=32, roughness=None):
     """A Cycles-style multilayer EXR of a unit sphere (ViewLayer.Normal, DiffCol, GlossCol,
-    IndexMA 1 | 2 by the sign of x, Depth.Z; background depth 1e10) and its camera JSON."""
+    IndexMA 1 | 2 by the sign of x, Depth.Z; background depth 1e10; a Roughness AOV of
+    value ``roughness`` if given) and its camera JSON."""
     import numpy as np
     import OpenEXR
 
@@ -669,6 +670,8 @@ def _blender_sphere_exr(path, cam_path, h=24, w=32):
         planes[f"ViewLayer.DiffCol.{ch}"] = 0.5 * hit + 0 * t
         planes[f"ViewLayer.GlossCol.{ch}"] = 0.9 * hit + 0 * t
     planes["ViewLayer.IndexMA.X"] = mat
+    if roughness is not None:
+        planes["ViewLayer.Roughness.X"] = roughness + 0 * t
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     OpenEXR.File(header, {k: np.ascontiguousarray(p.numpy(), np.float32)
                           for k, p in planes.items()}).write(str(path))
@@ -708,3 +711,75 @@ def test_relight_blender_exr_per_material_under_a_probe_and_a_latlong(sky_exr, t
                          tmp_path / "q"], capsys)
     _one_line_error(code, err, "--material must be ID=BRDF")
     assert not (tmp_path / "p").exists() and not (tmp_path / "q").exists()
+
+
+def _rough_sphere_exr(path, roughness):
+    """sphere_scene's G-buffer with normal, albedo, specular, view and a roughness channel
+    (``roughness``: a number everywhere, or None for the scene's own channel)."""
+    s = sphere_scene(12, 20)
+    r = s["roughness"][0] if roughness is None else torch.full_like(s["roughness"][0],
+                                                                    roughness)
+    chans = torch.cat([s["normal"][0], s["albedo"][0], s["specular"][0] + 0.2, s["view"][0],
+                       r])
+    write_exr(path, chans, ["N.x", "N.y", "N.z", "albedo.R", "albedo.G", "albedo.B",
+                            "specular.R", "specular.G", "specular.B", "V.x", "V.y", "V.z",
+                            "roughness"])
+    return path
+
+
+def test_relight_ggx_roughness_given_wins_over_the_channel(sky_exr, tmp_path, capsys):
+    """``--brdf ggx:R`` fixes the roughness even where the G-buffer has a roughness channel;
+    ``--brdf ggx`` alone reads the channel per pixel; the manifest records which. Before
+    (issue 23 item 3), ggx:0.3 and ggx:0.1 on sphere_scene's G-buffer (which has a roughness
+    channel) gave bit-identical files and the manifest still said ggx:0.3."""
+    gb = _rough_sphere_exr(tmp_path / "g.exr", None)
+
+    def render(brdf, name, g=gb):
+        code, _, err = _run(["relight", g, "--envmap", sky_exr, "--brdf", brdf, "--out",
+                             tmp_path / name, "--quiet", "--no-png"], capsys)
+        assert code == 0, err
+        manifest = json.loads((tmp_path / name / "manifest.json").read_text())
+        return read_exr(tmp_path / name / "sky" / g.name).pixels, manifest["parameters"]
+
+    a, pa = render("ggx:0.3", "a")
+    b, pb = render("ggx:0.1", "b")
+    c, pc = render("ggx", "c")
+    assert (a - b).abs().max() > 1e-3 and (a - c).abs().max() > 1e-3
+    assert pa["brdf"] == "ggx:0.3" and pa["fixed_roughness"] == {"None": 0.3}
+    assert pb["fixed_roughness"] == {"None": 0.1}
+    assert pc["brdf"] == "ggx" and "fixed_roughness" not in pc
+    # ggx:0.3 renders as a G-buffer whose channel is 0.3 everywhere read per pixel
+    (tmp_path / "h").mkdir()
+    same, _ = render("ggx", "d", _rough_sphere_exr(tmp_path / "h" / "g.exr", 0.3))
+    assert torch.allclose(a, same, rtol=1e-5, atol=1e-6)
+    # ggx alone on a G-buffer without a roughness channel: one line naming the channel
+    s = sphere_scene(12, 20)
+    write_exr(tmp_path / "n.exr", torch.cat([s["normal"][0], s["albedo"][0],
+                                             s["specular"][0], s["view"][0]]),
+              ["N.x", "N.y", "N.z", "albedo.R", "albedo.G", "albedo.B", "specular.R",
+               "specular.G", "specular.B", "V.x", "V.y", "V.z"])
+    code, _, err = _run(["relight", tmp_path / "n.exr", "--envmap", sky_exr, "--brdf", "ggx",
+                         "--out", tmp_path / "e"], capsys)
+    _one_line_error(code, err, "roughness channel (roughness)", "ggx:ROUGHNESS")
+
+
+def test_relight_material_ggx_fixed_or_per_pixel(tmp_path, sky_exr, capsys):
+    """Per material: ``1=ggx:0.1`` fixes material 1's roughness, ``1=ggx`` reads the
+    channel; other ids' pixels are unchanged (issue 23 item 3)."""
+    gb, cam = tmp_path / "shot.exr", tmp_path / "cam.json"
+    hit, mat = _blender_sphere_exr(gb, cam, roughness=0.6)
+    imgs = {}
+    for spec in ("1=ggx:0.1", "1=ggx", "1=ggx:0.6"):
+        code, _, err = _run(["relight", gb, "--channels", "blender", "--camera", cam,
+                             "--material", spec, "--material", "2=ggx:0.3", "--envmap",
+                             sky_exr, "--out", tmp_path / spec, "--quiet", "--no-png"], capsys)
+        assert code == 0, err
+        imgs[spec] = read_exr(tmp_path / spec / "sky" / "shot.exr").pixels
+        params = json.loads((tmp_path / spec / "manifest.json").read_text())["parameters"]
+        assert params["fixed_roughness"] == ({"1": 0.1, "2": 0.3} if spec == "1=ggx:0.1"
+                                             else {"2": 0.3} if spec == "1=ggx"
+                                             else {"1": 0.6, "2": 0.3})
+    m1, m2 = mat == 1, mat == 2
+    assert (imgs["1=ggx:0.1"][:, m1] - imgs["1=ggx"][:, m1]).abs().max() > 1e-3
+    assert torch.allclose(imgs["1=ggx"], imgs["1=ggx:0.6"], rtol=1e-5, atol=1e-6)
+    assert torch.equal(imgs["1=ggx:0.1"][:, m2], imgs["1=ggx"][:, m2])

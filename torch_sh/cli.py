@@ -551,15 +551,19 @@ def cmd_irradiance(args) -> int:
 
 # ----------------------------------------------------------------------------- relight
 def _parse_brdf(text: str | None, flag: str = "--brdf"):
-    """``phong:EXPONENT``, ``blinn:EXPONENT`` or ``ggx:ROUGHNESS`` → a BRDF (None: diffuse)."""
+    """``phong:EXPONENT``, ``blinn:EXPONENT``, ``ggx:ROUGHNESS`` or ``ggx`` (roughness per
+    pixel from the G-buffer's channel) → a BRDF (None: diffuse)."""
     if text is None:
         return None
     from .brdf import GGX, BlinnPhong, Phong
 
     kinds = {"phong": Phong, "blinn": BlinnPhong, "ggx": GGX}
     name, _, value = text.partition(":")
+    if text == "ggx":
+        return GGX(0.5)  # its roughness is the channel's, per pixel (validate: required)
     if name not in kinds or not value:
-        raise UserError(f"{flag} must be one of {[k + ':VALUE' for k in kinds]}, got {text!r}")
+        raise UserError(f"{flag} must be one of {[k + ':VALUE' for k in kinds] + ['ggx']}, "
+                        f"got {text!r}")
     try:
         return kinds[name](float(value))
     except ValueError as e:
@@ -582,6 +586,20 @@ def _parse_materials(items: list[str] | None) -> dict:
             raise UserError(f"--material {mid} is given twice")
         table[mid] = _parse_brdf(spec, f"--material {mid}")
     return table
+
+
+def _channel_names(channels: str, field: str) -> str:
+    """The EXR channel names ``channels`` (a preset or mapping) reads ``field`` from, e.g.
+    ``GlossCol.R/G/B`` (Blender, any view layer) or ``specular.R/G/B``."""
+    from .data import _spec
+
+    def short(alt):  # N.x/N.y/N.z -> N.x/y/z
+        head = alt[0].rpartition(".")[0]
+        same = head and all(c.rpartition(".")[0] == head for c in alt)
+        return "/".join([alt[0]] + [c.rpartition(".")[2] if same else c for c in alt[1:]])
+
+    alts = _spec(channels).fields.get(field)
+    return " or ".join(short(a) for a in alts) if alts else "none in these --channels"
 
 
 def _gbuffer_reading(args) -> tuple[str, object]:
@@ -643,14 +661,25 @@ def cmd_relight(args) -> int:
     channels, camera = _gbuffer_reading(args)
     brdf = materials or brdf
     flag = "--material" if materials else "--brdf"
+    # ggx:R fixes the roughness (a G-buffer's roughness channel is ignored for it); ggx
+    # alone reads the channel per pixel
+    specs = {int(t.partition("=")[0]): t.partition("=")[2] for t in args.material or []} \
+        if materials else {None: args.brdf}
+    fixed = [k for k, t in specs.items() if t.startswith("ggx:")]
+    per_pixel = [k for k, t in specs.items() if t == "ggx"]
 
     def validate(path, gb):
         if brdf is not None and (gb.specular is None or gb.view is None):
-            raise ValueError(f"{path}: {flag} needs specular (specular.R/G/B) and view "
-                             f"(V.x/V.y/V.z, or depth and --camera) channels")
+            spec, view = (_channel_names(channels, f) for f in ("specular", "view"))
+            raise ValueError(f"{path}: {flag} needs specular ({spec}) and view ({view}, or "
+                             f"depth and --camera) channels")
         if materials and gb.material is None:
-            raise ValueError(f"{path}: --material needs a material id channel (material; "
-                             f"IndexMA with --channels blender)")
+            raise ValueError(f"{path}: --material needs a material id channel "
+                             f"({_channel_names(channels, 'material')})")
+        if per_pixel and gb.roughness is None:
+            raise ValueError(f"{path}: {flag} ggx (no roughness given) reads the roughness "
+                             f"channel ({_channel_names(channels, 'roughness')}), which it "
+                             f"lacks; give ggx:ROUGHNESS")
 
     gbuffers, maps, jobs = _relight_inputs(args)
     params = {"brdf": args.brdf, "material": sorted(args.material or []),
@@ -663,7 +692,8 @@ def cmd_relight(args) -> int:
         channels=channels, camera=camera, parameters=params, workers=args.workers,
         batch_size=args.batch_size, maps_per_pass=args.maps_per_pass,
         overwrite=args.overwrite, png=not args.no_png, device=args.device,
-        progress=lambda total: _progress(None, "relight", args.quiet, total=total))
+        progress=lambda total: _progress(None, "relight", args.quiet, total=total),
+        fixed_roughness=fixed)
     if not _rank0():
         return s.exit_code
     for f in s.failed:
@@ -953,8 +983,9 @@ def build_parser() -> argparse.ArgumentParser:
     gbuffer_options(p)
     p.add_argument("--material", action="append", default=None, metavar="ID=BRDF",
                    help="per material id, e.g. --material 2=ggx:0.3 --material 3=phong:60 "
-                   "(pixels of other ids: diffuse only; GGX reads a roughness channel per "
-                   "pixel where the G-buffer has one) (default: --brdf for every glossy pixel)")
+                   "(pixels of other ids: diffuse only; ggx:R is roughness R on every pixel "
+                   "of the id, 2=ggx alone reads the G-buffer's roughness channel per pixel) "
+                   "(default: --brdf for every glossy pixel)")
     p.add_argument("--envmap", nargs="+", default=None,
                    help=f"maps, each {_MAP_HELP}, or folders / quoted globs of them (a :LAYOUT "
                    "suffix applies to every file it expands to); every G-buffer is rendered "
@@ -966,8 +997,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "G-buffer under every --envmap)")
     p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
     p.add_argument("--brdf", default=None, help="glossy term where the G-buffer has specular "
-                   "and view channels: phong:EXPONENT, blinn:EXPONENT or ggx:ROUGHNESS "
-                   "(default: diffuse only)")
+                   "and view channels: phong:EXPONENT, blinn:EXPONENT, ggx:ROUGHNESS (that "
+                   "roughness everywhere, a roughness channel ignored) or ggx (the G-buffer's "
+                   "roughness channel, per pixel) (default: diffuse only)")
     p.add_argument("--tolerance", type=_fraction, default=0.02,
                    help="predicted mean relative error allowed per material; the planner "
                         "picks SH, split-sum or importance samples to meet it")

@@ -240,9 +240,11 @@ def read_job_list(csv_path, gbuffers=()) -> tuple[list[str], list[str], list[tup
 
 
 # ----------------------------------------------------------------------------- reading
-def prepare_gbuffer(fields_: dict, default_albedo: float | None) -> dict:
+def prepare_gbuffer(fields_: dict, default_albedo: float | None,
+                    roughness: dict | None = None) -> dict:
     """G-buffer fields as shaded: half types → float32; no albedo → ``default_albedo``
-    grey (None: left absent)."""
+    grey (None: left absent); ``roughness`` ``{material id: r}`` (``{None: r}``: every
+    pixel) replaces the file's roughness channel at those pixels by ``r``."""
     out = {}
     for k, v in fields_.items():
         if v.is_floating_point() and v.dtype not in (torch.float32, torch.float64):
@@ -250,15 +252,23 @@ def prepare_gbuffer(fields_: dict, default_albedo: float | None) -> dict:
         out[k] = v
     if out.get("albedo") is None and default_albedo is not None and "normal" in out:
         out["albedo"] = torch.full_like(out["normal"], default_albedo)
+    if roughness and "roughness" in out:
+        r = out["roughness"]
+        if None in roughness:
+            r = torch.full_like(r, roughness[None])
+        elif "material" in out:
+            for key, value in roughness.items():
+                r = torch.where(out["material"] == key, torch.full_like(r, value), r)
+        out["roughness"] = r
     return out
 
 
-def _read_fields(path: str, channels, camera, default_albedo) -> dict:
+def _read_fields(path: str, channels, camera, default_albedo, roughness=None) -> dict:
     from .data import read_gbuffer
 
     gb = read_gbuffer(path, channels, camera(path) if callable(camera) else camera)
     return prepare_gbuffer({f.name: getattr(gb, f.name) for f in fields(gb)
-                            if getattr(gb, f.name) is not None}, default_albedo)
+                            if getattr(gb, f.name) is not None}, default_albedo, roughness)
 
 
 class _Reader(torch.utils.data.Dataset):
@@ -266,9 +276,10 @@ class _Reader(torch.utils.data.Dataset):
     "error"}``: a file that cannot be read is an item, not an exception, so that a
     DataLoader worker never stops the run."""
 
-    def __init__(self, entries, channels, camera, default_albedo=0.8, images=None):
+    def __init__(self, entries, channels, camera, default_albedo=0.8, images=None,
+                 roughness=None):
         self.entries, self.channels, self.camera = list(entries), channels, camera
-        self.default_albedo, self.images = default_albedo, images
+        self.default_albedo, self.images, self.roughness = default_albedo, images, roughness
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -278,7 +289,7 @@ class _Reader(torch.utils.data.Dataset):
         item = {"index": index, "path": path}
         try:
             item["gbuffer"] = _read_fields(path, self.channels, self.camera,
-                                           self.default_albedo)
+                                           self.default_albedo, self.roughness)
             if self.images is not None:
                 item["image"], item["alpha"] = _read_image(self.images[index])
         except Exception as e:  # an unreadable input is its job's failure
@@ -662,7 +673,8 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
                     channels="torch_sh", camera=None, parameters: dict | None = None,
                     workers: int = 0, batch_size: int = 4, maps_per_pass: int | None = None,
                     overwrite: bool = False, png: bool = True, device="cpu",
-                    progress=None, plan_sample: int = 8) -> RelightSummary:
+                    progress=None, plan_sample: int = 8,
+                    fixed_roughness=()) -> RelightSummary:
     """Render every job of a G-buffer set under a map set: ``OUT/MAP/NAME.exr`` (and
     ``.png``), one file per G-buffer batch item, and ``OUT/manifest.json``.
 
@@ -677,6 +689,9 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
         brdf, l_max, tolerance: the :class:`~torch_sh.shading.DeferredShader`'s
             (``l_max`` caps the specular orders; the diffuse term reads the map's
             irradiance, the shader's default under an Environment).
+        fixed_roughness: keys of ``brdf`` (material ids; None for a single BRDF) whose
+            GGX roughness is the BRDF's own even where a G-buffer has a roughness
+            channel; elsewhere the channel, per pixel, wins (the shader's rule).
         load_map: ``text -> (pixels, layout, path)`` (default
             :func:`torch_sh.io.load_envmap`); its exceptions are the map's jobs' failures.
         validate: ``(path, GBuffer) -> None``, raising for a G-buffer these jobs cannot
@@ -706,6 +721,12 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
     if not gbuffers or not maps:
         raise ValueError(f"nothing to relight: {len(gbuffers)} G-buffer(s), {len(maps)} map(s)")
     device = check_device(device)
+    table = brdf if isinstance(brdf, dict) else {None: brdf}
+    if any(k not in table or table[k] is None for k in fixed_roughness):
+        raise ValueError(f"fixed_roughness names keys of brdf, got {list(fixed_roughness)} "
+                         f"for brdf keys {list(table)}")
+    roughness = {k: float(table[k].roughness) for k in fixed_roughness
+                 if hasattr(table[k], "roughness")}
     shader = DeferredShader(brdf=brdf, l_max=l_max, tolerance=tolerance)
     # l_max caps the planner's SH orders only: the diffuse term keeps the shader's default
     # under an Environment, the map's irradiance (exact clamped cosine, clamped at 0)
@@ -717,7 +738,7 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
     run = _Relight(group, [str(g) for g in gbuffers], [str(m) for m in maps], Path(out),
                    shader, jobs, load_map, validate, channels, camera, parameters or {},
                    workers, batch_size, maps_per_pass, overwrite, png, device,
-                   progress, plan_sample, brdf)
+                   progress, plan_sample, brdf, roughness)
     return run.run()
 
 
@@ -743,16 +764,17 @@ def choose_maps_per_pass(n_gbuffers: int, n_maps: int, world_size: int) -> int:
 class _Relight:
     def __init__(self, group, gbuffers, maps, out, shader, jobs, load_map, validate, channels,
                  camera, parameters, workers, batch_size, maps_per_pass, overwrite, png,
-                 device, progress, plan_sample, brdf):
+                 device, progress, plan_sample, brdf, roughness):
         self.g, self.gbuffers, self.maps, self.out = group, gbuffers, maps, out
         self.shader = shader.to(device)
         self.load_map = load_map or _default_load_map
         self.validate, self.channels, self.camera = validate, channels, camera
         self.workers, self.batch_size, self.per_pass = workers, batch_size, maps_per_pass
         self.overwrite, self.png, self.device = overwrite, png, device
-        self.progress, self.plan_sample = progress, plan_sample
+        self.progress, self.plan_sample, self.roughness = progress, plan_sample, roughness
         self.keys = [] if brdf is None else list(brdf) if isinstance(brdf, dict) else [None]
-        self.params = {**parameters, "png": png}
+        self.params = {**parameters, "png": png, **({"fixed_roughness": {
+            str(k): v for k, v in roughness.items()}} if roughness else {})}
         self.phash = _params_hash(self.params)
         self.jobs = jobs if jobs is not None else [
             (gi, mi, None, None) for gi in range(len(gbuffers)) for mi in range(len(maps))]
@@ -1059,7 +1081,8 @@ class _Relight:
         self.methods: dict = {}
         entries = [(i, self.gbuffers[u.g]) for i, u in enumerate(units)]
         buffered: dict = {}
-        it = iter(_loader(_Reader(entries, self.channels, self.camera), self.workers))
+        it = iter(_loader(_Reader(entries, self.channels, self.camera,
+                                  roughness=self.roughness), self.workers))
         while True:
             with self.timer("read"):
                 item = next(it, None)
@@ -1141,7 +1164,8 @@ class _Relight:
         for i in range(min(self.plan_sample, len(self.gbuffers))):
             if i >= len(self._sample):
                 try:
-                    data = _read_fields(self.gbuffers[i], self.channels, self.camera, 0.8)
+                    data = _read_fields(self.gbuffers[i], self.channels, self.camera, 0.8,
+                                        self.roughness)
                     gb = GBuffer(**data)
                     if self.validate is not None:
                         self.validate(self.gbuffers[i], gb)
