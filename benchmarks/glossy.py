@@ -572,7 +572,30 @@ FAMILIES = {"sh": ("SH, l = 2…16", "C0", "o-"),
 Y_TOP = 5.0  # the plot's error axis ends at 500 %
 
 
-def plot(results: dict, map_names: list, cells: list, path: str):
+def frontier(per_map: list) -> tuple[np.ndarray, np.ndarray]:
+    """The error-against-time frontier of one cell: over the methods every map has, those
+    no other method beats in both time and geometric-mean error; ``(ms, error)`` sorted by
+    time."""
+    common = set.intersection(*({m[0] for m in pm["methods"]} for pm in per_map))
+    pts = []
+    for name in common:
+        rows = [next(m for m in pm["methods"] if m[0] == name) for pm in per_map]
+        if all(math.isfinite(r[3]) for r in rows):
+            pts.append((rows[0][3], math.exp(sum(math.log(max(r[2], 1e-5)) for r in rows)
+                                             / len(rows))))
+    pts.sort()
+    front, best = [], math.inf
+    for t, e in pts:
+        if e < best:
+            front.append((t, e))
+            best = e
+    return np.array([t for t, _ in front]), np.array([e for _, e in front])
+
+
+def plot(results: dict, map_names: list, cells: list, path: str,
+         baseline: dict | None = None):
+    """The error-against-time panels; ``baseline`` (results of an earlier run, e.g. the
+    committed JSON before a change) adds its frontier beside this run's."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -618,6 +641,12 @@ def plot(results: dict, map_names: list, cells: list, path: str):
                     tag = nm.split("=")[-1].split(" ")[0] if "=" in nm else "ss"
                     ax.annotate(tag, (x, y), fontsize=5.5, color=color, xytext=(2, 2),
                                 textcoords="offset points")
+        if baseline is not None and all((m, kind, p) in baseline for m in map_names):
+            for res, color, ls, label in ((baseline, "0.55", "--", "frontier before"),
+                                          (results, "k", "-", "frontier now")):
+                ft, fe = frontier([res[m, kind, p] for m in map_names])
+                ax.step(ft, fe, where="post", color=color, ls=ls, lw=1.6, alpha=0.8,
+                        label=label, zorder=3)
         for j, pm in enumerate(per_map):
             pl = pm["planner"]
             ax.plot(pl[3], max(pl[2], 1e-5), "*", ms=11, mfc="gold", mec="k", mew=0.6,
@@ -639,7 +668,8 @@ def plot(results: dict, map_names: list, cells: list, path: str):
         for ax in row:
             for h, lab in zip(*ax.get_legend_handles_labels()):
                 seen.setdefault(lab, h)
-    order = [FAMILIES[f][0] for f in FAMILIES] + ["planner's choice (one per map)"]
+    order = ([FAMILIES[f][0] for f in FAMILIES] + ["planner's choice (one per map)"]
+             + ["frontier before", "frontier now"])
     labels = [lab for lab in order if lab in seen]
     handles = [seen[lab] for lab in labels]
     free = [(r, c) for r in range(nrow) for c in range(ncol) if (r, c) not in used]
@@ -757,7 +787,14 @@ def main():
                     "JSON this script wrote); with --json, also write them as JSON")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch threads for the timings (default: torch's)")
+    ap.add_argument("--baseline", default=None,
+                    help="a JSON an earlier run wrote: its error-against-time frontier is "
+                    "drawn beside this run's")
     args = ap.parse_args()
+    baseline = None
+    if args.baseline:
+        with open(args.baseline, encoding="utf-8") as fh:
+            baseline = results_from_json(json.load(fh)["data"])[0]
     if args.threads:
         torch.set_num_threads(args.threads)
     jpath = json_path(__file__, args.json)
@@ -771,7 +808,7 @@ def main():
         else:
             with open(args.replot, "rb") as fh:
                 res = pickle.load(fh)
-        print(f"plot: {plot(*res, plot_path)}")
+        print(f"plot: {plot(*res, plot_path, baseline)}")
         if jpath:
             _write_json(jpath, plot_path, *res, [planner_matrix(*res)] + derived_tables(res[0]),
                         [f"converted from {args.replot} (saved by a run that ended "
@@ -803,7 +840,7 @@ def main():
         Path(args.results).write_text("\n".join(lines) + "\n")
         print(f"results: {args.results}")
     try:
-        path = plot(results, map_names, cells, plot_path)
+        path = plot(results, map_names, cells, plot_path, baseline)
         print(f"plot: {path}")
     except ImportError:
         path = None
