@@ -1,6 +1,7 @@
 """Diffuse deferred shading: shade_diffuse, GBuffer, ShadingPlan, DeferredShader."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -549,3 +550,106 @@ def test_half_environment_follows_changes_of_its_map(half):
         env.image = img.detach() / 2                                  # another tensor
         ref = shader(gb, torch_sh.Environment(img.detach() / 2), plan=plan)
         torch.testing.assert_close(shader(gb, env, plan=plan), ref, rtol=0, atol=0)
+
+
+def _glossy_scene(fields=("normal", "albedo", "mask", "view", "specular"), **extra):
+    import torch_sh
+
+    s = torch_sh.scenes.sphere_scene(6, 8, dtype=F64)
+    return GBuffer(**{k: s[k] for k in fields}, **extra), s
+
+
+def test_a_plan_serves_the_lightings_that_can_run_it():
+    """Issue 22 item 15: a plan made under an Environment and reused with SH coefficients
+    raised ``AttributeError: 'Tensor' object has no attribute 'chain'`` (prefiltered
+    methods), and an SH plan under coefficients of a lower order than its own shaded a
+    truncated lobe silently. Now a plan serves every lighting that can run its methods
+    (an SH plan made under an Environment shades coefficients exactly as the Environment's
+    own SH), and the others are one-line ValueErrors."""
+    import torch_sh
+    from torch_sh.brdf import GGX
+    from torch_sh.shading.plan import MaterialPlan
+
+    g, _ = _glossy_scene(("normal", "mask", "view", "specular"))
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32, dtype=F64))
+    shader = DeferredShader(brdf=GGX(0.3, 1.0), texture_l_max=4, texture_resolution=4)
+    base = shader.plan(g)
+
+    def forced(mp):
+        return replace(base, specular=replace(base.specular, methods={None: mp}))
+
+    sh4 = forced(MaterialPlan(None, "sh", 4))
+    torch.testing.assert_close(shader(g, env.sh(4), plan=sh4), shader(g, env, plan=sh4),
+                               rtol=0, atol=1e-13)
+    assert shader(g, env.sh(6), plan=sh4).shape == (1, 3, 6, 8)
+    with pytest.raises(ValueError, match=r"SH to l = 4; the lighting coefficients hold l = 2"):
+        shader(g, env.sh(2), plan=sh4)
+    for mp in (MaterialPlan(None, "split_sum"), MaterialPlan(None, "fis", samples=4)):
+        assert shader(g, env, plan=forced(mp)).shape == (1, 3, 6, 8)
+        with pytest.raises(ValueError, match=r"needs a torch_sh.Environment, not SH coeff"):
+            shader(g, env.sh(4), plan=forced(mp))
+    assert shader(g, env.sh(2), plan=base).shape == (1, 3, 6, 8)  # methods planned per call
+
+
+def test_a_lighting_that_cannot_shade_the_gbuffer_is_one_line():
+    """Issue 22 item 15: under an Environment, a batch that does not broadcast, an albedo
+    of another channel count and a 2-channel specular raised raw RuntimeErrors (shape
+    '[1, 2, 6, 8]' is invalid..., the expanded size...), from plan() and forward()."""
+    import torch_sh
+    from torch_sh.brdf import GGX
+
+    g, s = _glossy_scene()
+    sky = torch_sh.scenes.procedural_sky(16, 32, dtype=F64)
+    two = GBuffer(**{k: torch.cat([s[k]] * 2) for k in ("normal", "albedo", "mask", "view",
+                                                         "specular")})
+    cases = [(two, torch_sh.Environment(torch.stack([sky] * 3)), r"batch 3, the G-buffer 2"),
+             (replace(g, albedo=s["albedo"][:, :2]), None, r"albedo has 2 channels, .* 3"),
+             (replace(g, specular=s["albedo"][:, :2]), None, r"specular must have 1 or 3 ch")]
+    for gb, env, match in cases:
+        env = env or torch_sh.Environment(sky)
+        for light in (env, env.sh(2)):
+            for brdf in (GGX(0.3, 1.0), None):
+                if brdf is None and "specular" in match:
+                    continue
+                shader = DeferredShader(brdf=brdf, texture_l_max=4, texture_resolution=4)
+                with pytest.raises(ValueError, match=match):
+                    shader(gb, light)
+                with pytest.raises(ValueError, match=match):
+                    shader.plan(gb, light)
+    with pytest.raises(ValueError, match=r"lighting must be a torch_sh.Environment or SH"):
+        DeferredShader().plan(g, torch.zeros(3, 9, dtype=F64))
+    # a diffuse-only shader does not read the specular field
+    assert DeferredShader()(replace(g, specular=s["albedo"][:, :2]), sky.new_zeros(1, 3, 9)
+                            ).shape == (1, 3, 6, 8)
+
+
+def test_a_stale_plan_is_refused_on_both_paths():
+    """Issue 22 item 15: after the mask was changed in place, SH lighting shaded the
+    plan's stale mask (21 masked pixels lit) while the Environment path re-read it (its
+    glossy term stale). The plan holds the mask it was made for: a G-buffer whose mask
+    differs is refused under both lightings; an equal mask in another tensor, or an
+    all-True mask for a plan made without one, is served."""
+    import torch_sh
+    from torch_sh.brdf import GGX
+
+    g, s = _glossy_scene(("normal", "albedo", "view", "specular"), mask=None)
+    g.mask = s["mask"].clone()
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32, dtype=F64))
+    shader = DeferredShader(brdf=GGX(0.3, 1.0), texture_l_max=4, texture_resolution=4,
+                            tolerance=0.5)
+    for light in (env, env.sh(4)):
+        plan = shader.plan(g, light)
+        ref = shader(g, light, plan=plan)
+        same = replace(g, mask=s["mask"].clone())
+        torch.testing.assert_close(shader(same, light, plan=plan), ref, rtol=0, atol=0)
+        g.mask[0, 0, 2, 3] = not bool(g.mask[0, 0, 2, 3])
+        with pytest.raises(ValueError, match=r"plan was made for another mask \(1 pixels"):
+            shader(g, light, plan=plan)
+        g.mask[0, 0, 2, 3] = not bool(g.mask[0, 0, 2, 3])
+        unmasked = replace(g, mask=None)
+        plan = shader.plan(unmasked, light)
+        full = replace(g, mask=torch.ones_like(g.mask))
+        torch.testing.assert_close(shader(full, light, plan=plan),
+                                   shader(unmasked, light, plan=plan), rtol=0, atol=0)
+        with pytest.raises(ValueError, match=r"another mask \(16 pixels differ"):
+            shader(g, light, plan=plan)

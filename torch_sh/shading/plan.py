@@ -35,6 +35,13 @@ class ShadingPlan:
     ``pixels_shaded`` (= the number of True mask pixels) is exactly the work done per
     paired lighting. ``terms`` lists the effects present (``("diffuse",)`` or ``()``).
 
+    A plan is made for one G-buffer's pixels and serves many lightings (see
+    :meth:`~torch_sh.shading.DeferredShader.forward` for which). ``mask`` is a copy of the
+    mask it was made from (None: none); the shader refuses the plan for a G-buffer whose
+    mask differs (changed in place, or another G-buffer's), so that no path shades a stale
+    mask. The glossy pixels and their materials (:class:`SpecularPlan`) are fixed when the
+    plan is made: after changing ``specular``, ``normal`` or ``material``, plan again.
+
     Example: a 4×4 G-buffer whose mask covers its top half: 8 of 16 pixels are shaded,
     gathered from the one partly covered tile:
 
@@ -58,6 +65,7 @@ class ShadingPlan:
     pixels_total: int
     pixels_shaded: int
     specular: SpecularPlan | None = None
+    mask: Tensor | None = None  # (B, 1, H, W) copy of the mask planned for
 
     @property
     def dense(self) -> bool:
@@ -91,10 +99,12 @@ def _make_plan(normal: Tensor | None, albedo: Tensor | None, mask: Tensor | None
         raise ValueError("the diffuse term needs GBuffer.normal")
     HW = H * W
     total = B * HW
+    kept = None if mask is None else mask.detach().clone()
     if not terms:
-        return ShadingPlan(B, H, W, (), ((),) * B, (None,) * B, total, 0)
+        return ShadingPlan(B, H, W, (), ((),) * B, (None,) * B, total, 0, mask=kept)
     if mask is None or total == 0:  # no mask, or nothing to cover (B, H or W is 0)
-        return ShadingPlan(B, H, W, terms, (((0, HW),),) * B, (None,) * B, total, total)
+        return ShadingPlan(B, H, W, terms, (((0, HW),),) * B, (None,) * B, total, total,
+                           mask=kept)
     T = _TILE
     nt = -(-HW // T)
     flat = mask.reshape(B, HW)
@@ -126,7 +136,24 @@ def _make_plan(normal: Tensor | None, albedo: Tensor | None, mask: Tensor | None
             index.append(mixed[row] * T + col)
         else:
             index.append(None)
-    return ShadingPlan(B, H, W, terms, tuple(runs), tuple(index), total, int(sum(counts)))
+    return ShadingPlan(B, H, W, terms, tuple(runs), tuple(index), total, int(sum(counts)),
+                       mask=kept)
+
+
+def _check_mask(plan: ShadingPlan, mask: Tensor | None) -> None:
+    """ValueError unless ``mask`` (a G-buffer's, or None) covers the pixels ``plan`` was made
+    for (None and an all-True mask cover the same)."""
+    a, b = plan.mask, mask
+    if a is None and b is None:
+        return
+    if a is None or b is None:
+        m = a if b is None else b
+        differ = int((~m).sum())
+    else:
+        differ = int((a != b).sum())
+    if differ:
+        raise ValueError(f"plan was made for another mask ({differ} pixels differ; changed in "
+                         "place?): plan again with shader.plan(gbuffer, lighting)")
 
 
 @dataclass(frozen=True, eq=False)

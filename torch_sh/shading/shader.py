@@ -22,6 +22,7 @@ from .._checks import (
     check_l_max,
     check_same_dtype,
     compute_dtype,
+    l_max_of,
 )
 from ..basis import normalize_dirs
 from ..brdf import BRDF, GGX, BRDFTexture
@@ -33,7 +34,7 @@ from .gbuffer import GBuffer, _check_origin, _view_dirs
 from .methods import Pixels
 from .methods import shade as shade_method
 from .methods.sh import lighting_order as l_max_of_lighting
-from .plan import ShadingPlan, _make_plan, _make_specular_plan
+from .plan import ShadingPlan, _check_mask, _make_plan, _make_specular_plan
 
 #: Roughness nodes of the SH texture of a GGX material with a per-pixel roughness map.
 TEXTURE_ROUGHNESS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.85, 1.0)
@@ -76,12 +77,55 @@ def _in_compute_dtype(gbuffer: GBuffer, lighting):
     return gbuffer, lighting, dt
 
 
+def _check_pairing(gb: GBuffer, lighting, glossy: bool) -> None:
+    """A lighting that can shade ``gb``: SH coefficients ``(B_l, C, K)`` (K a square) or an
+    Environment, whose batch broadcasts with the G-buffer's and whose C channels are the
+    albedo's and (``glossy``) 1 or C of the specular's; else one ValueError line."""
+    if isinstance(lighting, Environment):
+        (Bl, C), what = (lighting.batch, lighting.channels), "the Environment"
+    else:
+        if lighting.ndim != 3:
+            raise ValueError(f"lighting must be a torch_sh.Environment or SH coefficients "
+                             f"(B or 1, C, K), got shape {tuple(lighting.shape)}")
+        l_max_of(lighting.shape[-1], "lighting")
+        (Bl, C), what = lighting.shape[:2], "the lighting"
+    B = gb.batch
+    if Bl != B and 1 not in (Bl, B):
+        raise ValueError(f"{what} has batch {Bl}, the G-buffer {B}: they must be equal, or "
+                         "one of them 1")
+    if gb.albedo is not None and gb.albedo.shape[1] != C:
+        raise ValueError(f"GBuffer.albedo has {gb.albedo.shape[1]} channels, {what} {C}: "
+                         "they must be equal")
+    if glossy and gb.specular is not None and gb.specular.shape[1] not in (1, C):
+        raise ValueError(f"GBuffer.specular must have 1 or {C} channels ({what}'s), got "
+                         f"{gb.specular.shape[1]}")
+
+
+def _check_methods(methods: dict, lighting) -> None:
+    """ValueError unless ``lighting`` can run every planned method: the prefiltered ones
+    need an Environment, SH at order L coefficients holding L."""
+    if isinstance(lighting, Environment):
+        return
+    top = l_max_of_lighting(lighting)
+    for mp in methods.values():
+        m = "all" if mp.material is None else mp.material
+        if mp.method != "sh":
+            raise ValueError(f"the plan shades material {m} by {mp.label}, which needs a "
+                             "torch_sh.Environment, not SH coefficients: plan with them "
+                             "(shader.plan(gbuffer, coeffs)) or pass plan=None")
+        if mp.l_max > top:
+            raise ValueError(f"the plan shades material {m} by SH to l = {mp.l_max}; the "
+                             f"lighting coefficients hold l = {top}: plan with them "
+                             "(shader.plan(gbuffer, coeffs)) or pass plan=None")
+
+
 class DeferredShader(nn.Module):
     """G-buffer + SH lighting → image ``(max(B, B_light), C, H, W)`` (linear radiance).
 
     ``shader.plan(gbuffer)`` returns the :class:`ShadingPlan` (which terms, which pixels,
     which SH order per material); ``shader(gbuffer, lighting, plan=None)`` executes exactly
-    it (planning first when ``plan`` is None). A plan can be reused for many lightings.
+    it (planning first when ``plan`` is None). A plan can be reused for many lightings of
+    that G-buffer (which: :meth:`forward`).
 
     Terms (each only where the scene calls for it):
         * diffuse — where ``albedo`` is given: :func:`shade_diffuse` with the same
@@ -222,7 +266,11 @@ class DeferredShader(nn.Module):
         count, predicted error and cost (``forward`` plans this way when not given one)."""
         if not isinstance(gbuffer, GBuffer):
             raise TypeError(f"gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
+        if lighting is not None and not isinstance(lighting, Environment):
+            check_float_tensor(lighting, "lighting")
         gbuffer, lighting, _ = _in_compute_dtype(gbuffer, lighting)
+        if lighting is not None:
+            _check_pairing(gbuffer, lighting, bool(self._brdfs))
         B, (H, W) = gbuffer.batch, gbuffer.size
         plan = _make_plan(gbuffer.normal, gbuffer.albedo, gbuffer.mask, B, H, W)
         has_glossy = (self._brdfs and gbuffer.specular is not None
@@ -295,14 +343,22 @@ class DeferredShader(nn.Module):
         G-buffer's float fields and the lighting share one dtype (else TypeError);
         float16/bfloat16 are shaded in float32 and returned in their dtype.
 
-        ``plan``: a :class:`ShadingPlan` from :meth:`plan` of this G-buffer (reused for many
-        lightings); None plans first, against ``lighting``."""
+        ``plan``: a :class:`ShadingPlan` from :meth:`plan` of this G-buffer; None plans
+        first, against ``lighting``. A plan serves every lighting that can run its glossy
+        methods: any Environment (of the G-buffer's channels and a batch that broadcasts),
+        and SH coefficients where each material's method is SH at an order they hold (a
+        plan made without a lighting plans its methods per call, so serves every lighting);
+        else ValueError. Its predicted errors are those under the lighting it was planned
+        against. It holds the G-buffer's pixels as planned: a G-buffer whose mask differs
+        from the plan's (changed in place) is refused on every path (ValueError: plan again);
+        glossy pixels and materials are the plan's (:class:`ShadingPlan`)."""
 
         if not isinstance(gbuffer, GBuffer):
             raise TypeError(f"gbuffer must be a GBuffer, got {type(gbuffer).__name__}")
         if not isinstance(lighting, Environment):
             check_float_tensor(lighting, "lighting")
         gbuffer, lighting, dt = _in_compute_dtype(gbuffer, lighting)
+        _check_pairing(gbuffer, lighting, bool(self._brdfs))
         if plan is None:
             plan = self.plan(gbuffer, lighting)
         elif not isinstance(plan, ShadingPlan):
@@ -311,12 +367,11 @@ class DeferredShader(nn.Module):
         elif (plan.batch, (plan.height, plan.width)) != (gbuffer.batch, gbuffer.size):
             raise ValueError(f"plan is for batch {plan.batch}, size ({plan.height}, {plan.width}); "
                              f"gbuffer has batch {gbuffer.batch}, size {gbuffer.size}")
+        else:
+            _check_mask(plan, gbuffer.mask)
+            if plan.specular is not None and plan.specular.methods is not None:
+                _check_methods(plan.specular.methods, lighting)
         env = lighting if isinstance(lighting, Environment) else None
-        if env is None:
-            check_float_tensor(lighting, "lighting")
-            if lighting.ndim != 3:
-                raise ValueError(f"lighting must be a torch_sh.Environment or SH coefficients "
-                                 f"(B or 1, C, K), got shape {tuple(lighting.shape)}")
         self.stats = {"diffuse_pixels": 0, "specular_pixels": 0, "texture_lookups": 0,
                       "rotated_pixels": 0, "prefiltered_pixels": 0, "fis_samples": 0}
         if "diffuse" in plan.terms and env is not None and self.diffuse_l_max is None \
@@ -378,9 +433,6 @@ class DeferredShader(nn.Module):
         B = plan.batch
         Bl = lighting.batch if hasattr(lighting, "batch") and not isinstance(
             lighting, Tensor) else lighting.shape[0]
-        if gb.specular.shape[1] not in (1, C):
-            raise ValueError(f"GBuffer.specular must have 1 or {C} channels (the lighting's), "
-                             f"got {gb.specular.shape[1]}")
         view = _view_dirs(gb, self.camera_origin)
         rows = list(out.reshape(Bout, C, H * W).unbind(0))
         nf, vf = gb.normal.reshape(B, 3, -1), view.reshape(view.shape[0], 3, -1)
