@@ -17,10 +17,11 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import tempfile
 from pathlib import Path
 
 import torch
+
+from ._atomic import atomic_open
 
 __all__ = ["folder", "cached", "clear", "content_hash"]
 
@@ -87,14 +88,8 @@ def cached(name: str, key: str, module_files, build):
     value = build()
     with contextlib.suppress(OSError):
         root.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=root, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(value, f)
-            os.replace(tmp, path)
-        finally:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
+        with atomic_open(path) as f:
+            torch.save(value, f)
         _evict(root, path)
     return value
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import errno
 import math
 import os
-import secrets
 import stat
 from fractions import Fraction
 from pathlib import Path
@@ -26,6 +25,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ._atomic import atomic_path
+from ._atomic import write_bytes as _write_bytes
 from ._checks import check_choice as _choice
 from ._checks import check_float_tensor
 from ._extras import require
@@ -274,10 +275,9 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
             image's extent, at the header's ``displayWindow`` origin when that window has
             the image's size, else at (0, 0).
 
-    The write is atomic: the file goes to a temporary name in the same folder and is
-    renamed over ``path`` only once complete, so a failure leaves no partial file. The
-    file's mode is ``0o666`` less the process umask, applied by the kernel when the
-    temporary file is created (the umask is never changed, so threads are safe).
+    The write is atomic (:mod:`torch_sh._atomic`): the file goes to a temporary name in
+    the same folder, synced, and is renamed over ``path`` only once complete, so a failure
+    leaves no partial file. The file's mode is ``0o666`` less the process umask.
 
     Example: a lat-long map tagged as such, and a value half floats cannot hold:
         >>> write_exr("sky.exr", torch.ones(3, 4, 8), envmap="latlong", header={"comment": "hi"})
@@ -323,28 +323,8 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
         data = data.astype(np.float16)
     channels = {n: np.ascontiguousarray(data[k]) for k, n in enumerate(names)}
 
-    p = Path(path)
-    tmp = _new_temp_file(p)
-    try:
-        OpenEXR.File(attrs, channels).write(tmp)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _new_temp_file(p: Path) -> str:
-    """Create an empty, new ``.{name}.{random}.tmp`` next to ``p`` with mode ``0o666``
-    (the kernel applies the umask, as for any new file) and return its name."""
-    for _ in range(100):
-        tmp = str(p.parent / f".{p.name}.{secrets.token_hex(6)}.tmp")
-        try:
-            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-            return tmp
-        except FileExistsError:
-            continue
-    raise FileExistsError(f"{p}: could not create a new temporary file next to it")
+    with atomic_path(path) as tmp:
+        OpenEXR.File(attrs, channels).write(str(tmp))
 
 
 # ---------------------------------------------------------------------------- Radiance
@@ -756,7 +736,7 @@ def tonemap(image: Tensor, exposure: float = 1.0, method: str = "reinhard") -> T
 
 def write_png(path, image: Tensor, exposure: float = 1.0, method: str = "reinhard") -> None:
     """Tonemap a linear ``(3, H, W)`` or ``(1, H, W)`` image and write an 8-bit sRGB PNG
-    to ``path``, which must end in ``.png`` (any case).
+    to ``path``, which must end in ``.png`` (any case); atomically, as :func:`write_exr`.
 
     Example (read back with OpenCV: rows, columns, BGR):
         >>> import cv2
@@ -775,9 +755,10 @@ def write_png(path, image: Tensor, exposure: float = 1.0, method: str = "reinhar
     arr = (x * 255 + 0.5).clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
     arr = arr[..., ::-1] if arr.shape[-1] == 3 else arr[..., 0]  # OpenCV writes BGR
     cv2 = _cv2()
-    try:
-        ok = cv2.imwrite(str(path), np.ascontiguousarray(arr))
+    try:  # encoded in memory, then written atomically (cv2.imwrite writes in place)
+        ok, png = cv2.imencode(".png", np.ascontiguousarray(arr))
     except cv2.error as e:
-        raise ValueError(f"{path}: could not write PNG ({str(e).strip()})") from e
+        raise ValueError(f"{path}: could not encode PNG ({str(e).strip()})") from e
     if not ok:
-        raise ValueError(f"{path}: could not write PNG")
+        raise ValueError(f"{path}: could not encode PNG")
+    _write_bytes(path, png.tobytes())

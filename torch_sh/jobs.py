@@ -72,6 +72,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from ._atomic import atomic_open, open_journal, write_text
 from ._checks import check_choice, check_l_max
 
 __all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "check_device",
@@ -596,16 +597,6 @@ def _sha256(path) -> str:
     return h.hexdigest()
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 class _Timer(dict):
     @contextmanager
     def __call__(self, key: str):
@@ -986,7 +977,7 @@ class _Relight:
         new_journal = not journal.exists()
         self.stage = self.out / _STATE / f"tmp-{self.run_id}-{self.g.rank}"
         try:
-            with open(journal, "a") as self.log:
+            with open_journal(journal) as self.log:
                 self._log({"start": {"run": self.run_id, "rank": self.g.rank,
                                      "world": self.g.world, "params": self.phash,
                                      "parameters": self.params, "stage": self.stage.name}})
@@ -1047,7 +1038,7 @@ class _Relight:
         data = {"version": 1, "command": "relight", "outputs": s.outputs,
                 "complete": not s.failed, "parameters": self.params, "runs": runs,
                 "failed": failed, "written": [records[k] for k in sorted(records)]}
-        _atomic_text(man, json.dumps(data, indent=1))
+        write_text(man, json.dumps(data, indent=1))
         for j in journals:
             j.unlink()
         try:
@@ -1600,14 +1591,9 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
 def _write_coeffs(stem: Path, c: Tensor, L: int, kernel: str, rank: list, info: dict) -> list:
     files = [Path(f"{stem}.sh.pt"), Path(f"{stem}.sh.json")]
     meta = {"l_max": L, "kernel": kernel, "rank": rank, **info}
-    tmp = files[0].parent / f".{files[0].name}.{secrets.token_hex(6)}.tmp"
-    try:
-        torch.save({"coeffs": c.float(), **meta}, tmp)
-        os.replace(tmp, files[0])
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    _atomic_text(files[1], json.dumps({
+    with atomic_open(files[0]) as f:
+        torch.save({"coeffs": c.float(), **meta}, f)
+    write_text(files[1], json.dumps({
         **meta, "convention": "real orthonormal SH, no Condon-Shortley phase, z up, "
                               "i = l(l+1)+m; radiance",
         "coeffs": [[round(v, 9) for v in ch] for ch in c.tolist()]}, indent=1))

@@ -27,9 +27,7 @@ import copy
 import dataclasses
 import math
 import numbers
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +35,7 @@ import torch
 from torch import Tensor
 
 from . import _fused
+from ._atomic import atomic_open
 from ._checks import check_float_tensor, check_real
 from ._extras import require
 from .conventions import condon_shortley_sign, from_3dgs, gs_degree
@@ -289,7 +288,7 @@ def _graphdeco_ply(splats: Splats):
 
 
 def write_ply(path, splats: Splats) -> Path:
-    """Write :class:`Splats` to a PLY file (atomically: a temporary file, then ``os.replace``).
+    """Write :class:`Splats` to a PLY file (atomically, :mod:`torch_sh._atomic`).
 
     With ``splats.ply`` (from :func:`read_ply`) the file's layout, dtypes, other properties and
     elements, comments and format are kept; each role tensor is written into its fields (a
@@ -341,15 +340,8 @@ def write_ply(path, splats: Splats) -> Path:
 
 
 def _atomic_write(path: Path, ply) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            ply.write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as f:  # mode 0o666 less the umask, as any write makes
+        ply.write(f)
     return path
 
 
