@@ -121,3 +121,19 @@ def test_a_journal_line_a_kill_cut_does_not_swallow_the_next_record(tmp_path):
     with _atomic.open_journal(journal) as f:    # a whole last line gets no empty line
         f.write("{}\n")
     assert "\n\n" not in journal.read_text()
+
+
+def test_the_project_command_writes_through_the_helper(tmp_path, monkeypatch):
+    """``torch-sh project``'s three outputs (.sh.pt, .sh.json, .sh.png); before, the first
+    two were written in place (torch.save, Path.write_text)."""
+    from torch_sh.cli import main
+
+    sky = tmp_path / "sky.exr"
+    io.write_exr(sky, torch.rand(3, 8, 16), envmap="latlong")
+    synced = []
+    real = _atomic._fsync_file
+    monkeypatch.setattr(_atomic, "_fsync_file", lambda p: synced.append(p.name) or real(p))
+    assert main(["project", str(sky), "--l-max", "2", "--out", str(tmp_path / "o") + "/"]) == 0
+    made = sorted(p.name for p in (tmp_path / "o").iterdir())
+    assert made == ["sky.sh.json", "sky.sh.png", "sky.sh.pt"]
+    assert sorted(n.split(".tmp")[0].rsplit(".", 1)[0][1:] for n in synced) == made

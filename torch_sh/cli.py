@@ -42,6 +42,7 @@ import torch
 
 from . import _extras
 from . import build as _build
+from ._atomic import atomic_open, write_text
 
 __all__ = ["main"]
 
@@ -506,9 +507,10 @@ def cmd_project(args) -> int:
     coeffs = project_envmap(pixels, layout, args.l_max)
     preview, caption = _preview(pixels, layout, coeffs, args.window)
     with outputs:
-        torch.save({"coeffs": coeffs.float(), "l_max": args.l_max, "layout": layout,
-                    "source": str(path)}, files[0])
-        files[1].write_text(json.dumps(
+        with atomic_open(files[0]) as f:
+            torch.save({"coeffs": coeffs.float(), "l_max": args.l_max, "layout": layout,
+                        "source": str(path)}, f)
+        write_text(files[1], json.dumps(
             {"l_max": args.l_max, "source": str(path), "layout": layout,
              "convention": "real orthonormal SH, no Condon-Shortley phase, z up, "
                            "i = l(l+1)+m",
