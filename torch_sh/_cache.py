@@ -17,8 +17,13 @@ sum of the tensor storage held by its entries instead::
   Public functions hand out copies of cached tensors.
 * Keys are the positional and keyword arguments (hashable, as for ``lru_cache``).
   Thread-safe: a lock guards the table (the function itself runs outside it).
-* While ``torch.compile`` traces, the function is called directly (traced into the graph,
-  as Dynamo treats ``functools.lru_cache``): no lock, no cache.
+* While ``torch.compile`` traces, a call whose arguments are constants (no tensor) is
+  looked up (or computed) once, at trace time, and its value becomes a constant of the
+  graph (``torch.compiler.assume_constant_result``); Dynamo specialises the graph on its
+  int arguments. Tracing the function instead, as Dynamo treats ``functools.lru_cache``,
+  would rebuild the table at every compiled call (the 9-entry band index of
+  ``shade_diffuse`` cost 13 ms a call through Inductor's ``repeat_interleave``). A call
+  with a tensor argument is traced (no lock, no cache).
 * The wrapper has ``cache_clear()``, ``cache_info()`` (``hits, misses, entries, nbytes,
   max_bytes``), ``nbytes()`` and a writable ``max_bytes`` attribute (read at each
   insertion; lowering it evicts at the next insertion or at ``cache_clear()``).
@@ -58,6 +63,14 @@ def tensor_nbytes(value) -> int:
     return sum(seen.values())
 
 
+def _static(v):
+    """``v``, an int made a constant of the graph being traced: Dynamo guards on its value
+    (``len(range(n))`` is evaluated, where ``n`` itself may be a symbolic int)."""
+    if type(v) is int:
+        return len(range(v)) if v >= 0 else -len(range(-v))
+    return v
+
+
 def byte_lru_cache(max_bytes: int):
     """Decorator: memoise a function in an LRU cache holding at most ``max_bytes`` bytes of
     tensors (module docstring)."""
@@ -76,8 +89,15 @@ def byte_lru_cache(max_bytes: int):
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
-            if torch.compiler.is_compiling():  # traced into the graph, as Dynamo does
-                return fn(*args, **kwargs)     # with functools.lru_cache (no lock there)
+            if torch.compiler.is_compiling():
+                if any(isinstance(v, torch.Tensor) for v in (*args, *kwargs.values())):
+                    return fn(*args, **kwargs)      # traced into the graph
+                return lookup(*map(_static, args),
+                                **{k: _static(v) for k, v in kwargs.items()})
+            return lookup(*args, **kwargs)
+
+        @torch.compiler.assume_constant_result  # compiling: run at trace time, value in the graph
+        def lookup(*args, **kwargs):
             key = args + (_KWARGS, *sorted(kwargs.items())) if kwargs else args
             with lock:
                 hit = table.get(key)
