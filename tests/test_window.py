@@ -7,6 +7,7 @@ import torch
 from torch.autograd import gradcheck
 
 from tests.oracle import sh_numpy as oracle
+from torch_sh.basis import sh_basis
 from torch_sh.projection import latlong_directions, project_latlong
 from torch_sh.window import WINDOWS, dering_lambda, window, window_factors
 
@@ -121,7 +122,7 @@ def test_errors():
         window(c, "laplacian", lam=-1.0)
     with pytest.raises(ValueError, match="target must be one of"):
         window(c, "auto", target="irradiance_")
-    assert set(WINDOWS) == {"hann", "lanczos", "sinc4", "laplacian", "auto"}
+    assert set(WINDOWS) == {"hann", "lanczos", "sinc4", "laplacian", "gaussian", "auto"}
 
 
 def test_gradcheck():
@@ -231,3 +232,25 @@ def test_check_grid_cache_bounded_and_built_once(monkeypatch):
         assert 0 < real.nbytes() <= 128 << 10 or L == 5
     assert real.cache_info().entries == 1                  # L = 4 alone; L = 5 too big
     real.cache_clear()
+
+
+def test_auto_gaussian_family_falls_with_l_max_where_the_laplacian_saturates():
+    """A point light (the limit of a sun) at l_max = 8 and 24. The Laplacian kernel has
+    negative lobes of its own, so its λ converges to ≈ 1/3 whatever the order (bands 0-1
+    kept): the CLI's preview showed the same blur at l = 8 and l = 100 (issue 23 item 7).
+    The heat kernel is positive: its λ falls with l_max, and the window passes (nothing
+    below -1e-9 of the mean on the oracle grid)."""
+    lam = {}
+    for L in (8, 24):
+        c = sh_basis(torch.tensor([0.0, 0.0, 1.0], dtype=F64), L)[None]
+        lam[L] = {f: float(dering_lambda(c, target="radiance", family=f))
+                  for f in ("laplacian", "gaussian")}
+        w = window(c, "auto", target="radiance", family="gaussian")
+        assert oracle_min(w, target="radiance") >= -1e-9 / math.sqrt(4 * math.pi), L
+        torch.testing.assert_close(w, window(c, "gaussian", lam=lam[L]["gaussian"]))
+    assert abs(lam[24]["laplacian"] / lam[8]["laplacian"] - 1) < 0.02, lam
+    assert lam[24]["gaussian"] < 0.6 * lam[8]["gaussian"], lam
+    with pytest.raises(ValueError, match="family is the 'auto' window's"):
+        window(c, "hann", family="gaussian")
+    with pytest.raises(ValueError, match="family"):
+        dering_lambda(c, family="box")

@@ -16,10 +16,16 @@ Windows (``w`` is the width, default ``l_max + 1``; ``σ_l = 0`` for ``l ≥ w``
   less ringing than Lanczos at the price of more blur.
 * ``"laplacian"``: ``σ_l = 1 / (1 + λ l²(l+1)²)``, the minimiser of
   ``∫ (f − g)² + λ ∫ (Δg)²`` since ``Δ Y_lm = −l(l+1) Y_lm`` (Sloan 2008, §"Windowing";
-  no width, ``λ ≥ 0``).
-* ``"auto"``: the weakest Laplacian window (smallest ``λ``, found by bisection in
-  ``log λ``) that makes the reconstruction non-negative on a check grid
-  (:func:`dering_lambda`); by default the *irradiance* ``E_lm = A_l σ_l c_lm``, with the
+  no width, ``λ ≥ 0``). Its kernel (the Green's function of ``1 + λΔ²``) has negative
+  side lobes of its own.
+* ``"gaussian"``: ``σ_l = exp(−λ l(l+1))``, the heat kernel of the sphere at time ``λ``
+  (diffusion ``∂f/∂t = Δf``; the spherical analogue of a Gaussian blur, e.g. Chung 2007,
+  "Heat kernel smoothing on unit sphere"). Its kernel is positive everywhere, so it only
+  rings where it truncates (no width, ``λ ≥ 0``).
+* ``"auto"``: the weakest window of a family (``family="laplacian"`` by default, or
+  ``"gaussian"``; smallest ``λ``, found by bisection in ``log λ``) that makes the
+  reconstruction non-negative on a check grid (:func:`dering_lambda`); by default the
+  *irradiance* ``E_lm = A_l σ_l c_lm``, with the
   clamped-cosine ``A_l`` of Ramamoorthi & Hanrahan 2001 (``A_0 = π``, ``A_1 = 2π/3``,
   ``A_l = 0`` for odd ``l > 1``, ``A_l = 2π (−1)^{l/2−1}/((l+2)(l−1)) · l!/(2^l ((l/2)!)²)``
   for even ``l``) from :func:`torch_sh.convolution.clamped_cosine`.
@@ -54,8 +60,9 @@ from .convolution import clamped_cosine
 
 __all__ = ["WINDOWS", "window_factors", "window", "dering_lambda"]
 
-WINDOWS = ("hann", "lanczos", "sinc4", "laplacian", "auto")
+WINDOWS = ("hann", "lanczos", "sinc4", "laplacian", "gaussian", "auto")
 _TARGETS = ("irradiance", "radiance")
+_FAMILIES = ("laplacian", "gaussian")   # the windows of one parameter λ that "auto" searches
 
 
 def _width(width, l_max: int) -> float:
@@ -70,7 +77,8 @@ def window_factors(kind: str, l_max: int, *, width=None, lam=None, dtype=torch.f
                    device=None) -> Tensor:
     """Band factors ``σ_l``, ``l = 0 … l_max``: ``(L+1,)``, or ``(*, L+1)`` for a ``lam``
     tensor ``(*)``. ``kind`` is one of ``"hann"``, ``"lanczos"``, ``"sinc4"`` (with
-    ``width``) or ``"laplacian"`` (with ``lam``); formulas in the module docstring.
+    ``width``), ``"laplacian"`` or ``"gaussian"`` (with ``lam``); formulas in the module
+    docstring.
 
     Example: Hann of width 4 is ``(1 + cos(πl/4))/2``; the Laplacian ``1/(1 + λ l²(l+1)²)``:
         >>> window_factors("hann", 3)
@@ -82,22 +90,20 @@ def window_factors(kind: str, l_max: int, *, width=None, lam=None, dtype=torch.f
     L = check_l_max(l_max)
     check_float_dtype(dtype)
     l = torch.arange(L + 1, dtype=torch.float64, device=device)
-    if kind == "laplacian":
+    if kind in _FAMILIES:
         if lam is None:
-            raise ValueError("the 'laplacian' window needs lam (a float or tensor >= 0)")
+            raise ValueError(f"the {kind!r} window needs lam (a float or tensor >= 0)")
         if width is not None:
-            raise ValueError("the 'laplacian' window takes lam, not width")
+            raise ValueError(f"the {kind!r} window takes lam, not width")
         if isinstance(lam, Tensor):
             check_float_tensor(lam, "lam")
             check_finite(lam, "lam")
             if bool((lam.detach() < 0).any()):
                 raise ValueError(f"lam must be >= 0, got a minimum of {float(lam.min()):.3g}")
-            s = 1 / (1 + lam[..., None].to(torch.float64) * (l * (l + 1)) ** 2)
-        else:
-            if not isinstance(lam, (int, float)) or not lam >= 0 or math.isinf(lam):
-                raise ValueError(f"lam must be a finite number >= 0, got {lam!r}")
-            s = 1 / (1 + lam * (l * (l + 1)) ** 2)
-        return s.to(dtype)
+            lam = lam[..., None].to(torch.float64)
+        elif not isinstance(lam, (int, float)) or not lam >= 0 or math.isinf(lam):
+            raise ValueError(f"lam must be a finite number >= 0, got {lam!r}")
+        return _family_factors(kind, lam, l * (l + 1)).to(dtype)
     if lam is not None:
         raise ValueError(f"the {kind!r} window takes width, not lam")
     x = l / _width(width, L)
@@ -106,6 +112,11 @@ def window_factors(kind: str, l_max: int, *, width=None, lam=None, dtype=torch.f
     else:
         s = torch.sinc(x) ** (1 if kind == "lanczos" else 4)
     return torch.where(x < 1, s, torch.zeros_like(s)).to(dtype)
+
+
+def _family_factors(kind: str, lam, ll: Tensor) -> Tensor:
+    """``σ`` of the one-parameter windows at ``ll = l(l+1)``: Laplacian or heat kernel."""
+    return 1 / (1 + lam * ll ** 2) if kind == "laplacian" else torch.exp(-lam * ll)
 
 
 def _apply(coeffs: Tensor, factors: Tensor, L: int) -> Tensor:
@@ -165,12 +176,20 @@ def _minimum(c: Tensor, L: int, n: int, d: Tensor, Y: Tensor, starts: int = 2,
 
 
 def dering_lambda(coeffs: Tensor, target: str = "irradiance", n_check: int | None = None,
-                  iters: int = 40) -> Tensor:
-    """Smallest Laplacian ``λ`` (Sloan 2008) making each map's reconstruction non-negative.
+                  iters: int = 40, *, family: str = "laplacian") -> Tensor:
+    """Smallest ``λ`` of a window ``family`` making each map's reconstruction non-negative.
 
     ``coeffs (*, C, K) → λ (*)``, one ``λ`` per map shared by its C channels (so colours
     are filtered alike). ``target``: ``"irradiance"`` (``E_lm = A_l σ_l c_lm``, clamped
-    cosine ``A_l``, R&H 2001) or ``"radiance"`` (``σ_l c_lm``). Non-negativity is checked
+    cosine ``A_l``, R&H 2001) or ``"radiance"`` (``σ_l c_lm``). ``family``:
+    ``"laplacian"`` (Sloan 2008) or ``"gaussian"`` (the heat kernel). The Laplacian
+    kernel has negative lobes of its own, so on a map with a point-like light (a sun,
+    Grace Cathedral's windows) its ``λ`` stops falling with ``l_max``: ≈ 0.33 for a point
+    light and 0.175 for Grace Cathedral's radiance at every order from 8 to 64, which
+    keeps bands 0–2 only. The heat kernel is positive, so only its truncation rings and
+    its ``λ`` falls with ``l_max`` (Grace: half of band 3 kept at ``l_max = 8``, of band
+    23 at 64). Non-negativity (down to ``−10⁻⁹`` of the channel's mean, float64
+    rounding) is checked
     on a Gauss–Legendre ``n_check × 2 n_check`` grid plus both poles (default
     ``n_check = 2 l_max + 8``) refined by a pattern search from the two lowest nodes of
     each channel (a separate dip narrower than the grid spacing π/n_check can escape);
@@ -184,20 +203,24 @@ def dering_lambda(coeffs: Tensor, target: str = "irradiance", n_check: int | Non
     target): it is negative somewhere for every λ, so no window fixes it.
 
     Example: a point light at +z truncated at ``l_max = 4`` rings negative; ``λ ≈ 0.32``
-    is the weakest Laplacian window that removes it:
+    is the weakest Laplacian window that removes it, ``λ ≈ 0.21`` the weakest heat kernel:
 
         >>> c = sh_basis(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 4)[None]  # (1, 25)
         >>> round(float(dering_lambda(c, target="radiance")), 2)
         0.32
+        >>> round(float(dering_lambda(c, target="radiance", family="gaussian")), 2)
+        0.21
     """
-    return _dering_lambda(coeffs, target, n_check, iters).to(coeffs.dtype)
+    return _dering_lambda(coeffs, target, n_check, iters, family).to(coeffs.dtype)
 
 
 @torch.no_grad()
-def _dering_lambda(coeffs: Tensor, target: str, n_check, iters: int) -> Tensor:
+def _dering_lambda(coeffs: Tensor, target: str, n_check, iters: int,
+                   family: str = "laplacian") -> Tensor:
     """:func:`dering_lambda` in float64."""
     L = check_coeffs(coeffs)
     check_choice(target, _TARGETS, "target")
+    check_choice(family, _FAMILIES, "family")
     if coeffs.ndim < 2:
         raise ValueError(f"coeffs must have shape (*, C, K), got {tuple(coeffs.shape)}")
     check_finite(coeffs, "coeffs")
@@ -217,16 +240,19 @@ def _dering_lambda(coeffs: Tensor, target: str, n_check, iters: int) -> Tensor:
                          f"and is not identically zero ({target}): it is negative somewhere "
                          "for every λ, so no window makes it non-negative")
     ll = torch.arange(L + 1, dtype=torch.float64, device=c.device)
-    ll = (ll * (ll + 1))[band_index(L, c.device)] ** 2
+    ll = (ll * (ll + 1))[band_index(L, c.device)]
+    # float64 rounding of a sum that peaks ~K times its mean: a heat kernel's e^-80 at the
+    # antipode of a point light reads as -1e-16; 1e-9 of the mean is no visible dip
+    floor = -1e-9 * c00.amin(-1) / math.sqrt(4 * math.pi)                 # (B,)
 
     def scaled(lam: Tensor) -> Tensor:
-        return c / (1 + lam[:, None, None] * ll)
+        return c * _family_factors(family, lam[:, None, None], ll)
 
     def grid_ok(lam: Tensor) -> Tensor:
-        return (scaled(lam) @ Y).amin((1, 2)) >= 0
+        return (scaled(lam) @ Y).amin((1, 2)) >= floor
 
     def ok(lam: Tensor) -> Tensor:
-        return _minimum(scaled(lam), L, n, d, Y) >= 0
+        return _minimum(scaled(lam), L, n, d, Y) >= floor
 
     def bisect(test, lo: Tensor, hi: Tensor, steps: int) -> tuple[Tensor, Tensor]:
         for _ in range(steps):
@@ -258,13 +284,13 @@ def _dering_lambda(coeffs: Tensor, target: str, n_check, iters: int) -> Tensor:
 
 
 def window(coeffs: Tensor, kind: str, *, width=None, lam=None, target: str = "irradiance",
-           n_check: int | None = None) -> Tensor:
+           n_check: int | None = None, family: str = "laplacian") -> Tensor:
     """Apply a window to SH coefficients: ``(*, C, K) → (*, C, K)``, ``c'_lm = σ_l c_lm``.
 
     ``kind``: one of :data:`WINDOWS` (formulas and citations in the module docstring).
-    ``width`` (hann, lanczos, sinc4; default ``l_max + 1``), ``lam`` (laplacian: a float or
-    a ``(*)`` tensor, one per map), ``target`` / ``n_check`` (auto: see
-    :func:`dering_lambda`). Differentiable w.r.t. ``coeffs`` (and a tensor ``lam``); for
+    ``width`` (hann, lanczos, sinc4; default ``l_max + 1``), ``lam`` (laplacian, gaussian:
+    a float or a ``(*)`` tensor, one per map), ``target`` / ``n_check`` / ``family`` (auto:
+    see :func:`dering_lambda`). Differentiable w.r.t. ``coeffs`` (and a tensor ``lam``); for
     ``"auto"`` the found ``λ`` is held constant.
 
     Example: the point light at +z truncated at ``l_max = 4`` dips to −0.30 (its peak is
@@ -278,11 +304,15 @@ def window(coeffs: Tensor, kind: str, *, width=None, lam=None, target: str = "ir
     """
     L = check_coeffs(coeffs)
     check_choice(kind, WINDOWS, "kind")
+    check_choice(family, _FAMILIES, "family")
+    if family != "laplacian" and kind != "auto":
+        raise ValueError(f"family is the 'auto' window's, got family={family!r} with "
+                         f"kind={kind!r}")
     if kind == "auto":
         if width is not None or lam is not None:
             raise ValueError("the 'auto' window takes neither width nor lam")
-        lam = _dering_lambda(coeffs, target, n_check, 40)     # float64, held constant
-        return _apply(coeffs, window_factors("laplacian", L, lam=lam, device=coeffs.device), L)
+        lam = _dering_lambda(coeffs, target, n_check, 40, family)   # float64, held constant
+        return _apply(coeffs, window_factors(family, L, lam=lam, device=coeffs.device), L)
     if isinstance(lam, Tensor):
         check_float_tensor(lam, "lam")
         check_same_dtype(("coeffs", coeffs), ("lam", lam))
