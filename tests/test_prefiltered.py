@@ -289,3 +289,50 @@ def test_real_maps_every_brdf(envmaps, kind, p):
         if err > 0.05 and not any("cannot be met" in str(w.message) for w in caught):
             failures.append((name, round(err, 4)))
     assert not failures, failures
+
+
+# ----------------------------------------------------------------------------- issue 22
+def test_shade_prefiltered_checks_its_arguments():
+    """Found attacking issue 22: shade_prefiltered checked nothing. samples=-1 gave torch's
+    'upper bound and lower bound inconsistent', 10**10 tried to allocate 80 GB, 2.5 and
+    '4' were truncated or parsed silently, lights='no' switched the lights on, SH
+    coefficients as env an AttributeError, mismatched rows raw RuntimeErrors (or the
+    kernel's), float32 specular beside float64 normals was accepted and a float64 map with
+    float32 pixels failed inside the kernel. Now each is one TypeError/ValueError line, and
+    a (N, 1) specular (the shader's grey F0) serves every channel."""
+    env = torch_sh.Environment(_sky(16))
+    g = torch.Generator().manual_seed(5)
+    n = torch.nn.functional.normalize(torch.randn(8, 3, generator=g, dtype=F64), dim=-1)
+    v = torch.nn.functional.normalize(n + 0.3, dim=-1)
+    w, r = torch.rand(8, 3, generator=g, dtype=F64), torch.full((8,), 0.3, dtype=F64)
+    for k in (0, 4):
+        torch.testing.assert_close(shade_prefiltered(env, GGX(0.3), n, v, w[:, :1], r, k),
+                                   shade_prefiltered(env, GGX(0.3), n, v, w[:, :1].expand(8, 3),
+                                                     r, k), rtol=0, atol=0)
+    cases = [
+        (TypeError, r"samples must be an int in \[0, 1048576\] \(0: split-sum\), got float",
+         dict(samples=2.5)),
+        (TypeError, r"got str '4'", dict(samples="4")),
+        (TypeError, r"got bool True", dict(samples=True)),
+        (ValueError, r"samples must be an int .*, got -1", dict(samples=-1)),
+        (ValueError, r"samples must be an int .*, got 10000000000", dict(samples=10 ** 10)),
+        (TypeError, r"lights must be a bool, got str 'no'", dict(lights="no")),
+        (TypeError, r"env must be a torch_sh.Environment .*got Tensor", dict(env=env.sh(2))),
+        (ValueError, r"normal must have shape \(8, 3\)", dict(normal=n[:, :2])),
+        (ValueError, r"view must have shape \(8, 3\), .* got \(7, 3\)", dict(view=v[:7])),
+        (ValueError, r"specular must have shape \(8, 3\) or \(8, 1\)", dict(specular=w[:, :2])),
+        (ValueError, r"specular must have shape", dict(specular=w[:7])),
+        (ValueError, r"roughness must have shape \(8,\)", dict(roughness=r[:7])),
+        (ValueError, r"roughness must have shape \(8,\)", dict(roughness=r[:, None])),
+        (TypeError, r"normal and specular must share one dtype", dict(specular=w.float())),
+        (TypeError, r"normal and the Environment's map must share one dtype",
+         dict(normal=n.float(), view=v.float(), specular=w.float(), roughness=r.float())),
+        (TypeError, r"normal and the Environment's map", dict(env=env.to(torch.float32))),
+        (ValueError, r"specular must have shape \(8, 1\), one row",
+         dict(env=torch_sh.Environment(_sky(16)[:1]))),
+    ]
+    for err, match, kw in cases:
+        args = dict(env=env, brdf=GGX(0.3), normal=n, view=v, specular=w, roughness=r,
+                    samples=4, lights=False) | kw
+        with pytest.raises(err, match=match):
+            shade_prefiltered(**args)

@@ -32,12 +32,14 @@ map (through the chain), ``normal``, ``view``, ``specular`` and ``roughness``.
 from __future__ import annotations
 
 import math
+import numbers
 from functools import lru_cache
 
 import torch
 from torch import Tensor
 
 from .. import _diskcache, _fused
+from .._checks import check_float_tensor, check_same_dtype
 from ..basis import normalize_dirs
 from ..brdf import GGX, BlinnPhong, Phong, project_brdf
 from .sh_specular import local_frames
@@ -56,6 +58,8 @@ _MIN_COS = 1e-4  # n·v at the horizon (views below are clamped to it)
 _POINTS_PER_CHUNK = 1 << 19  # pixel × sample lookups per chunk
 #: FIS footprint scale: the filter's solid angle is this many times the sample's share.
 FOOTPRINT_BIAS = 1.0
+#: Most FIS samples per pixel (256 × the planner's 4096-sample reference).
+MAX_SAMPLES = 1 << 20
 
 
 def supports(brdf) -> bool:
@@ -346,6 +350,38 @@ def _light_sum(env, brdf, F: Tensor, sin_o: Tensor, cos_o: Tensor, alpha: Tensor
     return torch.stack(out)
 
 
+def _check_inputs(env, normal, view, specular, roughness, samples, lights):
+    """The arguments of :func:`shade_prefiltered` checked (one-line TypeError/ValueError);
+    returns ``specular`` ``(N, C)`` (a ``(N, 1)`` one expanded to the map's C) and k."""
+    from ..environment import Environment
+
+    if not isinstance(env, Environment):
+        raise TypeError(f"env must be a torch_sh.Environment (the prefiltered path reads its "
+                        f"chains), got {type(env).__name__}")
+    for name, x, cols in (("normal", normal, 3), ("view", view, 3), ("specular", specular, 0),
+                          ("roughness", roughness, -1)):
+        if x is None and name == "roughness":
+            continue
+        check_float_tensor(x, name)
+        N = normal.shape[0] if normal.ndim else 0
+        want = (N,) if cols < 0 else (N, cols or env.channels)
+        ok = x.shape == want or (cols == 0 and x.shape == (N, 1))
+        if not ok:
+            alt = f" or ({N}, 1)" if cols == 0 and want != (N, 1) else ""
+            raise ValueError(f"{name} must have shape {want}{alt}, one row per pixel of "
+                             f"normal (N, 3), got {tuple(x.shape)}")
+    check_same_dtype(("normal", normal), ("view", view), ("specular", specular),
+                     ("roughness", roughness), ("the Environment's map", env.image))
+    want = f"samples must be an int in [0, {MAX_SAMPLES}] (0: split-sum), got"
+    if isinstance(samples, bool) or not isinstance(samples, numbers.Integral):
+        raise TypeError(f"{want} {type(samples).__name__} {samples!r}")
+    if not 0 <= samples <= MAX_SAMPLES:
+        raise ValueError(f"{want} {samples}")
+    if not isinstance(lights, bool):
+        raise TypeError(f"lights must be a bool, got {type(lights).__name__} {lights!r}")
+    return specular.expand(-1, env.channels), int(samples)
+
+
 def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
                       roughness: Tensor | None = None, samples: int = 0,
                       lights: bool = False) -> Tensor:
@@ -384,6 +420,7 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     """
     if not supports(brdf):
         raise TypeError(f"the prefiltered path supports GGX, BlinnPhong and Phong, got {brdf!r}")
+    specular, k = _check_inputs(env, normal, view, specular, roughness, samples, lights)
     N = normal.shape[0]
     if roughness is not None and isinstance(brdf, GGX):
         roughness = roughness.clamp(*DFG_ROUGHNESS)
@@ -394,7 +431,6 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     alpha = alpha if isinstance(alpha, Tensor) else torch.full_like(cos_o, alpha)
     alpha = alpha.to(cos_o.dtype)
     refl = 2 * cos_o[:, None] * n - (cos_o[:, None] * n + sin_o[:, None] * t)     # mirror of v
-    k = int(samples)
     # split-sum reads GGX's own (Karis) chain for GGX; FIS footprints the compact one
     chain = env.chain("ggx" if k == 0 and isinstance(brdf, GGX) else "phong", residual=lights)
     fused = _fused_fis(env, chain, brdf, F, sin_o, cos_o, alpha, W, dfg, k, lights)
