@@ -500,11 +500,14 @@ def test_per_map_layouts_and_square_maps(sky_exr, tmp_path, capsys):
     colon.write_bytes(sky_exr.read_bytes())
     code, _, err = _run(["relight", g, "--envmap", f"{probe}:angular", colon, "--out",
                          tmp_path / "o", "--quiet"], capsys)
-    assert code == 0 and err == "", err
+    frame_note = ("torch-sh: note: angular probes that name no frame are read as Debevec's, "
+                  "y up (--frame debevec); --frame torch_sh reads them as stored")
+    assert code == 0 and err.strip() == frame_note, err
     assert {p.parent.name for p in (tmp_path / "o").rglob("g.exr")} == {"probe", "c:sky"}
     # a square map without a layout: read as an angular probe, with a one-line note
     code, _, err = _run(["project", probe, "--l-max", "2", "--out", tmp_path / "p"], capsys)
-    assert code == 0 and len(err.strip().splitlines()) == 1 and "angular" in err
+    assert code == 0 and err.strip().splitlines()[1:] == [frame_note], err
+    assert "angular" in err.splitlines()[0]
     # a layout the file contradicts: the message names the CLI's words, not Python's
     code, _, err = _run(["project", f"{sky_exr}:angular", "--out", tmp_path / "q"], capsys)
     line = _one_line_error(code, err, "sky.exr:angular")
@@ -552,15 +555,78 @@ def test_project_preview_window_dering(tmp_path, capsys):
 
 def test_irradiance_is_nonnegative_by_default_and_exact_says_when_negative(tmp_path, capsys):
     write_exr(tmp_path / "sun.exr", _sunny(16), envmap="latlong")
-    code, _, err = _run(["irradiance", tmp_path / "sun.exr", "--height", "16", "--out",
-                         tmp_path / "n"], capsys)
-    assert code == 0 and err == ""
-    assert read_exr(tmp_path / "n.irradiance.exr").pixels.min() >= 0
-    code, _, err = _run(["irradiance", tmp_path / "sun.exr", "--height", "16", "--window",
-                         "exact", "--out", tmp_path / "x"], capsys)
+    for argv, name in (([], "n"), (["--l-max", "2"], "n2")):
+        code, _, err = _run(["irradiance", tmp_path / "sun.exr", "--height", "16", "--out",
+                             tmp_path / name, *argv], capsys)
+        assert code == 0 and err == ""
+        assert read_exr(tmp_path / f"{name}.irradiance.exr").pixels.min() >= 0
+    code, _, err = _run(["irradiance", tmp_path / "sun.exr", "--height", "16", "--l-max", "2",
+                         "--window", "exact", "--out", tmp_path / "x"], capsys)
     E = read_exr(tmp_path / "x.irradiance.exr").pixels
     assert code == 0 and E.min() < 0
     assert "negative" in err and f"{float(E.min()):.3g}" in err and "%" in err
+    code, _, err = _run(["irradiance", tmp_path / "sun.exr", "--window", "exact", "--out",
+                         tmp_path / "w"], capsys)
+    _one_line_error(code, err, "--window exact shapes the truncated SH of --l-max")
+
+
+def _brute_force_irradiance(pixels, layout, H, block=1):
+    """E(n) = Σ_p L_p max(n·ω_p, 0) Ω_p (the oracle's texel directions and exact solid
+    angles) at the lat-long texel centres ``(3, H, 2H)``; texels summed in ``block`` ×
+    ``block`` groups (energy kept, at the Ω-weighted mean direction) to bound the work."""
+    from tests.oracle import sh_numpy as O
+
+    S, W = pixels.shape[-2:]
+    d, om = (O.latlong_directions(S, W), O.latlong_solid_angles(S, W)) if layout == \
+        "latlong" else (O.angular_directions(S)[0], O.angular_solid_angles(S))
+    d, om = torch.from_numpy(d), torch.from_numpy(om)
+    pool = torch.nn.functional.avg_pool2d
+    energy = (pool((pixels.double() * om)[None], block)[0] * block ** 2).reshape(3, -1)
+    dw = pool((d.permute(2, 0, 1) * om)[None], block)[0].reshape(3, -1)
+    keep = dw.norm(dim=0) > 0
+    dirs = torch.nn.functional.normalize(dw[:, keep].T, dim=-1)
+    n = torch.from_numpy(O.latlong_directions(H, 2 * H)).reshape(-1, 3)
+    return ((n @ dirs.T).clamp_min(0) @ energy[:, keep].T).T.reshape(3, H, 2 * H)
+
+
+def test_irradiance_defaults_to_the_accurate_map(tmp_path, capsys):
+    """torch-sh irradiance writes Environment.irradiance's map (within 2 % of brute force
+    under an HDR sun; it wrote R&H's 9 terms, ~100 % off here, before issue 23 item 1);
+    --l-max 2 keeps the 9 terms and prints their error against the accurate map."""
+    sky = _sunny(32)
+    write_exr(tmp_path / "sun.exr", sky, envmap="latlong")
+    ref = _brute_force_irradiance(sky, "latlong", 16)
+    code, out, err = _run(["irradiance", tmp_path / "sun.exr", "--height", "16", "--out",
+                           tmp_path / "a"], capsys)
+    assert code == 0 and err == "" and "accurate" in out, err
+    E = read_exr(tmp_path / "a.irradiance.exr").pixels.double()
+    assert float(((E - ref).abs() / ref).mean()) < 0.02
+    code, out, err = _run(["irradiance", tmp_path / "sun.exr", "--height", "16", "--l-max",
+                           "2", "--out", tmp_path / "b"], capsys)
+    assert code == 0, err
+    E9 = read_exr(tmp_path / "b.irradiance.exr").pixels.double()
+    assert float(((E9 - ref).abs() / ref).mean()) > 0.1
+    mean, peak = cli._relative_error(E9, E)
+    assert f"l_max 2 SH, nonnegative kernel: {100 * mean:.1f}% mean, {100 * peak:.0f}% max " \
+           "off the accurate map" in out, out
+
+
+@pytest.mark.realdata
+def test_realdata_irradiance_cli_within_2_percent_of_brute_force(envmaps, tmp_path, capsys):
+    """Issue 23 item 1's measure: on the six real maps, torch-sh irradiance (default: the
+    accurate map) within 2 % mean of brute force over the map's texels (measured 0.02–0.35
+    %, studio the worst; R&H's 9 terms, --l-max 2, 24–89 %)."""
+    maps = sorted(p for p in envmaps.iterdir() if p.suffix in (".exr", ".hdr"))
+    assert len(maps) == 6
+    for path in maps:
+        code, _, err = _run(["irradiance", path, "--height", "32", "--out",
+                             tmp_path / path.stem], capsys)
+        assert code == 0, err
+        E = read_exr(tmp_path / f"{path.stem}.irradiance.exr").pixels.double()
+        pixels, layout, _ = cli._load_map(str(path), None)  # the frame the command read
+        ref = _brute_force_irradiance(pixels, layout, 32, block=4)
+        rel = (E - ref).abs() / ref
+        assert float(rel.mean()) < 0.02, (path.name, float(rel.mean()))
 
 
 # ----------------------------------------------------------------------------- 12.5 outputs
@@ -783,3 +849,49 @@ def test_relight_material_ggx_fixed_or_per_pixel(tmp_path, sky_exr, capsys):
     assert (imgs["1=ggx:0.1"][:, m1] - imgs["1=ggx"][:, m1]).abs().max() > 1e-3
     assert torch.allclose(imgs["1=ggx"], imgs["1=ggx:0.6"], rtol=1e-5, atol=1e-6)
     assert torch.equal(imgs["1=ggx:0.1"][:, m2], imgs["1=ggx"][:, m2])
+
+
+def _cycles_pixel(d, H, W):
+    """Row and column of a z-up direction in Blender's equirectangular image (Cycles'
+    direction_to_equirectangular: u = (atan2(y, x) − π) / −2π, rows from the zenith)."""
+    u = ((math.atan2(d[1], d[0]) - math.pi) / (-2 * math.pi)) % 1.0
+    return int(math.acos(d[2]) / math.pi * H), int(u * W)
+
+
+def test_relight_blender_map_and_gbuffer_agree_without_options(tmp_path, capsys):
+    """Issue 23 item 2: a lat-long map as Blender reads it (a Poly Haven map names no frame)
+    and a Blender G-buffer relight with the sun where Blender puts it: the brightest normal
+    faces the sun. Before, the map was read as stored: the sun's azimuth φ became π − φ
+    (Poly Haven's venice sun at 216° instead of Blender's 324°). --frame torch_sh reads it
+    so; a frame without that layout is one line."""
+    gb, cam = tmp_path / "shot.exr", tmp_path / "cam.json"
+    hit, _ = _blender_sphere_exr(gb, cam, h=48, w=64)
+    from torch_sh.data import read_gbuffer
+
+    sun = torch.nn.functional.normalize(torch.tensor([1.0, -1.0, 0.6]), dim=0)
+    sky = torch.full((3, 32, 64), 0.05)
+    i, j = _cycles_pixel(sun.tolist(), 32, 64)
+    sky[:, i - 1:i + 2, j - 1:j + 2] = 500.0
+    write_exr(tmp_path / "poly.exr", sky)                  # no frame named: Blender's
+    normals = {}
+    for frame in (None, "torch_sh"):
+        out = tmp_path / f"o-{frame}"
+        code, _, err = _run(["relight", gb, "--channels", "blender", "--camera", cam,
+                             "--envmap", tmp_path / "poly.exr", "--out", out, "--quiet",
+                             "--no-png"] + ([] if frame is None else ["--frame", frame]),
+                            capsys)
+        assert code == 0, err
+        assert ("read as Blender shows them" in err) == (frame is None), err
+        img = read_exr(out / "poly" / "shot.exr").pixels.sum(0)
+        k = int(torch.where(hit, img, torch.zeros_like(img)).argmax())
+        normals[frame] = read_gbuffer(gb, "blender").normal[0, :, k // 64, k % 64]
+        params = json.loads((out / "manifest.json").read_text())["parameters"]
+        assert params["frame"] == (frame or "auto")
+    assert float(normals[None] @ sun) > 0.95, normals[None]
+    mirrored = sun * torch.tensor([-1.0, 1.0, 1.0])       # φ → π − φ
+    assert float(normals["torch_sh"] @ mirrored) > 0.95, normals["torch_sh"]
+    write_exr(tmp_path / "probe.exr", _probe(16))
+    code, _, err = _run(["irradiance", f"{tmp_path / 'probe.exr'}:angular", "--frame",
+                         "blender", "--out", tmp_path / "e"], capsys)
+    _one_line_error(code, err, "--frame blender", "the frames of angular maps")
+

@@ -43,10 +43,12 @@ import torch
 from . import _extras
 from . import build as _build
 from ._atomic import atomic_open, write_text
+from .frames import MAP_FRAMES
 
 __all__ = ["main"]
 
 LAYOUTS = ("latlong", "angular", "cube")
+FRAME_CHOICES = ("auto",) + MAP_FRAMES
 _PREVIEW_ROWS = 256      # preview panels are at most this tall (cube faces: half)
 _PIXEL_BYTES = 1024      # generous per-pixel memory of the demo's shading (~300 B measured)
 
@@ -71,13 +73,31 @@ def _note(message: str) -> None:
 
 def _flush_notes() -> None:
     for line in _notes:
-        print(line, file=sys.stderr)
+        _line(line)
     _notes.clear()
+
+
+def _line(text: str) -> None:
+    """One line on stderr through ``tqdm.write`` (above a running progress bar, which is
+    redrawn below it, instead of the two overwriting each other); plain print without tqdm."""
+    try:
+        tqdm = _extras.require("tqdm", "cli", "show progress bars").tqdm
+    except ImportError:
+        print(text, file=sys.stderr, flush=True)
+    else:
+        tqdm.write(text, file=sys.stderr)
+        sys.stderr.flush()
+
+
+def _status(message: str, quiet: bool = False) -> None:
+    """A status line as a long phase starts (planning, a window search), unless ``quiet``."""
+    if not quiet:
+        _line(f"torch-sh: {message}")
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """Library warnings as one line on stderr (instead of file:line and source)."""
-    print(f"torch-sh: warning: {_first_line(Warning(message))}", file=sys.stderr)
+    _line(f"torch-sh: warning: {_first_line(Warning(message))}")
 
 
 def _size(nbytes: float) -> str:
@@ -212,9 +232,12 @@ def _rephrase(message: str, where: str | None) -> str:
     return re.sub(r"layout=('?)(\w+)\1", where if where else r"layout \2", message)
 
 
-def _load_map(text: str, default_layout: str | None):
-    """Load ``PATH[:LAYOUT]`` → (pixels float32, layout, path). Square maps without a
-    layout are angular probes (with a note); errors are UserErrors in CLI words."""
+def _load_map(text: str, default_layout: str | None, frame: str = "auto"):
+    """Load ``PATH[:LAYOUT]`` → (pixels float32 in the library's frame, layout, path),
+    the map taken to be in ``frame`` (:mod:`torch_sh.frames`; ``"auto"``: the file's own,
+    else Blender's for lat-long maps, Debevec's for probes, with a note). Square maps
+    without a layout are angular probes (with a note); errors are UserErrors in CLI words."""
+    from .frames import FRAME_ATTRIBUTE, file_header, resolve_frame, to_library
     from .io import load_envmap
 
     path, layout = _split_layout(text)
@@ -237,7 +260,21 @@ def _load_map(text: str, default_layout: str | None):
             raise UserError(_rephrase(_first_line(e), None)) from None
         _note(f"{path}: a square map, read as an angular light probe (write "
               f"{path}:angular or --layout angular to say so)")
-    return env.pixels, env.layout, path
+    header = file_header(path)
+    used = resolve_frame(frame, env.layout, header)
+    try:
+        pixels = to_library(env.pixels, env.layout, used)
+    except ValueError as e:
+        raise UserError(f"{path}: --frame {used}: {_first_line(e)}") from None
+    named = header is not None and FRAME_ATTRIBUTE in header
+    if frame == "auto" and not named and used != "torch_sh":
+        line = ("lat-long maps that name no frame are read as Blender shows them (--frame "
+                "blender, Poly Haven's maps)" if used == "blender" else
+                "angular probes that name no frame are read as Debevec's, y up (--frame "
+                "debevec)") + "; --frame torch_sh reads them as stored"
+        if f"torch-sh: note: {line}" not in _notes:
+            _note(line)
+    return pixels, env.layout, path
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -318,16 +355,22 @@ def _plan_outputs(paths, overwrite: bool) -> _Outputs:
     return _Outputs(files, folders)
 
 
-def _out_stem(out: str | None, source: str) -> Path:
-    """The stem a one-input command's outputs extend (``STEM.sh.pt``, ...): beside the
+def _out_stem(out: str | None, source: str, kind: str) -> Path:
+    """The stem a one-input command's outputs extend (``STEM.KIND.pt``, ...): beside the
     input by default; inside ``--out`` when it ends in ``/`` or is an existing folder
-    (then with the input's stem); else ``--out`` itself."""
+    (then with the input's stem); else ``--out`` itself, less an output's extension
+    (``--out x.pt`` or ``x.sh.pt``: stem ``x``, not ``x.pt.sh.pt``)."""
     src = Path(source)
     if out is None:
         return src.with_suffix("")
     if out.endswith(("/", os.sep)) or Path(out).is_dir():
         return Path(out) / src.stem
-    return Path(out)
+    stem = Path(out)
+    if stem.suffix.lower() in (".pt", ".json", ".png", ".exr"):
+        stem = stem.with_suffix("")
+        if stem.suffix == f".{kind}":
+            stem = stem.with_suffix("")
+    return stem
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -393,10 +436,13 @@ def cmd_demo(args) -> int:
           f"sun peak {sky.max():.0f}")
     coeffs, t_proj = _timed(lambda: project_latlong(sky, args.l_max))
     print(f"   projected to l_max={args.l_max} in {t_proj:.1f} ms")
+    E = _accurate_irradiance(sky, "latlong", H)  # what irradiance.exr/.png hold
     E_exact = render_latlong(irradiance(coeffs, 2), H, 2 * H)
-    E = render_latlong(irradiance(coeffs, 2, window="nonnegative"), H, 2 * H)
-    print(f"   9-term irradiance min/max: exact {E_exact.min():.3g}/{E_exact.max():.3g} "
-          f"(the sun's negative ring), nonnegative window {E.min():.3g}/{E.max():.3g}")
+    E_9 = render_latlong(irradiance(coeffs, 2, window="nonnegative"), H, 2 * H)
+    print(f"   irradiance min/max: accurate {E.min():.3g}/{E.max():.3g}; R&H's 9 terms: "
+          f"exact kernel {E_exact.min():.3g}/{E_exact.max():.3g} (the sun's negative ring), "
+          f"nonnegative {E_9.min():.3g}/{E_9.max():.3g}, "
+          f"{100 * _relative_error(E_9, E)[0]:.0f}% mean off the accurate map")
 
     scene = sphere_scene(args.height, args.width, torch.float32)
     gb = GBuffer(normal=scene["normal"], albedo=scene["albedo"], mask=scene["mask"],
@@ -439,21 +485,29 @@ def _strip(faces):
 
 
 def _preview(pixels, layout: str, coeffs, kind: str):
-    """``original | reconstruction | signed error`` of a projection, in the map's own
-    layout at most :data:`_PREVIEW_ROWS` tall; the reconstruction windowed by ``kind``
-    (``"auto"``: the weakest Laplacian window that does not ring negative). Returns the
-    ``(3, h, 3w)`` image and a caption naming the window and the negative pixels."""
+    """``original | reconstruction | signed error + colour bar`` of a projection, in the
+    map's own layout at most :data:`_PREVIEW_ROWS` tall. The reconstruction is windowed by
+    ``kind`` (``"auto"``: the weakest heat-kernel window that does not ring negative,
+    :func:`torch_sh.window.dering_lambda` with ``family="gaussian"``; the Laplacian family
+    keeps bands 0-2 only under a point-like light, whatever the order). Both pictures share
+    one exposure (:func:`_robust_exposure` of the two); the error (reconstruction minus
+    original, mean of the channels) is red where positive, blue where negative, full at
+    ±its 99th percentile of magnitude (the bar's labels). Returns the sRGB display image
+    ``(3, h, 3w + bar)`` in [0, 1] and a caption."""
+    from .io import tonemap
     from .projection import angular_directions, render_angular, render_cubemap, render_latlong
-    from .window import dering_lambda, window
+    from .window import dering_lambda, window, window_factors
 
     name = f"{kind} window"
     if kind == "none":
         cw, name = coeffs, "no window"
     elif kind == "auto":
         try:
-            lam = dering_lambda(coeffs, target="radiance")
-            cw, name = window(coeffs, "laplacian", lam=lam), \
-                f"auto window, Laplacian lambda {float(lam):.3g}"
+            lam = float(dering_lambda(coeffs, target="radiance", family="gaussian"))
+            L = math.isqrt(coeffs.shape[-1]) - 1
+            kept = int((window_factors("gaussian", L, lam=lam) >= 0.5).sum()) - 1
+            cw = window(coeffs, "gaussian", lam=lam)
+            name = f"auto window: heat kernel lambda {lam:.3g}, bands <= {kept} kept >= 1/2"
         except ValueError as e:  # e.g. negative radiance: no window makes it non-negative
             cw, name = coeffs, f"no window ({_first_line(e)})"
     else:
@@ -484,27 +538,83 @@ def _preview(pixels, layout: str, coeffs, kind: str):
         inside = torch.ones(orig.shape[-2:], dtype=torch.bool)
     recon, plain = render(cw), render(coeffs)
     neg, neg_plain = (int(((r < 0).any(0) & inside).sum()) for r in (recon, plain))
+    exposure = _robust_exposure(torch.cat([orig, recon], -1), torch.cat([inside, inside], -1))
     err = (recon - orig).mean(0)
-    signed = torch.stack([err.clamp(min=0), torch.zeros_like(err), (-err).clamp(min=0)])
+    mag = err[inside].abs().double()
+    r = float(mag.quantile(0.99)) if mag.numel() else 0.0
+    r = r if r > 0 else max(float(mag.max()) if mag.numel() else 0.0, 1e-30)
+    t = (err / r).clamp(-1, 1)
+    signed = torch.stack([t.clamp(min=0), torch.zeros_like(t), (-t).clamp(min=0)])
+    grey = torch.full((3, 1, 1), 0.25)
+    panels = [torch.where(inside, tonemap(x.float(), exposure), grey)
+              for x in (orig, recon)] + [torch.where(inside, signed.float(), grey)]
+    lo, hi = float(err[inside].min()), float(err[inside].max())
     caption = (f"original | reconstruction ({name}): {neg} of {int(inside.sum())} pixels "
-               f"negative ({neg_plain} unwindowed) | signed error (red +, blue -)")
-    return torch.cat([orig, recon, signed], -1), caption
+               f"negative ({neg_plain} unwindowed); both at exposure {exposure:.3g} "
+               f"(Reinhard) | signed error reconstruction - original, blue -{r:.3g} .. "
+               f"red +{r:.3g} (99th percentile of |error|; range {lo:.3g} .. {hi:.3g})")
+    return torch.cat(panels + [_colour_bar(h, r)], -1), caption
+
+
+def _robust_exposure(img, inside) -> float:
+    """Exposure putting the 90th percentile of the luminance (mean of the channels, where
+    ``inside``) at 1, which Reinhard shows as mid-bright (0.74 sRGB): a few highlights (a
+    sun) cannot darken it, nor a dark majority blow it out (the median's failing)."""
+    lum = img.mean(0)[inside].double()
+    lit = lum[lum > 0]
+    p = float(lit.quantile(0.9)) if lit.numel() else 1.0
+    return 1.0 / max(p, 1e-30)
+
+
+def _colour_bar(h: int, r: float):
+    """The error panel's key ``(3, h, w)``, sRGB: a ramp from red (+r, top) through black
+    to blue (-r, bottom) and its labels (OpenCV's Hershey font; no plotting library in the
+    CLI's dependencies)."""
+    import numpy as np
+
+    cv2 = _extras.require("cv2", "io", "write PNG files")
+    scale = max(h / 640, 0.25)
+    labels = [f"+{r:.3g}", "0", f"-{r:.3g}"]
+    text_w = max(cv2.getTextSize(s, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] for s in labels)
+    ramp_w = max(h // 24, 2)
+    w = ramp_w + 2 * max(h // 64, 1) + text_w + 2
+    t = torch.linspace(1, -1, h)[:, None].expand(h, ramp_w)
+    img = np.zeros((h, w, 3), np.uint8)                      # putText draws on 8 bits
+    ramp = torch.stack([t.clamp(min=0), torch.zeros_like(t), (-t).clamp(min=0)], -1)
+    img[:, :ramp_w] = (ramp * 255 + 0.5).to(torch.uint8).numpy()
+    x0 = ramp_w + max(h // 64, 1)
+    for s, y in zip(labels, (0.0, 0.5, 1.0)):
+        th = cv2.getTextSize(s, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][1]
+        yy = int(min(max(y * h + th / 2, th + 1), h - 2))
+        cv2.putText(img, s, (x0, yy), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+    return torch.from_numpy(img).permute(2, 0, 1).float() / 255
+
+
+def _srgb_to_linear(x):
+    """sRGB display values [0, 1] → linear (the inverse of :func:`torch_sh.io.tonemap`'s
+    transfer curve), so that ``write_png(..., method="clip")`` writes them unchanged."""
+    return torch.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
 def cmd_project(args) -> int:
     from .io import write_png
     from .projection import project_envmap
 
-    pixels, layout, path = _load_map(args.map, args.layout)
+    pixels, layout, path = _load_map(args.map, args.layout, args.frame)
     _check_order(args.l_max, layout, pixels.shape, path)
     if layout == "latlong":  # the projection's tables and the preview's
         rows = pixels.shape[-2] + min(pixels.shape[-2], _PREVIEW_ROWS)
         _check_sh_memory(args.l_max, rows, f"--l-max {args.l_max} on {path}")
-    stem = _out_stem(args.out, path)
+    stem = _out_stem(args.out, path, "sh")
     files = [Path(f"{stem}.sh.{ext}") for ext in ("pt", "json", "png")]
     outputs = _plan_outputs(files, args.overwrite)
     pixels = pixels.double()
+    _status(f"projecting {path} to l_max={args.l_max}", args.quiet)
     coeffs = project_envmap(pixels, layout, args.l_max)
+    if args.window == "auto":
+        _status("searching the preview's window (the weakest that does not ring negative)",
+                args.quiet)
     preview, caption = _preview(pixels, layout, coeffs, args.window)
     with outputs:
         with atomic_open(files[0]) as f:
@@ -515,7 +625,7 @@ def cmd_project(args) -> int:
              "convention": "real orthonormal SH, no Condon-Shortley phase, z up, "
                            "i = l(l+1)+m",
              "coeffs": [[round(v, 7) for v in ch] for ch in coeffs.tolist()]}, indent=1))
-        write_png(files[2], preview.float(), exposure=_auto_exposure(pixels.float()))
+        write_png(files[2], _srgb_to_linear(preview), method="clip")
     print(f"{path}: {layout}, l_max={args.l_max}, L00 = "
           + ", ".join(f"{v:.4g}" for v in coeffs[:, 0].tolist())
           + f" -> {files[0]}, {files[1]}, {files[2]}")
@@ -524,30 +634,65 @@ def cmd_project(args) -> int:
 
 
 # ----------------------------------------------------------------------------- irradiance
+def _accurate_irradiance(pixels, layout: str, H: int):
+    """The accurate irradiance ``(C, H, 2H)`` of a map on a lat-long grid:
+    :meth:`torch_sh.Environment.irradiance` (exact clamped cosine to band 32, within 1 % of
+    brute force on real maps)."""
+    from .environment import Environment
+    from .projection import latlong_directions
+
+    d = latlong_directions(H, 2 * H, dtype=pixels.dtype).reshape(-1, 3)
+    return Environment(pixels, layout).irradiance(d)[0].T.reshape(-1, H, 2 * H)
+
+
+def _relative_error(E, ref) -> tuple[float, float]:
+    """Solid-angle weighted mean and max of ``|E − ref| / ref`` over lat-long maps
+    ``(C, H, 2H)`` (``ref`` floored at 1e-6 of its peak, where a map is black)."""
+    from .projection import latlong_solid_angles
+
+    rel = (E - ref).abs() / ref.clamp_min(1e-6 * float(ref.max()))
+    w = latlong_solid_angles(*ref.shape[-2:], dtype=ref.dtype)
+    return float((rel * w).sum() / (w.sum() * rel.shape[0])), float(rel.max())
+
+
 def cmd_irradiance(args) -> int:
     from .convolution import irradiance
     from .io import write_exr, write_png
     from .projection import project_envmap, render_latlong
 
-    pixels, layout, path = _load_map(args.map, args.layout)
-    _check_order(2, layout, pixels.shape, path, flag="order")
+    if args.window is not None and args.l_max is None:
+        raise UserError(f"--window {args.window} shapes the truncated SH of --l-max; the "
+                        "default accurate map has no window (give --l-max 2 for R&H's 9 "
+                        "terms)")
+    pixels, layout, path = _load_map(args.map, args.layout, args.frame)
+    if args.l_max is not None:
+        _check_order(args.l_max, layout, pixels.shape, path)
     H = args.height
     _check_memory(4 * 8 * 3 * H * 2 * H, f"a {2 * H}x{H} irradiance map",
                   "use a smaller --height")
-    stem = _out_stem(args.out, path)
+    stem = _out_stem(args.out, path, "irradiance")
     files = [Path(f"{stem}.irradiance.{ext}") for ext in ("exr", "png")]
     outputs = _plan_outputs(files, args.overwrite)
-    coeffs = project_envmap(pixels.double(), layout, 2)
-    kernel = None if args.window == "exact" else args.window
-    E = render_latlong(irradiance(coeffs, 2, window=kernel), H, 2 * H)
-    if args.window == "exact" and float(E.min()) < 0:
-        frac = float((E < 0).any(0).double().mean())
-        _note(f"the exact clamped-cosine irradiance goes negative: min {float(E.min()):.3g}, "
-              f"{100 * frac:.1f}% of the pixels (the default --window nonnegative does not)")
+    accurate = _accurate_irradiance(pixels.double(), layout, H)
+    if args.l_max is None:
+        E, what = accurate, "accurate (exact clamped cosine to band 32)"
+    else:  # R&H's truncated SH (l_max 2: their 9 terms), against the accurate map
+        window = args.window or "nonnegative"
+        coeffs = project_envmap(pixels.double(), layout, args.l_max)
+        E = render_latlong(irradiance(coeffs, args.l_max, window=None if window == "exact"
+                                      else window), H, 2 * H)
+        mean, peak = _relative_error(E, accurate)
+        what = (f"l_max {args.l_max} SH, {window} kernel: {100 * mean:.1f}% mean, "
+                f"{100 * peak:.0f}% max off the accurate map")
+        if window == "exact" and float(E.min()) < 0:
+            frac = float((E < 0).any(0).double().mean())
+            _note(f"the exact clamped-cosine irradiance goes negative: min "
+                  f"{float(E.min()):.3g}, {100 * frac:.1f}% of the pixels (--window "
+                  "nonnegative does not)")
     with outputs:
         write_exr(files[0], E.float(), envmap="latlong")
         write_png(files[1], (E / math.pi).float(), exposure=_auto_exposure(E))
-    print(f"{path}: irradiance {2 * H}x{H} ({args.window} kernel) -> {files[0]}, {files[1]}")
+    print(f"{path}: irradiance {2 * H}x{H}, {what} -> {files[0]}, {files[1]}")
     return 0
 
 
@@ -666,7 +811,7 @@ def cmd_relight(args) -> int:
     # ggx:R fixes the roughness (a G-buffer's roughness channel is ignored for it); ggx
     # alone reads the channel per pixel
     specs = {int(t.partition("=")[0]): t.partition("=")[2] for t in args.material or []} \
-        if materials else {None: args.brdf}
+        if materials else {None: args.brdf or ""}
     fixed = [k for k, t in specs.items() if t.startswith("ggx:")]
     per_pixel = [k for k, t in specs.items() if t == "ggx"]
 
@@ -686,11 +831,12 @@ def cmd_relight(args) -> int:
     gbuffers, maps, jobs = _relight_inputs(args)
     params = {"brdf": args.brdf, "material": sorted(args.material or []),
               "tolerance": args.tolerance, "l_max": args.l_max, "channels": channels,
-              "layout": args.layout, "camera": None if camera is None else
+              "layout": args.layout, "frame": args.frame, "camera": None if camera is None else
               [camera.K.tolist(), camera.cam_to_world.tolist(), camera.depth]}
     s = relight_dataset(
         gbuffers, maps, args.out, brdf=brdf, l_max=args.l_max, tolerance=args.tolerance,
-        jobs=jobs, load_map=lambda text: _load_map(text, args.layout), validate=validate,
+        jobs=jobs, load_map=lambda text: _load_map(text, args.layout, args.frame),
+        validate=validate,
         channels=channels, camera=camera, parameters=params, workers=args.workers,
         batch_size=args.batch_size, maps_per_pass=args.maps_per_pass,
         overwrite=args.overwrite, png=not args.no_png, device=args.device,
@@ -831,6 +977,8 @@ def cmd_splat_transform(args) -> int:
     from .splats import transform_file
 
     src, out = Path(args.ply), Path(args.out)
+    if src.is_dir():
+        raise UserError(f"{src}: a folder; splat-transform reads one PLY file (give its path)")
     if not src.is_file():
         raise UserError(f"{src}: no such file")
     R = None
@@ -903,6 +1051,11 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
 _MAP_HELP = "PATH or PATH:LAYOUT (latlong, angular, cube)"
 _LAYOUT_HELP = ("layout of maps without a :LAYOUT suffix (default: the file's EXR envmap "
                 "attribute, else 2:1 latlong, 1:6 cube strip, square angular probe)")
+_FRAME_HELP = ("how the maps are oriented: torch_sh (the library's), blender (z up, Cycles' "
+               "equirectangular u running the other way; Poly Haven maps), mitsuba (y up, "
+               "Mitsuba 3 / OpenEXR), threejs (y up, three.js and Unity), debevec (y-up "
+               "angular probes); auto: the frame a torch_sh-written EXR names, else blender "
+               "for lat-long maps, debevec for angular probes (default: auto)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -933,23 +1086,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map", help=_MAP_HELP)
     p.add_argument("--l-max", type=_int_arg(0), default=8, help="SH order")
     p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
+    p.add_argument("--frame", choices=FRAME_CHOICES, default="auto", help=_FRAME_HELP)
     p.add_argument("--window", choices=["auto", "hann", "lanczos", "sinc4", "none"],
                    default="auto", help="window of the preview's reconstruction (the saved "
-                   "coefficients are never windowed); auto: the weakest that does not ring "
-                   "negative")
+                   "coefficients are never windowed); auto: the weakest heat-kernel window "
+                   "that does not ring negative")
     p.add_argument("--out", default=None, help="output stem STEM (writes STEM.sh.pt, "
                    ".sh.json, .sh.png) or folder (ends in / or exists) (default: beside "
                    "the map)")
+    p.add_argument("--quiet", action="store_true", help="no status lines")
     overwrite(p)
 
     p = command("irradiance", "irradiance map of an environment map", cmd_irradiance)
     p.add_argument("map", help=_MAP_HELP)
     p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
+    p.add_argument("--frame", choices=FRAME_CHOICES, default="auto", help=_FRAME_HELP)
     p.add_argument("--height", type=_int_arg(1), default=128,
                    help="height of the irradiance map (W = 2H)")
-    p.add_argument("--window", choices=["nonnegative", "exact"], default="nonnegative",
-                   help="kernel: nonnegative (never rings below 0) or exact (the clamped "
-                        "cosine, which goes negative around bright suns)")
+    p.add_argument("--l-max", type=_int_arg(1), default=None,
+                   help="truncated SH of this order instead (2: Ramamoorthi & Hanrahan's 9 "
+                   "terms), its error against the accurate map printed (default: the "
+                   "accurate map, Environment.irradiance)")
+    p.add_argument("--window", choices=["nonnegative", "exact"], default=None,
+                   help="kernel of --l-max: nonnegative (never rings below 0) or exact (the "
+                        "clamped cosine, which goes negative around bright suns) (default: "
+                        "nonnegative)")
     p.add_argument("--out", default=None, help="output stem STEM (writes STEM.irradiance."
                    "exr, .png) or folder (ends in / or exists) (default: beside the map)")
     overwrite(p)
@@ -998,6 +1159,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "'ax ay az' turning the map, the render named NAME_rROW) (default: every "
                    "G-buffer under every --envmap)")
     p.add_argument("--layout", choices=LAYOUTS, default=None, help=_LAYOUT_HELP)
+    p.add_argument("--frame", choices=FRAME_CHOICES, default="auto", help=_FRAME_HELP)
     p.add_argument("--brdf", default=None, help="glossy term where the G-buffer has specular "
                    "and view channels: phong:EXPONENT, blinn:EXPONENT, ggx:ROUGHNESS (that "
                    "roughness everywhere, a roughness channel ignored) or ggx (the G-buffer's "

@@ -35,6 +35,7 @@ from . import _diskcache, _fused
 from ._cache import byte_lru_cache
 from ._checks import check_choice, check_float_tensor, check_l_max
 from .convolution import irradiance
+from .frames import to_library
 from .io import load_envmap
 from .projection import (
     latlong_directions,
@@ -476,6 +477,9 @@ class Environment:
             (default: the map's own — lat-long ``H``, angular ``S/2``, cube ``2S`` — at most
             512 and at least 8, a smaller map's base resampled up); rounded down to a
             multiple of 8.
+        frame: the map's named frame (:mod:`torch_sh.frames`: ``"torch_sh"``, the default,
+            ``"blender"``, ``"mitsuba"``, ``"threejs"``, ``"debevec"``), changed into the
+            library's on construction (:func:`torch_sh.frames.to_library`).
 
     Example: a uniform sky of radiance 1 has ``c_00 = √(4π) = 3.5449``, and every
     prefiltered level (a normalised lobe) still reads 1:
@@ -490,7 +494,7 @@ class Environment:
     """
 
     def __init__(self, image: Tensor, layout: str | None = None, *,
-                 chain_height: int | None = None):
+                 chain_height: int | None = None, frame: str = "torch_sh"):
         check_float_tensor(image, "image")
         if layout is None:
             layout = _guess_layout(image)
@@ -517,6 +521,8 @@ class Environment:
         if bool((image.detach() < 0).any()):
             raise ValueError("the environment map holds negative radiance "
                              f"(min {float(image.detach().min()):g}); radiance is >= 0")
+        if frame != "torch_sh":
+            image = to_library(image, layout, frame)
         self.image, self.layout = image, layout
         native = {"latlong": H, "angular": H // 2, "cube": 2 * H}[layout]
         if chain_height is None:
@@ -533,11 +539,12 @@ class Environment:
 
     @classmethod
     def load(cls, path, layout: str | None = None, *, chain_height: int | None = None,
-             **kwargs) -> Environment:
+             frame: str | None = None, **kwargs) -> Environment:
         """Read an EXR or Radiance ``.hdr`` map (:func:`torch_sh.io.load_envmap`, which
-        takes ``kwargs``); ``chain_height`` as in the constructor."""
+        takes ``frame`` — e.g. ``"blender"`` for a Poly Haven map, ``"auto"`` — and
+        ``kwargs``); ``chain_height`` as in the constructor."""
 
-        env = load_envmap(path, layout, **kwargs)
+        env = load_envmap(path, layout, frame=frame, **kwargs)
         return cls(env.pixels, env.layout, chain_height=chain_height)
 
     # -- properties

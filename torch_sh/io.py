@@ -30,6 +30,7 @@ from ._atomic import write_bytes as _write_bytes
 from ._checks import check_choice as _choice
 from ._checks import check_float_tensor
 from ._extras import require
+from .frames import FRAME_ATTRIBUTE
 from .maps import cube_directions
 
 __all__ = ["Image", "EnvMap", "LAYOUTS", "LATLONG_CONVENTIONS", "FRAMES", "read_exr",
@@ -268,7 +269,9 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
         pixel_type: ``"float"`` (32-bit) or ``"half"`` (16-bit; finite values beyond
             ±65504 are refused rather than written as inf).
         envmap: ``"latlong"`` or ``"cube"`` sets OpenEXR's ``envmap`` attribute
-            (the shape must be W == 2H, resp. H == 6W).
+            (the shape must be W == 2H, resp. H == 6W) and names the map's frame
+            (``torch_sh:frame``, ``"torch_sh"`` unless ``header`` names another;
+            :mod:`torch_sh.frames`).
         header: extra attributes, e.g. ``{"comment": "..."}``, or a header returned by
             :func:`read_exr` for an image of the same size; ZIP compression unless
             ``"compression"`` is given. The data and display windows are both the
@@ -314,6 +317,7 @@ def write_exr(path, image: Tensor, channel_names=None, *, pixel_type: str = "flo
         _choice(envmap, ("latlong", "cube"), "envmap")
         _check_envmap_shape(envmap, h, w, f"write_exr({str(path)!r})")
         attrs["envmap"] = OpenEXR.ENVMAP_LATLONG if envmap == "latlong" else OpenEXR.ENVMAP_CUBE
+        attrs.setdefault(FRAME_ATTRIBUTE, "torch_sh")  # load_envmap(frame="auto") reads it
     data = image.detach().to("cpu", torch.float32).numpy()
     if pixel_type == "half":
         finite = data[np.isfinite(data)]
@@ -476,7 +480,8 @@ def read_hdr(path, *, allow_nonfinite: bool = False, max_pixels: int | None = MA
 
 # ---------------------------------------------------------------------------- env maps
 def load_envmap(path, layout: str | None = None, *, convention: str | None = None,
-                allow_nonfinite: bool = False, max_pixels: int | None = MAX_PIXELS) -> EnvMap:
+                frame: str | None = None, allow_nonfinite: bool = False,
+                max_pixels: int | None = MAX_PIXELS) -> EnvMap:
     """Load an RGB environment map from an OpenEXR or Radiance file (told by content).
 
     Layout: the EXR ``envmap`` attribute when present (``ENVMAP_LATLONG`` = 0 →
@@ -491,13 +496,20 @@ def load_envmap(path, layout: str | None = None, *, convention: str | None = Non
           by default the file is taken to be in the library convention already.
           OpenEXR files with an ``envmap`` attribute follow ``"openexr"``; Poly Haven
           ``.hdr`` files are made for Blender: ``"blender"``.
-        - ``"angular"`` ``(3, S, S)``: the library's angular convention (:ref:`conventions-angular`) is
-          Debevec's probe mapping, so library ``+z`` is the probe's centre direction,
-          ``+x`` image right, ``+y`` image up (the scene's up; see ``frame_change``).
+        - ``"angular"`` ``(3, S, S)``: the library's angular convention
+          (:ref:`conventions-angular`) is Debevec's probe mapping, so library ``+z`` is
+          the probe's centre direction, ``+x`` image right, ``+y`` image up (the scene's up;
+          ``frame="debevec"`` turns that up to ``+z``).
         - ``"cube"`` ``(6, 3, S, S)``: OpenEXR's vertical strip ``S x 6S`` split into the
           faces +X, −X, +Y, −Y, +Z, −Z, each face image as stored (OpenEXR's in-face
           orientation and y-up frame, ImfEnvmap.h); with ``convention="openexr"`` it is
           resampled into the library's cube layout by :func:`cube_to_library`.
+
+    ``frame``: the map's named frame (:data:`torch_sh.frames.MAP_FRAMES`: ``"torch_sh"``,
+    ``"blender"``, ``"mitsuba"``, ``"threejs"``, ``"debevec"``, or ``"auto"``: the frame
+    the file names, else lat-long ``blender``, angular ``debevec``, cube ``torch_sh``),
+    changed into the library's (:func:`torch_sh.frames.to_library`); not with
+    ``convention``. None (default): as stored.
 
     EXR files are read over their display window (:func:`read_exr`); ``max_pixels``
     caps the pixels allocated (see :func:`read_exr`, :func:`read_hdr`).
@@ -520,6 +532,13 @@ def load_envmap(path, layout: str | None = None, *, convention: str | None = Non
         _choice(layout, LAYOUTS, "layout")
     if convention is not None:
         _choice(convention, LATLONG_CONVENTIONS, "convention")
+    if frame is not None:
+        from .frames import check_frame
+
+        check_frame(frame, auto=True)
+        if convention is not None:
+            raise ValueError(f"give frame= or convention=, not both (got {frame!r} and "
+                             f"{convention!r})")
     with open(p, "rb") as f:
         magic = f.read(4)
     if magic == _EXR_MAGIC:
@@ -559,6 +578,13 @@ def load_envmap(path, layout: str | None = None, *, convention: str | None = Non
                              f"(and 'openexr' to cube maps), this one is {layout!r}")
         else:
             pixels = latlong_to_library(pixels, convention)
+    if frame is not None:
+        from .frames import resolve_frame, to_library
+
+        try:
+            pixels = to_library(pixels, layout, resolve_frame(frame, layout, img.header))
+        except ValueError as e:
+            raise ValueError(f"{p}: {e}") from None
     return EnvMap(pixels.contiguous(), layout)
 
 
