@@ -653,3 +653,32 @@ def test_a_stale_plan_is_refused_on_both_paths():
                                    shader(unmasked, light, plan=plan), rtol=0, atol=0)
         with pytest.raises(ValueError, match=r"another mask \(16 pixels differ"):
             shader(g, light, plan=plan)
+
+
+def test_a_nan_roughness_renders_nan_there_on_every_method():
+    """Found attacking issue 22: one NaN in GBuffer.roughness made the whole frame a
+    ValueError from the SH path ("roughness must lie in the texture's range [0.05, 1], got
+    values in [nan, nan]", though out-of-range values are clamped), while the prefiltered
+    paths rendered NaN there. Now every method renders NaN at that pixel (NaN in, NaN out,
+    as for normals) and the other pixels as without it."""
+    import torch_sh
+    from torch_sh.brdf import GGX
+    from torch_sh.shading.plan import MaterialPlan
+
+    s = torch_sh.scenes.sphere_scene(6, 8, dtype=F64)
+    rough = torch.full_like(s["mask"], 0.3, dtype=F64)
+    g = GBuffer(**{k: s[k] for k in ("normal", "mask", "view", "specular")}, roughness=rough)
+    pix = g.specular[0, 0].nonzero()[0].tolist()
+    bad = replace(g, roughness=rough.clone())
+    bad.roughness[0, 0, pix[0], pix[1]] = float("nan")
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32, dtype=F64))
+    shader = DeferredShader(brdf=GGX(0.3, 1.0), texture_l_max=4, texture_resolution=4)
+    base = shader.plan(g)
+    for mp, light in ((MaterialPlan(None, "sh", 4), env.sh(4)), (MaterialPlan(None, "sh", 4), env),
+                      (MaterialPlan(None, "split_sum"), env),
+                      (MaterialPlan(None, "fis", samples=4), env)):
+        plan = replace(base, specular=replace(base.specular, methods={None: mp}))
+        clean, out = shader(g, light, plan=plan), shader(bad, light, plan=plan)
+        assert torch.isnan(out[0, :, pix[0], pix[1]]).all(), mp
+        out[0, :, pix[0], pix[1]] = clean[0, :, pix[0], pix[1]]
+        torch.testing.assert_close(out, clean, rtol=0, atol=0)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import torch
 from torch import Tensor
 
 from ...environment import Environment
@@ -69,19 +70,22 @@ def term(px, L: int, window) -> Tensor:
         coeffs = lighting[..., :(L + 1) ** 2]
         if window is not None:
             coeffs = apply_window(coeffs, window)
-    rough = None
+    rough = nan = None
     if tex.roughness_values is not None:
         if px.roughness is None:
             raise ValueError("the BRDF texture has a roughness axis: GBuffer.roughness "
                              "is required")
         lo, hi = float(tex.roughness_values[0]), float(tex.roughness_values[-1])
         rough = px.roughness.clamp(lo, hi)
+        nan = rough.detach().isnan()  # NaN in, NaN out, as on the prefiltered paths
+        rough = torch.where(nan, lo, rough)
     n = px.normal
     out = shade_specular(tex, tex.brdf, n, px.view, px.specular, coeffs.to(n.dtype), rough,
                          None, l_max=L)
     # truncated SH lobes ring; the planner only picks SH where its error is within the
     # tolerance, and the clamp keeps the picture non-negative where it rings anyway
-    return out.clamp_min(0)
+    out = out.clamp_min(0)
+    return out if nan is None else torch.where(nan[None, :, None], float("nan"), out)
 
 
 def shade(mp, px) -> Tensor:
