@@ -123,7 +123,7 @@ def _canonical(target: str, modname: str | None, classname: str | None):
                 return obj.__name__
             mod, qual = getattr(obj, "__module__", None), getattr(obj, "__qualname__", None)
             if mod and qual:
-                return f"{mod}.{qual}"
+                return f"{generate.public_module(mod, qual)}.{qual}"
             break
     return None
 

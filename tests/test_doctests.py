@@ -46,15 +46,45 @@ def test_docstring_examples(name, tmp_path, monkeypatch):
     torch.manual_seed(0)
     result = doctest.testmod(mod, optionflags=FLAGS, report=False)
     assert result.failed == 0, f"{result.failed} of {result.attempted} examples of {name} failed"
-    if PENDING.get(name, set()) is not None and _own_public(mod):
+    hidden = _from_private_parts(mod)
+    if hidden:
+        result = _run_examples(mod, hidden, result)
+        assert result.failed == 0, f"{result.failed} of {result.attempted} examples of {name} " \
+                                   f"(defined in its private submodules) failed"
+    if PENDING.get(name, set()) is not None and _own_public(mod, private_parts=False):
         assert result.attempted > 0, f"{name} has public names but no example ran"
 
 
-def _own_public(mod):
-    """(name, object) of the functions and classes in ``mod.__all__`` defined in ``mod``."""
+def _from_private_parts(mod):
+    """(name, object) of the functions and classes of ``mod.__all__`` defined in one of its
+    private submodules (``torch_sh.rotation._wigner``): :func:`doctest.testmod` of ``mod``
+    does not look at them."""
+    objs = [(n, getattr(mod, n)) for n in getattr(mod, "__all__", [])]
+    return [(n, obj) for n, obj in objs if (inspect.isfunction(obj) or inspect.isclass(obj))
+            and obj.__module__.startswith(f"{mod.__name__}._")]
+
+
+def _run_examples(mod, named, result):
+    """Run the examples of ``named`` objects in their defining module's namespace plus
+    ``mod``'s (the examples are written against the package's public names)."""
+    import sys
+
+    runner = doctest.DocTestRunner(optionflags=FLAGS)
+    for name, obj in named:
+        globs = {**vars(sys.modules[obj.__module__]), **vars(mod)}
+        for test in doctest.DocTestFinder().find(obj, f"{mod.__name__}.{name}", globs=globs):
+            runner.run(test, out=lambda s: None)
+    r = runner.summarize(verbose=False)
+    return doctest.TestResults(result.failed + r.failed, result.attempted + r.attempted)
+
+
+def _own_public(mod, private_parts: bool = True):
+    """(name, object) of the functions and classes in ``mod.__all__`` defined in ``mod`` (or
+    in one of its private submodules)."""
     objs = [(n, getattr(mod, n)) for n in getattr(mod, "__all__", [])]
     return [(n, obj) for n, obj in objs
-            if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == mod.__name__]
+            if (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == mod.__name__
+            ] + (_from_private_parts(mod) if private_parts else [])
 
 
 @pytest.mark.parametrize("name", [m for m in MODULES if PENDING.get(m, set()) is not None])

@@ -732,3 +732,35 @@ def test_rotate_zero_channels(monkeypatch):
                     assert c.grad.shape == shape
         with pytest.raises(ValueError, match="rotation"):
             rotate(torch.zeros(2, 0, 9, dtype=F64), 2 * R)             # R is still checked
+
+
+def test_the_package_keeps_every_name_of_the_module(tmp_path):
+    """rotation.py became a package (issue 21: _wigner, _rotate, _conversions, _module behind
+    one __init__): every public name, the constants and the internals the tests and
+    benchmarks read stay importable from torch_sh.rotation, as the same objects the parts
+    use, and a pickled SHRotation loads back."""
+    import torch_sh.rotation as rotation
+    from torch_sh.rotation import _conversions, _module, _rotate, _wigner
+
+    assert rotation.__all__ == [
+        "rotation_matrices", "rotate", "apply_blocks", "blocks_to_dense", "rotate_z",
+        "rotate_about_z", "rotate_zonal", "nearest_rotation", "check_rotation",
+        "rotation_from_quaternion", "rotation_from_axis_angle", "rotation_from_euler",
+        "SHRotation"]
+    for name in rotation.__all__:
+        assert hasattr(rotation, name), name
+    parts = {"_wigner": _wigner, "_rotate": _rotate, "_conversions": _conversions}
+    used = {"_wigner": ["_BLOCK_ELEMENTS", "_IR_MAX_L", "L_LIMIT", "_band1", "_bands",
+                        "_blocks_high", "_euler", "_fusable", "_ir_table", "_perm9",
+                        "_quarter_turn", "_tables_as"],
+            "_rotate": ["_z_rows", "_RotateCoeffs"], "_conversions": ["ROTATION_ATOL"]}
+    for part, names in used.items():
+        for name in names:
+            assert getattr(rotation, name) is getattr(parts[part], name), name
+    assert _rotate._IR_MAX_L is _wigner._IR_MAX_L   # monkeypatch.setitem reaches both
+    assert _module.SHRotation is rotation.SHRotation
+    R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=F64))
+    torch.save(SHRotation(2, R), tmp_path / "rot.pt")
+    back = torch.load(tmp_path / "rot.pt", weights_only=False)
+    c = torch.randn(3, 9, dtype=F64)
+    torch.testing.assert_close(back(c), rotate(c, R))

@@ -78,6 +78,23 @@ def _assigned(modname: str) -> set[str]:
     return out
 
 
+def public_module(modname: str, qualname: str) -> str:
+    """The public module ``modname.qualname`` is documented under: ``modname``, or, for an
+    object defined in a private submodule (``torch_sh.rotation._wigner``), the nearest
+    public package above it that exports the object under the same name
+    (``torch_sh.rotation``)."""
+    parts = modname.split(".")
+    if not any(p.startswith("_") for p in parts[1:]):
+        return modname
+    top = qualname.split(".")[0]
+    obj = getattr(importlib.import_module(modname), top, None)
+    for i in range(len(parts) - 1, 0, -1):
+        if obj is not None and not any(p.startswith("_") for p in parts[1:i]) and \
+                getattr(importlib.import_module(".".join(parts[:i])), top, None) is obj:
+            return ".".join(parts[:i])
+    return modname
+
+
 def home(modname: str, name: str) -> tuple[str, str]:
     """``(kind, module)`` of ``modname.name``: kind ``module``, ``function``, ``class`` or
     ``data``; module: where it is documented: where it is defined, or ``modname`` for
@@ -88,7 +105,7 @@ def home(modname: str, name: str) -> tuple[str, str]:
         return "module", obj.__name__
     if inspect.isclass(obj) or inspect.isfunction(obj) or inspect.isbuiltin(obj):
         kind = "class" if inspect.isclass(obj) else "function"
-        where = getattr(obj, "__module__", modname)
+        where = public_module(getattr(obj, "__module__", modname), name)
         if where in public_modules() and getattr(sys.modules.get(where), name, None) is obj:
             return kind, where
         return kind, modname  # defined in an internal module: documented where exported
