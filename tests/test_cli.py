@@ -522,11 +522,14 @@ def test_per_map_layouts_and_square_maps(sky_exr, tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- 12.4 previews
-def _panels(png):
+def _panels(png, aspect=1):
+    """The preview's three panels (each ``aspect`` times as wide as tall; the error
+    panel's colour bar follows them)."""
     img = cv2.imread(str(png))
     h, w = img.shape[:2]
-    assert w % 3 == 0
-    return h, [img[:, i * w // 3:(i + 1) * w // 3] for i in range(3)]
+    pw = aspect * h
+    assert w > 3 * pw
+    return h, [img[:, i * pw:(i + 1) * pw] for i in range(3)]
 
 
 def test_project_preview_original_reconstruction_error(tmp_path, capsys):
@@ -895,3 +898,33 @@ def test_relight_blender_map_and_gbuffer_agree_without_options(tmp_path, capsys)
                          "blender", "--out", tmp_path / "e"], capsys)
     _one_line_error(code, err, "--frame blender", "the frames of angular maps")
 
+
+
+def test_relight_warns_of_nan_normals_and_material_ids_no_pixel_has(sky_exr, tmp_path,
+                                                                    capsys):
+    """Issue 23 item 4: NaN normals rendered black, and --material 9=... for an id absent
+    from the G-buffer rendered diffuse only, both with exit 0 and no word. Each now gets
+    one warning line with the count (once per file, though the file is read twice)."""
+    s = sphere_scene(12, 20)
+    n = s["normal"][0].clone()
+    n[:, 5, 8:12] = float("nan")
+    write_exr(tmp_path / "g.exr", torch.cat([n, s["albedo"][0]]),
+              ["N.x", "N.y", "N.z", "albedo.R", "albedo.G", "albedo.B"])
+    code, _, err = _run(["relight", tmp_path / "g.exr", "--envmap", sky_exr, "--out",
+                         tmp_path / "o", "--quiet", "--no-png"], capsys)
+    assert code == 0, err
+    lines = [ln for ln in err.splitlines() if "warning" in ln]
+    assert lines == [f"torch-sh: warning: {tmp_path / 'g.exr'}: 4 pixel(s) with NaN or inf "
+                     "normals, left unshaded (black); a mask or alpha of 0 there says they "
+                     "are background"], err
+    gb, cam = tmp_path / "shot.exr", tmp_path / "cam.json"
+    hit, mat = _blender_sphere_exr(gb, cam)
+    code, _, err = _run(["relight", gb, "--channels", "blender", "--camera", cam, "--material",
+                         "9=ggx:0.3", "--material", "1=phong:20", "--envmap", sky_exr, "--out",
+                         tmp_path / "m", "--quiet", "--no-png"], capsys)
+    assert code == 0, err
+    counts = {k: int((mat == k).sum()) for k in (1, 2)}
+    lines = [ln for ln in err.splitlines() if "warning" in ln]
+    assert lines == [f"torch-sh: warning: {gb}: --material 9 matches no pixel (ids there: "
+                     f"1: {counts[1]} px, 2: {counts[2]} px; pixels of ids without a "
+                     "--material render diffuse only)"], err

@@ -291,3 +291,22 @@ def test_small_maps_and_load_take_chain_height(tmp_path):
     torch_sh.io.write_exr(path, torch.ones(3, 16, 32))
     env = Environment.load(path, chain_height=8)
     assert env.chain_height == 8 and env.latlong().shape[-2:] == (8, 16)
+
+
+def test_a_chain_beyond_the_memory_budget_is_refused_up_front(monkeypatch):
+    """Found attacking issue 22: ``Environment(map, chain_height=2**20)`` was accepted and
+    its first chain read asked the allocator for 16 TiB (torch's raw 'DefaultCPUAllocator:
+    can't allocate memory'; with overcommit, the OOM killer). The chain's size (~8 bases
+    of B·C·h·2h values) is checked against projection.MEMORY_BUDGET on construction."""
+    import torch_sh.projection as projection
+
+    for h, dt in ((1 << 20, torch.float32), (4096, torch.float64)):
+        with pytest.raises(ValueError, match=rf"chain of chain_height = {h} \(1 map\(s\), 3 "
+                                             r"channels\) needs about .* GiB, over the 2 GiB "
+                                             r"budget: lower chain_height"):
+            Environment(torch.ones(3, 16, 32, dtype=dt), chain_height=h)
+    assert Environment(torch.ones(3, 16, 32), chain_height=2048).chain_height == 2048
+    monkeypatch.setattr(projection, "MEMORY_BUDGET", 1 << 20)            # the budget rules
+    with pytest.raises(ValueError, match="over the 0.000977 GiB budget"):
+        Environment(torch.ones(3, 16, 32), chain_height=128)
+    assert Environment(torch.ones(3, 16, 32), chain_height=16).latlong().shape[-2] == 16

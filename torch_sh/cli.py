@@ -815,6 +815,8 @@ def cmd_relight(args) -> int:
     fixed = [k for k, t in specs.items() if t.startswith("ggx:")]
     per_pixel = [k for k, t in specs.items() if t == "ggx"]
 
+    warned: set = set()
+
     def validate(path, gb):
         if brdf is not None and (gb.specular is None or gb.view is None):
             spec, view = (_channel_names(channels, f) for f in ("specular", "view"))
@@ -823,6 +825,18 @@ def cmd_relight(args) -> int:
         if materials and gb.material is None:
             raise ValueError(f"{path}: --material needs a material id channel "
                              f"({_channel_names(channels, 'material')})")
+        if materials:  # an id no pixel has: its BRDF renders nothing, say so
+            ids, counts = torch.unique(gb.material if gb.mask is None else
+                                       gb.material[gb.mask], return_counts=True)
+            there = dict(zip(ids.tolist(), counts.tolist()))
+            absent = [k for k in materials if k not in there]
+            if absent and path not in warned:  # once per file (it is validated twice)
+                warned.add(path)
+                warnings.warn(f"{path}: --material {', '.join(map(str, absent))} matches no "
+                              f"pixel (ids there: " + (", ".join(
+                                  f"{k}: {n} px" for k, n in there.items()) or "none")
+                              + "; pixels of ids without a --material render diffuse only)",
+                              stacklevel=1)
         if per_pixel and gb.roughness is None:
             raise ValueError(f"{path}: {flag} ggx (no roughness given) reads the roughness "
                              f"channel ({_channel_names(channels, 'roughness')}), which it "

@@ -32,6 +32,7 @@ import csv
 import glob as _glob
 import json
 import math
+import warnings
 from dataclasses import fields
 from pathlib import Path
 from typing import NamedTuple
@@ -543,7 +544,11 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
     if "mask" in data:
         data["mask"] = data["mask"].bool() if data["mask"].dtype == torch.bool \
             else data["mask"] > 0
+    unshaded = None  # pixels a NaN/inf normal leaves out of the mask (rendered black)
     if "normal" in data and (info is not None or "mask" not in data):
+        unshaded = ~torch.isfinite(data["normal"]).all(1, keepdim=True)
+        if "mask" in data:
+            unshaded = unshaded & data["mask"]
         covered = data["normal"].abs().sum(1, keepdim=True) > 0  # an alpha of 1 everywhere
         data["mask"] = covered & data["mask"] if "mask" in data else covered
     if cam is not None and "depth" in data:
@@ -552,6 +557,11 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
         for k in ("normal", "position", "view"):
             data.setdefault(k, geo[k])
         data["mask"] = inside & data["mask"] if "mask" in data else inside
+        unshaded = None if unshaded is None else unshaded & inside
+    if unshaded is not None and bool(unshaded.any()):
+        warnings.warn(f"{p}: {int(unshaded.sum())} pixel(s) with NaN or inf normals, left "
+                      f"unshaded (black); a mask or alpha of 0 there says they are background",
+                      RuntimeWarning, stacklevel=2)
     elif cam is not None and "position" in data and "view" not in data:
         t = cam.cam_to_world[:3, 3].to(data["position"]).reshape(1, 3, 1, 1)
         data["view"] = F.normalize(t - data["position"], dim=1)

@@ -38,6 +38,7 @@ from .convolution import irradiance
 from .frames import to_library
 from .io import load_envmap
 from .projection import (
+    _check_budget,
     latlong_directions,
     latlong_solid_angles,
     project_envmap,
@@ -476,7 +477,8 @@ class Environment:
         chain_height: rows of the lat-long base of the prefiltered chain, an int >= 8
             (default: the map's own — lat-long ``H``, angular ``S/2``, cube ``2S`` — at most
             512 and at least 8, a smaller map's base resampled up); rounded down to a
-            multiple of 8.
+            multiple of 8; a chain above :data:`torch_sh.projection.MEMORY_BUDGET` (about
+            8 bases of ``B·C·h·2h`` values) is refused.
         frame: the map's named frame (:mod:`torch_sh.frames`: ``"torch_sh"``, the default,
             ``"blender"``, ``"mitsuba"``, ``"threejs"``, ``"debevec"``), changed into the
             library's on construction (:func:`torch_sh.frames.to_library`).
@@ -534,6 +536,10 @@ class Environment:
             raise ValueError(f"chain_height must be >= 8, got {chain_height}")
         else:
             h = int(chain_height)
+            B, C = image.shape[0], image.shape[-3]  # the chain, its base and scratch: ~8 bases
+            _check_budget(8 * B * C * 2 * h * h * (8 if image.dtype == torch.float64 else 4),
+                          f"a prefiltered chain of chain_height = {h} ({B} map(s), {C} "
+                          "channels)", "lower chain_height")
         self.chain_height = h - h % 8
         self._cache: dict = {}
 

@@ -5,21 +5,14 @@ A frame names a world's up axis and its map layouts' direction rules. :func:`to_
 takes a map in one to the library's frame (z up; lat-long ``φ = 2π(j + ½)/W`` from ``+x``
 toward ``+y``; angular: ``+z`` at the centre, ``+y`` image up):
 
-=========== ====== ==================================================== ================
-frame       up     lat-long pixel ``(i, j)``, ``u = (j + ½)/W``          angular probes
-=========== ====== ==================================================== ================
-torch_sh    +z     as stored (the library's)                            as stored
-blender     +z     Cycles: ``φ = π − 2πu`` (centre column +x, u runs    —
-                   the other way: the view from inside)
-mitsuba     +y     Mitsuba 3's ``envmap`` (= OpenEXR's ImfEnvmap):       —
-                   ``u = atan2(x, −z)/2π``: centre column +z
-threejs     +y     three.js's ``equirectUv``: ``u = atan2(z, x)/2π + ½``  —
-                   (Unity's Skybox/Panoramic the same, its left-handed
-                   z flipped): centre column +x
-debevec     +y     —                                                    Debevec 1998:
-                                                                        centre ``+z``,
-                                                                        image up ``+y``
-=========== ====== ==================================================== ================
+- ``torch_sh``: the library's, as stored.
+- ``blender`` (z up; Poly Haven's maps): Cycles' equirectangular ``φ = π − 2πu``,
+  ``u = (j + ½)/W``: the centre column faces +x, u runs the other way (the view from inside).
+- ``mitsuba`` (y up): Mitsuba 3's ``envmap``, which is OpenEXR's ImfEnvmap:
+  ``u = atan2(x, −z)/2π``, the centre column +z.
+- ``threejs`` (y up): three.js's ``equirectUv``, ``u = atan2(z, x)/2π + ½``, the centre
+  column +x; Unity's Skybox/Panoramic is the same (its left-handed z flipped).
+- ``debevec`` (y up): Debevec's angular light probes, centre +z and image up +y.
 
 Every lat-long change is an exact pixel permutation (:func:`torch_sh.io.latlong_to_library`);
 a y-up file's up (+y) becomes the library's +z (:func:`torch_sh.io.frame_change`
