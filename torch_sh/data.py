@@ -558,13 +558,13 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
             data.setdefault(k, geo[k])
         data["mask"] = inside & data["mask"] if "mask" in data else inside
         unshaded = None if unshaded is None else unshaded & inside
+    elif cam is not None and "position" in data and "view" not in data:
+        t = cam.cam_to_world[:3, 3].to(data["position"]).reshape(1, 3, 1, 1)
+        data["view"] = F.normalize(t - data["position"], dim=1)
     if unshaded is not None and bool(unshaded.any()):
         warnings.warn(f"{p}: {int(unshaded.sum())} pixel(s) with NaN or inf normals, left "
                       f"unshaded (black); a mask or alpha of 0 there says they are background",
                       RuntimeWarning, stacklevel=2)
-    elif cam is not None and "position" in data and "view" not in data:
-        t = cam.cam_to_world[:3, 3].to(data["position"]).reshape(1, 3, 1, 1)
-        data["view"] = F.normalize(t - data["position"], dim=1)
     if "normal" not in data:
         if info is None:
             raise ValueError(f"{p}: no 'normal' (nor 'depth' with a camera); keys {list(data)}")
