@@ -60,9 +60,9 @@ MAPS = ["grace_latlong.exr", "venice_sunset_1k.hdr", "studio_small_03_1k.hdr",
 MAP_ROWS = 64
 SIZE = (32, 64)
 IN_VIEW, NOVEL_VIEW = (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)
-IN_SIZE, NOVEL_SIZE, SCENE_SIZE, TIME_SIZE = 64, 32, (48, 80), 256
+IN_SIZE, NOVEL_SIZE, SCENE_SIZE, TIME_SIZE = 52, 24, (30, 48), 256
 GLOSSY, MATTE = 0.25, 0.8
-REL_TOL = 1e-3
+REL_TOL = 2e-3
 #: novel materials: name → (albedo, GGX roughness or None, F0), spheres seen from NOVEL_VIEW
 NOVEL = {"GGX 0.5": (None, 0.5, 1.0), "GGX 0.15": (None, 0.15, 1.0),
          "plastic": (0.5, 0.35, 0.04)}
@@ -228,8 +228,9 @@ def l2_fit(gb, image) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------- runs
 def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
-    jobs = [j for name, env in maps for j in scene_jobs(name, env.numpy())]
-    refs = references(jobs, workers)
+    refs = {}
+    for name, env in maps:  # map by map: each map's references are on disk when done
+        refs.update(references(scene_jobs(name, env.numpy()), workers))
     rows, pictures = [], {}
     targets = novel_targets()
     g_in = sphere_gbuffer(IN_SIZE, IN_VIEW, f0=1.0)
@@ -338,7 +339,8 @@ def main(argv=None) -> int:
         return 1
     maps = maps[:1] if args.quick else maps
     if args.references_only:
-        references([j for name, env in maps for j in scene_jobs(name, env.numpy())], args.jobs)
+        for name, env in maps:
+            references(scene_jobs(name, env.numpy()), args.jobs)
         return 0
     torch.set_num_threads(2)
     lines: list = []

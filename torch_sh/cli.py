@@ -874,9 +874,18 @@ def cmd_relight(args) -> int:
 
 # ----------------------------------------------------------------------------- estimate
 def cmd_estimate(args) -> int:
-    """Fit SH lighting to linear images of known G-buffers
-    (:func:`torch_sh.jobs.estimate_lighting`)."""
-    from .jobs import GBUFFER_SUFFIXES, check_stem, estimate_lighting, expand_inputs
+    """Fit lighting to linear images of known G-buffers: SH by diffuse least squares
+    (:func:`torch_sh.jobs.estimate_lighting`) or, with ``--brdf`` / ``--material``, an
+    environment map through the shader (:func:`torch_sh.jobs.estimate_environment`)."""
+    from .jobs import (
+        GBUFFER_SUFFIXES,
+        check_stem,
+        estimate_environment,
+        estimate_lighting,
+        expand_images,
+        expand_inputs,
+        pair_gbuffers,
+    )
 
     try:
         check_stem(args.name, "--name")
@@ -887,30 +896,69 @@ def cmd_estimate(args) -> int:
                   f"coefficients per channel)", "use a smaller --l-max (2 to 8 suit diffuse "
                   "images)")
     channels, camera = _gbuffer_reading(args)
+    materials = _parse_materials(args.material)
+    brdf = materials or _parse_brdf(args.brdf)
+    size = _envmap_size(args.envmap_size)
     try:
-        images = expand_inputs(args.image, (".exr",), "image")
+        images = expand_images(args.image)
         gbuffers = expand_inputs(args.gbuffer, GBUFFER_SUFFIXES, "G-buffer")
+        pair_gbuffers(images, gbuffers)
     except ValueError as e:
         raise UserError(_first_line(e)) from None
-    if len(gbuffers) not in (1, len(images)):
-        raise UserError(f"--gbuffer: give one G-buffer per image (in the same order) or one "
-                        f"for all; got {len(images)} image(s) and {len(gbuffers)} G-buffer(s)")
     out = args.out
-    s = estimate_lighting(images, gbuffers, out, l_max=args.l_max, shared=args.shared,
-                          kernel=args.kernel, channels=channels, camera=camera,
-                          workers=args.workers, overwrite=args.overwrite, name=args.name,
-                          progress=lambda total: _progress(None, "estimate", args.quiet,
-                                                           total=total))
+    if brdf is None:
+        s = estimate_lighting(images, gbuffers, out, l_max=args.l_max, shared=args.shared,
+                              kernel=args.kernel, channels=channels, camera=camera,
+                              workers=args.workers, overwrite=args.overwrite, name=args.name,
+                              progress=lambda total: _progress(None, "estimate", args.quiet,
+                                                               total=total))
+    else:
+        # ggx:R fixes the roughness (a roughness channel is ignored for it), as in relight
+        specs = {int(t.partition("=")[0]): t.partition("=")[2] for t in args.material} \
+            if materials else {None: args.brdf}
+        fixed = [k for k, t in specs.items() if t.startswith("ggx:")]
+        try:
+            s = estimate_environment(images, gbuffers, out, brdf=brdf, size=size,
+                                     shared=args.shared, l_max=args.l_max, channels=channels,
+                                     camera=camera, overwrite=args.overwrite, name=args.name,
+                                     progress=not args.quiet, fixed_roughness=fixed,
+                                     fit_options={"steps": args.steps})
+        except ValueError as e:
+            raise UserError(_first_line(e)) from None
     if not _rank0():
         return s.exit_code
     for f in s.failed:
         print(f"torch-sh estimate: failed: {f['error']}", file=sys.stderr)
-    what = f"one shared lighting ({args.name}.sh.pt)" if args.shared else \
-        f"{len(s.fits)} lighting(s) (NAME.sh.pt)"
+    for w in s.warnings:
+        print(f"torch-sh estimate: warning: {w}", file=sys.stderr)
     more = f"; {len(s.failed)} image(s) failed" if s.failed else ""
-    print(f"estimate: fitted {what} at l_max={args.l_max} ({args.kernel} kernel) from "
-          f"{s.images - len(s.failed)} image(s) -> {s.out}/ in {s.seconds:.2f} s{more}")
+    if brdf is None:
+        what = f"one shared lighting ({args.name}.sh.pt)" if args.shared else \
+            f"{len(s.fits)} lighting(s) (NAME.sh.pt)"
+        print(f"estimate: fitted {what} at l_max={args.l_max} ({args.kernel} kernel) from "
+              f"{s.images - len(s.failed)} image(s) -> {s.out}/ in {s.seconds:.2f} s{more}")
+        return s.exit_code
+    H, W = size
+    for stem, r in s.reports.items():
+        print(f"estimate: {stem}.env.exr: {H}x{W} map, {r['directions']}/{H * W} texels "
+              f"constrained by the images (the rest from the prior), residual "
+              f"{100 * r['residual']:.1f}%, {r['pixels']} pixels, {r['seconds']:.1f} s")
+    print(f"estimate: fitted {len(s.fits)} environment map(s) (NAME.env.exr, NAME.sh.pt) "
+          f"from {s.images - len(s.failed)} image(s) -> {s.out}/ in {s.seconds:.2f} s{more}")
     return s.exit_code
+
+
+def _envmap_size(text: str) -> tuple:
+    """``--envmap-size HxW`` → ``(H, W)``, ``W = 2H``, ``8 <= H <= 1024``."""
+    h, sep, w = str(text).lower().partition("x")
+    try:
+        H, W = int(h), int(w)
+    except ValueError:
+        H = W = None
+    if not sep or H is None or W != 2 * H or not 8 <= H <= 1024:
+        raise UserError(f"--envmap-size must be HxW with W = 2H and 8 <= H <= 1024 (a lat-long "
+                        f"map), e.g. 32x64, got {text!r}")
+    return H, W
 
 
 # ----------------------------------------------------------------------------- bench
@@ -1201,17 +1249,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     overwrite(p)
 
-    p = command("estimate", "fit SH lighting to linear images of known G-buffers (diffuse "
-                "least squares), per image or shared", cmd_estimate)
+    p = command("estimate", "fit lighting to linear images of known G-buffers: SH by diffuse "
+                "least squares, or with --brdf/--material an environment map through the "
+                "shader (glossy images show it), per image or shared", cmd_estimate)
     p.add_argument("image", nargs="+", help="linear EXR images (R, G, B; A > 0 where the "
-                   "surface is), files, folders or quoted globs")
-    p.add_argument("--gbuffer", nargs="+", required=True, help="the G-buffer of each image, in "
-                   "the same order (or one for every image): files, folders or quoted globs; "
-                   "its albedo, normals and mask define the fit")
+                   "surface is), files, folders or quoted globs; relight's output folder "
+                   "(OUT/MAP/NAME.exr) is read through its map folders")
+    p.add_argument("--gbuffer", nargs="+", required=True, help="the G-buffer of each image: "
+                   "G-buffers named as the images (relight's NAME.exr of G-buffer NAME), else "
+                   "in the same order, or one for every image; files, folders or quoted "
+                   "globs; its albedo, normals and mask define the fit")
     gbuffer_options(p)
+    p.add_argument("--brdf", default=None, help="the glossy material the images show: "
+                   "phong:EXPONENT, blinn:EXPONENT, ggx:ROUGHNESS (a roughness channel "
+                   "ignored) or ggx (the G-buffer's roughness channel); fits an environment "
+                   "map, OUT/NAME.env.exr (default: diffuse least squares of SH)")
+    p.add_argument("--material", action="append", default=None, metavar="ID=BRDF",
+                   help="per material id, as relight takes it, e.g. --material 2=ggx:0.3 "
+                   "(pixels of other ids: diffuse only); fits an environment map")
+    p.add_argument("--envmap-size", default="32x64", metavar="HxW",
+                   help="size of the fitted lat-long map (W = 2H), refused where far beyond "
+                   "what the glossy pixels and the sharpest lobe resolve")
+    p.add_argument("--steps", type=_int_arg(1), default=200,
+                   help="optimiser steps per coarse-to-fine stage of a map fit")
     p.add_argument("--l-max", type=_int_arg(0), default=2,
                    help="SH order of the fitted lighting (a diffuse image shows l <= 2 well; "
-                   "odd l >= 3 not at all with --kernel exact)")
+                   "odd l >= 3 not at all with --kernel exact; a warning names the bands the "
+                   "normals leave unconstrained); of a map fit: of its NAME.sh.pt")
     p.add_argument("--shared", action="store_true",
                    help="one lighting for every image (default: one per image)")
     p.add_argument("--kernel", choices=["exact", "nonnegative"], default="exact",
@@ -1221,7 +1285,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "nonnegative (the shader's SH path with window='nonnegative')")
     p.add_argument("--name", default="shared", help="stem of the shared fit's files")
     p.add_argument("--out", default="out/estimate", help="output folder: OUT/NAME.sh.pt, "
-                   ".sh.json per image (or OUT/shared.sh.*), OUT/NAME.residual.exr")
+                   ".sh.json per image (or OUT/shared.sh.*; NAME the image's stem, MAP_STEM "
+                   "for relight's OUT/MAP/STEM.exr), OUT/NAME.residual.exr; with --brdf "
+                   "OUT/NAME.env.exr (Environment.load reads it) and OUT/NAME.sh.pt")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     overwrite(p)
 

@@ -47,18 +47,23 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from ._checks import check_choice, check_float_tensor, check_real
+from ._checks import check_choice, check_float_tensor, check_l_max, check_real
 from .brdf import GGX, BRDFTexture
 from .environment import Environment, to_latlong
 from .projection import latlong_solid_angles, render_latlong
 from .shading import DeferredShader, GBuffer
 from .shading.gbuffer import _view_dirs
-from .shading.plan import MaterialPlan
-from .shading.prefiltered import equivalent_alpha, supports
+from .shading.plan import FIS_SAMPLES, MaterialPlan
+from .shading.prefiltered import equivalent_alpha, lights_resolve, supports
 
 __all__ = ["fit_environment", "FittedEnvironment", "radiance_from_params",
            "params_from_radiance", "smoothness", "prior_energy",
-           "diffuse_lighting", "resolved_rows", "METHODS", "MIN_ROWS"]
+           "diffuse_lighting", "resolved_rows", "diffuse_design", "normal_equations",
+           "solve_lighting", "band_leakage", "normal_coverage", "coverage_warning", "KERNELS",
+           "METHODS", "MIN_ROWS"]
+
+#: Irradiance kernels of the diffuse least-squares fit (:func:`diffuse_design`).
+KERNELS = ("exact", "nonnegative")
 
 METHODS = ("corrected", "split_sum")
 #: Rows of the first (coarsest) stage; Environment needs at least 8.
@@ -74,8 +79,9 @@ COVERAGE_FRACTION, COVERAGE_PIXELS, GRAZING = 0.1, 0.5, 0.25
 #: Corrections of the split-sum model by the shader's own render in the last stage.
 CORRECTIONS = 4
 _ROUGH_LO = 0.02
-#: Bound of θ = log L in units of the images' mean radiance (e^30 ≈ 1e13).
-MAX_LOG = 30.0
+#: Bound of θ = log L in units of the images' mean radiance (e^20 ≈ 5e8: beyond any sun
+#: at these sizes, and no float32 overflow in the shader).
+MAX_LOG = 20.0
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -139,11 +145,148 @@ def prior_energy(theta: Tensor, target: Tensor, weight: Tensor) -> Tensor:
 def diffuse_lighting(normal: Tensor, albedo: Tensor, radiance: Tensor) -> Tensor:
     """The l ≤ 2 least-squares radiance SH ``(C, 9)`` of diffuse pixels — normals
     ``(N, 3)``, albedo and radiance ``(N, C)`` — with the exact clamped-cosine kernel
-    (:func:`torch_sh.jobs.normal_equations`, :func:`torch_sh.jobs.solve_lighting`)."""
-    from .jobs import normal_equations, solve_lighting
-
+    (:func:`normal_equations`, :func:`solve_lighting`)."""
     AtA, Atb, _ = normal_equations(normal, albedo, radiance, 2, "exact")
     return solve_lighting(AtA, Atb)[0]
+
+
+# ---------------------------------------------------------------- diffuse least squares
+def diffuse_design(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> Tensor:
+    """The diffuse image model's design matrix ``(N, 3) → (N, K)`` float64:
+    ``D[p, k] = k_l Y_k(n̂_p) / π``, so that a pixel of albedo ``a`` under radiance SH
+    ``c`` ``(C, K)`` shows ``a_c · D[p] @ c_c`` — exactly what
+    :func:`~torch_sh.shading.shade_diffuse` (``kernel="exact"``: ``k_l = A_l`` of the
+    clamped cosine, R&H 2001) and the shader's diffuse term under an Environment
+    (``"nonnegative"``: :func:`~torch_sh.convolution.irradiance`'s non-negative kernel)
+    compute. Normals are normalised; odd ``l >= 3`` have ``A_l = 0`` (invisible to a
+    diffuse image). The shader's default diffuse term under an Environment (the map's
+    irradiance, every band) is the exact kernel to all orders: a fit at ``l_max`` 4–8 on
+    normals that cover the sphere recovers the map's low bands."""
+    from .basis import sh_basis
+    from .convolution import irradiance
+
+    check_choice(kernel, KERNELS, "kernel")
+    L = check_l_max(l_max)
+    K = (L + 1) ** 2
+    n = torch.nn.functional.normalize(normal.double(), dim=-1)
+    factors = irradiance(torch.ones(K, dtype=torch.float64, device=n.device), L,
+                         None if kernel == "exact" else "nonnegative")
+    return sh_basis(n, L) * factors / math.pi
+
+
+def normal_equations(normal: Tensor, albedo: Tensor, radiance: Tensor, l_max: int = 2,
+                     kernel: str = "exact") -> tuple[Tensor, Tensor, Tensor]:
+    """Normal equations of the per-channel least-squares fit of ``radiance ≈ albedo ·
+    D @ c`` over ``N`` pixels: ``normal`` ``(N, 3)``, ``albedo``, ``radiance`` ``(N, C)``
+    → ``AᵀA`` ``(C, K, K)``, ``Aᵀb`` ``(C, K)`` and ``bᵀb`` ``(C,)``, float64, with
+    ``A_c = diag(albedo_c) D`` (:func:`diffuse_design`). Sums over images (and ranks) of
+    these are the normal equations of a fit shared by all of them."""
+    D = diffuse_design(normal, l_max, kernel)
+    a, b = albedo.double(), radiance.double()
+    if a.shape != b.shape or a.ndim != 2 or a.shape[0] != D.shape[0]:
+        raise ValueError(f"albedo and radiance must be (N, C) with N = {D.shape[0]} normals, "
+                         f"got {tuple(a.shape)} and {tuple(b.shape)}")
+    AtA = torch.stack([(D * (a[:, c:c + 1] ** 2)).T @ D for c in range(a.shape[1])])
+    Atb = torch.stack([D.T @ (a[:, c] * b[:, c]) for c in range(a.shape[1])])
+    return AtA, Atb, (b * b).sum(0)
+
+
+def solve_lighting(AtA: Tensor, Atb: Tensor) -> tuple[Tensor, list]:
+    """Radiance SH ``(C, K)`` from normal equations (:func:`normal_equations`), and the
+    rank of each channel's system: ``torch.linalg.lstsq`` (SVD driver ``gelsd``), so that
+    coefficients no pixel constrains (odd ``l >= 3``, normals seen from one side only)
+    come out at the minimum norm instead of blowing up."""
+    sol = torch.linalg.lstsq(AtA.cpu(), Atb.cpu()[..., None], driver="gelsd")
+    return sol.solution[..., 0], [int(r) for r in sol.rank.reshape(-1).tolist()]
+
+
+#: Amplitude spectrum assumed of the bands a diffuse fit leaves out, per coefficient:
+#: ``(l + 1)^-½`` (flat enough for maps with a sun, whose coefficients barely decay).
+LEAK_SPECTRUM = 0.5
+#: A band is unconstrained where what leaks into it exceeds this fraction of its value.
+LEAK_LIMIT = 0.1
+
+
+def band_leakage(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> Tensor:
+    """Per band ``l ≤ l_max`` ``(l_max + 1,)``: the RMS error that the bands the fit leaves
+    out (``l_max + 1 … l_max + 6``, amplitudes ``(l + 1)^-LEAK_SPECTRUM`` per coefficient)
+    put into the least-squares coefficients of band ``l``, over that band's assumed
+    amplitude. Normals all around the sphere keep the bands apart (about 0.01); normals
+    from one side (one camera view) do not: the unseen side's light is extrapolated, and
+    higher bands alias into the fitted ones (about 0.1–0.2 for l ≤ 2 on a hemisphere).
+    Bands the kernel cannot see at all (odd ``l >= 3`` with ``"exact"``) are ``inf``.
+
+    Example: normals over the sphere, and over the half facing +x:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> d = F.normalize(torch.randn(2000, 3, generator=g, dtype=torch.float64), dim=-1)
+        >>> bool((band_leakage(d) < LEAK_LIMIT).all())
+        True
+        >>> [round(x, 2) for x in band_leakage(d[d[:, 0] > 0]).tolist()]
+        [0.11, 0.16, 0.2]
+        (True, True)
+    """
+    L = check_l_max(l_max)
+    n = normal.detach().reshape(-1, 3).double()
+    if n.shape[0] > 20000:  # a regular subsample: the leakage is a property of the spread
+        n = n[torch.linspace(0, n.shape[0] - 1, 20000).long()]
+    K, Lh = (L + 1) ** 2, L + 6
+    D = diffuse_design(n, Lh, kernel)
+    band = torch.cat([torch.full((2 * l + 1,), float(l)) for l in range(Lh + 1)]).double()
+    sig = (band + 1) ** -LEAK_SPECTRUM
+    M = torch.linalg.lstsq(D[:, :K], D[:, K:] * sig[K:], driver="gelsd").solution
+    visible = D[:, :K].abs().amax(0) > 0
+    out = torch.empty(L + 1, dtype=torch.float64)
+    for l in range(L + 1):
+        sl = slice(l * l, (l + 1) ** 2)
+        out[l] = (float((M[sl] ** 2).sum(1).mean().sqrt() / sig[l * l])
+                  if bool(visible[sl].any()) else math.inf)
+    return out
+
+
+def normal_coverage(normal: Tensor, degrees: float = 15.0) -> float:
+    """Fraction of the sphere's directions within ``degrees`` of some normal ``(N, 3)`` (a
+    Fibonacci set of 2000 directions): about 0.5–0.6 for one camera view."""
+    n = F.normalize(normal.detach().reshape(-1, 3).double(), dim=-1)
+    if n.shape[0] > 20000:
+        n = n[torch.linspace(0, n.shape[0] - 1, 20000).long()]
+    k = torch.arange(2000, dtype=torch.float64) + 0.5
+    z = 1 - 2 * k / 2000
+    ph = math.pi * (1 + 5 ** 0.5) * k
+    r = (1 - z * z).sqrt()
+    d = torch.stack([r * torch.cos(ph), r * torch.sin(ph), z], -1)
+    best = torch.cat([(d @ c.T).amax(1, keepdim=True) for c in n.split(4096)], 1).amax(1)
+    return float((best >= math.cos(math.radians(degrees))).double().mean())
+
+
+def coverage_warning(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> str | None:
+    """One line where the normals ``(N, 3)`` leave bands of an order-``l_max`` diffuse fit
+    unconstrained (:func:`band_leakage` above :data:`LEAK_LIMIT`), naming them; None where
+    every visible band is constrained. Bands the kernel cannot see are named apart."""
+    leak = band_leakage(normal, l_max, kernel)
+    weak = [l for l, x in enumerate(leak.tolist()) if LEAK_LIMIT < x < math.inf]
+    if not weak:
+        return None
+    blind = [l for l, x in enumerate(leak.tolist()) if x == math.inf]
+    worst = max(leak[weak].tolist())
+    return (f"the normals cover {100 * normal_coverage(normal):.0f}% of the sphere, too little "
+            f"for l_max={l_max}: band(s) {_bands(weak)} are unconstrained (other bands alias "
+            f"into them, up to {100 * worst:.0f}% of their value; the residual does not show "
+            f"it)" + (f"; band(s) {_bands(blind)} are invisible to a diffuse image" if blind
+                      else "") + "; add views from other sides, or fit a glossy image with "
+            "--brdf")
+
+
+def _bands(ls: list) -> str:
+    """``[0, 1, 2, 4]`` → ``"0-2, 4"``."""
+    runs, out = [], []
+    for l in ls:
+        if runs and l == runs[-1][-1] + 1:
+            runs[-1].append(l)
+        else:
+            runs.append([l])
+    for r in runs:
+        out.append(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}")
+    return ", ".join(out)
 
 
 def resolved_rows(pixels: int, brdfs) -> int:
@@ -286,22 +429,39 @@ def _forced_plan(shader: DeferredShader, gb: GBuffer):
     return replace(plan, specular=replace(plan.specular, methods=methods))
 
 
-def _correction(shader: DeferredShader, gb: GBuffer, plan, env: Environment, full=None):
-    """Per-pixel ratio ``(B, C, H, W)`` of the shader's own render (its planner's methods:
-    ``full``, planned here against ``env`` when None) to the forced split-sum one under
-    ``env``, in ``[1/8, 8]``, 1 where either is 0 (None where nothing is glossy); and
-    ``full``."""
+def _reference_plan(shader: DeferredShader, gb: GBuffer, env: Environment):
+    """The plan of ``gb`` with every glossy material shaded by the shader's most accurate
+    method: FIS with the most samples the planner offers (``FIS_SAMPLES[-1]``; the map's
+    brightest texels as point lights where its light grid resolves the lobe), SH at the
+    texture's order for BRDFs the prefiltered path does not know. Fixed, unlike the
+    planner's choice (the fastest within tolerance, by measured time: it varies from run to
+    run, and so would the fit)."""
+    plan = shader.plan(gb)
     if plan.specular is None:
-        return None, None
-    import warnings
+        return plan
+    rows = env.latlong().shape[-2]
+    methods = {}
+    for key, tex in plan.specular.textures.items():
+        if supports(tex.brdf):
+            a = torch.as_tensor(equivalent_alpha(tex.brdf), dtype=torch.float64).reshape(1)
+            methods[key] = MaterialPlan(key, "fis", samples=FIS_SAMPLES[-1],
+                                        lights=lights_resolve(a, rows))
+        else:
+            methods[key] = MaterialPlan(key, "sh", l_max=tex.l_max)
+    return replace(plan, specular=replace(plan.specular, methods=methods))
 
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "tolerance cannot be met": the best is used
-        full = shader.plan(gb, env) if full is None else full
-        ref = shader(gb, env, plan=full)
+
+def _correction(shader: DeferredShader, gb: GBuffer, plan, env: Environment):
+    """Per-pixel ratio ``(B, C, H, W)`` of the shader's accurate render
+    (:func:`_reference_plan`) to the forced split-sum one (``plan``) under ``env``, in
+    ``[1/8, 8]``, 1 where either is 0; None where nothing is glossy."""
+    if plan.specular is None:
+        return None
+    with torch.no_grad():
+        ref = shader(gb, env, plan=_reference_plan(shader, gb, env))
         fast = shader(gb, env, plan=plan)
     ok = (fast > 0) & (ref > 0)
-    return torch.where(ok, ref / torch.where(ok, fast, 1), 1).clamp(0.125, 8.0), full
+    return torch.where(ok, ref / torch.where(ok, fast, 1), 1).clamp(0.125, 8.0)
 
 
 def _roughness_map(gb: GBuffer, table: dict, values: dict) -> Tensor | None:
@@ -450,7 +610,6 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
             params = [theta, *rough.values()]
             last = i == len(sizes) - 1
             run = _optimizer(params, optimizer, lr, steps)
-            full = [None] * len(stage)  # the planner's plans of the last stage, made once
             for n in _segments(steps, CORRECTIONS if last and method == "corrected" else 1):
                 gbs = [_with_rough(p.gbuffer, table, rough) if free else p.gbuffer
                        for p in stage]
@@ -458,19 +617,10 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
                 ratio = [None] * len(stage)
                 if last and method == "corrected":
                     for j, (gb, plan) in enumerate(zip(gbs, plans)):
-                        ratio[j], full[j] = _correction(shader, gb, plan, now, full[j])
+                        ratio[j] = _correction(shader, gb, plan, now)
 
-                def objective():
-                    env = Environment(radiance_from_params(theta))
-                    data = 0.0
-                    for p, plan, rho in zip(stage, plans, ratio):
-                        gb = _with_rough(p.gbuffer, table, rough) if free else p.gbuffer
-                        pred = shader(gb, env, plan=plan)
-                        r = ((pred if rho is None else pred * rho) - p.image) * p.weight
-                        data = data + (r * r).sum()
-                    return (data / count + lam_s * smoothness(theta)
-                            + lam_p * prior_energy(theta, target, u))
-
+                objective = _objective(theta, stage, plans, ratio, shader, table, rough,
+                                       count, lam_s, lam_p, target, u)
                 run(objective, n, history, bar)
     finally:
         if bar is not None:
@@ -489,6 +639,22 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
     out.history, out.stages = history, [(h, 2 * h) for h in sizes]
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def _objective(theta, stage, plans, ratio, shader, table, rough, count, lam_s, lam_p,
+               target, u):
+    """The stage's objective (module docstring) as a closure of its fixed parts."""
+    def objective():
+        env = Environment(radiance_from_params(theta))
+        data = 0.0
+        for p, plan, rho in zip(stage, plans, ratio):
+            gb = _with_rough(p.gbuffer, table, rough) if rough else p.gbuffer
+            pred = shader(gb, env, plan=plan)
+            r = ((pred if rho is None else pred * rho) - p.image) * p.weight
+            data = data + (r * r).sum()
+        return (data / count + lam_s * smoothness(theta)
+                + lam_p * prior_energy(theta, target, u))
+    return objective
 
 
 def _raw(b):
@@ -598,16 +764,12 @@ def _bar(progress: bool, total: int):
 
 def _report(pairs, shader, env, table, rough) -> tuple[float, float]:
     """Relative RMS residual and mean relative error of the fitted pixels, the images
-    shaded by the shader at its defaults (its planner's methods)."""
-    import warnings
-
+    shaded by the shader's accurate methods (:func:`_reference_plan`)."""
     rr = ii = 0.0
     err, count = 0.0, 0
     for p in pairs:
         gb = _with_rough(p.gbuffer, table, rough) if rough else p.gbuffer
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            pred = shader(gb, env, plan=shader.plan(gb, env))
+        pred = shader(gb, env, plan=_reference_plan(shader, gb, env))
         ok = p.weight > 0
         r = (pred - p.image) * ok
         rr += float((r * r).sum())

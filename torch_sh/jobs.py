@@ -74,6 +74,13 @@ from torch import Tensor
 
 from ._atomic import atomic_open, open_journal, write_text
 from ._checks import check_choice, check_l_max
+from .estimate import (  # noqa: F401 (re-exported: the fit moved there)
+    KERNELS,
+    coverage_warning,
+    diffuse_design,
+    normal_equations,
+    solve_lighting,
+)
 
 __all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "check_device",
            "read_job_list", "relight_dataset", "RelightSummary", "estimate_lighting", "max_workers",
@@ -93,10 +100,6 @@ _STATE = ".torch_sh"
 LOCK = ".torch_sh.lock"
 #: Names no map folder may take: the output folder's own bookkeeping.
 _RESERVED = frozenset(n.casefold() for n in (MANIFEST, _STATE, LOCK))
-#: Irradiance kernels of :func:`estimate_lighting`: ``"exact"`` (the clamped cosine, as
-#: ``shade_diffuse``, the shader with SH coefficients and, to every band, its default under
-#: an Environment) or ``"nonnegative"`` (the shader's SH path with that window).
-KERNELS = ("exact", "nonnegative")
 
 
 class SimulatedKill(BaseException):
@@ -1345,53 +1348,65 @@ def _default_load_map(text: str):
 
 
 # ----------------------------------------------------------------------------- estimation
-def diffuse_design(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> Tensor:
-    """The diffuse image model's design matrix ``(N, 3) → (N, K)`` float64:
-    ``D[p, k] = k_l Y_k(n̂_p) / π``, so that a pixel of albedo ``a`` under radiance SH
-    ``c`` ``(C, K)`` shows ``a_c · D[p] @ c_c`` — exactly what
-    :func:`~torch_sh.shading.shade_diffuse` (``kernel="exact"``: ``k_l = A_l`` of the
-    clamped cosine, R&H 2001) and the shader's diffuse term under an Environment
-    (``"nonnegative"``: :func:`~torch_sh.convolution.irradiance`'s non-negative kernel)
-    compute. Normals are normalised; odd ``l >= 3`` have ``A_l = 0`` (invisible to a
-    diffuse image). The shader's default diffuse term under an Environment (the map's
-    irradiance, every band) is the exact kernel to all orders: a fit at ``l_max`` 4–8 on
-    normals that cover the sphere recovers the map's low bands."""
-    from .basis import sh_basis
-    from .convolution import irradiance
-
-    check_choice(kernel, KERNELS, "kernel")
-    L = check_l_max(l_max)
-    K = (L + 1) ** 2
-    n = torch.nn.functional.normalize(normal.double(), dim=-1)
-    factors = irradiance(torch.ones(K, dtype=torch.float64, device=n.device), L,
-                         None if kernel == "exact" else "nonnegative")
-    return sh_basis(n, L) * factors / math.pi
+# The least-squares fit and its kernels live in torch_sh.estimate (imported above and
+# re-exported); this part reads and writes the files of torch-sh estimate.
+def expand_images(items) -> list[str]:
+    """:func:`expand_inputs` of estimate's images (``.exr``), where a folder that holds no
+    ``.exr`` but subfolders that do (relight's output: ``OUT/MAP/NAME.exr``) stands for
+    those subfolders' images (bookkeeping folders, ``.*``, left out)."""
+    out = []
+    for item in items:
+        p = Path(str(item))
+        if p.is_dir() and not any(q.is_file() and q.suffix.lower() == ".exr"
+                                  for q in p.iterdir()):
+            subs = sorted(str(q) for q in p.iterdir() if q.is_dir()
+                          and not q.name.startswith(".")
+                          and any(f.suffix.lower() == ".exr" for f in q.iterdir()))
+            if subs:
+                out += subs
+                continue
+        out.append(str(item))
+    return expand_inputs(out, (".exr",), "image")
 
 
-def normal_equations(normal: Tensor, albedo: Tensor, radiance: Tensor, l_max: int = 2,
-                     kernel: str = "exact") -> tuple[Tensor, Tensor, Tensor]:
-    """Normal equations of the per-channel least-squares fit of ``radiance ≈ albedo ·
-    D @ c`` over ``N`` pixels: ``normal`` ``(N, 3)``, ``albedo``, ``radiance`` ``(N, C)``
-    → ``AᵀA`` ``(C, K, K)``, ``Aᵀb`` ``(C, K)`` and ``bᵀb`` ``(C,)``, float64, with
-    ``A_c = diag(albedo_c) D`` (:func:`diffuse_design`). Sums over images (and ranks) of
-    these are the normal equations of a fit shared by all of them."""
-    D = diffuse_design(normal, l_max, kernel)
-    a, b = albedo.double(), radiance.double()
-    if a.shape != b.shape or a.ndim != 2 or a.shape[0] != D.shape[0]:
-        raise ValueError(f"albedo and radiance must be (N, C) with N = {D.shape[0]} normals, "
-                         f"got {tuple(a.shape)} and {tuple(b.shape)}")
-    AtA = torch.stack([(D * (a[:, c:c + 1] ** 2)).T @ D for c in range(a.shape[1])])
-    Atb = torch.stack([D.T @ (a[:, c] * b[:, c]) for c in range(a.shape[1])])
-    return AtA, Atb, (b * b).sum(0)
+def pair_gbuffers(images: list[str], gbuffers: list[str]) -> list[str]:
+    """The G-buffer of each image: by name where every image's stem (less relight's
+    ``-N``) is exactly one G-buffer's stem (relight's ``OUT/MAP/NAME.exr`` of G-buffer
+    ``NAME``), else by order (one per image, or one for all). Raises ValueError where
+    neither applies."""
+    def stem(p, strip=False):
+        s = Path(_split_layout(str(p))[0]).stem
+        head, sep, tail = s.rpartition("-")
+        return head if strip and sep and tail.isdigit() else s
+
+    by_stem: dict = {}
+    for g in gbuffers:
+        by_stem.setdefault(stem(g).casefold(), []).append(g)
+    found = []
+    for im in images:
+        hits = by_stem.get(stem(im).casefold()) or by_stem.get(stem(im, True).casefold())
+        found.append(hits[0] if hits and len(hits) == 1 else None)
+    if len(gbuffers) > 1 and all(found):
+        return found
+    if len(gbuffers) == 1:
+        return gbuffers * len(images)
+    if len(gbuffers) == len(images):
+        return list(gbuffers)
+    missing = next(im for im, f in zip(images, found) if f is None)
+    raise ValueError(f"give one G-buffer per image (in the same order), one for all, or "
+                     f"G-buffers named as the images: {len(images)} image(s), "
+                     f"{len(gbuffers)} G-buffer(s), and no G-buffer is named as {missing}")
 
 
-def solve_lighting(AtA: Tensor, Atb: Tensor) -> tuple[Tensor, list]:
-    """Radiance SH ``(C, K)`` from normal equations (:func:`normal_equations`), and the
-    rank of each channel's system: ``torch.linalg.lstsq`` (SVD driver ``gelsd``), so that
-    coefficients no pixel constrains (odd ``l >= 3``, normals seen from one side only)
-    come out at the minimum norm instead of blowing up."""
-    sol = torch.linalg.lstsq(AtA.cpu(), Atb.cpu()[..., None], driver="gelsd")
-    return sol.solution[..., 0], [int(r) for r in sol.rank.reshape(-1).tolist()]
+def estimate_names(images) -> list[str]:
+    """Output names of estimate's images: each stem, with its folder's name in front
+    (``MAP_NAME``) where several images share the stem (relight's ``OUT/MAP/NAME.exr``),
+    then made distinct (:func:`unique_names`)."""
+    stems = output_stems(images, "image")
+    keys = [s.casefold() for s in stems]
+    parents = [Path(_split_layout(str(p))[0]).resolve().parent.name for p in images]
+    return unique_names([f"{d}_{s}" if keys.count(k) > 1 and d else s
+                         for s, k, d in zip(stems, keys, parents)])
 
 
 def _read_image(path: str) -> tuple[Tensor, Tensor | None]:
@@ -1432,8 +1447,11 @@ def _pixels(item: dict, gb_path: str, img_path: str):
 
 @dataclass
 class EstimateSummary:
-    """What an :func:`estimate_lighting` run did, over all ranks: per fit the output stem,
-    coefficients ``(C, K)`` and relative residual; ``failed``: ``(image, error)``."""
+    """What an :func:`estimate_lighting` (or :func:`estimate_environment`) run did, over
+    all ranks: per fit the output stem and coefficients ``(C, K)``; ``failed``:
+    ``(image, error)``; ``warnings``: one line per fit whose normals leave bands
+    unconstrained (:func:`~torch_sh.estimate.coverage_warning`); ``reports``: per
+    environment fit its report (residual, constrained directions, ...)."""
 
     out: Path
     fits: dict
@@ -1441,6 +1459,8 @@ class EstimateSummary:
     images: int
     seconds: float
     world_size: int = 1
+    warnings: list = field(default_factory=list)
+    reports: dict = field(default_factory=dict)
 
     @property
     def exit_code(self) -> int:
@@ -1479,14 +1499,11 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
     images, gbuffers = [str(p) for p in images], [str(p) for p in gbuffers]
     if not images:
         raise ValueError("no images to fit")
-    if len(gbuffers) not in (1, len(images)):
-        raise ValueError(f"give one G-buffer per image, or one for all: {len(images)} "
-                         f"image(s), {len(gbuffers)} G-buffer(s)")
-    pair_gb = gbuffers * len(images) if len(gbuffers) == 1 else gbuffers
+    pair_gb = pair_gbuffers(images, gbuffers)
     out = Path(out)
     if shared:
         check_stem(name)
-    names = unique_names(output_stems(images, "image"))
+    names = estimate_names(images)
     files = [out / f"{n}.residual.exr" for n in names]
     if shared:
         files += [out / f"{name}.sh.pt", out / f"{name}.sh.json"]
@@ -1508,7 +1525,8 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
             _makedirs(out, made)
         group.barrier()
         mine = list(range(group.rank, len(images), group.world))
-        fits, failed = {}, []
+        fits, failed, notes = {}, [], []
+        normals: list = []  # of the shared fit, for its coverage warning
         K = (L + 1) ** 2
         AtA, Atb = torch.zeros(3, K, K, dtype=torch.float64), torch.zeros(3, K,
                                                                           dtype=torch.float64)
@@ -1543,7 +1561,11 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
                     AtA += G
                     Atb += h
                     ok.append(i)
+                    normals.append(n[::max(1, n.shape[0] // 4096)])
                     continue
+                note = coverage_warning(n, L, kernel)
+                if note:
+                    notes.append(f"{names[i]}: {note}")
                 c, rank = solve_lighting(G, h)
                 written += _write_fit(out, names[i], c, L, kernel, n, a, b, mask, rank,
                                       {"image": images[i], "gbuffer": pair_gb[i]})
@@ -1560,8 +1582,14 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
                     sums += torch.tensor([float((r * r).sum()), float((b.double() ** 2).sum()),
                                           float(n.shape[0])], dtype=torch.float64)
                 sums = group.sum(sums)
-        parts = group.gather({"failed": failed, "fits": {k: v.tolist() for k, v in
-                                                         fits.items()}})
+        if shared and normals:
+            normals = [torch.cat(p) for p in group.gather(normals) if p]
+            note = coverage_warning(torch.cat(normals), L, kernel) if normals else None
+            if note and group.rank == 0:
+                notes.append(f"{name}: {note}")
+        parts = group.gather({"failed": failed, "notes": notes,
+                              "fits": {k: v.tolist() for k, v in fits.items()}})
+        notes = [x for p in parts for x in p["notes"]]
         failed = sorted((f for p in parts for f in p["failed"]), key=lambda f: f["order"])
         fits = {k: torch.tensor(v, dtype=torch.float64) for p in parts
                 for k, v in p["fits"].items()}
@@ -1585,7 +1613,7 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
         raise
     return EstimateSummary(out, fits, [{k: v for k, v in f.items() if k != "order"}
                                        for f in failed], len(images),
-                           time.perf_counter() - t0, group.world)
+                           time.perf_counter() - t0, group.world, notes)
 
 
 def _write_coeffs(stem: Path, c: Tensor, L: int, kernel: str, rank: list, info: dict) -> list:
@@ -1618,3 +1646,127 @@ def _write_fit(out: Path, name: str, c: Tensor, L: int, kernel: str, n, a, b, ma
                 "pixels": int(n.shape[0])}
         files += _write_coeffs(out / name, c, L, kernel, rank, info)
     return files
+
+
+def estimate_environment(images, gbuffers, out, *, brdf, size=(32, 64), shared: bool = False,
+                         l_max: int = 2, channels="torch_sh", camera=None,
+                         overwrite: bool = False, name: str = "shared", progress: bool = False,
+                         fixed_roughness=(), fit_options: dict | None = None) -> EstimateSummary:
+    """Fit environment maps to linear images of known glossy G-buffers
+    (:func:`torch_sh.estimate.fit_environment`), per image or one ``shared`` by all.
+
+    ``images``, ``gbuffers`` as :func:`estimate_lighting` takes them (paired by
+    :func:`pair_gbuffers`); the G-buffers need normals, view (or depth and ``camera``)
+    and, for the glossy term, specular; ``brdf`` as the shader takes it (a BRDF or
+    ``{material id: BRDF}``). ``size`` ``(H, 2H)`` is refused where it is far beyond what
+    the images resolve (twice :func:`torch_sh.estimate.resolved_rows`).
+    ``fixed_roughness``: keys of ``brdf`` whose GGX roughness is the BRDF's own even where
+    a G-buffer has a roughness channel (relight's rule, :func:`relight_dataset`).
+
+    Writes per fit NAME (an image's name, :func:`estimate_names`, or ``name``):
+    ``OUT/NAME.env.exr`` (the lat-long map in the G-buffers' frame, with OpenEXR's
+    ``envmap`` attribute: ``Environment.load`` reads it) and ``OUT/NAME.sh.pt`` /
+    ``.sh.json`` (the map's radiance SH to ``l_max``, with the fit's report). Single
+    process; raises ValueError (nothing written) for unsafe outputs, when every image
+    failed, or for a size the images cannot resolve.
+    """
+    from . import io
+    from .estimate import fit_environment, resolved_rows
+    from .shading import DeferredShader
+
+    L = check_l_max(l_max)
+    H, W = size
+    images, gbuffers = [str(p) for p in images], [str(p) for p in gbuffers]
+    if not images:
+        raise ValueError("no images to fit")
+    pair_gb = pair_gbuffers(images, gbuffers)
+    out = Path(out)
+    if shared:
+        check_stem(name)
+    names = [name] if shared else estimate_names(images)
+    files = [out / f"{n}.{e}" for n in names for e in ("env.exr", "sh.pt", "sh.json")]
+    inputs = {os.path.realpath(p) for p in images + gbuffers}
+    error = _check_folder(out, files[0]) or next(
+        (f"{f} is one of the inputs; choose another --out" for f in files
+         if os.path.realpath(f) in inputs), None) or next(
+        (e for e in (_check_target(f, lambda f: overwrite) for f in files) if e), None)
+    if error:
+        raise ValueError(error)
+    table = DeferredShader._brdf_table(brdf)
+    roughness = {k: float(table[k].roughness) for k in fixed_roughness
+                 if hasattr(table.get(k), "roughness")}
+    t0 = time.perf_counter()
+    pairs, failed = [], []
+    for item in _Reader(list(enumerate(pair_gb)), channels, camera, None, images,
+                        roughness):
+        i = item["index"]
+        try:
+            if "error" in item:
+                raise ValueError(item["error"])
+            pairs.append((i, *_gbuffer_pair(item, pair_gb[i], images[i])))
+        except ValueError as e:
+            failed.append({"image": images[i], "gbuffer": pair_gb[i],
+                           "error": _first_line(e)})
+    if not pairs:
+        raise ValueError(failed[0]["error"])
+    groups = [pairs] if shared else [[p] for p in pairs]
+    for g in groups:
+        px = sum(int((gb.mask & (gb.specular != 0).any(1, True)).sum())
+                 if gb.specular is not None else 0 for _, _, gb in g)
+        rows = resolved_rows(px, list(table.values()))
+        if H > 2 * max(rows, 1):
+            what = name if shared else names[g[0][0]]
+            raise ValueError(
+                f"--envmap-size {H}x{W} is far beyond what {what}'s images resolve "
+                + (f"({px} glossy pixels and the sharpest lobe resolve about {rows}x{2 * rows})"
+                   if rows else "(no glossy pixel: a diffuse image shows l <= 2 only)")
+                + "; choose a smaller size")
+    made, written, fits, reports = [], [], {}, {}
+    try:
+        _makedirs(out, made)
+        for g in groups:
+            stem = name if shared else names[g[0][0]]
+            fit = fit_environment([im for _, im, _ in g], [gb for _, _, gb in g], brdf,
+                                  (H, W), progress=progress, **(fit_options or {}))
+            img = fit.image[0].detach()
+            f_env = out / f"{stem}.env.exr"
+            io.write_exr(f_env, img, envmap="latlong")
+            written.append(f_env)
+            c = fit.sh(L)[0].double()
+            report = {"residual": fit.residual, "relative_residual": fit.residual,
+                      "relative_error": fit.relative_error, "directions": fit.directions,
+                      "texels": H * W, "pixels": fit.pixels, "roughness": {
+                          str(k): v for k, v in fit.roughness.items()},
+                      "seconds": fit.seconds}
+            info = {"images": [images[i] for i, _, _ in g],
+                    "gbuffers": sorted({pair_gb[i] for i, _, _ in g}),
+                    "envmap": f_env.name, "envmap_size": [H, W], **report}
+            written += _write_coeffs(out / stem, c, L, "projection", [], info)
+            fits[stem], reports[stem] = c, report
+    except Exception:
+        _remove(written, made)
+        raise
+    return EstimateSummary(out, fits, failed, len(images), time.perf_counter() - t0,
+                           reports=reports)
+
+
+def _gbuffer_pair(item: dict, gb_path: str, img_path: str):
+    """The image ``(1, C, H, W)`` and :class:`~torch_sh.shading.GBuffer` of one pair (the
+    image's alpha, where it has one, in the mask)."""
+    from .shading import GBuffer
+
+    g, img, alpha = dict(item["gbuffer"]), item["image"], item["alpha"]
+    if g["normal"].shape[0] != 1:
+        raise ValueError(f"{gb_path}: holds {g['normal'].shape[0]} items; pair each image "
+                         f"with a single G-buffer")
+    H, W = g["normal"].shape[-2:]
+    if tuple(img.shape[-2:]) != (H, W):
+        raise ValueError(f"{img_path}: {img.shape[-1]}x{img.shape[-2]}, its G-buffer "
+                         f"{gb_path} is {W}x{H}")
+    if "view" not in g and "position" not in g:
+        raise ValueError(f"{gb_path}: no view (V.x/V.y/V.z, or depth and --camera); a "
+                         f"glossy fit needs it")
+    if alpha is not None:
+        a = alpha[None] > 0
+        g["mask"] = a if "mask" not in g else g["mask"] & a
+    return img[None].float(), GBuffer(**g)
