@@ -134,17 +134,19 @@ def busy(k: int, seconds: float = 600.0):
             p.wait()
 
 
-def interleaved(fns: dict, repeats: int) -> dict:
+def interleaved(fns: dict, repeats: int, clock=time.perf_counter) -> dict:
     """Median wall seconds per call of each ``fn``, the calls interleaved round-robin so that
-    a change of load hits every one alike (one warm-up call each)."""
+    a change of load hits every one alike (one warm-up call each); ``clock``: another timer,
+    e.g. ``time.thread_time`` (CPU seconds of this thread: one torch thread on a loaded
+    machine)."""
     for f in fns.values():
         f()
     ts = {k: [] for k in fns}
     for _ in range(repeats):
         for k, f in fns.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             f()
-            ts[k].append(time.perf_counter() - t0)
+            ts[k].append(clock() - t0)
     return {k: statistics.median(v) for k, v in ts.items()}
 
 

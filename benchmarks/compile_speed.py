@@ -8,17 +8,25 @@ with the floor: a copy of a tensor of the op's output size, timed in the same ru
 gives the compiled / eager ratio (target ≤ 1.3), both over the floor, and whether the
 compiled call ran the family's C++ kernel (profiler events ``torch_sh*::``).
 
+The clock is the CPU time of the calling thread, with one torch thread (``--threads 1``,
+the default): on a machine shared with other work a wall-clock median mostly measures the
+scheduler (a 1 MB copy took 24 ms at load 10 on 2 cores), and an OpenMP team of an
+Inductor kernel waits for a descheduled thread. ``--clock wall --threads N`` times wall
+seconds with N threads (a quiet machine).
+
 The prefiltered ops are compiled as C++ ops (``torch.ops.torch_sh_prefiltered``, their fake
 kernels registered at load) with the arguments ``shade_prefiltered`` passes them: its own
 Python reads the chain's α ladder as floats, which a graph cannot.
 
     python benchmarks/compile_speed.py [--repeats 15] [--quick] [--json PATH]
+    python benchmarks/compile_speed.py --clock wall --threads 4
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import time
 import warnings
 
 import torch
@@ -111,7 +119,9 @@ def cases(n: int) -> dict:
     out["rotate l=8 f64 + backward"] = (rotation.rotate, (c, R),
                                          "torch_sh_rotation::rotation_rotate", gc)
 
-    xs = torch.randn(n, 12, dtype=f32, generator=g)
+    # 4n Gaussians (a small scene): a compiled call adds a fixed ~0.1-0.3 ms (the Python
+    # custom op's dispatch and the compiled region's wrapper), a third of a 65536-row call
+    xs = torch.randn(4 * n, 12, dtype=f32, generator=g)
     M = torch.randn(3, 3, dtype=f64, generator=g)  # the kernel's matrices are float64
     shift = torch.randn(3, dtype=f64, generator=g)
 
@@ -120,7 +130,7 @@ def cases(n: int) -> dict:
         _fused.splats_affine(x, M, shift, [3], 4, y)
         return y
 
-    out["splats affine 4x3 f32"] = (affine, (xs,), "torch_sh_splats::affine", None)
+    out["splats affine 4x3 f32, 4n rows"] = (affine, (xs,), "torch_sh_splats::affine", None)
 
     env = Environment(torch.rand(1, 3, 64, 128, generator=g) * 4)
     chain = env.chain()
@@ -146,7 +156,7 @@ def _with_backward(fn, grad):
     return lambda x, *rest: torch.autograd.grad(fn(x, *rest), x, grad)[0]
 
 
-def run(n: int, repeats: int) -> list[list]:
+def run(n: int, repeats: int, clock=time.thread_time) -> list[list]:
     """Table rows: op, eager / compiled / floor ms, compiled / eager, eager / floor, ran."""
     torch._dynamo.config.cache_size_limit = 64
     rows = []
@@ -160,7 +170,7 @@ def run(n: int, repeats: int) -> list[list]:
             ran = _kernel_ran(lambda: compiled(*args), kernel)
             med = interleaved({"eager": lambda: eager(*args),
                                "compiled": lambda: compiled(*args),
-                               "floor": lambda: floor_src.clone()}, repeats)
+                               "floor": lambda: floor_src.clone()}, repeats, clock)
         rows.append([name, med["eager"] * 1e3, med["compiled"] * 1e3, med["floor"] * 1e3,
                      med["compiled"] / med["eager"], med["eager"] / med["floor"],
                      "yes" if ran else "NO"])
@@ -173,7 +183,14 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=1 << 16, help="points / pixels per call")
     ap.add_argument("--quick", action="store_true", help="n = 4096, 9 repeats")
     ap.add_argument("--json", default=None, help="result JSON path")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                    help="cpu: this thread's CPU time (default; needs --threads 1), wall")
     args = ap.parse_args(argv)
+    if args.clock == "cpu" and args.threads != 1:
+        ap.error("--clock cpu times the calling thread only: use it with --threads 1")
+    torch.set_num_threads(args.threads)
+    clock = time.thread_time if args.clock == "cpu" else time.perf_counter
     n, repeats = (4096, 9) if args.quick else (args.n, args.repeats)
     if repeats < 9:
         ap.error(f"--repeats must be >= 9 (medians of >= 9), got {repeats}")
@@ -183,11 +200,11 @@ def main(argv=None) -> int:
     if missing:
         print(f"fused kernels missing: {missing} (the eager path would be timed)")
         return 1
-    rows = run(n, repeats)
+    rows = run(n, repeats, clock)
     cols = ["op", "eager fused ms", "compiled ms", "floor (copy) ms", "compiled / eager",
             "eager / floor", "compiled ran the kernel"]
-    print(f"n = {n}, medians of {repeats}, interleaved, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads")
+    print(f"n = {n}, medians of {repeats}, interleaved, {args.clock} time, torch "
+          f"{torch.__version__}, {torch.get_num_threads()} threads")
     print(markdown_table(cols, rows))
     worst = max(r[4] for r in rows)
     print(f"worst compiled / eager: {worst:.2f} (target <= {TARGET})")

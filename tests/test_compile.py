@@ -159,6 +159,40 @@ def test_prefiltered_chain_sample_op_compiles(fused):
     assert kernel_calls(events(f, d, a), "torch_sh_prefiltered::chain_sample") == 1
 
 
+def test_prefiltered_fis_op_compiles(fused, monkeypatch):
+    """The FIS kernel with the arguments ``shade_prefiltered`` passes it (recorded from a
+    call), compiled: the same values, one kernel call."""
+    from torch_sh import Environment, _fused
+    from torch_sh.shading.prefiltered import shade_prefiltered
+
+    require_family(fused, "prefiltered")
+    seen, real = {}, _fused.ops
+
+    class Spy:
+        def __init__(self, ns):
+            self.ns = ns
+
+        def __getattr__(self, name):
+            op = getattr(self.ns, name)
+            return (lambda *a: seen.setdefault(name, a) and op(*a)) if name == "fis_forward" \
+                else op
+
+    monkeypatch.setattr(_fused, "ops", lambda ext="sh": Spy(real(ext)) if ext == "prefiltered"
+                        else real(ext))
+    env = Environment(torch.rand(3, 16, 32, dtype=F64, generator=torch.Generator()
+                                 .manual_seed(14)) * 4)
+    n, v = random_dirs(30, seed=15), random_dirs(30, seed=16)
+    spec = torch.rand(30, 3, dtype=F64, generator=torch.Generator().manual_seed(17))
+    expected = shade_prefiltered(env, GGX(0.3, 1.0), n, v, spec, samples=8)
+    monkeypatch.undo()
+    args = seen["fis_forward"]
+    op = torch.ops.torch_sh_prefiltered.fis_forward
+    f = torch.compile(lambda *t: op(*t, *args[7:]), fullgraph=True)
+    torch.testing.assert_close(f(*args[:7]), op(*args), rtol=0, atol=0)
+    assert expected.shape == f(*args[:7]).shape
+    assert kernel_calls(events(f, *args[:7]), "torch_sh_prefiltered::fis_forward") == 1
+
+
 def test_cached_tables_are_constants_of_a_compiled_graph():
     """A ``byte_lru_cache`` table read while compiling is looked up once, at trace time, and
     is a constant of the graph (the graph specialises on its int arguments, even where Dynamo

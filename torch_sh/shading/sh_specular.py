@@ -24,12 +24,12 @@ normal`` and ``normal = ±z`` included (float64 gradchecks in ``tests/test_gloss
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import torch
 from torch import Tensor
 
 from .. import _fused
+from .._cache import byte_lru_cache
 from .._checks import check_float_tensor
 from ..basis import normalize_dirs
 from ..brdf.texture import _check_roughness
@@ -105,7 +105,7 @@ def local_frames(normal: Tensor, view: Tensor | None = None, tangent: Tensor | N
     return torch.stack([t, b, n], -2)
 
 
-@lru_cache(maxsize=16)
+@byte_lru_cache(16 << 20)  # (a constant of a compiled graph, not rebuilt at every call)
 def _quarter_turns(l_max: int) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
     """float64 band blocks of ``D(Rx(+90°))`` and ``D(Rx(−90°))``."""
     def rx(a):
@@ -117,7 +117,7 @@ def _quarter_turns(l_max: int) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
     return tuple(plus), tuple(minus)
 
 
-@lru_cache(maxsize=16)
+@byte_lru_cache(16 << 20)
 def _block_table(L: int) -> Tensor:
     """``(2, Σ (2l+1)²)`` float64: the flattened bands of :func:`_quarter_turns` (plus,
     minus), as the fused kernel reads them."""
