@@ -545,9 +545,9 @@ def _preview(pixels, layout: str, coeffs, kind: str):
     r = r if r > 0 else max(float(mag.max()) if mag.numel() else 0.0, 1e-30)
     t = (err / r).clamp(-1, 1)
     signed = torch.stack([t.clamp(min=0), torch.zeros_like(t), (-t).clamp(min=0)])
-    grey = torch.full((3, 1, 1), 0.25)
-    panels = [torch.where(inside, tonemap(x.float(), exposure), grey)
-              for x in (orig, recon)] + [torch.where(inside, signed.float(), grey)]
+    grey = torch.full((3, 1, 1), 0.25)       # the error panel outside a probe's disk
+    panels = [tonemap(x.float(), exposure) for x in (orig, recon)] + [
+        torch.where(inside, signed.float(), grey)]
     lo, hi = float(err[inside].min()), float(err[inside].max())
     caption = (f"original | reconstruction ({name}): {neg} of {int(inside.sum())} pixels "
                f"negative ({neg_plain} unwindowed); both at exposure {exposure:.3g} "
@@ -1337,6 +1337,22 @@ def main(argv=None) -> int:
             print(f"torch-sh {args.command}: out of memory ({_first_line(e)}); try a smaller "
                   "--l-max or image size", file=sys.stderr)
             return 2
+        except KeyboardInterrupt:  # Ctrl-C: one line, the shell's code for SIGINT
+            _notes.clear()
+            if _rank0():
+                print(f"torch-sh {args.command}: {_interrupted(args)}", file=sys.stderr)
+            return 130
+
+
+def _interrupted(args) -> str:
+    """The line a Ctrl-C ends with: for ``relight``, how many renders its journals keep
+    (:mod:`torch_sh.jobs`: a rerun of the same command skips them)."""
+    if args.command == "relight":
+        from .jobs import _STATE, _journal_entries
+
+        n = sum(1 for e in _journal_entries(Path(args.out) / _STATE) if e.get("written"))
+        return f"interrupted; {n} render(s) kept, rerun to resume"
+    return getattr(args, "interrupted", "interrupted")
 
 
 if __name__ == "__main__":

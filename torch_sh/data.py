@@ -568,10 +568,25 @@ def read_gbuffer(path, channels="torch_sh", camera=None) -> GBuffer:
     if "normal" not in data:
         if info is None:
             raise ValueError(f"{p}: no 'normal' (nor 'depth' with a camera); keys {list(data)}")
-        tried = " or ".join(str(list(a)) for a in info["missing"].get("normal", []))
-        depth = " or ".join(str(list(a)) for a in spec.fields.get("depth", []))
+        names, alts = info["channels"], info["missing"].get("normal", [])
+
+        def there(c):  # a channel of the file, under any view layer where the spec allows
+            return c in names or (spec.suffix and any(n.endswith("." + c) for n in names))
+
+        for a in alts:  # some channels of an alternative are there: name the others
+            have = [c for c in a if there(c)]
+            if have:
+                raise ValueError(f"{p}: normal channel(s) {[c for c in a if c not in have]} "
+                                 f"missing ({have} found); the file has {names}")
+        tried = " or ".join(str(list(a)) for a in alts)
         how = f"normal channels {tried}" if tried else "no normal channels in the mapping"
-        raise ValueError(f"{p}: missing {how}; the file has {info['channels']}. Without "
+        if "depth" in data:  # depth without a camera: the camera is what lacks
+            found = next(f for f in (_find(names, a, spec, "depth", p)
+                                     for a in spec.fields["depth"]) if f is not None)
+            raise ValueError(f"{p}: no {how}, and its depth {list(found)} needs a camera "
+                             f"to derive them (camera=, or --camera JSON)")
+        depth = " or ".join(str(list(a)) for a in spec.fields.get("depth", []))
+        raise ValueError(f"{p}: missing {how}; the file has {names}. Without "
                          f"normals, give depth {depth or 'channels'} and a camera")
     data.pop("depth", None)  # geometry_from_depth took its non-finite values as background
     _zero_nonfinite_outside(data, p)

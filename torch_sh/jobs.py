@@ -64,6 +64,7 @@ import secrets
 import socket
 import stat
 import time
+import warnings
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field, fields, replace
 from datetime import timedelta
@@ -766,6 +767,7 @@ class _Relight:
         self.workers, self.batch_size, self.per_pass = workers, batch_size, maps_per_pass
         self.overwrite, self.png, self.device = overwrite, png, device
         self.progress, self.plan_sample, self.roughness = progress, plan_sample, roughness
+        self.warned: set = set()  # the shader's warnings, once per map
         self.keys = [] if brdf is None else list(brdf) if isinstance(brdf, dict) else [None]
         self.params = {**parameters, "png": png, **({"fixed_roughness": {
             str(k): v for k, v in roughness.items()}} if roughness else {})}
@@ -1294,8 +1296,16 @@ class _Relight:
             with self.timer("plan"):
                 plan = self.shader.plan(gb)
         plan = self._with_methods(plan, mi, gb, env)
-        with self.timer("shade"), torch.no_grad():
-            return self.shader(gb, env, plan=plan).cpu()
+        with self.timer("shade"), torch.no_grad(), warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            self.shader._warned.clear()  # its once-per-shader warnings: once per map here
+            img = self.shader(gb, env, plan=plan).cpu()
+        for w in seen:  # the shader's warnings ("tolerance cannot be met") name the map
+            text = f"{self.maps[mi]}: {w.message}"
+            if text not in self.warned:
+                self.warned.add(text)
+                warnings.warn(text, w.category, stacklevel=2)
+        return img
 
     def _write(self, u: _Unit, job, k: int, img: Tensor) -> None:
         """Write one render: to this rank's staging folder, then renamed into place (so a

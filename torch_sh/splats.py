@@ -667,6 +667,8 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
     """
     chunk = _check_chunk(chunk)
     src, dst = Path(src), Path(dst)
+    if src.is_dir():
+        raise IsADirectoryError(f"{src}: a folder, expected a PLY file")
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file")
     if dst.exists() and not overwrite:
