@@ -273,6 +273,20 @@ def performance_facts(results: Path = RESULTS) -> dict[str, str]:
         panels = json.loads(rings.read_text())["data"]["panels"]
         facts["rings_negative"] = f"{round(100 * panels[0]['negative_share'])} %"
         facts["rings_default_error"] = f"{100 * panels[1]['mean_error']:.1f} %"
+    frame = results / "glossy_frame.json"
+    if frame.is_file():
+        result = json.loads(frame.read_text())
+        (table,) = result["tables"]
+        col = {c: [row[i] for row in table["rows"]] for i, c in enumerate(table["columns"])}
+        plan_cpu = [c["plan_cpu"] for c in result["data"]["cells"]]
+        load = re.search(r"load average at the end: ([\d.]+)", " ".join(result["notes"]))
+        facts.update({
+            "frame_worst_s": f"{max(col['s per 1080p frame']):.0f} s",
+            "frame_worst_cpu_s": f"{max(col['CPU s per 1080p frame']):.0f} s",
+            "frame_best_s": f"{min(col['s per 1080p frame']):.3g} s",
+            "plan_worst_s": f"{max(col['plan s (chains included)']):.0f} s",
+            "plan_cpu_range": f"{min(plan_cpu):.0f}–{max(plan_cpu):.0f} s",
+            "frame_load": f"{float(load.group(1)):.0f}" if load else "unknown"})
     return facts
 
 

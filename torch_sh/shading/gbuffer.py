@@ -24,12 +24,12 @@ _THREE = ("normal", "view", "position")
 class GBuffer:
     """A G-buffer: per-pixel tensors ``(B, C, H, W)``, every field optional.
 
-    Fields (:ref:`conventions-gbuffer`): ``normal`` ``(B, 3, H, W)`` in the lighting's frame; ``albedo``
-    ``(B, C, H, W)`` linear diffuse reflectance; ``mask`` ``(B, 1, H, W)`` bool, False =
-    not shaded (output 0, never evaluated); ``specular``, ``roughness``, ``material``
-    ``(B, *, H, W)``; ``view`` ``(B, 3, H, W)`` from the surface toward the eye;
-    ``position`` ``(B, 3, H, W)``; ``tangent`` ``(B, 3 or 4, H, W)``. A missing field means
-    "this effect is absent" (no albedo → no diffuse term), not zeros to be computed.
+    Fields (:ref:`conventions-gbuffer`): ``normal`` ``(B, 3, H, W)`` in the lighting's
+    frame; ``albedo`` ``(B, C, H, W)`` linear diffuse reflectance; ``mask`` ``(B, 1, H, W)``
+    bool, False = not shaded (output 0, never evaluated); ``specular``, ``roughness``,
+    ``material`` ``(B, *, H, W)``; ``view`` ``(B, 3, H, W)`` from the surface toward the
+    eye; ``position`` ``(B, 3, H, W)``; ``tangent`` ``(B, 3 or 4, H, W)``. A missing field
+    means "this effect is absent" (no albedo → no diffuse term), not zeros to be computed.
     All present fields share B, H and W.
 
     Example: a 2×4 patch facing up with a grey albedo; fields must agree in (B, H, W):
