@@ -404,7 +404,9 @@ def main(argv=None):
     print(f"\n## {mem_title}\n")
     print(markdown_table(mem_cols, mem_rows))
     print(f"total {time.perf_counter() - t0:.0f} s")
-    result["notes"] += [f"maps: {ENVMAPS}", f"total {time.perf_counter() - t0:.0f} s"]
+    # the maps by count and variable, not by path: a run record names no file outside
+    result["notes"] += [f"maps: {len(maps)} from $TORCH_SH_ENVMAPS",
+                        f"total {time.perf_counter() - t0:.0f} s"]
     result["tables"] += [
         table("Resolution sweep (error vs float64 full resolution; Projector tables built "
               "outside the timing)", ["map", "layout", "H x W", "dtype", "l_max",

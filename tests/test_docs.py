@@ -281,11 +281,12 @@ def test_docstring_links_point_to_pages_that_exist():
 
 
 def test_no_file_refers_outside_the_repository():
-    """No tracked file names ``../shared`` or the design notes that live there. The CI
-    script (which points $TORCH_SH_ENVMAPS at the CI workspace's maps) and the benchmarks'
-    run records are the exceptions."""
-    r = subprocess.run(["git", "grep", "-n", "-I", "-E", r"\.\./shared|DESIGN\.md|STYLE\.md", "--",
-                        ".", ":!.ci/run", ":!benchmarks/results", ":!tests/test_docs.py"],
+    """No tracked file (the CI script and the benchmarks' run records included) names
+    ``../shared``, a path under ``/work/``, or the design notes that lived outside
+    (``DESIGN.md``, ``STYLE.md``); the real maps are reached through $TORCH_SH_ENVMAPS."""
+    r = subprocess.run(["git", "grep", "-n", "-I", "-E",
+                        r"\.\./shared|/work/|DESIGN\.md|STYLE\.md", "--", ".",
+                        ":!tests/test_docs.py"],
                        cwd=ROOT, capture_output=True, text=True)
     if r.returncode not in (0, 1):
         pytest.skip(f"not a git checkout: {r.stderr.strip()}")
