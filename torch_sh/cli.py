@@ -155,25 +155,18 @@ def _fraction(text: str) -> float:
 
 
 # ----------------------------------------------------------------------------- resources
-def _available_memory() -> int | None:
-    """Bytes of memory available now (Linux MemAvailable, else free pages), or None."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
+def _available_memory() -> int:
+    """Bytes of memory available now: psutil's ``virtual_memory().available`` (Linux
+    MemAvailable; macOS and Windows too, where the /proc/meminfo parser it replaces found
+    nothing)."""
+    psutil = _extras.require("psutil", "cli", "check a job's memory before it starts")
+    return psutil.virtual_memory().available
 
 
 def _check_memory(nbytes: int, what: str, way_out: str) -> None:
     """Refuse a job whose estimated memory exceeds 80 % of what is available."""
     avail = _available_memory()
-    if avail is not None and nbytes > 0.8 * avail:
+    if nbytes > 0.8 * avail:
         raise UserError(f"{what} needs about {_size(nbytes)} of memory, {_size(avail)} is "
                         f"available; {way_out}")
 
@@ -182,7 +175,7 @@ def _check_sh_memory(l_max: int, rows: int, what: str, more: str = "") -> None:
     """Refuse an order whose float64 lat-long SH tables of ``rows`` rows do not fit: the
     basis and Legendre tables ``(rows, (l_max+1)²)`` and temporaries, ``3 × 8 × K × rows``
     bytes (measured: about 2x the two tables). The message names the largest order that fits."""
-    avail = _available_memory() or 0
+    avail = _available_memory()
     fit = math.isqrt(int(0.8 * avail) // (24 * rows)) - 1
     way = (f"use a smaller --l-max ({fit} or less fits){more}" if fit >= 0
            else f"not even --l-max 0 fits{more}")

@@ -63,6 +63,7 @@ import resource
 import secrets
 import socket
 import stat
+import sys
 import time
 import warnings
 from contextlib import contextmanager, nullcontext
@@ -612,7 +613,10 @@ class _Timer(dict):
 
 
 def _peak_rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    """Peak resident size of this process, MiB: ``ru_maxrss``, KiB on Linux and bytes on
+    macOS (psutil gives the current size only, a peak on Windows alone)."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / (1 << 20 if sys.platform == "darwin" else 1 << 10)
 
 
 def _cpu_seconds() -> float:
