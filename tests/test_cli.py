@@ -74,13 +74,31 @@ def _one_line_error(code, err, *needles):
 
 # ----------------------------------------------------------------------------- happy paths
 def test_demo(tmp_path, capsys):
+    """The demo's files; its sample G-buffer (Blender pass names, issue 23 item 11) reads
+    back as the scene it shaded and relights as the demo did."""
     code, out, _ = _run(["demo", "--out", tmp_path, "--width", "48", "--height", "32",
                          "--env-height", "32", "--l-max", "4"], capsys)
     assert code == 0
     assert "ShadingPlan" in out and "Y00" in out
     for name in ("sky.exr", "sky.png", "irradiance.exr", "irradiance.png", "relit.exr",
-                 "relit.png"):
+                 "relit.png", "gbuffer.exr", "camera.json"):
         assert (tmp_path / name).is_file()
+    from torch_sh.data import read_gbuffer
+
+    gb = read_gbuffer(tmp_path / "gbuffer.exr", "blender", tmp_path / "camera.json")
+    s = sphere_scene(32, 48)
+    m = s["mask"][0, 0]
+    assert torch.equal(gb.mask, s["mask"])
+    for f in ("normal", "albedo", "specular", "roughness", "view"):
+        torch.testing.assert_close(getattr(gb, f)[..., m], s[f][..., m], atol=1e-5, rtol=0)
+    assert torch.equal(gb.material[..., m], s["material"][..., m])
+    command = out.strip().splitlines()[-1].partition("yourself: torch-sh ")[2].split()
+    assert command[:2] == ["relight", str(tmp_path / "gbuffer.exr")], out
+    code, _, err = _run(command + ["--out", tmp_path / "r", "--quiet"], capsys)
+    assert code == 0, err
+    mine, demo = (read_exr(p).pixels for p in (tmp_path / "r" / "sky" / "gbuffer.exr",
+                                               tmp_path / "relit.exr"))
+    assert float((mine - demo).abs().mean() / demo.mean()) < 0.01
 
 
 def test_project(sky_exr, tmp_path):
@@ -928,3 +946,27 @@ def test_relight_warns_of_nan_normals_and_material_ids_no_pixel_has(sky_exr, tmp
     assert lines == [f"torch-sh: warning: {gb}: --material 9 matches no pixel (ids there: "
                      f"1: {counts[1]} px, 2: {counts[2]} px; pixels of ids without a "
                      "--material render diffuse only)"], err
+
+
+def test_relight_exposure_is_one_for_every_png(sky_exr, tmp_path, capsys):
+    """--exposure: every PNG under one exposure, so that a map twice as bright shows twice
+    as bright (each PNG was exposed for its own median, so the two looked alike: issue 23
+    item 11); recorded in the manifest."""
+    g = _gbuffer_pt(tmp_path / "g.pt")
+    bright = tmp_path / "bright.exr"
+    write_exr(bright, 2 * read_exr(sky_exr).pixels, envmap="latlong")
+
+    def pngs(argv, out):
+        code, _, err = _run(["relight", g, "--envmap", sky_exr, bright, "--out", out,
+                             "--quiet"] + argv, capsys)
+        assert code == 0, err
+        return [cv2.imread(str(out / m / "g.png")).astype(float).mean() for m in
+                ("sky", "bright")], json.loads((out / "manifest.json").read_text())
+
+    (dim, lit), manifest = pngs(["--exposure", "0.5"], tmp_path / "f")
+    assert lit > 1.2 * dim and manifest["parameters"]["exposure"] == 0.5
+    (dim, lit), manifest = pngs([], tmp_path / "a")
+    assert abs(lit - dim) < 0.02 * dim and manifest["parameters"]["exposure"] is None
+    code, _, err = _run(["relight", g, "--envmap", sky_exr, "--exposure", "0", "--out",
+                         tmp_path / "z"], capsys)
+    assert code == 2 and "--exposure" in err and "must be a finite number > 0" in err

@@ -386,7 +386,29 @@ def _auto_exposure(img) -> float:
 
 # ----------------------------------------------------------------------------- demo
 _DEMO_FILES = ("sky.exr", "sky.png", "irradiance.exr", "irradiance.png", "relit.exr",
-               "relit.png")
+               "relit.png", "gbuffer.exr", "camera.json")
+#: The demo G-buffer's passes as Blender names them (--channels blender reads them).
+_BLENDER_PASSES = {"normal": "Normal.X Normal.Y Normal.Z", "albedo": "DiffCol.R DiffCol.G "
+                   "DiffCol.B", "specular": "GlossCol.R GlossCol.G GlossCol.B",
+                   "material": "IndexMA.X", "roughness": "Roughness.X", "depth": "Depth.Z"}
+
+
+def _write_blender_gbuffer(path, scene: dict, camera: dict) -> None:
+    """A scene's G-buffer as a Blender (Cycles) multilayer EXR: view layer ``ViewLayer``,
+    the passes of :data:`_BLENDER_PASSES` (z-depth along the camera's axis, 1e10 where
+    nothing is hit, as Cycles writes it), so that ``--channels blender --camera`` reads it
+    back."""
+    from .io import write_exr
+
+    fwd = torch.tensor(camera["cam_to_world"], dtype=torch.float64)[:3, 2]
+    eye = torch.tensor(camera["cam_to_world"], dtype=torch.float64)[:3, 3]
+    depth = torch.einsum("bchw,c->bhw", scene["position"].double() - eye[:, None, None], fwd)
+    fields = {**scene, "depth": torch.where(scene["mask"][:, 0], depth, 1e10)[:, None]}
+    planes, names = [], []
+    for field, passes in _BLENDER_PASSES.items():
+        planes.append(fields[field][0].float())
+        names += [f"ViewLayer.{n}" for n in passes.split()]
+    write_exr(path, torch.cat(planes), names)
 
 
 def cmd_demo(args) -> int:
@@ -395,7 +417,7 @@ def cmd_demo(args) -> int:
     from .convolution import irradiance
     from .io import write_exr, write_png
     from .projection import project_latlong, render_latlong
-    from .scenes import procedural_sky, random_bandlimited, sphere_scene
+    from .scenes import procedural_sky, random_bandlimited, sphere_camera, sphere_scene
     from .shading import DeferredShader, GBuffer
 
     H = args.env_height
@@ -438,6 +460,7 @@ def cmd_demo(args) -> int:
           f"{100 * _relative_error(E_9, E)[0]:.0f}% mean off the accurate map")
 
     scene = sphere_scene(args.height, args.width, torch.float32)
+    camera = sphere_camera(args.height, args.width)
     gb = GBuffer(normal=scene["normal"], albedo=scene["albedo"], mask=scene["mask"],
                  specular=scene["specular"], view=scene["view"],
                  material=scene["material"])
@@ -467,7 +490,12 @@ def cmd_demo(args) -> int:
         write_png(out / "irradiance.png", (E / math.pi).float(), exposure=0.8)
         write_exr(out / "relit.exr", img[0])
         write_png(out / "relit.png", img[0], exposure=_auto_exposure(img[0]))
+        _write_blender_gbuffer(out / "gbuffer.exr", scene, camera)
+        write_text(out / "camera.json", json.dumps(camera, indent=1))
     print(f"\nWrote {', '.join(_DEMO_FILES)} to {out}/")
+    print(f"Relight its G-buffer (Blender pass names) yourself: torch-sh relight "
+          f"{out}/gbuffer.exr --channels blender --camera {out}/camera.json --envmap "
+          f"{out}/sky.exr --material 2=phong:30 --material 3=ggx:0.5")
     return 0
 
 
@@ -838,7 +866,8 @@ def cmd_relight(args) -> int:
     gbuffers, maps, jobs = _relight_inputs(args)
     params = {"brdf": args.brdf, "material": sorted(args.material or []),
               "tolerance": args.tolerance, "l_max": args.l_max, "channels": channels,
-              "layout": args.layout, "frame": args.frame, "camera": None if camera is None else
+              "layout": args.layout, "frame": args.frame, "exposure": args.exposure,
+              "camera": None if camera is None else
               [camera.K.tolist(), camera.cam_to_world.tolist(), camera.depth]}
     s = relight_dataset(
         gbuffers, maps, args.out, brdf=brdf, l_max=args.l_max, tolerance=args.tolerance,
@@ -848,7 +877,7 @@ def cmd_relight(args) -> int:
         batch_size=args.batch_size, maps_per_pass=args.maps_per_pass,
         overwrite=args.overwrite, png=not args.no_png, device=args.device,
         progress=lambda total: _progress(None, "relight", args.quiet, total=total),
-        fixed_roughness=fixed)
+        fixed_roughness=fixed, exposure=args.exposure)
     if not _rank0():
         return s.exit_code
     for f in s.failed:
@@ -1235,6 +1264,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "cuda or cuda:N (cuda: one GPU per torchrun process, LOCAL_RANK)")
     p.add_argument("--no-png", action="store_true", help="write EXR only (default: EXR and "
                    "an auto-exposed PNG preview)")
+    p.add_argument("--exposure", type=_positive, default=None,
+                   help="one exposure (a factor on the linear render) for every PNG, so that "
+                   "renders under different maps compare by eye (default: each render's own, "
+                   "its median lit pixel at mid grey)")
     p.add_argument("--out", default="out/relight",
                    help="output folder: OUT/MAP/GBUFFER.exr and .png (GBUFFER_bK for batch "
                         "item K; -N appended where inputs share a name) and OUT/manifest.json; "

@@ -673,7 +673,7 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
                     workers: int = 0, batch_size: int = 4, maps_per_pass: int | None = None,
                     overwrite: bool = False, png: bool = True, device="cpu",
                     progress=None, plan_sample: int = 8,
-                    fixed_roughness=()) -> RelightSummary:
+                    fixed_roughness=(), exposure: float | None = None) -> RelightSummary:
     """Render every job of a G-buffer set under a map set: ``OUT/MAP/NAME.exr`` (and
     ``.png``), one file per G-buffer batch item, and ``OUT/manifest.json``.
 
@@ -691,6 +691,8 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
         fixed_roughness: keys of ``brdf`` (material ids; None for a single BRDF) whose
             GGX roughness is the BRDF's own even where a G-buffer has a roughness
             channel; elsewhere the channel, per pixel, wins (the shader's rule).
+        exposure: the PNG previews' exposure, one for every render (so that renders
+            compare by eye), > 0; None: each render's own, its median lit pixel at 0.18.
         load_map: ``text -> (pixels, layout, path)`` (default
             :func:`torch_sh.io.load_envmap`); its exceptions are the map's jobs' failures.
         validate: ``(path, GBuffer) -> None``, raising for a G-buffer these jobs cannot
@@ -737,7 +739,7 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
     run = _Relight(group, [str(g) for g in gbuffers], [str(m) for m in maps], Path(out),
                    shader, jobs, load_map, validate, channels, camera, parameters or {},
                    workers, batch_size, maps_per_pass, overwrite, png, device,
-                   progress, plan_sample, brdf, roughness)
+                   progress, plan_sample, brdf, roughness, exposure)
     return run.run()
 
 
@@ -763,7 +765,7 @@ def choose_maps_per_pass(n_gbuffers: int, n_maps: int, world_size: int) -> int:
 class _Relight:
     def __init__(self, group, gbuffers, maps, out, shader, jobs, load_map, validate, channels,
                  camera, parameters, workers, batch_size, maps_per_pass, overwrite, png,
-                 device, progress, plan_sample, brdf, roughness):
+                 device, progress, plan_sample, brdf, roughness, exposure=None):
         self.g, self.gbuffers, self.maps, self.out = group, gbuffers, maps, out
         self.shader = shader.to(device)
         self.load_map = load_map or _default_load_map
@@ -771,6 +773,7 @@ class _Relight:
         self.workers, self.batch_size, self.per_pass = workers, batch_size, maps_per_pass
         self.overwrite, self.png, self.device = overwrite, png, device
         self.progress, self.plan_sample, self.roughness = progress, plan_sample, roughness
+        self.exposure = exposure
         self.warned: set = set()  # the shader's warnings, once per map
         self.keys = [] if brdf is None else list(brdf) if isinstance(brdf, dict) else [None]
         self.params = {**parameters, "png": png, **({"fixed_roughness": {
@@ -1325,7 +1328,8 @@ class _Relight:
             try:
                 io.write_exr(staged["exr"], img)
                 if self.png:
-                    io.write_png(staged["png"], img, exposure=_auto_exposure(img))
+                    io.write_png(staged["png"], img, exposure=_auto_exposure(img)
+                                 if self.exposure is None else self.exposure)
             except ValueError as e:
                 for f in staged.values():
                     f.unlink(missing_ok=True)

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from .maps import latlong_directions
 
-__all__ = ["sky_radiance", "procedural_sky", "sphere_scene",
+__all__ = ["sky_radiance", "procedural_sky", "sphere_scene", "sphere_camera",
            "random_bandlimited"]
 
 SKY_SUN_DIR = (math.cos(math.radians(35)) * math.cos(math.radians(60)),
@@ -97,10 +97,41 @@ MATERIALS = {
 }
 
 
+def _sphere_camera_axes() -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Eye, right, up, forward (float64 ``(3,)``) of :func:`sphere_scene`'s camera."""
+    f64 = torch.float64
+    eye = torch.tensor([0.0, -6.0, 1.6], dtype=f64)
+    fwd = torch.tensor([0.0, 0.0, 0.7], dtype=f64) - eye
+    fwd = fwd / fwd.norm()
+    right = torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0], dtype=f64))
+    right = right / right.norm()
+    return eye, right, torch.linalg.cross(right, fwd), fwd
+
+
+def sphere_camera(H: int = 96, W: int = 160) -> dict:
+    """:func:`sphere_scene`'s pinhole camera as a camera dict of
+    :func:`torch_sh.data.read_camera` (intrinsics in pixels, camera-to-world with OpenCV
+    axes, z-depth), e.g. to write beside the scene's G-buffer for ``--camera``.
+
+    Example: the camera sits at (0, −6, 1.6); the principal point is the image centre:
+        >>> cam = sphere_camera(12, 20)
+        >>> [row[3] for row in cam["cam_to_world"][:3]], cam["cx"], cam["cy"]
+        ([0.0, -6.0, 1.6], 9.5, 5.5)
+    """
+    eye, right, up, fwd = _sphere_camera_axes()
+    f = H / (2 * math.tan(math.radians(20)))      # 40° vertical field of view
+    R = torch.stack([right, -up, fwd], 1)          # OpenCV: x right, y down, z forward
+    M = torch.eye(4, dtype=torch.float64)
+    M[:3, :3], M[:3, 3] = R, eye
+    return {"fx": f, "fy": f, "cx": (W - 1) / 2, "cy": (H - 1) / 2, "depth": "z",
+            "width": W, "height": H, "cam_to_world": M.tolist()}
+
+
 def sphere_scene(H: int = 96, W: int = 160, dtype=torch.float32) -> dict[str, Tensor]:
     """A ray-cast G-buffer: matte, plastic and metal spheres on a round floor.
 
-    Pinhole camera at (0, −6, 1.6) looking at (0, 0, 0.7), 40° vertical field of view, z up.
+    Pinhole camera at (0, −6, 1.6) looking at (0, 0, 0.7), 40° vertical field of view, z up
+    (:func:`sphere_camera`).
     Returns ``(1, C, H, W)`` tensors: ``normal`` (3, unit, analytic), ``albedo`` (3),
     ``specular`` (3), ``roughness`` (1), ``material`` (1, int64 ids of :data:`MATERIALS`),
     ``view`` (3, from the surface toward the eye), ``position`` (3) and ``mask`` (1, bool).
@@ -113,13 +144,7 @@ def sphere_scene(H: int = 96, W: int = 160, dtype=torch.float32) -> dict[str, Te
         (torch.Size([1, 3, 12, 20]), [-1, 0, 1, 2, 3])
     """
     f64 = torch.float64
-    eye = torch.tensor([0.0, -6.0, 1.6], dtype=f64)
-    target = torch.tensor([0.0, 0.0, 0.7], dtype=f64)
-    fwd = target - eye
-    fwd = fwd / fwd.norm()
-    right = torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0], dtype=f64))
-    right = right / right.norm()
-    up = torch.linalg.cross(right, fwd)
+    eye, right, up, fwd = _sphere_camera_axes()
     tan = math.tan(math.radians(20))
     v = (1 - 2 * (torch.arange(H, dtype=f64) + 0.5) / H) * tan
     u = (2 * (torch.arange(W, dtype=f64) + 0.5) / W - 1) * tan * W / H
