@@ -764,3 +764,61 @@ def test_the_package_keeps_every_name_of_the_module(tmp_path):
     back = torch.load(tmp_path / "rot.pt", weights_only=False)
     c = torch.randn(3, 9, dtype=F64)
     torch.testing.assert_close(back(c), rotate(c, R))
+
+
+# --------------------------------------------------------------------------- issue 22, attack
+@pytest.mark.parametrize("dtype", [torch.float32, F64], ids=["f32", "f64"])
+def test_nearest_rotation_of_any_positive_scale(dtype):
+    """Found attacking issue 22 (as item 9 for quaternions): nearest_rotation(1e300·R)
+    returned NaN in all 9 entries without an error (det, a cube, overflowed), and
+    nearest_rotation(1e-300·R) — rotate(..., orthonormalize=True) too — refused it as
+    'det > 0 ... got min det = 0'. The polar factor does not change with a positive scale:
+    every scale gives R, orthonormal, with the gradient of the unscaled projection."""
+    R = random_rotations(5, seed=62)
+    M = R + 1e-3 * torch.randn(5, 3, 3, generator=g_seed(63), dtype=F64)
+    ref = nearest_rotation(M).to(dtype)
+    eps = torch.finfo(dtype).eps
+    top = 300 if dtype == F64 else 30
+    for k in range(-top, top + 1, 20):
+        Q = nearest_rotation((M * 10.0 ** k).to(dtype))
+        assert Q.dtype == dtype and torch.isfinite(Q).all(), k
+        assert (Q.mT @ Q - torch.eye(3, dtype=dtype)).abs().max() <= 16 * eps, k
+        assert (Q - ref).abs().max() <= 16 * eps, k
+    c = torch.randn(5, 2, 9, dtype=F64)
+    torch.testing.assert_close(rotate(c, 1e300 * M, orthonormalize=True),
+                               rotate(c, M, orthonormalize=True), rtol=0, atol=1e-14)
+    X = (1e-200 * M).requires_grad_()
+    nearest_rotation(X).sum().backward()
+    Y = M.clone().requires_grad_()
+    nearest_rotation(Y).sum().backward()
+    torch.testing.assert_close(X.grad * 1e-200, Y.grad, rtol=1e-10, atol=0)
+    assert gradcheck(nearest_rotation, (M[:2].clone().requires_grad_(),))
+
+
+@pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
+def test_half_precision_rotations_are_accepted(half):
+    """Found attacking issue 22: a rotation rounded to float16 is orthonormal only to ~8e-4
+    (bfloat16: 6e-3), so rotate(c.half(), R.half()), rotation_matrices and SHRotation always
+    refused it against atol = 1e-5, although half input is accepted wherever float32 is.
+    The tolerance is at least 2 ε of R's dtype; atol itself must be a real >= 0 (-1 and
+    NaN were taken and reported in the rotation error)."""
+    R = random_rotations(4, seed=64)
+    Rh = R.to(half)
+    c = torch.randn(4, 3, 16, dtype=F64)
+    out = rotate(c.to(half), Rh)
+    ref = rotate(c.to(half).float(), Rh.float(), atol=1e-2).to(half)
+    assert out.dtype == half and torch.equal(out, ref)
+    assert [b.dtype for b in rotation_matrices(Rh, 2)] == [half] * 3
+    torch.testing.assert_close(SHRotation(3, Rh[0])(c[0].to(half)), out[0], rtol=0.02,
+                               atol=0.02)
+    assert check_rotation(Rh) is Rh
+    with pytest.raises(ValueError, match="must hold rotation matrices"):
+        check_rotation((R + 0.05).to(half))                     # still checked
+    with pytest.raises(ValueError, match="must hold rotation matrices"):
+        rotate(c.float(), Rh.float())                           # float32 keeps 1e-5
+    for bad, err in ((-1.0, ValueError), (math.nan, ValueError), ("1e-5", TypeError),
+                     (True, TypeError)):
+        with pytest.raises(err, match="atol must be a real number >= 0"):
+            check_rotation(R, atol=bad)
+        with pytest.raises(err, match="atol must be a real number >= 0"):
+            rotate(c, R, atol=bad)

@@ -4,6 +4,9 @@ kornia). Part of :mod:`torch_sh.rotation`, which re-exports its public names."""
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import torch
 from torch import Tensor
 
@@ -11,6 +14,17 @@ from .._checks import check_broadcast, check_dirs, check_float_tensor
 
 #: Default tolerance on ``max |RᵀR − I|`` for a matrix to be accepted as a rotation.
 ROTATION_ATOL = 1e-5
+
+
+def _rotation_atol(atol, dtype: torch.dtype) -> float:
+    """``atol`` (a real >= 0, else TypeError/ValueError), raised to 2 ε of ``dtype``: a
+    rotation rounded to float16/bfloat16 is orthonormal only to ~0.85 ε (float16: 8e-4),
+    above the default 1e-5 (float32 and float64 keep ``atol``)."""
+    if isinstance(atol, bool) or not isinstance(atol, numbers.Real):
+        raise TypeError(f"atol must be a real number >= 0, got {type(atol).__name__} {atol!r}")
+    if math.isnan(atol) or atol < 0:
+        raise ValueError(f"atol must be a real number >= 0, got {atol}")
+    return max(float(atol), 2 * torch.finfo(dtype).eps)
 
 
 def _check_matrices(R, name: str = "R") -> Tensor:
@@ -58,7 +72,8 @@ def check_rotation(R: Tensor, atol: float = ROTATION_ATOL, name: str = "R") -> T
     """Check that ``R`` ``(*, 3, 3)`` holds rotations: ``max|RᵀR − I| ≤ atol`` and ``det R > 0``.
 
     Returns ``R`` unchanged; raises ``ValueError`` naming the worst matrix otherwise (one
-    host synchronisation). NaN or inf entries fail the check.
+    host synchronisation). NaN or inf entries fail the check. ``atol`` is at least 2 ε of
+    ``R``'s dtype (a float16/bfloat16 rotation is rounded by up to ~0.85 ε).
 
     Example: a rotation passes through, a reflection is refused:
         >>> R = rotation_from_axis_angle(torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64))
@@ -70,6 +85,7 @@ def check_rotation(R: Tensor, atol: float = ROTATION_ATOL, name: str = "R") -> T
         ValueError: R must hold rotations (det R = +1), got det R = -1 ...
     """
     _check_matrices(R, name)
+    atol = _rotation_atol(atol, R.dtype)
     if R.numel() == 0:
         return R
     with torch.no_grad():
@@ -98,7 +114,9 @@ def nearest_rotation(M: Tensor, tol: float | None = None, max_iter: int = 50) ->
     dtype; it stops when ``max|XᵀX − I| ≤ tol`` (default: 8 ε of the dtype) for the whole
     batch. ``M`` must have ``det M > 0`` (a matrix with ``det M < 0`` is nearest to a
     reflection, and one with ``det M = 0`` has no unique polar factor): ``ValueError``
-    otherwise.
+    otherwise. Any positive scale of ``M`` gives the same rotation (each matrix is divided
+    by its largest ``|entry|`` first, so that ``det M``, a cube, neither overflows nor
+    underflows).
 
     Example: a scaled, noisy rotation is projected back onto SO(3); a rotation is kept:
         >>> R = rotation_from_axis_angle(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
@@ -113,6 +131,8 @@ def nearest_rotation(M: Tensor, tol: float | None = None, max_iter: int = 50) ->
     if M.numel() == 0:
         return M.clone()
     X = _batch_last(M)
+    big = X.detach().abs().amax((0, 1))          # 1e300·R overflowed to NaN, 1e-300·R
+    X = X / torch.where(big > 0, big, 1)         # underflowed to "det = 0"
     with torch.no_grad():
         det = _cof_det(X)[1]
         if not bool((det > 0).all()):

@@ -11,6 +11,7 @@ from ._conversions import (
     ROTATION_ATOL,
     _check_matrices,
     _prepare,
+    _rotation_atol,
     check_rotation,
     rotation_from_axis_angle,
     rotation_from_euler,
@@ -63,7 +64,8 @@ class SHRotation(nn.Module):
         if R is not None:
             R = check_rotation(_prepare(_check_matrices(R).detach(), orthonormalize), atol)
             self.register_buffer("R", R.clone())
-            for l, D in enumerate(rotation_matrices(R.double(), self.l_max, atol=atol)):
+            tol = _rotation_atol(atol, R.dtype)  # R.double() of a half R: its own tolerance
+            for l, D in enumerate(rotation_matrices(R.double(), self.l_max, atol=tol)):
                 self.register_buffer(f"D{l}", D, persistent=False)
             self._n_blocks = self.l_max + 1
         else:

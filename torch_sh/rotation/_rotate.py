@@ -14,7 +14,7 @@ from torch import Tensor
 from .. import _fused
 from .._checks import check_broadcast, check_coeffs, check_dirs, check_float_tensor, l_max_of
 from ..basis import sh_basis
-from ._conversions import ROTATION_ATOL, _check_matrices, _prepare
+from ._conversions import ROTATION_ATOL, _check_matrices, _prepare, _rotation_atol
 from ._wigner import (
     _IR_MAX_L,
     _band1,
@@ -116,6 +116,7 @@ def rotate(coeffs: Tensor, R: Tensor, *, orthonormalize: bool = False,
         raise TypeError(f"coeffs and R must share a dtype, got {coeffs.dtype} and {R.dtype}")
     batch = check_broadcast("coeffs (*, C, K) and R (*, 3, 3)", coeffs.shape[:-2], R.shape[:-2])
     R = _prepare(R, orthonormalize)
+    atol = _rotation_atol(atol, R.dtype)
     cdt = _compute_dtype(R.dtype, compute_dtype)
     low = min(L, _IR_MAX_L["rotate"])
     c_low = coeffs[..., :(low + 1) ** 2]

@@ -23,6 +23,7 @@ from ._conversions import (
     _gram_error,
     _polar_step,
     _prepare,
+    _rotation_atol,
     check_rotation,
 )
 
@@ -493,7 +494,8 @@ def rotation_matrices(R: Tensor, l_max: int, *, orthonormalize: bool = False,
     l_max = check_l_max(l_max)
     _check_l_limit(l_max)
     R = _prepare(R, orthonormalize)
-    return _blocks(R, l_max, _compute_dtype(R.dtype, compute_dtype), atol)
+    return _blocks(R, l_max, _compute_dtype(R.dtype, compute_dtype),
+                   _rotation_atol(atol, R.dtype))
 
 
 def _blocks(R: Tensor, l_max: int, cdt: torch.dtype, atol: float) -> list[Tensor]:
