@@ -12,6 +12,12 @@ Build against the installed torch (a build-isolated environment would fetch a fr
 
 Without torch in the build environment, or without a compiler, the install still succeeds,
 with a warning: the kernels then compile at first use (``python -m torch_sh.build``).
+
+Each family's library is also kept in ``kernels/`` of torch_sh's cache folder
+(``$TORCH_SH_CACHE_DIR``, default ``~/.cache/torch_sh``; ``off`` turns it off), under its
+extension name (a hash of sources, headers, flags and torch version): a reinstall, or a CI
+job that keeps that folder, copies it instead of compiling (about 150 CPU seconds for the
+five families). Compilers are not cached otherwise (no ccache here).
 """
 
 from __future__ import annotations
@@ -19,7 +25,10 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shutil
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 from setuptools import setup
@@ -30,6 +39,33 @@ ROOT = Path(__file__).resolve().parent
 
 def _warn(msg: str) -> None:
     print(f"WARNING torch_sh setup: {msg}", file=sys.stderr, flush=True)
+
+
+def _store() -> Path | None:
+    """``kernels/`` of torch_sh's cache folder (torch_sh._diskcache.folder's rule: this file
+    cannot import the package), or None where ``TORCH_SH_CACHE_DIR`` is off."""
+    env = os.environ.get("TORCH_SH_CACHE_DIR", "")
+    if env.lower() in ("off", "0", "none"):
+        return None
+    base = Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME")
+                                      or Path.home() / ".cache") / "torch_sh"
+    return base / "kernels"
+
+
+def _keep(built: Path, kept: Path) -> None:
+    """Copy ``built`` to ``kept`` atomically (a reader never sees half a library); a failure
+    only warns."""
+    tmp = None
+    try:
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=kept.parent, suffix=".tmp")
+        os.close(fd)
+        shutil.copyfile(built, tmp)
+        os.replace(tmp, kept)
+    except OSError as e:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        _warn(f"could not keep a copy of {built.name} in {kept.parent} ({e})")
 
 
 def _fused():
@@ -78,12 +114,28 @@ def _kernels():
             self._record()
 
         def build_extension(self, ext):
+            family = ext.name.rsplit(".", 1)[1]
+            target = Path(self.get_ext_fullpath(ext.name))
+            store = _store()
+            kept = store / fused._name(family) / target.name if store else None
+            if kept is not None and kept.is_file():
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(kept, target)
+                print(f"torch_sh setup: {family}: copied from {kept}", file=sys.stderr)
+                return
+            t0 = time.perf_counter()
             try:
                 super().build_extension(ext)
             except Exception as e:
                 self.failed[ext.name] = repr(e)
                 _warn(f"could not build {ext.name} ({str(e)[:300]}); it compiles at first "
                       "use, or run `python -m torch_sh.build`")
+                return
+            print(f"torch_sh setup: {family}: compiled in {time.perf_counter() - t0:.0f} s",
+                  file=sys.stderr)
+            if kept is not None and target.is_file():
+                _keep(target, kept)
+
 
         def copy_extensions_to_source(self):
             keep = self.extensions

@@ -48,19 +48,31 @@ def _run(cmd: list, **kw) -> subprocess.CompletedProcess:
     return r
 
 
-def build_wheel(workdir: Path) -> Path:
-    """Clone HEAD into ``workdir`` and build its wheel there; prints the build's times."""
-    shutil.rmtree(workdir, ignore_errors=True)
-    _run(["git", "clone", "-q", ROOT, workdir])
-    head = _run(["git", "rev-parse", "--short", "HEAD"], cwd=workdir).stdout.strip()
+def _timed_wheel(workdir: Path, out: Path, env: dict) -> tuple[float, float]:
+    """(wall, CPU seconds, compilers included) of ``pip wheel`` in ``workdir``."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-build-isolation", "--no-deps",
-          "-w", workdir / "dist", "."], cwd=workdir)
+          "--no-cache-dir", "-w", out, "."], cwd=workdir, env=env)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    print(f"build: wheel of {head} in {time.perf_counter() - t0:.0f} s wall, {cpu:.0f} s CPU "
-          f"(compilers included), {os.cpu_count()} CPUs")
+    return (time.perf_counter() - t0,
+            (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
+
+
+def build_wheel(workdir: Path) -> Path:
+    """Clone HEAD into ``workdir`` and build its wheel there with an empty kernel store
+    (``TORCH_SH_CACHE_DIR``, see setup.py), then again with the store it filled (what a
+    reinstall or a CI job keeping the folder pays); prints both times."""
+    shutil.rmtree(workdir, ignore_errors=True)
+    _run(["git", "clone", "-q", ROOT, workdir])
+    head = _run(["git", "rev-parse", "--short", "HEAD"], cwd=workdir).stdout.strip()
+    env = dict(os.environ, TORCH_SH_CACHE_DIR=str(workdir / "store"))
+    wall, cpu = _timed_wheel(workdir, workdir / "dist", env)
+    print(f"build: wheel of {head}, kernels compiled: {wall:.0f} s wall, {cpu:.0f} s CPU "
+          f"(compilers included), {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    shutil.rmtree(workdir / "build", ignore_errors=True)
+    wall, cpu = _timed_wheel(workdir, workdir / "again", env)
+    print(f"build: again with the kept libraries: {wall:.0f} s wall, {cpu:.0f} s CPU")
     return next((workdir / "dist").glob("torch_sh-*.whl"))
 
 

@@ -79,3 +79,52 @@ def test_wheel_check_reads_the_tag_and_contents(tmp_path):
     lost = wheel("torch_sh-0.1.0-cp311-cp311-linux_x86_64.whl",
                  {"torch_sh/_kernels/built.json": record})
     assert wc.check_wheel(lost) == ["libraries missing from the wheel: ['sh']"]
+
+
+def _setup_module():
+    spec = importlib.util.spec_from_file_location("torch_sh_setup", ROOT / "setup.py")
+    setup = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(setup)                    # not __main__: setup() is not run
+    return setup
+
+
+def test_setup_keeps_and_reuses_built_libraries(tmp_path, monkeypatch):
+    """A family's library is kept in the cache folder under its extension name after it
+    compiles, and copied from there (no compiler run) by the next install; off with
+    TORCH_SH_CACHE_DIR=off."""
+    from setuptools import Distribution
+    from torch.utils.cpp_extension import BuildExtension
+
+    from torch_sh import _fused
+
+    setup = _setup_module()
+    exts, command = setup._kernels()
+    monkeypatch.setenv("TORCH_SH_CACHE_DIR", str(tmp_path / "cache"))
+    compiled = []
+
+    def fake_compile(self, ext):
+        compiled.append(ext.name)
+        target = Path(self.get_ext_fullpath(ext.name))
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(b"library of " + ext.name.encode())
+
+    monkeypatch.setattr(BuildExtension, "build_extension", fake_compile)
+
+    def build(lib):
+        cmd = command(Distribution({"ext_modules": exts}))
+        cmd.initialize_options()
+        cmd.build_lib, cmd.build_temp = str(tmp_path / lib), str(tmp_path / "tmp")
+        cmd.finalize_options()
+        cmd.failed = {}
+        cmd.build_extension(exts[0])                  # the "sh" family
+        return Path(cmd.get_ext_fullpath(exts[0].name))
+
+    first = build("one")
+    kept = tmp_path / "cache" / "kernels" / _fused._name("sh") / first.name
+    assert compiled == ["torch_sh._kernels.sh"] and kept.read_bytes() == first.read_bytes()
+    second = build("two")
+    assert compiled == ["torch_sh._kernels.sh"]       # copied, not compiled again
+    assert second.read_bytes() == first.read_bytes()
+    monkeypatch.setenv("TORCH_SH_CACHE_DIR", "off")
+    build("three")
+    assert len(compiled) == 2
