@@ -52,9 +52,12 @@ def _timed_wheel(workdir: Path, out: Path, env: dict) -> tuple[float, float]:
     """(wall, CPU seconds, compilers included) of ``pip wheel`` in ``workdir``."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-build-isolation", "--no-deps",
-          "--no-cache-dir", "-w", out, "."], cwd=workdir, env=env)
+    r = _run([sys.executable, "-m", "pip", "wheel", "-v", "--no-build-isolation", "--no-deps",
+              "--no-cache-dir", "-w", out, "."], cwd=workdir, env=env)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    for line in (r.stdout + r.stderr).splitlines():
+        if "torch_sh setup" in line:                # each family: compiled in, copied from
+            print("build:", line.strip())
     return (time.perf_counter() - t0,
             (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime))
 
