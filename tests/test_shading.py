@@ -682,3 +682,31 @@ def test_a_nan_roughness_renders_nan_there_on_every_method():
         assert torch.isnan(out[0, :, pix[0], pix[1]]).all(), mp
         out[0, :, pix[0], pix[1]] = clean[0, :, pix[0], pix[1]]
         torch.testing.assert_close(out, clean, rtol=0, atol=0)
+
+
+def test_material_ids_must_be_integers_where_they_are_read():
+    """Found attacking issue 22: GBuffer.material was rounded silently: NaN matched no
+    material (those pixels lost their glossy term), 2.4 became material 2, 1e30 an
+    overflowed int64. As torch_sh.data reads ID passes, a float id at a glossy pixel must
+    be an integer to 1e-3; elsewhere (masked, no specular) it is not read."""
+    import torch_sh
+    from torch_sh.brdf import GGX
+
+    s = torch_sh.scenes.sphere_scene(6, 8, dtype=F64)
+    mat = torch.full_like(s["mask"], 2, dtype=F64)
+    g = GBuffer(**{k: s[k] for k in ("normal", "mask", "view", "specular")}, material=mat)
+    shader = DeferredShader(brdf={2: GGX(0.3, 1.0)}, texture_l_max=4, texture_resolution=4)
+    ref = shader.plan(g).specular
+    assert ref.pixels == int((s["specular"][0, 0] != 0).sum()) > 0
+    pix = s["specular"][0, 0].nonzero()[0].tolist()
+    for bad in (math.nan, 2.4, 1e30, math.inf):
+        m = mat.clone()
+        m[0, 0, pix[0], pix[1]] = bad
+        with pytest.raises(ValueError, match=r"GBuffer.material must hold integer ids, got 1 "
+                                             r"glossy pixels with others, such as \["):
+            shader.plan(replace(g, material=m))
+    m = mat.clone()
+    m[~(s["specular"][:, :1] != 0)] = math.nan                        # where nothing reads it
+    m[0, 0, pix[0], pix[1]] = 2 + 1e-4
+    assert shader.plan(replace(g, material=m)).specular.pixels == ref.pixels
+    assert shader.plan(replace(g, material=mat.long())).specular.pixels == ref.pixels

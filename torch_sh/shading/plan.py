@@ -238,6 +238,20 @@ class SpecularPlan:
         return text
 
 
+def _material_ids(material: Tensor, glossy: Tensor) -> Tensor:
+    """Integer ids ``(B, H, W)`` of a material field; at glossy pixels a float id must be an
+    integer to 1e-3 (as :mod:`torch_sh.data` reads them), else ValueError (NaN matched no
+    material, 2.4 material 2, 1e30 an overflowed int)."""
+    if not material.is_floating_point():
+        return material.long()
+    r = material.round()
+    bad = glossy & ~((material - r).abs() <= 1e-3) | glossy & (r.abs() > 2.0 ** 53)
+    if bool(bad.any()):
+        raise ValueError(f"GBuffer.material must hold integer ids, got {int(bad.sum())} glossy "
+                         f"pixels with others, such as {material[bad][:3].tolist()}")
+    return torch.where(glossy, r, -1).long()
+
+
 def _make_specular_plan(gbuffer: GBuffer, textures: dict, tolerance: float,
                         l_cap: int | None, camera_origin) -> SpecularPlan | None:
     """Group the glossy pixels; ``textures`` maps material id (or None: every pixel) →
@@ -257,7 +271,7 @@ def _make_specular_plan(gbuffer: GBuffer, textures: dict, tolerance: float,
         if gbuffer.material is None:
             raise ValueError("the shader's BRDFs are given per material id: GBuffer.material "
                              "is required")
-        mat = gbuffer.material.detach()[:, 0].round().long()
+        mat = _material_ids(gbuffer.material.detach()[:, 0], glossy)
     orders, saturated = {}, []
     for key, tex in textures.items():
         order = tex.band_limit(tolerance)
