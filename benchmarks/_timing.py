@@ -35,8 +35,37 @@ def measure(fn, repeats: int = 5, warmup: int = 1) -> tuple[float, float]:
     return statistics.median(ts), q[2] - q[0]
 
 
+#: A cell or verdict whose value could not be measured (a peer library is not installed:
+#: its timings are NaN), instead of "nan" and a "missed" target.
+NOT_MEASURED = "not measured"
+
+
+def measured(v) -> bool:
+    """Whether ``v`` is a measured number (not None, NaN or inf)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def verdict(values, target: float, at_most: bool = True) -> str:
+    """A target's verdict: ``values`` one number or ``{label: number}``, each met when
+    ``<= target`` (``at_most``) or ``>= target``. "met", "missed" (``missed at LABEL, ...``
+    for a dict), or :data:`NOT_MEASURED` where no value is (``..., not measured at LABEL``
+    for the labels without one)."""
+    if not isinstance(values, dict):
+        values = {None: values}
+    known = {k: v for k, v in values.items() if measured(v)}
+    if not known:
+        return NOT_MEASURED
+    missed = [str(k) for k, v in known.items() if not (v <= target if at_most else v >= target)]
+    text = "met" if not missed else "missed" + (f" at {', '.join(missed)}" if None not in
+                                                known else "")
+    absent = [str(k) for k in values if k not in known]
+    return text + (f", {NOT_MEASURED} at {', '.join(absent)}" if absent else "")
+
+
 def markdown_table(header: list[str], rows: list[list]) -> str:
     def fmt(v):
+        if v is None or (isinstance(v, float) and not math.isfinite(v)):
+            return NOT_MEASURED
         if isinstance(v, float):
             return f"{v:.3g}"
         return str(v)

@@ -37,6 +37,7 @@ from _timing import (
     run_info,
     table,
 )
+from _timing import verdict as _verdict
 
 from torch_sh import _fused, sh_basis
 from torch_sh.conventions import dirs_to_e3nn
@@ -154,9 +155,9 @@ def fmt_err(v: float):
 
 
 def verdict(vals: dict, target: float) -> str:
-    """"met" if every measured ratio is ≤ the target, else where it is missed."""
-    missed = [str(L) for L, v in vals.items() if not v <= target]
-    return "met" if not missed else "missed at l_max " + ", ".join(missed)
+    """"met" if every measured ratio is ≤ the target, else where it is missed; "not
+    measured" where a ratio is NaN (sphericart not installed)."""
+    return _verdict({f"l_max {L}": v for L, v in vals.items()}, target)
 
 
 def run(args, result: dict) -> None:

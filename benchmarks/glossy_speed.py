@@ -41,7 +41,16 @@ import time
 from pathlib import Path
 
 import torch
-from _timing import contended, eager_path, json_path, op_count, run_info, table, write_json
+from _timing import (
+    contended,
+    eager_path,
+    json_path,
+    op_count,
+    run_info,
+    table,
+    verdict,
+    write_json,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from torch_sh import _fused  # noqa: E402
@@ -238,10 +247,6 @@ def whole_frame(a) -> int:
                          "data": {"cells": data, "frame_size": [H, W]}})
         print(f"wrote {out}")
     return 0
-
-
-def verdict(value: float, target: float) -> str:
-    return "met" if value <= target else "missed"
 
 
 def main(argv=None) -> int:

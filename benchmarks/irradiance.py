@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import ENVMAPS, contended, measure, op_count, recorded, run_info, table
+from _timing import ENVMAPS, contended, measure, op_count, recorded, run_info, table, verdict
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -226,9 +226,8 @@ def target_table(args, result: dict) -> None:
     cols = ["shade_diffuse 1080p, 9 coefficients"] + [labels[k] for k in conditions] + [
         "target", "met"]
     ratio = [ms[k, "shade_diffuse"] / ms[k, "clone"] for k in conditions]
-    missed = [labels[k] for k, r in zip(conditions, ratio) if not r <= TARGET]
     rows = [["default backend / clone of the normals", *ratio, f"≤ {TARGET:g}",
-             "met" if not missed else "missed " + ", ".join(missed)],
+             verdict({labels[k]: r for k, r in zip(conditions, ratio)}, TARGET)],
             ["no extension / clone", *[ms[k, "no extension"] / ms[k, "clone"]
                                        for k in conditions], "—", "—"],
             ["default backend, ms", *[ms[k, "shade_diffuse"] for k in conditions], "—", "—"],

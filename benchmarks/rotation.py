@@ -37,6 +37,7 @@ from _timing import (
     op_count,
     run_info,
     table,
+    verdict,
     write_json,
 )
 
@@ -209,7 +210,7 @@ def target_rows(lmaxes, reps: int, threads: int, build_e3nn) -> list[list]:
                                                       if n_e < 1000 else "")
             rows.append([threads, what, L, 1000, 1e3 * t["ours"],
                          1e3 * t["e3nn"], ratio, f">= {TARGET_E3NN:g}",
-                         "met" if ratio >= TARGET_E3NN else "missed"])
+                         verdict(ratio, TARGET_E3NN, at_most=False)])
             print(rows[-1], flush=True)
         N, L = 1_000_000, 4
         R, c = rotations(N), torch.randn(1, 3, (L + 1) ** 2)
@@ -226,7 +227,7 @@ def target_rows(lmaxes, reps: int, threads: int, build_e3nn) -> list[list]:
             name = ("rotate, compute_dtype=float32," if what == "rotate f32c" else what)
             rows.append([threads, f"{name} vs writing its output", L, N, 1e3 * t[what],
                          1e3 * t[f"floor {what}"], ratio, f"<= {TARGET_FLOOR:g}",
-                         "met" if ratio <= TARGET_FLOOR else "missed"])
+                         verdict(ratio, TARGET_FLOOR)])
             print(rows[-1], flush=True)
     return rows
 

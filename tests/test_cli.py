@@ -556,7 +556,7 @@ def test_project_preview_original_reconstruction_error(tmp_path, capsys):
     img[:, :4, :4] = 5.0  # a bright corner that the probe's disk does not hold
     write_exr(probe, img)
     code, out, _ = _run(["project", f"{probe}:angular", "--l-max", "3", "--out",
-                         tmp_path / "p"], capsys)
+                         tmp_path / "p", "--frame", "torch_sh"], capsys)  # as stored
     assert code == 0
     h, (orig, recon, err) = _panels(tmp_path / "p.sh.png")
     assert h == 16 and orig.shape[1] == 16

@@ -3,6 +3,7 @@ preview, output file modes and the smaller messages (issue 23 items 5-8, 10). Ev
 runs the real command (in-process through ``main``, or as a subprocess where a signal or a
 fresh process is the point)."""
 
+import json
 import os
 import signal
 import subprocess
@@ -298,3 +299,72 @@ def test_tolerance_warning_names_each_map(tmp_path, capsys):
     assert code == 0, err
     lines = [ln for ln in err.splitlines() if "cannot be met" in ln]
     assert len(lines) == 2 and str(a) in lines[0] and str(b) in lines[1], err
+
+
+# ----------------------------------------------------------------------------- item 6
+def test_bench_writes_the_report_as_it_goes_and_estimates_the_next_run(tmp_path):
+    """Before: REPORT.md and index.html were written once every script had run (a run
+    stopped after an hour kept nothing but the scripts' texts), Ctrl-C was a traceback, and
+    no run said how long it would take."""
+    d = tmp_path / "benchmarks"
+    d.mkdir()
+    (d / "a_fast.py").write_text("print('| fast | 1 |')\n")
+    (d / "b_slow.py").write_text("import time\nprint('started', flush=True)\ntime.sleep(600)\n")
+    argv = ["bench", "--dir", d, "--quick", "--report", "--out", tmp_path / "r", "--quiet"]
+    proc = _start(argv, tmp_path)
+    report = tmp_path / "r" / "REPORT.md"
+    _wait_for(lambda: report.exists() and "## a_fast" in report.read_text()
+              and (tmp_path / "r" / "index.html").exists(), proc)
+    code, out, err = _ctrl_c(proc)
+    assert code == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == (f"torch-sh bench: interrupted; 1 of 2 script(s) "
+                                            f"finished, kept in {report} and "
+                                            f"{tmp_path / 'r' / 'results'}/")
+    assert "none timed before in this mode" in out.splitlines()[0]
+    assert "| fast | 1 |" in report.read_text() and "1 of 2 scripts so far" in report.read_text()
+    assert "fast" in (tmp_path / "r" / "index.html").read_text()
+    times = json.loads((tmp_path / "r" / "results" / "times.json").read_text())
+    assert list(times["quick"]) == ["a_fast"] and times["full"] == {}
+    (d / "b_slow.py").unlink()
+    r = subprocess.run([sys.executable, "-m", "torch_sh", *map(str, argv), "--overwrite"],
+                       cwd=tmp_path, capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, r.stderr
+    first = r.stdout.splitlines()[0]
+    assert first.startswith("bench: 1 script(s), --quick; about 0 min (") and \
+        "by their last timed runs" in first, first
+
+
+def test_targets_of_an_absent_peer_are_not_measured():
+    """Before: a peer library's absent timings were NaN, printed 'nan', and their
+    targets 'missed'."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import _timing
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    nan = float("nan")
+    assert _timing.verdict(nan, 1.0) == "not measured"
+    assert _timing.verdict(None, 1.0) == "not measured"
+    assert _timing.verdict(0.5, 1.0) == "met" and _timing.verdict(2.0, 1.0) == "missed"
+    assert _timing.verdict(2.0, 1.0, at_most=False) == "met"
+    assert _timing.verdict({"l_max 2": 0.5, "l_max 4": 3.0, "l_max 8": nan}, 1.0) == \
+        "missed at l_max 4, not measured at l_max 8"
+    assert _timing.verdict({"quiet": nan, "1 busy": nan}, 1.0) == "not measured"
+    assert "| 2 | not measured |" in _timing.markdown_table(["l_max", "ms"], [[2, nan]])
+
+
+def test_relight_shows_its_phases_beside_the_bar(tmp_path, monkeypatch):
+    """Before: reading a map and planning its materials (9-34 s on real maps) left the
+    bar at 0 % without a word."""
+    from torch_sh.cli import main
+
+    s = sphere_scene(12, 20)
+    g = tmp_path / "g.pt"
+    torch.save({k: s[k] for k in ("normal", "albedo", "specular", "view")}, g)
+    tty = _TTY()
+    monkeypatch.setattr(sys, "stderr", tty)
+    assert main(["relight", str(g), "--envmap", str(_sky(tmp_path / "m.exr")), "--brdf",
+                 "phong:40", "--out", str(tmp_path / "o"), "--no-png"]) == 0
+    for phase in ("reading m.exr", "planning m.exr", "rendering under m.exr"):
+        assert phase in tty.text, tty.text

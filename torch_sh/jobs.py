@@ -1133,6 +1133,7 @@ class _Relight:
 
         key = (mi, dtype)
         if key not in self.envs:
+            self._phase(f"reading {Path(self.maps[mi]).name}")
             with self.timer("maps"):
                 try:
                     if mi not in self.maps_cache:
@@ -1150,7 +1151,15 @@ class _Relight:
                         raise ValueError(f"{path}: {msg}") from None
                 except Exception as e:
                     self.envs[key] = _first_line(e)
+            self._phase(f"rendering under {Path(self.maps[mi]).name}")
         return self.envs[key]
+
+    def _phase(self, text: str) -> None:
+        """What the run does now, shown beside the progress bar (reading a map and planning
+        its materials take seconds each before the first render of the map)."""
+        bar = getattr(self, "bar", None)
+        if hasattr(bar, "set_postfix_str"):
+            bar.set_postfix_str(text)
 
     # -- per-material methods, planned once per (map, material) on a canonical G-buffer
     def _planner(self, key):
@@ -1203,8 +1212,11 @@ class _Relight:
                 env = self._environment(mi, pg.normal.dtype)
                 if isinstance(env, str):
                     raise ValueError(env)
+                self._phase(f"planning {Path(self.maps[mi]).name}" + (
+                    "" if key is None else f", material {key}"))
                 with self.timer("plan"):
                     self.methods[(mi, key)] = self.shader.plan(pg, env).specular.methods[key]
+                self._phase(f"rendering under {Path(self.maps[mi]).name}")
         return self.methods[(mi, key)]
 
     def _with_methods(self, plan, mi: int, gb, env):
