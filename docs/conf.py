@@ -27,6 +27,9 @@ exclude_patterns = ["_build", "_generated/tables", "_generated/summaries",
                     "_generated/*.md"]
 myst_enable_extensions = ["colon_fence", "dollarmath"]
 myst_heading_anchors = 3
+# quotes and ellipses only: "--" stays two hyphens (command lines in the generated captions
+# and tables, e.g. "glossy_speed.py --whole-frame", were shown with an en dash)
+smartquotes_action = "qe"
 
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"

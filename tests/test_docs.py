@@ -122,6 +122,15 @@ def test_import_graph_shows_the_layout():
     solid = {(a, b) for a, b, lazy in es if not lazy}
     assert ("torch_sh.projection", "torch_sh.maps") in solid
     assert ("torch_sh.io", "torch_sh.maps") in solid
+    # a package's private parts are drawn as the package (rotation/_wigner.py: rotation)
+    assert ("torch_sh.splats", "torch_sh.rotation") in solid
+    assert not [n for e in es for n in e[:2] if "._" in n and n.count(".") > 1]
+    # the picture's transitive reduction keeps a direct import that no chain implies
+    assert ("torch_sh.projection", "torch_sh.maps", False) in imports.reduced(es)
+    assert ("a", "c", False) not in imports.reduced({("a", "b", False), ("b", "c", False),
+                                                     ("a", "c", False)})
+    assert ("a", "c", False) in imports.reduced({("a", "b", True), ("b", "c", False),
+                                                 ("a", "c", False)})  # lazy chain: kept
     below = {b for a, b in solid if a == "torch_sh.maps"}
     assert below and all(imports.group(b)[0] == "internals" for b in below), below
     assert imports.group("torch_sh.maps")[0] == "maths"

@@ -2,12 +2,14 @@
 matplotlib (the Architecture page's picture).
 
 A node is a module (package ``__init__`` files are left out: an import of a package's name
-is drawn to the submodule that defines it; so are the internals ``_checks``, ``_numerics``,
-``_cache`` and ``_fused``, which nearly every module imports); an edge ``a → b`` says that
-``a`` imports ``b``: solid when at the top of ``a``, dashed when inside a function (a lazy
-import). Modules are
-placed in layers by the longest chain of imports below them, so arrows point down (but
-where a lazy import closes a cycle).
+is drawn to the submodule that defines it; a package's private parts, such as
+``rotation/_wigner.py``, are drawn as the package; left out are the internals ``_checks``,
+``_numerics``, ``_cache`` and ``_fused``, which nearly every module imports, and deprecated
+aliases); an edge ``a → b`` says that ``a`` imports ``b``: solid when at the top of ``a``,
+dashed when inside a function (a lazy import). The picture leaves out an edge that a longer
+chain of imports already implies (solid by solid ones; the transitive reduction), so that
+the layers stay legible. Modules are placed in layers by the longest chain of imports below
+them, so arrows point down (but where a lazy import closes a cycle).
 
     python docs/_ext/imports.py OUT.png
 """
@@ -31,15 +33,25 @@ GROUPS = [("tools", ("cli", "jobs", "build", "__main__"), "#f4cccc"),
 
 
 def modules() -> dict[str, Path]:
-    """Dotted name → source file of every module of the package, ``__init__`` files
-    excepted."""
+    """Dotted name → source file of every module of the package, ``__init__`` files and
+    deprecated aliases (a docstring starting with "Deprecated") excepted."""
     out = {}
     for p in sorted(PACKAGE.rglob("*.py")):
         if p.name == "__init__.py":
             continue
+        doc = ast.get_docstring(ast.parse(p.read_text(encoding="utf-8"))) or ""
+        if doc.startswith("Deprecated"):
+            continue
         rel = p.relative_to(PACKAGE.parent).with_suffix("")
         out[".".join(rel.parts)] = p
     return out
+
+
+def node(name: str) -> str:
+    """The node a module is drawn as: a package's private submodule
+    (``torch_sh.rotation._wigner``) as its package, whose ``__init__`` re-exports it."""
+    parts = name.split(".")
+    return ".".join(parts[:-1]) if len(parts) > 2 and parts[-1].startswith("_") else name
 
 
 def _resolve(name: str, mods: dict) -> str | None:
@@ -65,28 +77,46 @@ def edges() -> set[tuple[str, str, bool]]:
         tree = ast.parse(path.read_text(encoding="utf-8"))
         top = {id(n) for n in tree.body}
         pkg = name.rpartition(".")[0]
-        for node in ast.walk(tree):
+        for imp in ast.walk(tree):
             targets = []
-            if isinstance(node, ast.Import):
-                targets = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                base = node.module or ""
-                if node.level:
+            if isinstance(imp, ast.Import):
+                targets = [a.name for a in imp.names]
+            elif isinstance(imp, ast.ImportFrom):
+                base = imp.module or ""
+                if imp.level:
                     parts = pkg.split(".")
-                    up = parts[:len(parts) - node.level + 1]
+                    up = parts[:len(parts) - imp.level + 1]
                     base = ".".join(up + ([base] if base else []))
-                targets = [f"{base}.{a.name}" for a in node.names if a.name != "*"] or [base]
+                targets = [f"{base}.{a.name}" for a in imp.names if a.name != "*"] or [base]
             for t in targets:
                 if not t.startswith("torch_sh"):
                     continue
                 dest = _resolve(t, mods)
                 if dest is None and t.rpartition(".")[0] in mods:
                     dest = t.rpartition(".")[0]
-                if dest and dest != name:
-                    out.add((name, dest, id(node) not in top))
+                if dest and node(dest) != node(name):
+                    out.add((node(name), node(dest), id(imp) not in top))
     # a lazy edge that is also a top-level one is drawn once, solid
     solid = {(a, b) for a, b, lazy in out if not lazy}
     return {(a, b, lazy) for a, b, lazy in out if not (lazy and (a, b) in solid)}
+
+
+def reduced(es) -> set[tuple[str, str, bool]]:
+    """``es`` without the edges a longer chain implies: a solid edge where a chain of solid
+    edges leads from its start to its end, a lazy one where any chain does."""
+    def reaches(a, b, skip, solid_only):
+        stack, seen = [a], set()
+        while stack:
+            n = stack.pop()
+            for x, y, lazy in es:
+                if x == n and (x, y) != skip and not (solid_only and lazy) and y not in seen:
+                    if y == b:
+                        return True
+                    seen.add(y)
+                    stack.append(y)
+        return False
+
+    return {(a, b, lazy) for a, b, lazy in es if not reaches(a, b, (a, b), not lazy)}
 
 
 def group(name: str) -> tuple[str, str]:
@@ -135,9 +165,11 @@ def draw(out) -> Path:
     import matplotlib.pyplot as plt
     from matplotlib.patches import FancyArrowPatch, Patch
 
-    names = sorted(n for n in modules() if not group(n)[0] == "internals")
+    names = sorted({node(n) for n in modules()} - {n for n in modules()
+                                                     if group(n)[0] == "internals"})
     es = {e for e in edges() if e[0] in names and e[1] in names}
     layer = layers(names, es)
+    es = reduced(es)
     rows: dict[int, list[str]] = {}
     for n in names:
         rows.setdefault(layer[n], []).append(n)
