@@ -9,6 +9,7 @@ import datetime
 import json
 import math
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -239,10 +240,17 @@ def write_json(path, data: dict) -> Path:
     return path
 
 
+def _terminated(signum, frame):
+    raise SystemExit(128 + signum)
+
+
 @contextlib.contextmanager
 def recorded(script: str, path: str | None, result: dict):
     """Write ``result`` as JSON (:func:`json_path` of ``script`` and a ``--json`` ``path``)
-    when the block ends, also when it fails: then with a note saying why it stopped."""
+    when the block ends, also when it fails, is interrupted (Ctrl-C) or terminated
+    (SIGTERM, e.g. ``kill``): then with what it measured so far and a note saying why it
+    stopped."""
+    old = signal.signal(signal.SIGTERM, _terminated)
     try:
         yield result
     except BaseException as e:
@@ -250,6 +258,7 @@ def recorded(script: str, path: str | None, result: dict):
             f"the run stopped early: {type(e).__name__}: {e}")
         raise
     finally:
+        signal.signal(signal.SIGTERM, old)
         out = json_path(script, path)
         if out:
             write_json(out, result)

@@ -368,3 +368,28 @@ def test_relight_shows_its_phases_beside_the_bar(tmp_path, monkeypatch):
                  "phong:40", "--out", str(tmp_path / "o"), "--no-png"]) == 0
     for phase in ("reading m.exr", "planning m.exr", "rendering under m.exr"):
         assert phase in tty.text, tty.text
+
+
+def test_a_terminated_benchmark_keeps_what_it_measured(tmp_path):
+    """A script inside _timing.recorded that is killed (SIGTERM) still writes its JSON with
+    the tables so far and a note; before, only an exception did (SIGTERM ended the
+    process without the finally)."""
+    script = tmp_path / "slow.py"
+    script.write_text(
+        "import sys, time\n"
+        f"sys.path.insert(0, {str(ROOT / 'benchmarks')!r})\n"
+        "from _timing import recorded, table\n"
+        "result = {'name': 'slow', 'tables': []}\n"
+        "with recorded(__file__, None, result):\n"
+        "    result['tables'].append(table('first', ['x'], [[1]]))\n"
+        "    print('measured', flush=True)\n"
+        "    time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "TORCH_SH_BENCH_JSON": str(tmp_path / "res")})
+    assert proc.stdout.readline().strip() == "measured"
+    proc.terminate()
+    proc.communicate(timeout=60)
+    assert proc.returncode == 143
+    data = json.loads((tmp_path / "res" / "slow.json").read_text())
+    assert data["tables"][0]["title"] == "first"
+    assert data["notes"] == ["the run stopped early: SystemExit: 143"]
