@@ -108,8 +108,9 @@ def test_debevec_probes_come_in_with_their_up_along_z():
 
 
 def test_load_envmap_frames_and_auto(tmp_path):
-    """frame= on load_envmap and Environment.load; auto: a torch_sh-written map keeps its
-    pixels, an untagged lat-long map is Blender's, an untagged square probe Debevec's."""
+    """frame= on load_envmap (default None: as stored) and Environment.load (default auto);
+    auto: a torch_sh-written map keeps its pixels, an untagged lat-long map is Blender's,
+    an untagged square probe Debevec's."""
     img = torch.rand(3, 8, 16) + 0.1
     write_exr(tmp_path / "ours.exr", img, envmap="latlong")
     write_exr(tmp_path / "theirs.exr", img)
@@ -120,6 +121,10 @@ def test_load_envmap_frames_and_auto(tmp_path):
     assert torch.equal(load_envmap(tmp_path / "theirs.exr").pixels, img)  # None: as stored
     env = Environment.load(tmp_path / "theirs.exr", frame="blender")
     assert torch.equal(env.image[0], blender)
+    # Environment.load's default is auto: a Poly Haven map as Blender shows it
+    assert torch.equal(Environment.load(tmp_path / "theirs.exr").image[0], blender)
+    assert torch.equal(Environment.load(tmp_path / "ours.exr").image[0], img)
+    assert torch.equal(Environment.load(tmp_path / "theirs.exr", frame=None).image[0], img)
     assert resolve_frame("auto", "angular") == "debevec"
     assert resolve_frame("auto", "cube") == "torch_sh"
     for frame in MAP_FRAMES:

@@ -545,10 +545,13 @@ class Environment:
 
     @classmethod
     def load(cls, path, layout: str | None = None, *, chain_height: int | None = None,
-             frame: str | None = None, **kwargs) -> Environment:
+             frame: str | None = "auto", **kwargs) -> Environment:
         """Read an EXR or Radiance ``.hdr`` map (:func:`torch_sh.io.load_envmap`, which
-        takes ``frame`` — e.g. ``"blender"`` for a Poly Haven map, ``"auto"`` — and
-        ``kwargs``); ``chain_height`` as in the constructor."""
+        takes ``kwargs``); ``chain_height`` as in the constructor. ``frame`` names the
+        map's orientation (:mod:`torch_sh.frames`); the default ``"auto"`` reads a map
+        this library wrote as stored (its EXR names its frame), other lat-long maps as
+        Blender shows them (Poly Haven's: a Blender G-buffer and its map agree) and angular
+        probes as Debevec's, y up; None: as stored."""
 
         env = load_envmap(path, layout, frame=frame, **kwargs)
         return cls(env.pixels, env.layout, chain_height=chain_height)
