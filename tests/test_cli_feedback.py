@@ -393,3 +393,29 @@ def test_a_terminated_benchmark_keeps_what_it_measured(tmp_path):
     data = json.loads((tmp_path / "res" / "slow.json").read_text())
     assert data["tables"][0]["title"] == "first"
     assert data["notes"] == ["the run stopped early: SystemExit: 143"]
+
+
+@pytest.mark.parametrize("command", ["project", "demo"])
+def test_ctrl_c_in_a_long_phase_is_one_line(command, tmp_path):
+    """Ctrl-C during project's window search and the demo's planning (each announced by
+    its status line): one line, exit 130, nothing written. Before: a traceback."""
+    if command == "project":
+        sky = tmp_path / "sun.exr"
+        write_exr(sky, procedural_sky(128, 256, sun_intensity=3e3, sun_sharpness=400.0),
+                  envmap="latlong")
+        argv, phase = (["project", sky, "--l-max", "60", "--out", tmp_path / "o" / ""],
+                       "searching the preview's window")
+    else:
+        argv, phase = ["demo", "--out", tmp_path / "o"], "planning the deferred shading"
+    proc = _start(argv, tmp_path)
+    seen = []
+    while not any(phase in line for line in seen):
+        line = proc.stderr.readline()
+        assert line or proc.poll() is None, seen
+        seen.append(line)
+    time.sleep(0.5)
+    assert proc.poll() is None, "the phase ended before it could be interrupted"
+    code, _, err = _ctrl_c(proc)
+    assert code == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines() == [f"torch-sh {command}: interrupted"], err
+    assert not [p for p in (tmp_path / "o").rglob("*") if p.is_file()]

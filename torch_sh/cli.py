@@ -1070,10 +1070,9 @@ def cmd_bench(args) -> int:
                 text.write_text(r.stdout + ("" if r.returncode == 0 else
                                             f"\n[exit code {r.returncode}]\n{r.stderr[-2000:]}"))
                 sections.append(f"## {p.stem}\n\n```\n{r.stdout.strip()}\n```\n")
-                if r.returncode == 0:  # the next run's estimate
-                    saved = _bench_times(results / _BENCH_TIMES)
-                    saved[mode][p.stem] = round(time.perf_counter() - t1, 1)
-                    write_text(results / _BENCH_TIMES, json.dumps(saved, indent=1))
+                saved = _bench_times(results / _BENCH_TIMES)  # the next run's estimate
+                saved[mode][p.stem] = round(time.perf_counter() - t1, 1)
+                write_text(results / _BENCH_TIMES, json.dumps(saved, indent=1))
                 done = "" if i + 1 == len(scripts) else \
                     f"\n_{i + 1} of {len(scripts)} scripts so far._\n"
                 write_text(report, "# torch_sh accuracy/time report\n\n" + "\n".join(sections)
