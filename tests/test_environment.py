@@ -310,3 +310,54 @@ def test_a_chain_beyond_the_memory_budget_is_refused_up_front(monkeypatch):
     with pytest.raises(ValueError, match="over the 0.000977 GiB budget"):
         Environment(torch.ones(3, 16, 32), chain_height=128)
     assert Environment(torch.ones(3, 16, 32), chain_height=16).latlong().shape[-2] == 16
+
+
+def test_fused_chain_reads_follow_changes_of_the_levels(monkeypatch):
+    """Found attacking issue 22 (item 5's kind): the fused kernel read a texel-major copy of
+    the chain's levels made once, so after ``levels[j] *= 2`` (or new levels) the fused
+    PrefilteredChain.sample still returned the old values while the eager path read the
+    new ones. The copy is keyed by the levels and their version counters."""
+    ch = Environment(torch_sh.scenes.procedural_sky(16, 32, dtype=torch.float64)).chain()
+    levels = [lv.clone() for lv in ch.levels]
+    c = PrefilteredChain.from_levels(levels, ch.alphas, "ggx")
+    d = torch.nn.functional.normalize(torch.randn(6, 3, dtype=torch.float64), dim=-1)
+    a = torch.linspace(0.05, 0.9, 6, dtype=torch.float64)
+    x = c.sample(d, a)
+
+    def eager():
+        with monkeypatch.context() as m:
+            m.setenv("TORCH_SH_NO_EXT", "1")
+            return c.sample(d, a)
+
+    for lv in levels:
+        lv.mul_(2)
+    torch.testing.assert_close(c.sample(d, a), 2 * x, rtol=1e-12, atol=0)
+    torch.testing.assert_close(c.sample(d, a), eager(), rtol=1e-12, atol=0)
+    c.levels[0] = levels[0] / 2                                    # a level replaced
+    torch.testing.assert_close(c.sample(d, a), eager(), rtol=1e-12, atol=0)
+
+
+def test_environment_and_shader_under_inference_mode():
+    """Found attacking issue 22: a map made under torch.inference_mode() has no version
+    counter, so every cached product (chain, SH, irradiance, lights) raised 'Inference
+    tensors do not track version counter', and so did the shader under an Environment
+    (half maps too). Under inference mode each works, with the values of normal mode."""
+    s = torch_sh.scenes.sphere_scene(6, 8, dtype=torch.float64)
+    fields = {k: s[k] for k in ("normal", "albedo", "mask", "view", "specular")}
+    d = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], dtype=torch.float64)
+    a = torch.tensor([0.1, 0.6], dtype=torch.float64)
+
+    def run():
+        env = Environment(torch_sh.scenes.procedural_sky(16, 32, dtype=torch.float64))
+        shader = torch_sh.DeferredShader(brdf=torch_sh.GGX(0.3, 1.0), texture_l_max=4,
+                                         texture_resolution=4, tolerance=0.5)
+        g = torch_sh.GBuffer(**fields)
+        return (env.chain().sample(d, a), env.sh(4), env.irradiance(d), env.lights(4)[1],
+                shader(g, env, plan=shader.plan(g)), shader(g.to(torch.float16),
+                                                            env.to(torch.float16)))
+
+    ref = run()
+    with torch.inference_mode():
+        got = run()
+    for r, x in zip(ref, got):
+        torch.testing.assert_close(x, r, rtol=0, atol=0)

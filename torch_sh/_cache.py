@@ -37,10 +37,28 @@ from collections import OrderedDict, namedtuple
 
 import torch
 
-__all__ = ["byte_lru_cache", "tensor_nbytes", "CacheInfo"]
+__all__ = ["byte_lru_cache", "tensor_nbytes", "tensor_version", "CacheInfo"]
 
 CacheInfo = namedtuple("CacheInfo", "hits misses entries nbytes max_bytes")
 _KWARGS = object()          # separates positional from keyword arguments in a key
+
+
+def tensor_version(t) -> int | None:
+    """The version counter of ``t`` (bumped by every in-place change), the key of the
+    caches built from a tensor the caller may change; None for an inference-mode tensor,
+    which has no counter (its caches then follow the tensor object, not its changes).
+
+    Example:
+        >>> t = torch.zeros(2)
+        >>> v = tensor_version(t)
+        >>> _ = t.add_(1)
+        >>> tensor_version(t) == v + 1
+        True
+        >>> with torch.inference_mode():
+        ...     tensor_version(torch.zeros(2)) is None
+        True
+    """
+    return None if t.is_inference() else t._version
 
 
 def tensor_nbytes(value) -> int:

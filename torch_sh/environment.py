@@ -32,7 +32,7 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from . import _diskcache, _fused
-from ._cache import byte_lru_cache
+from ._cache import byte_lru_cache, tensor_version
 from ._checks import check_choice, check_float_tensor, check_l_max
 from .convolution import irradiance
 from .frames import to_library
@@ -418,10 +418,13 @@ class PrefilteredChain:
                 or (torch.is_grad_enabled() and any(
                     t.requires_grad for t in (*inputs, lv0, self.levels[-1])))):
             return None
-        if self._texel_major is None:
-            self._texel_major = [lv.detach().permute(2, 3, 0, 1).reshape(
-                lv.shape[2], lv.shape[3], -1).contiguous() for lv in self.levels]
-        return (self._texel_major, float(self.alphas[1]), float(self.alphas[-2]),
+        key = [(lv, tensor_version(lv)) for lv in self.levels]  # levels changed in place
+        held = self._texel_major                                # or replaced: a new copy
+        if held is None or len(held[0]) != len(key) or any(
+                a is not b or u != v for (a, u), (b, v) in zip(held[0], key)):
+            self._texel_major = held = (key, [lv.detach().permute(2, 3, 0, 1).reshape(
+                lv.shape[2], lv.shape[3], -1).contiguous() for lv in self.levels])
+        return (held[1], float(self.alphas[1]), float(self.alphas[-2]),
                 lv0.shape[0])
 
     def sample(self, dirs: Tensor, alpha: Tensor) -> Tensor:
@@ -594,7 +597,7 @@ class Environment:
         live = self.image.requires_grad and torch.is_grad_enabled()
         if live:  # a graph per call: nothing kept that a later backward would share
             return build()
-        key = (key, self.image._version)
+        key = (key, tensor_version(self.image))
         if key not in self._cache:
             self._cache = {k: v for k, v in self._cache.items() if k[1] == key[1]}
             self._cache[key] = build()

@@ -16,6 +16,7 @@ from dataclasses import replace
 import torch
 from torch import Tensor, nn
 
+from .._cache import tensor_version
 from .._checks import (
     check_choice,
     check_float_tensor,
@@ -67,8 +68,8 @@ def _in_compute_dtype(gbuffer: GBuffer, lighting):
         live = image.requires_grad and torch.is_grad_enabled()
         with _ENVIRONMENTS_LOCK:
             held = None if live else _ENVIRONMENTS_F32.get(lighting)
-            if held is None or held[0] is not image or held[1] != image._version:
-                held = (image, image._version, lighting.to(cdt))
+            if held is None or held[0] is not image or held[1] != tensor_version(image):
+                held = (image, tensor_version(image), lighting.to(cdt))
                 if not live:
                     _ENVIRONMENTS_F32[lighting] = held
         lighting = held[2]
