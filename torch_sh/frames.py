@@ -59,7 +59,16 @@ _AUTO = {"latlong": "blender", "angular": "debevec", "cube": "torch_sh"}
 
 def check_frame(frame: str, auto: bool = False) -> str:
     """``frame`` if it is one of :data:`MAP_FRAMES` (or ``"auto"`` where allowed), else a
-    one-line ValueError naming the choices."""
+    one-line ValueError naming the choices.
+
+    Example:
+        >>> check_frame("blender")
+        'blender'
+        >>> check_frame("Blender")
+        Traceback (most recent call last):
+        ...
+        ValueError: frame must be one of ['torch_sh', 'blender', ..., 'debevec'], got 'Blender'
+    """
     names = MAP_FRAMES + (("auto",) if auto else ())
     if not isinstance(frame, str) or frame not in names:
         raise ValueError(f"frame must be one of {list(names)}, got {frame!r}")
@@ -69,7 +78,14 @@ def check_frame(frame: str, auto: bool = False) -> str:
 def resolve_frame(frame: str, layout: str, header: dict | None = None) -> str:
     """The frame ``"auto"`` stands for: the one an EXR ``header`` names
     (:data:`FRAME_ATTRIBUTE`), else by layout (lat-long ``blender``, angular ``debevec``,
-    cube ``torch_sh``); other names as given."""
+    cube ``torch_sh``); other names as given.
+
+    Example: a map that names its frame keeps it; others get their layout's:
+        >>> resolve_frame("auto", "latlong", {"torch_sh:frame": "torch_sh"})
+        'torch_sh'
+        >>> resolve_frame("auto", "latlong"), resolve_frame("auto", "angular")
+        ('blender', 'debevec')
+    """
     check_frame(frame, auto=True)
     if frame != "auto":
         return frame
@@ -80,7 +96,14 @@ def resolve_frame(frame: str, layout: str, header: dict | None = None) -> str:
 
 
 def file_header(path) -> dict | None:
-    """An EXR file's header (None for other files): what :func:`resolve_frame` reads."""
+    """An EXR file's header (None for other files): what :func:`resolve_frame` reads.
+
+    Example: :func:`torch_sh.io.write_exr` names a map's frame:
+        >>> from torch_sh.io import write_exr
+        >>> write_exr("sky.exr", torch.ones(3, 4, 8), envmap="latlong")
+        >>> file_header("sky.exr")["torch_sh:frame"]
+        'torch_sh'
+    """
     from .io import _EXR_MAGIC, MAX_PIXELS, _exr_header
 
     with open(path, "rb") as f:
