@@ -40,7 +40,7 @@ napoleon_numpy_docstring = False
 
 html_theme = "alabaster"
 html_title = "torch_sh"
-html_static_path = []
+html_static_path = ["_static"]  # custom.css: long names wrap in the sidebar
 html_theme_options = {"description": "Real spherical harmonics for graphics and learning, "
                       "in PyTorch", "page_width": "1260px", "sidebar_width": "230px",
                       "body_max_width": "none", "fixed_sidebar": True}
