@@ -14,7 +14,8 @@ then two, CPU-bound processes compete for the cores (``_timing.contended``)? Eac
 against its own quiet time, and torch_sh against sphericart in the same condition. The busy
 processes are bounded (they exit by themselves after --busy-timeout seconds) and killed
 when a condition ends. Issue 13's targets are printed as ratios from this one run, next to
-the target, met or missed (the contention rows only with --contended).
+the target, met, missed or not measured (sphericart not installed; the contention rows
+only with --contended).
 
     python benchmarks/basis.py [--n 1000000] [--repeats 9] [--quick] [--threads T]
                                [--contended] [--json PATH]

@@ -119,10 +119,14 @@ def test_every_output_gets_0666_less_the_umask(umask_027, tmp_path, capsys):
                           features_rest=torch.zeros(2, 0), opacities=torch.zeros(2),
                           log_scales=torch.zeros(2, 3),
                           quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(2, 1)))
+    bench = tmp_path / "in" / "benchmarks"
+    bench.mkdir()
+    (bench / "one.py").write_text("print('| a | 1 |')\n")
     out = tmp_path / "out"
     runs = [["project", sky, "--l-max", "3", "--out", f"{out}/p/", "--quiet"],
             ["irradiance", sky, "--height", "8", "--out", f"{out}/i/"],
-            ["relight", gb, "--envmap", sky, "--out", out / "r", "--quiet"]]
+            ["relight", gb, "--envmap", sky, "--out", out / "r", "--quiet"],
+            ["bench", "--dir", bench, "--out", out / "b", "--quiet"]]
     for argv in runs:
         code, _, err = run_cli(argv, capsys)
         assert code == 0, (argv, err)
@@ -134,7 +138,8 @@ def test_every_output_gets_0666_less_the_umask(umask_027, tmp_path, capsys):
         assert code == 0, err
     modes = _modes(out)
     assert {"p/sky.sh.pt", "p/sky.sh.png", "i/sky.irradiance.exr", "r/sky/g0000.exr",
-            "r/manifest.json", "s.ply", "t.ply"} <= set(modes)
+            "r/manifest.json", "b/REPORT.md", "b/results/one.txt", "b/results/times.json",
+            "s.ply", "t.ply"} <= set(modes)
     assert {k: v for k, v in modes.items() if v != umask_027} == {}
 
 
