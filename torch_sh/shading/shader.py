@@ -174,7 +174,8 @@ class DeferredShader(nn.Module):
             ``"nonnegative"`` for an Environment; ``backend`` ``"eager"`` or ``"compile"``).
         tolerance: the predicted mean relative error allowed per material (default 2 %).
             With an :class:`~torch_sh.environment.Environment` the planner picks, per
-            material, the cheapest of SH at an order (plain or Hann-windowed), split-sum,
+            material, the fastest (by measured time, :func:`~torch_sh.shading.plan.measure_ms`)
+            of SH at an order (plain or Hann-windowed), split-sum,
             and split-sum refined by k importance samples (of the map, or of the map less
             its brightest texels, which are then summed as point lights) whose error on
             probe pixels against a converged reference (FIS with 4096 samples, lights
