@@ -901,3 +901,47 @@ def test_single_packed_record_and_empty_template(tmp_path):
         assert torch.equal(getattr(got, role), getattr(want, role)), role
     empty = read_ply(write_graphdeco(tmp_path / "empty.ply", graphdeco_table(0, 1)))
     assert len(read_ply(write_ply(tmp_path / "empty2.ply", transform(empty, R)))) == 0
+
+
+# ----------------------------------------------------------------------------- issue 22, attack
+def test_unparsable_files_and_folders_are_named(tmp_path):
+    """Found attacking issue 22: a truncated or empty PLY gave plyfile's own error without
+    the file name ("element 'vertex': row 2: early end-of-file"; the CLI added it, Python
+    callers looping over files got none), and transform_file to an existing folder with
+    overwrite=True os.replace's IsADirectoryError about a temporary file."""
+    src = write_graphdeco(tmp_path / "ok.ply", graphdeco_table(5, 1))
+    body = src.read_bytes()
+    cases = {"short.ply": body[:-20], "empty.ply": b"",
+             "count.ply": body.replace(b"element vertex 5", b"element vertex 1000000000000")}
+    for name, data in cases.items():
+        bad = tmp_path / name
+        bad.write_bytes(data)
+        msg = rf"{name.replace('.', '[.]')}: not a readable PLY file \("
+        with pytest.raises(ValueError, match=msg):
+            read_ply(bad)
+        with pytest.raises(ValueError, match=msg):
+            transform_file(bad, tmp_path / "out.ply", scale=2.0)
+        assert not (tmp_path / "out.ply").exists()
+    (tmp_path / "folder").mkdir()
+    for overwrite in (False, True):
+        with pytest.raises(IsADirectoryError, match=r"folder: a folder; transform_file writes "
+                                                     r"one PLY file"):
+            transform_file(src, tmp_path / "folder", scale=2.0, overwrite=overwrite)
+
+
+@pytest.mark.parametrize("half", [torch.float16, torch.bfloat16])
+def test_a_half_precision_rotation_moves_splats(half):
+    """Found attacking issue 22: R.half() of a rotation is orthonormal only to ~8e-4
+    (bfloat16 6e-3), so transform refused every half R against 1e-5; the tolerance is at
+    least 2 eps of R's dtype (as torch_sh.rotation checks it), and a non-rotation is still
+    refused."""
+    from torch_sh.rotation import nearest_rotation
+
+    s = random_splats(20, 2, torch.float32, seed=90)
+    R = random_rotation(91)
+    Rh = R.to(half)
+    out = transform(s, Rh)
+    ref = transform(s, nearest_rotation(Rh.double()))     # what transform does with Rh
+    torch.testing.assert_close(out.means, ref.means, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="R must be a rotation matrix"):
+        transform(s, (R + 0.05).to(half))

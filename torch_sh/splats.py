@@ -40,6 +40,7 @@ from ._checks import check_float_tensor, check_real
 from ._extras import require
 from .conventions import condon_shortley_sign, from_3dgs, gs_degree
 from .rotation import nearest_rotation, rotation_matrices
+from .rotation._conversions import _rotation_atol
 
 __all__ = ["Splats", "read_ply", "write_ply", "transform", "transform_file", "CHUNK"]
 
@@ -249,12 +250,15 @@ def read_ply(path) -> Splats:
 
 
 def _read_file(path: Path, mmap: str):
-    """``plyfile.PlyData.read(path, mmap)``; a header that numpy cannot lay out (a negative
-    element count) is a ValueError naming the file (plyfile's own PlyParseError passes)."""
-    PlyData = require("plyfile", "splats", "read PLY files").PlyData
+    """``plyfile.PlyData.read(path, mmap)``; a file plyfile cannot parse (its PlyParseError:
+    a truncated table, no header) or numpy cannot lay out (a negative element count) is a
+    ValueError naming the file."""
+    plyfile = require("plyfile", "splats", "read PLY files")
 
     try:
-        return PlyData.read(str(path), mmap=mmap)
+        return plyfile.PlyData.read(str(path), mmap=mmap)
+    except plyfile.PlyParseError as e:
+        raise ValueError(f"{path}: not a readable PLY file ({str(e).splitlines()[0]})") from None
     except ValueError as e:
         why = str(e)
         with open(path, "rb") as f:
@@ -461,12 +465,13 @@ class _Similarity:
             if R.shape != (3, 3):
                 raise ValueError(f"R must be one rotation matrix of shape (3, 3), got "
                                  f"{tuple(R.shape)}")
+            tol = _rotation_atol(_ROT_ATOL, R.dtype)   # a float16 R: its rounding, ~8e-4
             R = R.to(torch.float64)
             with torch.no_grad():
                 err = (R.T @ R - torch.eye(3, dtype=R.dtype, device=R.device)).abs().max()
                 det = torch.linalg.det(R)
-            if not (err <= _ROT_ATOL and det > 0):
-                raise ValueError(f"R must be a rotation matrix (max |RᵀR − I| <= {_ROT_ATOL:g}"
+            if not (err <= tol and det > 0):
+                raise ValueError(f"R must be a rotation matrix (max |RᵀR − I| <= {tol:g}"
                                  f", det R = +1), got max |RᵀR − I| = {err.item():.3g}, det R = "
                                  f"{det.item():.3g}")
             from kornia.geometry.conversions import rotation_matrix_to_quaternion
@@ -671,6 +676,9 @@ def transform_file(src, dst, R=None, t=None, scale=None, overwrite: bool = False
         raise IsADirectoryError(f"{src}: a folder, expected a PLY file")
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file")
+    if dst.is_dir():
+        raise IsADirectoryError(f"{dst}: a folder; transform_file writes one PLY file (give "
+                                "its path)")
     if dst.exists() and not overwrite:
         raise FileExistsError(f"{dst} exists; pass overwrite=True to replace it")
     if not dst.parent.is_dir():
