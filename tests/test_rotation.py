@@ -753,7 +753,7 @@ def test_the_package_keeps_every_name_of_the_module(tmp_path):
     used = {"_wigner": ["_BLOCK_ELEMENTS", "_IR_MAX_L", "L_LIMIT", "_band1", "_bands",
                         "_blocks_high", "_euler", "_fusable", "_ir_table", "_perm9",
                         "_quarter_turn", "_tables_as"],
-            "_rotate": ["_z_rows", "_RotateCoeffs"], "_conversions": ["ROTATION_ATOL"]}
+            "_rotate": ["_z_rows"], "_conversions": ["ROTATION_ATOL"]}
     for part, names in used.items():
         for name in names:
             assert getattr(rotation, name) is getattr(parts[part], name), name

@@ -83,7 +83,6 @@ from ._conversions import (  # noqa: F401  (ROTATION_ATOL)
 )
 from ._module import SHRotation
 from ._rotate import (  # noqa: F401  (internals the tests read)
-    _RotateCoeffs,
     _z_rows,
     apply_blocks,
     rotate,
@@ -98,13 +97,11 @@ from ._wigner import (  # noqa: F401  (L_LIMIT, and internals the tests read)
     _band1,
     _bands,
     _blocks_high,
-    _delta_quadrant,
     _euler,
     _fusable,
     _ir_table,
     _perm9,
     _quarter_turn,
-    _quarter_turn_np,
     _tables_as,
     blocks_to_dense,
     rotation_matrices,
