@@ -435,22 +435,21 @@ def test_transform_file_leaves_src_alone_and_may_replace_it(tmp_path):
     assert src.read_bytes() == (tmp_path / "b.ply").read_bytes()
 
 
-def test_readme_splat_snippet_runs(tmp_path, monkeypatch):
-    """The README's splat block (fenced ``python splats``) on a synthetic scene.ply."""
+def test_splats_page_snippet_turns_y_up_to_z_up(tmp_path, monkeypatch):
+    """The Gaussian-splats page's example (docs/splats.md; it left the README for the
+    site, and this test still read the README) writes scene_zup.ply: +90° about x takes
+    the old y axis to z, and t = (0, 0, 1) lifts it."""
     import re
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    blocks = re.findall(r"```python splats\n(.*?)```", text, re.S)
-    assert blocks, "README has no splat block"
+    text = (Path(__file__).resolve().parents[1] / "docs" / "splats.md").read_text()
+    blocks = re.findall(r"^```python\n(.*?)^```", text, re.S | re.M)
+    assert blocks, "docs/splats.md has no Python block"
     monkeypatch.chdir(tmp_path)
-    data = graphdeco_table(50, 3)
-    write_graphdeco(tmp_path / "scene.ply", data)
-    for code in blocks:
-        exec(compile(code, "README.md", "exec"), {})
-    out = read_ply(tmp_path / "scene_zup.ply")
-    # y-up → z-up: +90° about x takes the old y axis to z
-    np.testing.assert_allclose(out.means[:, 2].numpy(), data["y"] + 1.0, rtol=0, atol=1e-5)
+    exec(compile(blocks[0], "docs/splats.md", "exec"), {})
+    before, after = read_ply(tmp_path / "scene.ply"), read_ply(tmp_path / "scene_zup.ply")
+    np.testing.assert_allclose(after.means[:, 2].numpy(), before.means[:, 1].numpy() + 1.0,
+                               rtol=0, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------- CLI
