@@ -594,3 +594,21 @@ def test_power_lobe_exponent_is_bounded_like_ggx_roughness(cls):
             out = shade_prefiltered(env, cls(1e308), n, v, torch.ones(8, 3, dtype=F64), None,
                                     k, lights=lights)
             assert torch.isfinite(out).all(), (k, lights)
+
+
+def test_a_texture_beyond_the_memory_budget_is_refused_before_allocating(monkeypatch):
+    """Found attacking issue 22: BRDFTexture(GGX(0.3), 10**4) (or a shader's
+    texture_l_max=10**4) asked the allocator for 25.6 GB: torch's raw 'DefaultCPUAllocator:
+    can't allocate memory', or with overcommit the OOM killer. The table (and, when built,
+    its float64 values) is checked against projection.MEMORY_BUDGET first."""
+    import torch_sh.projection as projection
+
+    with pytest.raises(ValueError, match=r"a BRDF texture of l_max = 10000 at resolution 32 "
+                                         r"needs about 23.8 GiB, over the 2 GiB budget: lower "
+                                         r"l_max \(the shader's texture_l_max\)"):
+        BRDFTexture(GGX(0.3), 10 ** 4, build=False)
+    assert BRDFTexture(GGX(0.3), 200, build=False).table.shape == (2, 201 ** 2, 32)
+    monkeypatch.setattr(projection, "MEMORY_BUDGET", 1 << 16)
+    with pytest.raises(ValueError, match="over the 6.1e-05 GiB budget"):
+        BRDFTexture(GGX(0.3), 8, resolution=64)
+    assert BRDFTexture(GGX(0.3), 2, resolution=4).table.shape == (2, 9, 4)

@@ -710,3 +710,14 @@ def test_material_ids_must_be_integers_where_they_are_read():
     m[0, 0, pix[0], pix[1]] = 2 + 1e-4
     assert shader.plan(replace(g, material=m)).specular.pixels == ref.pixels
     assert shader.plan(replace(g, material=mat.long())).specular.pixels == ref.pixels
+
+
+def test_a_brdf_dict_mixing_none_and_ids_is_refused():
+    """Found attacking issue 22: brdf={None: ..., 2: ...} (None meaning every pixel) raised
+    UnboundLocalError ('mat') on the first glossy G-buffer."""
+    from torch_sh.brdf import GGX
+
+    with pytest.raises(ValueError, match=r"None \(every pixel\) cannot be mixed with ids, got "
+                                         r"keys \[None, 2\]"):
+        DeferredShader(brdf={None: GGX(0.3), 2: GGX(0.5)})
+    assert DeferredShader(brdf={None: GGX(0.3)})._brdfs.keys() == {None}

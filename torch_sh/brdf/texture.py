@@ -43,6 +43,7 @@ from .._checks import (
     check_real,
     flatten_batch,
 )
+from ..projection import _check_budget
 from ..rotation import rotate_about_z
 from .models import as_brdf
 from .quadrature import _check_quadrature, project_brdf
@@ -425,6 +426,10 @@ class BRDFTexture(nn.Module):
         shape = (self.parts, (self.l_max + 1) ** 2,
                  *(() if values is None else (len(values),)),
                  *((self.resolution,) if self.reduced else (self.resolution,) * 2))
+        item = torch.finfo(dtype).bits // 8   # the table, and built: its float64 values too
+        _check_budget(math.prod(shape) * (item + 8 * build), f"a BRDF texture of l_max = "
+                      f"{self.l_max} at resolution {self.resolution}", "lower l_max (the "
+                      "shader's texture_l_max) or the resolution")
         table = torch.zeros(shape, dtype=dtype)
         if build:
             table = self._build().to(dtype)

@@ -237,6 +237,9 @@ class DeferredShader(nn.Module):
         if brdf is None:
             return {}
         table = brdf if isinstance(brdf, dict) else {None: brdf}
+        if None in table and len(table) > 1:
+            raise ValueError(f"brdf dict keys must be int material ids; None (every pixel) "
+                             f"cannot be mixed with ids, got keys {list(table)}")
         for key, b in table.items():
             if key is not None and (isinstance(key, bool) or not isinstance(key, int)):
                 raise TypeError(f"brdf dict keys must be int material ids, got {key!r}")
