@@ -177,10 +177,10 @@ def test_version_has_one_source():
 
 
 def test_log_level_shows_the_loader_messages(tmp_path, fused):
-    lib = cached_lib(fused)
+    lib = cached_lib(fused)                 # prebuilt (sh.cpython-…so) or a JIT build
     d = tmp_path / "ext" / _fused._name("sh")
     d.mkdir(parents=True)
-    shutil.copy(lib, d / lib.name)
+    shutil.copy(lib, d / f"{_fused._name('sh')}.so")   # where the loader looks for a JIT build
     quiet = run(["-m", "torch_sh", "build", "sh"], tmp_path)
     loud = run(["-m", "torch_sh", "-v", "build", "sh"], tmp_path)
     debug = run(["-m", "torch_sh", "--log-level", "debug", "build", "sh"], tmp_path)
