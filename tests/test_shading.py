@@ -721,3 +721,29 @@ def test_a_brdf_dict_mixing_none_and_ids_is_refused():
                                          r"keys \[None, 2\]"):
         DeferredShader(brdf={None: GGX(0.3), 2: GGX(0.5)})
     assert DeferredShader(brdf={None: GGX(0.3)})._brdfs.keys() == {None}
+
+
+def test_glossy_terms_under_sh_coefficients_of_order_0_and_1():
+    """Found attacking issue 22: lighting coefficients of order 0 or 1 (K = 1, 4), or a
+    shader l_max / texture_l_max below 2, left the planner no SH candidate (its orders
+    start at 2): 'min() arg is an empty sequence'. The order held is now the candidate, and
+    the render equals that under the same coefficients padded with zeros to order 2."""
+    import torch_sh
+    from torch_sh.brdf import GGX, Phong
+
+    g, _ = _glossy_scene()
+    env = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32, dtype=F64))
+    for brdf in (GGX(0.3, 1.0), Phong(20.0)):
+        for L in (0, 1):
+            c = env.sh(L)
+            padded = torch.nn.functional.pad(c, (0, 9 - c.shape[-1]))
+            shader = DeferredShader(brdf=brdf, texture_l_max=4, texture_resolution=4)
+            out = shader(g, c)
+            assert shader.plan(g, c).specular.methods[None].l_max == L
+            torch.testing.assert_close(out, DeferredShader(
+                brdf=brdf, l_max=L, texture_l_max=4, texture_resolution=4)(g, padded),
+                rtol=0, atol=1e-12)
+            for kw in (dict(l_max=L), dict(texture_l_max=L)):
+                s2 = DeferredShader(brdf=brdf, texture_resolution=4, **({"texture_l_max": 4}
+                                                                        | kw))
+                assert torch.isfinite(s2(g, env.sh(4))).all() and torch.isfinite(s2(g, env)).all()

@@ -32,7 +32,7 @@ def lighting_order(coeffs: Tensor) -> int:
 
 def candidates(px) -> list:
     """SH at each order of :data:`ORDERS` up to ``px.cap`` (and the lighting's own order
-    for SH coefficients), plain and Hann-windowed.
+    for SH coefficients; that order itself where it is below 2), plain and Hann-windowed.
 
     Example (order-4 coefficients: orders 2 and 4, each plain and windowed):
         >>> import torch, torch_sh
@@ -48,8 +48,8 @@ def candidates(px) -> list:
     top = px.cap
     if not isinstance(px.lighting, Environment):
         top = min(top, lighting_order(px.lighting))
-    return [MaterialPlan(px.material, "sh", L, w) for L in ORDERS if L <= top
-            for w in (None, "hann")]
+    orders = [L for L in ORDERS if L <= top] or [top]  # below ORDERS[0]: the one order held
+    return [MaterialPlan(px.material, "sh", L, w) for L in orders for w in (None, "hann")]
 
 
 def term(px, L: int, window) -> Tensor:
