@@ -524,8 +524,9 @@ def test_per_map_layouts_and_square_maps(sky_exr, tmp_path, capsys):
     assert {p.parent.name for p in (tmp_path / "o").rglob("g.exr")} == {"probe", "c:sky"}
     # a square map without a layout: read as an angular probe, with a one-line note
     code, _, err = _run(["project", probe, "--l-max", "2", "--out", tmp_path / "p"], capsys)
-    assert code == 0 and err.strip().splitlines()[1:] == [frame_note], err
-    assert "angular" in err.splitlines()[0]
+    notes = [ln for ln in err.splitlines() if ln.startswith("torch-sh: note:")]
+    assert code == 0 and len(notes) == 2 and "angular" in notes[0], err
+    assert notes[1] == frame_note, err
     # a layout the file contradicts: the message names the CLI's words, not Python's
     code, _, err = _run(["project", f"{sky_exr}:angular", "--out", tmp_path / "q"], capsys)
     line = _one_line_error(code, err, "sky.exr:angular")
