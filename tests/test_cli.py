@@ -971,3 +971,9 @@ def test_relight_exposure_is_one_for_every_png(sky_exr, tmp_path, capsys):
     code, _, err = _run(["relight", g, "--envmap", sky_exr, "--exposure", "0", "--out",
                          tmp_path / "z"], capsys)
     assert code == 2 and "--exposure" in err and "must be a finite number > 0" in err
+    from torch_sh.jobs import relight_dataset
+
+    for bad in (0, -1.0, float("nan"), "1", True):
+        with pytest.raises(ValueError, match="exposure must be a finite number > 0 or None"):
+            relight_dataset([g], [sky_exr], tmp_path / "y", exposure=bad)
+    assert not (tmp_path / "y").exists()

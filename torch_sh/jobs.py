@@ -722,6 +722,9 @@ def relight_dataset(gbuffers, maps, out, *, brdf=None, l_max: int | None = None,
     if not gbuffers or not maps:
         raise ValueError(f"nothing to relight: {len(gbuffers)} G-buffer(s), {len(maps)} map(s)")
     device = check_device(device)
+    if exposure is not None and (isinstance(exposure, bool) or not isinstance(
+            exposure, (int, float)) or not math.isfinite(exposure) or exposure <= 0):
+        raise ValueError(f"exposure must be a finite number > 0 or None, got {exposure!r}")
     table = brdf if isinstance(brdf, dict) else {None: brdf}
     if any(k not in table or table[k] is None for k in fixed_roughness):
         raise ValueError(f"fixed_roughness names keys of brdf, got {list(fixed_roughness)} "
