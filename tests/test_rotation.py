@@ -822,3 +822,18 @@ def test_half_precision_rotations_are_accepted(half):
             check_rotation(R, atol=bad)
         with pytest.raises(err, match="atol must be a real number >= 0"):
             rotate(c, R, atol=bad)
+
+
+def test_a_non_finite_rotation_is_named_as_such():
+    """Found attacking issue 22: R with NaN entries was refused as 'got an error of inf'
+    (NaN is counted as inf to find the worst matrix); the message now says what it is."""
+    c = torch.zeros(2, 3, 4, dtype=F64)
+    R = random_rotations(2, seed=65)
+    for bad in (math.nan, math.inf):
+        Rb = R.clone()
+        Rb[1, 0, 0] = bad
+        for fn, args in ((rotate, (c, Rb)), (check_rotation, (Rb,)),
+                         (rotation_matrices, (Rb, 2))):
+            with pytest.raises(ValueError, match=r"got NaN or inf entries .* at flat batch "
+                                                 r"index 1"):
+                fn(*args)

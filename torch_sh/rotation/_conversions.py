@@ -99,8 +99,10 @@ def _raise_if_not_rotations(err: Tensor, det: Tensor, atol: float, name: str = "
     worst = int(err.argmax())
     e, dmin = err[worst].item(), det.min().item()
     if not e <= atol:
+        got = (f"an error of {e:.3g}" if math.isfinite(e) else  # NaN counted as inf above
+               "NaN or inf entries (or an error that overflows)")
         raise ValueError(f"{name} must hold rotation matrices (max |RᵀR − I| <= atol = {atol:g}),"
-                         f" got an error of {e:.3g} at flat batch index {worst}; pass "
+                         f" got {got} at flat batch index {worst}; pass "
                          f"orthonormalize=True to project onto the nearest rotation")
     if not dmin > 0:
         raise ValueError(f"{name} must hold rotations (det R = +1), got det R = {dmin:.3g} at "
