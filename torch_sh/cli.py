@@ -1189,7 +1189,7 @@ _FRAME_HELP = ("how the maps are oriented: torch_sh (the library's), blender (z 
                "equirectangular u running the other way; Poly Haven maps), mitsuba (y up, "
                "Mitsuba 3 / OpenEXR), threejs (y up, three.js and Unity), debevec (y-up "
                "angular probes); auto: the frame a torch_sh-written EXR names, else blender "
-               "for lat-long maps, debevec for angular probes (default: auto)")
+               "for lat-long maps, debevec for angular probes")
 
 
 def build_parser() -> argparse.ArgumentParser:
