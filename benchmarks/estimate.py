@@ -321,6 +321,9 @@ def figure(pictures: dict, path: Path) -> None:
     plt.close(fig)
 
 
+RESULTS = ROOT / "benchmarks" / "results" / "estimate.md"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="one map, one timing repeat")
@@ -330,12 +333,13 @@ def main(argv=None) -> int:
     ap.add_argument("--references-only", action="store_true",
                     help="compute the cached references and stop")
     ap.add_argument("--json", help="result JSON (default $TORCH_SH_BENCH_JSON/estimate.json)")
-    ap.add_argument("--figure", default=str(ROOT / "docs" / "estimate.png"))
+    ap.add_argument("--results", default=str(RESULTS), help="the Markdown summary")
+    ap.add_argument("--figure", default=str(ROOT / "docs" / "estimation.png"))
     args = ap.parse_args(argv)
     maps = [(Path(f).stem, real_map(ENVMAPS / f, MAP_ROWS)) for f in MAPS
             if (ENVMAPS / f).is_file()]
     if not maps:
-        print(f"real maps not found in {ENVMAPS}", file=sys.stderr)
+        print(f"real maps not found in {ENVMAPS} (set $TORCH_SH_ENVMAPS)", file=sys.stderr)
         return 1
     maps = maps[:1] if args.quick else maps
     if args.references_only:
@@ -352,26 +356,32 @@ def main(argv=None) -> int:
     out = json_path(__file__, args.json)
     result = {"name": "estimate", "title": "Lighting estimation: a map from a glossy and a "
               "matte sphere", "run": run_info(args.quick), "notes": [], "tables": []}
+    cols = ["map", "novel render", "estimated %", "true map %", "l<=2 fit %", "target %",
+            "met", "fit s (wall)", "fit s (CPU)", "constrained texels", "input residual %"]
+    about = ("Mean relative error of the pixel sums over the covered pixels, against the "
+             "library's exact reference (`tests/oracle`). Estimated: `fit_environment` "
+             f"(32×64) from a GGX {GLOSSY} (F0 = 1) and a matte (albedo {MATTE}) sphere, "
+             f"{IN_SIZE}² exact renders seen from +x; novel renders: spheres seen from −y "
+             "(GGX 0.5, GGX 0.15, plastic: Lambert 0.5 + GGX 0.35 F0 0.04) and the "
+             "Blender-style scene of `sphere_scene` (perspective, floor, plastic and gold "
+             f"spheres, {SCENE_SIZE[1]}×{SCENE_SIZE[0]}). True map: the "
+             f"{MAP_ROWS}×{2 * MAP_ROWS} map itself; l<=2: diffuse least squares of the matte "
+             "sphere, shaded as SH. Every render by `DeferredShader` at its defaults. "
+             "Target: estimated ≤ max(1.5 × true, true + 3 %).")
+    tcols = ["map", "pixels", "wall s", "CPU s", "<= 60 s", "input residual %"]
+    tabout = (f"Two {TIME_SIZE}×{TIME_SIZE} sphere images (glossy, matte; shader renders), "
+              "32×64 map, `torch.set_num_threads(2)`; median of the repeats; CPU: "
+              "`time.process_time` of the process (all threads). Other jobs share the "
+              "machine: the CPU time is the figure to compare.")
     with recorded(__file__, args.json, result):
         rows, pictures = accuracy(maps, args.jobs, emit)
-        cols = ["map", "novel render", "estimated %", "true map %", "l<=2 fit %", "target %",
-                "met", "fit s (wall)", "fit s (CPU)", "constrained texels",
-                "input residual %"]
-        result["tables"].append(table(
-            "Novel materials and views relit with the estimated map, vs the exact reference",
-            cols, rows, "mean relative error of the pixel sums over the covered pixels; "
-            "estimated: fit_environment (32×64) from a GGX 0.25 and a matte sphere, "
-            f"{IN_SIZE}² exact renders from +x; true map: the {MAP_ROWS}×{2 * MAP_ROWS} map; "
-            "l<=2: diffuse least squares of the matte sphere, shaded as SH; every render "
-            "by DeferredShader at its defaults; target max(1.5 × true, true + 3 %)"))
-        print(markdown_table(cols, rows))
+        result["tables"].append(table("Novel materials and views relit with the estimated "
+                                      "map, vs the exact reference", cols, rows, about))
         trows = fit_time(maps[:1 if args.quick else args.timing_maps],
                          1 if args.quick else args.repeats, emit)
-        tcols = ["map", "pixels", "wall s", "CPU s", "<= 60 s", "input residual %"]
         result["tables"].append(table(
             f"Fit time, two {TIME_SIZE}×{TIME_SIZE} images, 32×64 map, 2 threads", tcols,
-            trows, "median of the repeats; CPU: all threads; other jobs share the machine"))
-        print(markdown_table(tcols, trows))
+            trows, tabout))
         fig = Path(args.figure)
         figure(pictures, fig)
         if out is not None:
@@ -379,7 +389,19 @@ def main(argv=None) -> int:
             result["figures"] = [{"title": "Estimated maps", "file": rel, "caption":
                                   "true map, estimated map, and a GGX 0.5 sphere seen from "
                                   "a novel view relit with each, next to the reference"}]
-        result["notes"] += [f"load average {os.getloadavg()[0]:.1f} at the end"]
+        load = os.getloadavg()
+        result["notes"] += [f"load average {load[0]:.1f} / {load[1]:.1f} at the end"]
+        head = (f"torch {torch.__version__}, 2 threads, {os.cpu_count()} CPUs, load average "
+                f"{load[0]:.1f} / {load[1]:.1f} at the end"
+                + ("; --quick" if args.quick else ""))
+        met = sum(r[6] == "yes" for r in rows)
+        text = ["# Lighting estimation benchmark (`benchmarks/estimate.py`)\n", head + "\n",
+                about + "\n", markdown_table(cols, rows),
+                f"\nTargets met: {met} of {len(rows)} novel renders.\n",
+                "\n## Fit time\n", tabout + "\n", markdown_table(tcols, trows)]
+        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.results).write_text("\n".join(text) + "\n")
+        print("\n".join(text))
     return 0
 
 

@@ -223,7 +223,6 @@ def band_leakage(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> Tenso
         True
         >>> [round(x, 2) for x in band_leakage(d[d[:, 0] > 0]).tolist()]
         [0.11, 0.16, 0.2]
-        (True, True)
     """
     L = check_l_max(l_max)
     n = normal.detach().reshape(-1, 3).double()
@@ -602,7 +601,7 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
             target = _target(coeffs, pairs, shader, C, h, dt)
             theta = (target.clone() if theta is None
                      else to_latlong(theta.detach()[None], "latlong", h)[0]).requires_grad_(True)
-            stride = max(1, int(math.sqrt(total_pixels / (PIXELS_PER_TEXEL * h * w))))
+            stride = max(1, round(math.sqrt(total_pixels / (PIXELS_PER_TEXEL * h * w))))
             stage = [_subsample(p, stride) for p in pairs]
             u = (~_constrained_texels(stage, shader, (h, w))).to(dt)
             plans = [_forced_plan(shader, p.gbuffer) for p in stage]
