@@ -213,6 +213,10 @@ def test_cached_tables_are_constants_of_a_compiled_graph():
     assert calls == [3, 5, 6, 7]
     assert not any(n.startswith("aten::arange") for n in events(f, x, 7))
     assert table.cache_info().entries == 4
+    h = torch.compile(lambda x, s: x[:3] + table(3, s), fullgraph=True)
+    for s in (1.5, 2.5, 4.0, -math.inf):             # a float Dynamo would make symbolic
+        torch.testing.assert_close(h(x, s), x[:3] + torch.arange(3, dtype=F64) * s,
+                                   equal_nan=True)   # 0 · −inf
 
     @byte_lru_cache(1 << 20)
     def doubled(t):

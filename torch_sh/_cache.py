@@ -82,10 +82,13 @@ def tensor_nbytes(value) -> int:
 
 
 def _static(v):
-    """``v``, an int made a constant of the graph being traced: Dynamo guards on its value
-    (``len(range(n))`` is evaluated, where ``n`` itself may be a symbolic int)."""
+    """``v``, an int or float made a constant of the graph being traced, where Dynamo may
+    have made it symbolic: ``len(range(n))`` and ``float.hex`` need its value, so Dynamo
+    guards on it and hands back a constant (there is no traceable test for symbolic)."""
     if type(v) is int:
         return len(range(v)) if v >= 0 else -len(range(-v))
+    if type(v) is float:
+        return float.fromhex(v.hex())                  # exact, inf and nan included
     return v
 
 
