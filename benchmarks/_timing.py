@@ -63,6 +63,17 @@ def verdict(values, target: float, at_most: bool = True) -> str:
     return text + (f", {NOT_MEASURED} at {', '.join(absent)}" if absent else "")
 
 
+def build_time(info: dict) -> str:
+    """How a fused kernel family (``torch_sh._fused.info(...)``) came to be: built in
+    ``X s`` on first use, or prebuilt at install (no build time to print, not "nan s")."""
+    s = info.get("build_seconds")
+    if measured(s):
+        return f"built in {s:.0f} s on first use (cached by source hash)"
+    if info.get("how") == "prebuilt":
+        return "prebuilt at install (no build here)"
+    return f"build time {NOT_MEASURED}"
+
+
 def markdown_table(header: list[str], rows: list[list]) -> str:
     def fmt(v):
         if v is None or (isinstance(v, float) and not math.isfinite(v)):

@@ -30,6 +30,7 @@ import os
 
 import torch
 from _timing import (
+    build_time,
     contended,
     eager_path,
     markdown_table,
@@ -174,9 +175,9 @@ def run(args, result: dict) -> None:
     info = _fused.info() if _fused.available() else {}
     build = info.get("build_seconds", float("nan"))
     print(f"fused kernel: {info or 'unavailable (eager)'}")
-    result["notes"] += [head, f"fused kernel: {'built' if info else 'unavailable'}; its first "
-                        f"build took {build:.0f} s (cached by source hash, then loaded in "
-                        f"{info.get('load_seconds', float('nan')) * 1e3:.1f} ms)"]
+    result["notes"] += [head, f"fused kernel: {'unavailable' if not info else build_time(info)}"
+                        + (f", loaded in {info['load_seconds'] * 1e3:.1f} ms"
+                           if "load_seconds" in info else "")]
     result["data"]["build_seconds"] = build
 
     ops = op_counts(lmaxes, args.n)
@@ -265,8 +266,8 @@ def run(args, result: dict) -> None:
                              + [ratios["sph " + key][L] for L in lmaxes] + ["—", "—"])
     n8 = ns.get(8, sizes(8, args.n))
     t_tg = table(f"sh_basis, issue 13's targets as ratios of this run (fwd: N = {n8[0]} at "
-                 f"l_max 8; fwd+bwd: N = {n8[1]} at l_max 8; first build of the fused kernel "
-                 f"{build:.0f} s)", tcols, trows, readme=True)
+                 f"l_max 8; fwd+bwd: N = {n8[1]} at l_max 8; fused kernel {build_time(info)})",
+                 tcols, trows, readme=True)
     result["tables"].insert(0, t_tg)
     print("\nissue 13's targets\n" + markdown_table(tcols, trows))
     load1 = os.getloadavg()

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import torch
 from _timing import (
+    build_time,
     contended,
     eager_path,
     json_path,
@@ -314,8 +315,8 @@ def main(argv=None) -> int:
                         ["path", "s per frame (median)", "CPU s (all threads)",
                          "peak GB above the G-buffer",
                          "method, order", "≤ 1 s", "≤ 1 GB"], frows, readme=True))
-    notes = [f"extension build {build.get('build_seconds', float('nan')):.1f} s (first use, "
-             f"cached by source hash); load {build.get('load_seconds', float('nan')):.3f} s",
+    notes = [f"extension {build_time(build)}" + (f"; load {build['load_seconds']:.3f} s"
+                                                   if "load_seconds" in build else ""),
              f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"]
     for t in tables:
         print(f"\n{t['title']}")

@@ -28,6 +28,7 @@ import gc
 
 import torch
 from _timing import (
+    build_time,
     contended,
     eager_path,
     interleaved,
@@ -169,9 +170,9 @@ def build_info() -> str:
     if not _fused.available("rotation"):
         return "fused kernel unavailable (eager path)"
     i = _fused.info("rotation")
-    return (f"fused kernel built in {i.get('build_seconds', float('nan')):.0f} s on first use "
-            f"({'this run' if i.get('built') else 'cached'}), loaded in "
-            f"{1e3 * i.get('load_seconds', float('nan')):.0f} ms")
+    return (f"fused kernel {build_time(i)}"
+            + (", this run" if i.get("built") else "")
+            + (f", loaded in {1e3 * i['load_seconds']:.0f} ms" if "load_seconds" in i else ""))
 
 
 def op_counts(lmaxes) -> list[list]:

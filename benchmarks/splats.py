@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import interleaved, markdown_table, run_info, table, write_json
+from _timing import build_time, interleaved, markdown_table, run_info, table, write_json
 
 from torch_sh import _fused, splats
 from torch_sh.conventions import condon_shortley_sign, rotation_to_e3nn
@@ -195,9 +195,8 @@ def main():
     ref = e3nn_transform()
     rows, notes = [], []
     fused = _fused.available("splats")
-    build = _fused.info("splats").get("build_seconds", float("nan"))
     notes.append(f"fused kernel (`csrc/splats.cpp`): {'used' if fused else 'UNAVAILABLE'}; "
-                 f"its first build took {build:.0f} s (cached afterwards)")
+                 f"{build_time(_fused.info('splats'))}")
     setup = setup_ms(args.repeats)
     notes.append(f"set-up of a new R (Wigner-D blocks, quaternion matrix, kernel tables), "
                  f"reused for a repeated R: {setup:.2g} ms, once per R (median of "

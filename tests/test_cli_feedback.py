@@ -357,6 +357,10 @@ def test_targets_of_an_absent_peer_are_not_measured():
         "missed at l_max 4, not measured at l_max 8"
     assert _timing.verdict({"quiet": nan, "1 busy": nan}, 1.0) == "not measured"
     assert "| 2 | not measured |" in _timing.markdown_table(["l_max", "ms"], [[2, nan]])
+    # a prebuilt kernel's first build was printed as "nan s"
+    assert _timing.build_time({"how": "prebuilt", "build_seconds": nan}) == \
+        "prebuilt at install (no build here)"
+    assert _timing.build_time({"how": "jit", "build_seconds": 41.6}).startswith("built in 42 s")
 
 
 def test_relight_shows_its_phases_beside_the_bar(tmp_path, monkeypatch):
