@@ -20,7 +20,7 @@ sum of the tensor storage held by its entries instead::
 * While ``torch.compile`` traces, a call whose arguments are constants (no tensor) is
   looked up (or computed) once, at trace time, and its value becomes a constant of the
   graph (``torch.compiler.assume_constant_result``); Dynamo specialises the graph on its
-  int arguments. Tracing the function instead, as Dynamo treats ``functools.lru_cache``,
+  int and float arguments. Tracing the function instead, as Dynamo treats ``functools.lru_cache``,
   would rebuild the table at every compiled call (the 9-entry band index of
   ``shade_diffuse`` cost 13 ms a call through Inductor's ``repeat_interleave``). A call
   with a tensor argument is traced (no lock, no cache).
