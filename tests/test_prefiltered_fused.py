@@ -7,12 +7,13 @@ from torch.autograd import gradcheck
 
 import torch_sh
 from tests.conftest import require_family
-from torch_sh.brdf import GGX, BlinnPhong, Phong
+from torch_sh.brdf import GGX, BlinnPhong, BRDFTexture, Phong
 from torch_sh.environment import PrefilteredChain
 from torch_sh.shading import prefiltered
 from torch_sh.shading.prefiltered import shade_prefiltered
 
 F64 = torch.float64
+F32 = torch.float32
 #: float32 agreement, relative to the largest value: the lat-long angles and level
 #: positions are float32 (polynomial atan2/log in the kernel, libm's in torch), so a
 #: sample lands a rounding away (~1e-7 texel) on maps with texel-to-texel jumps of 1e3
@@ -219,3 +220,55 @@ def test_chains_and_dfg_tables_are_kept_on_disk(tmp_path, monkeypatch):
         f.unlink()
     torch_sh.Environment(img.clone()).chain("ggx")
     assert not list(tmp_path.glob("*.pt"))
+
+
+def test_measured_times_are_shared_by_processes_through_the_disk_cache(tmp_path, monkeypatch):
+    """The planner's times are measured once per machine: another process (here: the
+    per-process table cleared) reads the same time from the disk cache instead of measuring
+    again, so ranks and resumed runs rank the candidates alike (measured times of one
+    candidate differed up to 15x between processes on a loaded machine, and two ranks of a
+    relight job picked different methods). Processes asking at once wait for the first
+    one's measurement (a lock file beside the entry)."""
+    import multiprocessing
+
+    from torch_sh.shading import plan
+    from torch_sh.shading.methods import Pixels
+
+    monkeypatch.setenv("TORCH_SH_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(plan, "_TIMES", {})
+    env = _env(F32, B=1, rows=16)
+    n = torch.nn.functional.normalize(torch.randn(8, 3), dim=-1)
+    px = Pixels(n, n, torch.ones(8, 3), None, BRDFTexture(GGX(0.3), 2, resolution=4), env, 2)
+    mp = plan.MaterialPlan(None, "fis", samples=4)
+    calls = []
+    real = plan._measure
+    monkeypatch.setattr(plan, "_measure", lambda *a: calls.append(1) or real(*a))
+    t = plan.measure_ms(mp, px)
+    assert calls == [1] and len(list(tmp_path.glob("plan-ms-*.pt"))) == 1
+    plan._TIMES.clear()                       # as in another process
+    assert plan.measure_ms(mp, px) == t and calls == [1]
+    plan._TIMES.clear()
+    assert plan.measure_ms(plan.MaterialPlan(None, "fis", samples=16), px) > 0
+    assert calls == [1, 1]                     # another candidate: measured
+    with multiprocessing.get_context("spawn").Pool(2) as pool:  # real processes
+        assert pool.map(_cached_time, [(str(tmp_path), t)] * 2) == [True, True]
+    monkeypatch.setenv("TORCH_SH_CACHE_DIR", "off")
+    plan._TIMES.clear()
+    plan.measure_ms(mp, px)
+    assert calls == [1, 1, 1]
+
+
+def _cached_time(args):
+    """In a fresh process: the time of ``fis(4)`` is the one cached in ``folder``."""
+    import os
+
+    folder, expected = args
+    os.environ["TORCH_SH_CACHE_DIR"] = folder
+    torch.manual_seed(0)
+    from torch_sh.shading import plan
+    from torch_sh.shading.methods import Pixels
+
+    env = _env(F32, B=1, rows=16)
+    n = torch.nn.functional.normalize(torch.randn(8, 3), dim=-1)
+    px = Pixels(n, n, torch.ones(8, 3), None, BRDFTexture(GGX(0.3), 2, resolution=4), env, 2)
+    return plan.measure_ms(plan.MaterialPlan(None, "fis", samples=4), px) == expected

@@ -1,6 +1,8 @@
 """An on-disk cache of tensors that are costly to build and depend only on their inputs:
 the prefiltered chains of a map (keyed by the map's content hash) and the DFG tables of a
-BRDF, so that a second process planning the same map skips seconds of work.
+BRDF, so that a second process planning the same map skips seconds of work; and the
+planner's measured times, so that every process on a machine (ranks of a job, a resumed
+run) ranks the candidates alike and picks the same methods.
 
 * Folder: ``$TORCH_SH_CACHE_DIR``, else ``$XDG_CACHE_HOME/torch_sh``, else
   ``~/.cache/torch_sh``. Clear it with ``rm -r ~/.cache/torch_sh`` (or
@@ -66,10 +68,40 @@ def _evict(root: Path, keep: Path) -> None:
                 p.unlink()
 
 
-def cached(name: str, key: str, module_files, build):
+def _read(path: Path):
+    if path.is_file():
+        try:
+            value = torch.load(path, weights_only=True)
+            os.utime(path)
+            return value
+        except Exception:  # partial or foreign file: rebuild it
+            pass
+    return None
+
+
+@contextlib.contextmanager
+def _exclusive(path: Path):
+    """An exclusive ``flock`` on ``path`` + ``.lock`` (POSIX; elsewhere, or where the
+    folder cannot hold it, no lock)."""
+    try:
+        import fcntl
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(path.with_suffix(".lock"), "a")
+    except (ImportError, OSError):
+        yield
+        return
+    with fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        yield
+
+
+def cached(name: str, key: str, module_files, build, lock: bool = False):
     """``build()`` (a tensor or a list/tuple/dict of tensors), stored under ``name`` and
     the hash of ``key`` with the sources of ``module_files`` (the code that builds it);
-    read back on later calls."""
+    read back on later calls. ``lock``: processes asking for the same entry at once wait
+    for the first one's value instead of building their own (for values that differ
+    between builds, e.g. measured times)."""
     root = folder()
     if root is None:
         return build()
@@ -78,19 +110,19 @@ def cached(name: str, key: str, module_files, build):
         h.update(Path(f).read_bytes())
     digest = h.hexdigest()[:24]
     path = root / f"{name}-{digest}.pt"
-    if path.is_file():
-        try:
-            value = torch.load(path, weights_only=True)
-            os.utime(path)
+    value = _read(path)
+    if value is not None:
+        return value
+    with _exclusive(path) if lock else contextlib.nullcontext():
+        value = _read(path) if lock else None
+        if value is not None:
             return value
-        except Exception:  # partial or foreign file: rebuild it
-            pass
-    value = build()
-    with contextlib.suppress(OSError):
-        root.mkdir(parents=True, exist_ok=True)
-        with atomic_open(path) as f:
-            torch.save(value, f)
-        _evict(root, path)
+        value = build()
+        with contextlib.suppress(OSError):
+            root.mkdir(parents=True, exist_ok=True)
+            with atomic_open(path) as f:
+                torch.save(value, f)
+            _evict(root, path)
     return value
 
 
@@ -104,4 +136,7 @@ def clear() -> int:
         with contextlib.suppress(OSError):
             p.unlink()
             n += 1
+    for p in root.glob("*.lock"):
+        with contextlib.suppress(OSError):
+            p.unlink()
     return n

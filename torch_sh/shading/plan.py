@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -471,13 +472,56 @@ def _timing_key(mp: MaterialPlan, px) -> tuple:
             px.normal.dtype, px.normal.device.type, torch.get_num_threads())
 
 
+def _machine() -> str:
+    """What a measured time also depends on: the CPU, torch, and whether the fused
+    kernels run."""
+    import platform
+
+    from .. import _fused
+
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            cpu = next((line for line in fh if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    fused = [_fused.available(f) for f in ("prefiltered", "glossy")]
+    return f"|{cpu.strip()}|{platform.machine()}|{torch.__version__}|{fused}"
+
+
+def _measure(mp: MaterialPlan, px) -> float:
+    import time
+
+    from .methods import shade
+
+    N = px.normal.shape[0]
+    big = px.take(torch.arange(TIMING_PIXELS, device=px.normal.device) % max(N, 1))
+    with torch.no_grad():
+        shade(mp, big)
+        best = math.inf
+        for _ in range(TIMING_RUNS):
+            t0 = time.perf_counter()
+            shade(mp, big)
+            best = min(best, time.perf_counter() - t0)
+    return best * 1e3 * 1e6 / TIMING_PIXELS
+
+
+#: The code a measured time depends on (its disk-cache entries are keyed by their source).
+_TIMED_SOURCES = [Path(__file__).parent / f for f in (
+    "plan.py", "prefiltered.py", "sh_specular.py", "methods/sh.py", "methods/split_sum.py",
+    "methods/fis.py")] + [Path(__file__).parents[1] / "csrc" / f
+                          for f in ("prefiltered.cpp", "glossy.cpp")]
+
+
 def measure_ms(mp: MaterialPlan, px) -> float:
     """Measured time of a candidate, ms per megapixel: its method shading ``px`` (a
     :class:`~torch_sh.shading.methods.Pixels`) replicated to :data:`TIMING_PIXELS`, the
     fastest of :data:`TIMING_RUNS` runs after a warm-up (which builds what the method
-    reads: chains, SH, textures). Cached per process by what the time depends on (method,
-    order, samples, light count, BRDF family, channels, batch, dtype, threads), not by
-    the map or the pixels.
+    reads: chains, SH, textures). Cached by what the time depends on (method, order,
+    samples, light count, BRDF family, channels, batch, dtype, threads; the CPU, torch and
+    the code), not by the map or the pixels: per process and in the disk cache
+    (:mod:`torch_sh._diskcache`), so that every process on a machine — the ranks of a
+    relight job, a resumed run — gets the same times and picks the same methods.
 
     Example: split-sum is timed once; a second material of the same kind reuses it:
         >>> import torch, torch_sh
@@ -491,24 +535,15 @@ def measure_ms(mp: MaterialPlan, px) -> float:
         >>> t > 0, measure_ms(mp, px) == t
         (True, True)
     """
-    import time
-
-    from .methods import shade
-
     key = _timing_key(mp, px)
     if key not in _TIMES:
-        N = px.normal.shape[0]
-        big = px.take(torch.arange(TIMING_PIXELS, device=px.normal.device) % max(N, 1))
-        with torch.no_grad():
-            shade(mp, big)
-            best = math.inf
-            for _ in range(TIMING_RUNS):
-                t0 = time.perf_counter()
-                shade(mp, big)
-                best = min(best, time.perf_counter() - t0)
+        from .. import _diskcache
+
         if len(_TIMES) > 4096:
             _TIMES.clear()
-        _TIMES[key] = best * 1e3 * 1e6 / TIMING_PIXELS
+        _TIMES[key] = float(_diskcache.cached(
+            "plan-ms", repr(key) + _machine(), _TIMED_SOURCES,
+            lambda: torch.tensor(_measure(mp, px), dtype=torch.float64), lock=True))
     return _TIMES[key]
 
 
