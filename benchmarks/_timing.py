@@ -23,15 +23,33 @@ ENVMAPS = Path(os.environ.get("TORCH_SH_ENVMAPS", Path(__file__).resolve().paren
                               / "envmaps"))
 
 
+def clock() -> float:
+    """Seconds: wall time, or with ``TORCH_SH_BENCH_CLOCK=cpu`` the process's CPU time
+    divided by torch's thread count — what an idle machine's wall time would be, and
+    steadier on a shared machine, whose wall times grow with its load."""
+    if os.environ.get("TORCH_SH_BENCH_CLOCK", "wall") == "cpu":
+        import torch
+
+        return time.process_time() / torch.get_num_threads()
+    return time.perf_counter()
+
+
+def clock_name() -> str:
+    """How :func:`clock` measures, for a table's caption."""
+    return ("CPU time / threads" if os.environ.get("TORCH_SH_BENCH_CLOCK", "wall") == "cpu"
+            else "wall time")
+
+
 def measure(fn, repeats: int = 5, warmup: int = 1) -> tuple[float, float]:
-    """Run ``fn`` ``warmup + repeats`` times; return (median, IQR) in milliseconds."""
+    """Run ``fn`` ``warmup + repeats`` times; return (median, IQR) in milliseconds of
+    :func:`clock`."""
     for _ in range(warmup):
         fn()
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
+        ts.append((clock() - t0) * 1e3)
     q = statistics.quantiles(ts, n=4) if len(ts) >= 2 else [ts[0]] * 3
     return statistics.median(ts), q[2] - q[0]
 

@@ -50,7 +50,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import ENVMAPS, json_path, measure, real_map, run_info, table, write_json
+from _timing import (
+    ENVMAPS,
+    clock,
+    clock_name,
+    json_path,
+    measure,
+    real_map,
+    run_info,
+    table,
+    write_json,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -240,9 +250,9 @@ def per_frame(make_call, n: int, budget: float, repeats: int) -> tuple[float, in
     (at most 1080 pixels across), so that per-call overheads do not pass for per-pixel
     work; the median of ``repeats`` calls × 2073600 / covered."""
     fn, covered = make_call(n)
-    t0 = time.perf_counter()
+    t0 = clock()
     fn()
-    t = time.perf_counter() - t0
+    t = clock() - t0
     grown = min(1080, int(n * math.sqrt(budget / max(t, 1e-6))))
     if grown > n:
         fn, covered = make_call(grown)
@@ -420,8 +430,9 @@ def main(argv=None) -> dict:
     else:
         ref_note += ", all from the cache"
     time_note = (f"time per 1920×1080 frame: median of {repeats} forced DeferredShader calls "
-                 f"(matte: shade_diffuse; float32, no autograd, {torch.get_num_threads()} "
-                 f"thread(s)) on a head-on sphere grown until one call takes ~{budget:g} s "
+                 f"({clock_name()}; matte: shade_diffuse; float32, no autograd, "
+                 f"{torch.get_num_threads()} thread(s)) on a head-on sphere grown until one "
+                 f"call takes ~{budget:g} s "
                  "(≤ 1080 pixels across; the pixels timed are in the JSON), × 2073600 / "
                  "covered pixels: every pixel of the frame taken as this material")
     headline = ["map", "material", "method (* planner)", "mean rel. error", "max rel. error",

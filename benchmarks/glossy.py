@@ -53,7 +53,6 @@ from _timing import (
     ENVMAPS,
     json_path,
     markdown_table,
-    measure,
     real_map,
     run_info,
     table,
@@ -254,6 +253,22 @@ def ms(x: float) -> str:
     return f"{x:.0f}" if x >= 100 else f"{x:.3g}"
 
 
+#: The clock of every timing: wall time, or with ``--cpu-clock`` the process's CPU time
+#: divided by its threads (what an idle machine's wall time would be; steadier on a shared
+#: one, whose wall times grow with its load).
+_clock = time.perf_counter
+
+
+def _cpu_clock() -> float:
+    return time.process_time() / torch.get_num_threads()
+
+
+def measure(fn, repeats: int = 5, warmup: int = 1) -> tuple[float, float]:
+    """Run ``fn`` ``warmup + repeats`` times; (median, IQR) in ms on :data:`_clock`."""
+    t = measure_side_by_side({0: fn}, repeats, warmup)
+    return t[0]
+
+
 def measure_side_by_side(fns: dict, repeats: int, warmup: int = 1) -> dict:
     """Round-robin timing: every function once per round (drift and other load hit all of
     them alike); {name: (median ms, IQR ms)}."""
@@ -263,9 +278,9 @@ def measure_side_by_side(fns: dict, repeats: int, warmup: int = 1) -> dict:
     ts = {k: [] for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = _clock()
             fn()
-            ts[k].append((time.perf_counter() - t0) * 1e3)
+            ts[k].append((_clock() - t0) * 1e3)
     out = {}
     for k, v in ts.items():
         q = statistics.quantiles(v, n=4) if len(v) >= 2 else [v[0]] * 3
@@ -333,8 +348,9 @@ def accuracy_vs_time(quick: bool, which_maps: str, workers: int, emit):
          f"interpolant). Maps: {MAP_ROWS}×{2 * MAP_ROWS} lat-long, mean 1, the same array for "
          "the shader and the reference (probes resampled to a 512-row lat-long grid, then "
          "area-averaged). GGX has f0 = 1.\n")
+    clock = "CPU time / threads" if _clock is _cpu_clock else "wall time"
     emit(f"**Time**: ms per 1920×1080 frame of glossy pixels = median of {repeats} "
-         f"interleaved repeats (every method once per round) on "
+         f"interleaved repeats ({clock}) (every method once per round) on "
          + (f"every {step}th of " if step > 1 else "")
          + f"the {n_cov} covered pixels of `sphere_scene(270, 480)` ({fn.shape[0]} pixels), "
          f"× {scale:.2f} (= {FRAME} / {fn.shape[0]}); float32, no autograd, "
@@ -790,7 +806,13 @@ def main():
     ap.add_argument("--baseline", default=None,
                     help="a JSON an earlier run wrote: its error-against-time frontier is "
                     "drawn beside this run's")
+    ap.add_argument("--cpu-clock", action="store_true",
+                    help="time by the process's CPU time / threads instead of wall time (a "
+                    "shared machine's wall times grow with its load)")
     args = ap.parse_args()
+    if args.cpu_clock:
+        global _clock
+        _clock = _cpu_clock
     baseline = None
     if args.baseline:
         with open(args.baseline, encoding="utf-8") as fh:

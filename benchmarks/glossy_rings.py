@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import json_path, markdown_table, real_map, run_info, table, write_json
+from _timing import clock_name, json_path, markdown_table, real_map, run_info, table, write_json
 from gallery import ENVMAPS, FRAME, ROOT, VIEW, per_frame, sphere
 
 import torch_sh
@@ -246,7 +246,7 @@ def main(argv=None) -> dict:
                   f"shader: DeferredShader(brdf=GGX({ROUGHNESS:g})), planner pick "
                   f"{chosen.label} (predicted {pct(chosen.predicted_error)}, planned in "
                   f"{plan_ms:.0f} ms); SH l={L_SH}: the same shader forced to it",
-                  f"times: median of {repeats} calls, float32, no autograd, "
+                  f"times: median of {repeats} calls ({clock_name()}), float32, no autograd, "
                   f"{torch.get_num_threads()} thread(s), on a sphere grown until one call "
                   f"takes ~{budget:g} s, × 2073600 / covered pixels",
                   f"total {total:.0f} s"],
