@@ -373,15 +373,25 @@ def main(argv=None) -> int:
               "32×64 map, `torch.set_num_threads(2)`; median of the repeats; CPU: "
               "`time.process_time` of the process (all threads). Other jobs share the "
               "machine: the CPU time is the figure to compare.")
+    def write(rows, trows):
+        """The figure and the Markdown summary of what is measured so far."""
+        load = os.getloadavg()
+        head = (f"torch {torch.__version__}, 2 threads, {os.cpu_count()} CPUs, load average "
+                f"{load[0]:.1f} / {load[1]:.1f} at the end" + ("; --quick" if args.quick else ""))
+        met = sum(r[6] == "yes" for r in rows)
+        text = ["# Lighting estimation benchmark (`benchmarks/estimate.py`)\n", head + "\n",
+                about + "\n", markdown_table(cols, rows),
+                f"\nTargets met: {met} of {len(rows)} novel renders.\n",
+                "\n## Fit time\n", tabout + "\n",
+                markdown_table(tcols, trows) if trows else "(not measured in this run)"]
+        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.results).write_text("\n".join(text) + "\n")
+        print("\n".join(text), flush=True)
+
     with recorded(__file__, args.json, result):
         rows, pictures = accuracy(maps, args.jobs, emit)
         result["tables"].append(table("Novel materials and views relit with the estimated "
                                       "map, vs the exact reference", cols, rows, about))
-        trows = fit_time(maps[:1 if args.quick else args.timing_maps],
-                         1 if args.quick else args.repeats, emit)
-        result["tables"].append(table(
-            f"Fit time, two {TIME_SIZE}×{TIME_SIZE} images, 32×64 map, 2 threads", tcols,
-            trows, tabout))
         fig = Path(args.figure)
         figure(pictures, fig)
         if out is not None:
@@ -389,19 +399,16 @@ def main(argv=None) -> int:
             result["figures"] = [{"title": "Estimated maps", "file": rel, "caption":
                                   "true map, estimated map, and a GGX 0.5 sphere seen from "
                                   "a novel view relit with each, next to the reference"}]
+        write(rows, [])
+        n_time = 0 if args.timing_maps <= 0 else 1 if args.quick else args.timing_maps
+        trows = fit_time(maps[:n_time], 1 if args.quick else args.repeats, emit)
+        if trows:
+            result["tables"].append(table(
+                f"Fit time, two {TIME_SIZE}×{TIME_SIZE} images, 32×64 map, 2 threads", tcols,
+                trows, tabout))
         load = os.getloadavg()
         result["notes"] += [f"load average {load[0]:.1f} / {load[1]:.1f} at the end"]
-        head = (f"torch {torch.__version__}, 2 threads, {os.cpu_count()} CPUs, load average "
-                f"{load[0]:.1f} / {load[1]:.1f} at the end"
-                + ("; --quick" if args.quick else ""))
-        met = sum(r[6] == "yes" for r in rows)
-        text = ["# Lighting estimation benchmark (`benchmarks/estimate.py`)\n", head + "\n",
-                about + "\n", markdown_table(cols, rows),
-                f"\nTargets met: {met} of {len(rows)} novel renders.\n",
-                "\n## Fit time\n", tabout + "\n", markdown_table(tcols, trows)]
-        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.results).write_text("\n".join(text) + "\n")
-        print("\n".join(text))
+        write(rows, trows)
     return 0
 
 

@@ -86,7 +86,8 @@ from .estimate import (  # noqa: F401 (re-exported: the fit moved there)
 
 __all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "check_device",
            "read_job_list", "relight_dataset", "RelightSummary", "estimate_lighting", "max_workers",
-           "EstimateSummary",
+           "EstimateSummary", "estimate_environment", "expand_images", "pair_gbuffers",
+           "estimate_names",
            "diffuse_design", "normal_equations", "solve_lighting", "choose_maps_per_pass",
            "SimulatedKill", "FAIL_AFTER_ENV", "MANIFEST", "LOCK", "KERNELS"]
 
