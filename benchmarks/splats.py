@@ -16,7 +16,10 @@ Peak memory is measured in a fresh subprocess per size (after a warm-up): its pe
 during the transform less its resident memory with the inputs built. Results go to
 ``benchmarks/results/splats.md`` and ``splats.json`` (``--json``).
 
-    python benchmarks/splats.py [--big] [--repeats 9] [--no-file] [--json PATH]
+    python benchmarks/splats.py [--big] [--quick] [--repeats 9] [--no-file] [--json PATH]
+
+``--quick``: N = 1e5 only, 3 repeats. Under ``torch-sh bench`` (``$TORCH_SH_BENCH_JSON``)
+the JSON and Markdown go to that folder, not to ``benchmarks/results/``.
 """
 
 from __future__ import annotations
@@ -35,7 +38,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import build_time, interleaved, markdown_table, run_info, table, write_json
+from _timing import (
+    build_time,
+    interleaved,
+    json_path,
+    markdown_table,
+    run_info,
+    table,
+    write_json,
+)
 
 from torch_sh import _fused, splats
 from torch_sh.conventions import condon_shortley_sign, rotation_to_e3nn
@@ -183,14 +194,22 @@ def file_rows(sizes, R, t, scale, repeats: int) -> list:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--big", action="store_true", help="also N = 1e7 (≈ 5 GB, minutes)")
+    ap.add_argument("--quick", action="store_true", help="N = 1e5 only, 3 repeats")
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--no-file", action="store_true", help="skip the PLY file rows")
-    ap.add_argument("--results", default=str(RESULTS))
-    ap.add_argument("--json", default=str(JSON), help="the results as JSON (tables)")
+    ap.add_argument("--results", default=None, help=f"the Markdown (default: beside the "
+                    f"JSON; {RESULTS})")
+    ap.add_argument("--json", default=None, help=f"the results as JSON (tables) (default: "
+                    f"$TORCH_SH_BENCH_JSON/splats.json under torch-sh bench, else {JSON})")
     args = ap.parse_args()
+    args.json = str(json_path(__file__, args.json) or JSON)
+    args.results = args.results or str(Path(args.json).with_suffix(".md"))
+    if args.quick:
+        args.repeats = min(args.repeats, 3)
     torch.set_num_threads(1)
     t_start = time.perf_counter()
-    sizes = [100_000, 1_000_000] + ([10_000_000] if args.big else [])
+    sizes = [100_000] if args.quick else [100_000, 1_000_000] + (
+        [10_000_000] if args.big else [])
     R, t, scale = similarity()
     ref = e3nn_transform()
     rows, notes = [], []
@@ -274,7 +293,7 @@ def main():
         tables.append(table("files", file_cols, files, note=file_note))
     if args.json:
         write_json(args.json, {"name": "splats", "title": __doc__.splitlines()[0],
-                               "run": run_info(), "notes": notes, "tables": tables})
+                               "run": run_info(args.quick), "notes": notes, "tables": tables})
         print(f"json: {args.json}")
 
 

@@ -986,6 +986,9 @@ def _envmap_size(text: str) -> tuple:
 
 # ----------------------------------------------------------------------------- bench
 _BENCH_TIMES = "times.json"  # results/times.json: each script's last wall seconds per mode
+#: scripts of benchmarks/ that are tools, not benchmarks: the report page's builder and the
+#: wheel check (it needs --build or --wheel, and builds a wheel in a fresh venv)
+_BENCH_TOOLS = ("report", "wheel_check")
 
 
 def _bench_times(*files: Path) -> dict:
@@ -1003,15 +1006,18 @@ def _bench_times(*files: Path) -> dict:
     return times
 
 
-def _bench_estimate(stems: list, known: dict, quick: bool) -> str:
-    """The line announcing a run: how long its scripts took when last timed."""
+def _bench_estimate(stems: list, times: dict, quick: bool) -> str:
+    """The line announcing a run: how long its scripts took when last timed (``times``:
+    :func:`_bench_times`)."""
+    known = times["quick" if quick else "full"]
     timed = [s for s in stems if s in known]
     total = sum(known[s] for s in timed)
-    mode = "--quick" if quick else "full"
-    head = f"bench: {len(stems)} script(s), {mode}"
+    head = f"bench: {len(stems)} script(s), {'--quick' if quick else 'full'}"
     if not timed:
+        q = sum(times["quick"].get(s, 0) for s in stems)
         return f"{head}; none timed before in this mode, so no estimate" + (
-            "" if quick else " (try --quick first: minutes, not hours)")
+            f" (--quick took about {q / 60:.0f} min; a full run is longer)"
+            if not quick and q else "")
     rest = [s for s in stems if s not in known]
     return (f"{head}; about {total / 60:.0f} min ({total:.0f} s) by their last timed runs"
             + (f", plus {len(rest)} never timed ({', '.join(rest)})" if rest else ""))
@@ -1029,7 +1035,7 @@ def cmd_bench(args) -> int:
     if not root.is_dir():
         raise UserError(f"benchmarks folder not found at {root} (run from a source checkout)")
     scripts = sorted(p for p in root.glob("*.py") if not p.name.startswith("_")
-                     and p.stem != "report")
+                     and p.stem not in _BENCH_TOOLS)
     if args.only:
         scripts = [p for p in scripts if p.stem in args.only]
     if not scripts:
@@ -1041,7 +1047,7 @@ def cmd_bench(args) -> int:
                             + ([page] if args.report else []), args.overwrite)
     mode = "quick" if args.quick else "full"
     times = _bench_times(root / "results" / _BENCH_TIMES, results / _BENCH_TIMES)
-    print(_bench_estimate([p.stem for p in scripts], times[mode], args.quick), flush=True)
+    print(_bench_estimate([p.stem for p in scripts], times, args.quick), flush=True)
     builder = None
     if args.report:  # the page's builder is a tool of the checkout: benchmarks/report.py
         import importlib.util
@@ -1368,7 +1374,9 @@ def build_parser() -> argparse.ArgumentParser:
     overwrite(p)
 
     p = command("bench", "run benchmarks/ and write the accuracy/time report", cmd_bench)
-    p.add_argument("--quick", action="store_true", help="pass --quick to every script")
+    p.add_argument("--quick", action="store_true", help="pass --quick to every script "
+                   "(smaller sizes, fewer repeats; the run first prints its estimate from "
+                   "the scripts' last timed runs: 43 min for all at load 15 on 2 cores)")
     p.add_argument("--only", nargs="*", help="benchmark names, e.g. basis rotation "
                    "(default: all)")
     p.add_argument("--out", default="out/report", help="folder of REPORT.md, results/ (each "
