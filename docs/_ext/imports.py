@@ -198,7 +198,7 @@ def draw(out) -> Path:
                                      color="#999999" if lazy else "#4a4a4a",
                                      connectionstyle="arc3,rad=0.06", zorder=1))
     for n, (x, y) in pos.items():
-        ax.text(x, y, n.removeprefix("torch_sh."), ha="center", va="center", fontsize=7.5,
+        ax.text(x, y, n.removeprefix("torch_sh."), ha="center", va="center", fontsize=9,
                 zorder=2, bbox={"boxstyle": "round,pad=0.35", "fc": group(n)[1],
                                 "ec": "#666666", "lw": 0.6})
     xs = [p[0] for p in pos.values()]
@@ -209,7 +209,7 @@ def draw(out) -> Path:
                        if g != "internals"] +
               [plt.Line2D([], [], color="#4a4a4a", label="imports (top of module)"),
                plt.Line2D([], [], color="#999999", ls="--", label="imports inside a function")],
-              loc="upper left", fontsize=7, frameon=False, ncol=2)
+              loc="upper left", fontsize=8.5, frameon=False, ncol=2)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
