@@ -190,7 +190,7 @@ def _prefiltered_fakes() -> None:
     """Fake kernels of the ``prefiltered`` C++ ops (functional, called directly: a compiled
     graph calls them too): ``(B, N, C)`` with ``levels`` ``(H_j, W_j + 2, B·C)``."""
     def out(rows: Tensor, levels: list[Tensor], batch: int) -> Tensor:
-        return rows.new_empty(batch, rows.shape[0], levels[0].shape[2] // batch)
+        return rows.new_empty(batch, rows.shape[0], levels[0].shape[2] // max(batch, 1))
 
     torch.library.register_fake("torch_sh_prefiltered::chain_sample")(
         lambda dirs, alpha, levels, a1, top, batch: out(dirs, levels, batch))

@@ -674,9 +674,13 @@ class Environment:
                 (lambda: PrefilteredChain(base, kernel))
             if (base.requires_grad and torch.is_grad_enabled()) or base.device.type != "cpu":
                 return make()
-            # the chain depends on the base map only: kept on disk by its content hash
+            # the chain depends on the base map only: kept on disk by its content hash (and
+            # the code that builds it: this module and the map geometry it integrates on)
             key = f"{kernel}|{residual}|{_diskcache.content_hash(base)}"
-            stored = _diskcache.cached("chain", key, __file__, lambda: (
+            from . import maps, projection
+
+            sources = (__file__, maps.__file__, projection.__file__)
+            stored = _diskcache.cached("chain", key, sources, lambda: (
                 lambda c: {"alphas": c.alphas, "levels": c.levels})(make()))
             return PrefilteredChain.from_levels(stored["levels"], stored["alphas"], kernel)
         return self._cached(("chain", kernel, "residual" if residual else "map"), build)
