@@ -480,3 +480,22 @@ def test_orders_above_the_fused_kernels_bound(backend, monkeypatch):
     ref = sh_basis(d, 10)
     monkeypatch.setattr(basis, "_FUSED_MAX_L", 9)                  # a bound below the call
     torch.testing.assert_close(sh_basis(d, 10), ref, rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_normalize_fast_path_is_bitwise_the_scaled_one(dtype):
+    """Rows whose largest component lies within 2^±20 are divided by their length directly
+    (a third of the passes): bitwise the power-of-two-scaled result, over scales 2^-19 to
+    2^19; a batch with one tiny row takes the scaled path for all."""
+    from torch_sh import basis
+
+    g = torch.Generator().manual_seed(5)
+    v = torch.randn(20000, 3, dtype=dtype, generator=g) * torch.exp2(
+        torch.randint(-19, 19, (20000, 1), generator=g)).to(dtype)
+    big = v.abs().amax(-1, keepdim=True)
+    s1, s2 = basis._pow2_factors(big)
+    u = v * s1 * s2
+    assert torch.equal(basis.normalize_dirs(v), u / (u * u).sum(-1, keepdim=True).sqrt())
+    w = torch.cat([v[:4], torch.tensor([[1e-30, 0, 0]], dtype=dtype)])
+    torch.testing.assert_close(basis.normalize_dirs(w)[4], torch.tensor([1.0, 0, 0],
+                                                                        dtype=dtype))

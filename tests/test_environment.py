@@ -361,3 +361,26 @@ def test_environment_and_shader_under_inference_mode():
         got = run()
     for r, x in zip(ref, got):
         torch.testing.assert_close(x, r, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_irradiance_read_equals_the_eager_one(dtype, monkeypatch):
+    """The irradiance map read by the prefiltered kernel (a two-level chain of the map at
+    α = 0) equals the eager bilinear read (θ/φ, grid_sample on the φ-padded map) to
+    rounding, poles and NaN rows included, for a batch of maps."""
+    from torch_sh import _fused
+    from torch_sh.environment import _sample_layout
+
+    if not _fused.available("prefiltered"):
+        pytest.skip("no fused prefiltered kernel")
+    env = Environment((torch.rand(2, 3, 16, 32, generator=torch.Generator().manual_seed(3))
+                       + 0.1).to(dtype))
+    n = torch.nn.functional.normalize(torch.randn(500, 3, dtype=dtype), dim=-1)
+    n[:3] = torch.tensor([[0, 0, 1.0], [0, 0, -1.0], [float("nan"), 0, 0]], dtype=dtype)
+    with torch.no_grad():
+        out = env.irradiance(n)
+        ref = _sample_layout(env._cached(("irradiance",), None), "latlong", n)
+    assert out[:, 2].isnan().all() and ref[:, 2].isnan().all()
+    keep = torch.arange(500) != 2
+    tol = 1e-6 if dtype == torch.float32 else 1e-14
+    torch.testing.assert_close(out[:, keep], ref[:, keep], rtol=tol, atol=0)

@@ -195,6 +195,11 @@ def normalize_dirs(dirs: Tensor) -> Tensor:
 def _normalize(v: Tensor, dim: int) -> Tensor:
     """:func:`normalize_dirs` along ``dim`` (the diffuse kernel's channels-first planes)."""
     big = v.detach().abs().amax(dim, keepdim=True)
+    if v.numel() and bool(((big >= 2.0**-20) & (big <= 2.0**20)).all()):
+        # every row's largest component within 2^±20 (no zero, NaN or inf row): its
+        # squares neither underflow nor overflow, and scaling by a power of two would
+        # change no bit of the quotient: v / |v| directly (a third of the passes)
+        return v / (v * v).sum(dim, keepdim=True).sqrt()
     # v · 2^-e by float factors: exact, and differentiable (ldexp's own backward
     # rounds 2^-e to 0 for integer exponents in torch 2.13)
     s1, s2 = _pow2_factors(big)

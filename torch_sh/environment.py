@@ -627,8 +627,20 @@ class Environment:
             L = max(2, min(IRRADIANCE_L, self.resolved_l_max))
             E = render_latlong(irradiance(self.sh(L), L), IRRADIANCE_ROWS, 2 * IRRADIANCE_ROWS)
             return E.clamp_min(0)
-        return _sample_layout(self._cached(("irradiance",), build), "latlong",
-                              _check_dirs_n(normals, "normals").to(self.dtype))
+        E = self._cached(("irradiance",), build)
+        dirs = _check_dirs_n(normals, "normals").to(self.dtype)
+        B, C = E.shape[:2]
+        if dirs.shape[0] and B * C <= 64 and _fused.usable(E, "prefiltered") and not (
+                torch.is_grad_enabled() and (E.requires_grad or dirs.requires_grad)):
+            # the prefiltered kernel's bilinear read (the same grid_sample coordinates on
+            # the φ-padded map) of a two-level chain of this one map at α = 0: one pass
+            # instead of ~20 eager ones (θ, φ, the grid, grid_sample, the NaN rows)
+            held = self._cached(("irradiance, texel-major",), lambda: _pad_phi(E).permute(
+                2, 3, 0, 1).reshape(E.shape[2], E.shape[3] + 2, B * C).contiguous())
+            zero = dirs.new_zeros(dirs.shape[0])
+            return _nan_rows(_fused.ops("prefiltered").chain_sample(
+                dirs.contiguous(), zero, [held, held], 0.5, 0.5, B), dirs)
+        return _sample_layout(E, "latlong", dirs)
 
     def sh(self, l_max: int, window: str | None = None) -> Tensor:
         """Radiance SH ``(B, C, K)`` to ``l_max`` (exact texel solid angles of the layout),
