@@ -9,7 +9,9 @@ import stat
 import pytest
 import torch
 
-from torch_sh import _atomic, _diskcache, io, jobs
+from torch_sh import _atomic, _diskcache, io
+from torch_sh.cli.jobs import estimation as jobs_estimation
+from torch_sh.cli.jobs import journal as jobs_journal
 
 
 @pytest.fixture
@@ -64,7 +66,7 @@ def _ply(path):
 
 
 def _coeffs(path):
-    jobs._write_coeffs(path.with_suffix(""), torch.zeros(3, 4), 1, "lambert", [0], {})
+    jobs_estimation._write_coeffs(path.with_suffix(""), torch.zeros(3, 4), 1, "lambert", [0], {})
 
 
 def _cache(path, monkeypatch):
@@ -116,7 +118,7 @@ def test_a_journal_line_a_kill_cut_does_not_swallow_the_next_record(tmp_path):
     journal.write_text(json.dumps({"start": {"run": "a"}}) + "\n" + '{"written": {"st')
     with _atomic.open_journal(journal) as f:
         f.write(json.dumps({"start": {"run": "b"}}) + "\n")
-    runs = [e["start"]["run"] for e in jobs._journal_entries(state) if "start" in e]
+    runs = [e["start"]["run"] for e in jobs_journal._journal_entries(state) if "start" in e]
     assert runs == ["a", "b"]
     with _atomic.open_journal(journal) as f:    # a whole last line gets no empty line
         f.write("{}\n")

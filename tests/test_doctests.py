@@ -26,10 +26,22 @@ MODULES = ["torch_sh"] + sorted(
 
 # Names whose examples are still to be written by the helpers who own those files
 # (rotation: the lead; splats and the 3DGS conventions: the splats helper; cli, jobs,
-# report: rewritten now). Remove an entry once its docstrings have examples.
+# report: rewritten now). Remove an entry once its docstrings have examples. An entry
+# holds for the modules of a package too ("torch_sh.cli": the commands and
+# torch_sh.cli.jobs, whose public names torch_sh.jobs re-exports).
 PENDING = {
     "torch_sh.cli": None, "torch_sh.jobs": None, "torch_sh.report": None,
 }
+
+
+def _pending(name):
+    """PENDING's entry of module ``name`` or of the nearest package above it that has one
+    (``set()``: none pending)."""
+    parts = name.split(".")
+    for i in range(len(parts), 0, -1):
+        if ".".join(parts[:i]) in PENDING:
+            return PENDING[".".join(parts[:i])]
+    return set()
 
 
 def _import(name):
@@ -51,7 +63,7 @@ def test_docstring_examples(name, tmp_path, monkeypatch):
         result = _run_examples(mod, hidden, result)
         assert result.failed == 0, f"{result.failed} of {result.attempted} examples of {name} " \
                                    f"(defined in its private submodules) failed"
-    if PENDING.get(name, set()) is not None and _own_public(mod, private_parts=False):
+    if _pending(name) is not None and _own_public(mod, private_parts=False):
         assert result.attempted > 0, f"{name} has public names but no example ran"
 
 
@@ -87,10 +99,10 @@ def _own_public(mod, private_parts: bool = True):
             ] + (_from_private_parts(mod) if private_parts else [])
 
 
-@pytest.mark.parametrize("name", [m for m in MODULES if PENDING.get(m, set()) is not None])
+@pytest.mark.parametrize("name", [m for m in MODULES if _pending(m) is not None])
 def test_every_public_name_has_an_example(name):
     mod = _import(name)
-    pending = PENDING.get(name, set())
+    pending = _pending(name)
     missing = [n for n, obj in _own_public(mod)
                if n not in pending and ">>>" not in (inspect.getdoc(obj) or "")]
     assert not missing, f"{name}: no '>>>' example in the docstrings of {missing}"

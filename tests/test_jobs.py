@@ -19,6 +19,9 @@ import torch
 from tests.conftest import run_cli
 from torch_sh import jobs
 from torch_sh.cli import main
+from torch_sh.cli.jobs import joblist as jobs_list
+from torch_sh.cli.jobs import journal as jobs_journal
+from torch_sh.cli.jobs import relight as jobs_relight
 from torch_sh.environment import Environment
 from torch_sh.io import read_exr, write_exr
 from torch_sh.projection import project_envmap
@@ -224,7 +227,7 @@ def test_killed_run_restarted_finishes_the_rest_without_rewriting(tmp_path, caps
     assert lookalike.read_bytes() == b"mine"
     lookalike.unlink()
     for rec in m["written"]:
-        assert rec["sha256"] == jobs._sha256(out / rec["exr"])
+        assert rec["sha256"] == jobs_journal._sha256(out / rec["exr"])
     # a third run has nothing to do; a changed input is rendered again (its old renders,
     # untouched since written, are ours to replace); a changed parameter is refused
     code, stdout, _ = _run(argv, capsys)
@@ -492,10 +495,10 @@ def test_mixed_sizes_batch_by_size_and_match_one_by_one(tmp_path, monkeypatch):
                     "albedo": s["albedo"].repeat(B, 1, 1, 1) * (1 + 0.1 * i)}, p)
         paths.append(str(p))
     write_exr(tmp_path / "sky.exr", _smooth_sky(8), envmap="latlong")
-    events, shade, read = [], jobs._Relight._shade_batch, jobs._Reader.__getitem__
-    monkeypatch.setattr(jobs._Relight, "_shade_batch",
+    events, shade, read = [], jobs_relight._Relight._shade_batch, jobs_list._Reader.__getitem__
+    monkeypatch.setattr(jobs_relight._Relight, "_shade_batch",
                         lambda self, b: events.append(("shade", len(b))) or shade(self, b))
-    monkeypatch.setattr(jobs._Reader, "__getitem__",
+    monkeypatch.setattr(jobs_list._Reader, "__getitem__",
                         lambda self, i: events.append(("read", i)) or read(self, i))
     s = jobs.relight_dataset(paths, [str(tmp_path / "sky.exr")], tmp_path / "o", png=False,
                              batch_size=2)
@@ -549,7 +552,7 @@ def test_outputs_never_escape_out_and_cleanup_spares_other_files(tmp_path, capsy
                        for g in ("g0", "gbuffer-1")]
     assert sorted(p.name for p in out.iterdir()) == [jobs.MANIFEST, "map-1", "map-2", "map-3"]
     assert jobs.output_stems(["a/..", "b/.x.pt", "c/.pt", "m/manifest.json.hdr:angular"],
-                             "map", jobs._RESERVED) == ["map-1", ".x", ".pt", "map-4"]
+                             "map", jobs_journal._RESERVED) == ["map-1", ".x", ".pt", "map-4"]
 
 
 def test_a_symlinked_folder_in_out_pointing_outside_is_refused(tmp_path, capsys):
@@ -683,7 +686,7 @@ def test_records_of_one_output_in_several_journals_keep_the_newest(tmp_path, cap
     code, stdout, err = _run(argv, capsys)
     assert code == 0 and "wrote 1 render(s)" in stdout, err
     (rec,) = _manifest(out)["written"]
-    assert rec["sha256"] == jobs._sha256(out / rec["exr"])
+    assert rec["sha256"] == jobs_journal._sha256(out / rec["exr"])
     code, stdout, err = _run(argv, capsys)
     assert code == 0 and "1 already complete" in stdout, err
 

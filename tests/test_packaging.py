@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from torch_sh import _extras, cli, jobs
+from torch_sh import _extras, cli
+from torch_sh.cli.jobs import relight as jobs_relight
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,7 +51,7 @@ def test_peak_rss_in_each_platforms_unit(monkeypatch, platform, maxrss):
     monkeypatch.setattr(sys, "platform", platform)
     monkeypatch.setattr(resource, "getrusage",
                         lambda who: types.SimpleNamespace(ru_maxrss=maxrss))
-    assert jobs._peak_rss_mib() == 3 * 1024
+    assert jobs_relight._peak_rss_mib() == 3 * 1024
 
 
 def test_wheel_check_reads_the_tag_and_contents(tmp_path):

@@ -39,12 +39,15 @@ RESULTS = ROOT / "benchmarks" / "results"
 def public_modules() -> tuple[str, ...]:
     """Dotted names of torch_sh's public modules: the package and every submodule without
     a leading underscore in its path; deprecated aliases (a module docstring starting with
-    "Deprecated") left out."""
+    "Deprecated") left out, and so are the modules of the command line's package
+    (``torch_sh.cli.*``: the commands, documented by their ``--help``, and the dataset
+    jobs, documented as :mod:`torch_sh.jobs`, which re-exports them)."""
     import torch_sh
 
     names = ["torch_sh"] + sorted(
         m.name for m in pkgutil.walk_packages(torch_sh.__path__, "torch_sh.")
-        if not any(p.startswith("_") for p in m.name.split(".")[1:]))
+        if not any(p.startswith("_") for p in m.name.split(".")[1:])
+        and not m.name.startswith("torch_sh.cli."))
     return tuple(n for n in names if not _is_deprecated(n))
 
 

@@ -40,10 +40,10 @@ from pathlib import Path
 
 import torch
 
-from . import _extras
-from . import build as _build
-from ._atomic import atomic_open, write_text
-from .frames import MAP_FRAMES
+from .. import _extras
+from .. import build as _build
+from .._atomic import atomic_open, write_text
+from ..frames import MAP_FRAMES
 
 __all__ = ["main"]
 
@@ -230,8 +230,8 @@ def _load_map(text: str, default_layout: str | None, frame: str = "auto"):
     the map taken to be in ``frame`` (:mod:`torch_sh.frames`; ``"auto"``: the file's own,
     else Blender's for lat-long maps, Debevec's for probes, with a note). Square maps
     without a layout are angular probes (with a note); errors are UserErrors in CLI words."""
-    from .frames import FRAME_ATTRIBUTE, file_header, resolve_frame, to_library
-    from .io import load_envmap
+    from ..frames import FRAME_ATTRIBUTE, file_header, resolve_frame, to_library
+    from ..io import load_envmap
 
     path, layout = _split_layout(text)
     given = layout or default_layout
@@ -398,7 +398,7 @@ def _write_blender_gbuffer(path, scene: dict, camera: dict) -> None:
     the passes of :data:`_BLENDER_PASSES` (z-depth along the camera's axis, 1e10 where
     nothing is hit, as Cycles writes it), so that ``--channels blender --camera`` reads it
     back."""
-    from .io import write_exr
+    from ..io import write_exr
 
     fwd = torch.tensor(camera["cam_to_world"], dtype=torch.float64)[:3, 2]
     eye = torch.tensor(camera["cam_to_world"], dtype=torch.float64)[:3, 3]
@@ -412,13 +412,13 @@ def _write_blender_gbuffer(path, scene: dict, camera: dict) -> None:
 
 
 def cmd_demo(args) -> int:
-    from . import sh_basis
-    from .brdf import GGX, Phong
-    from .convolution import irradiance
-    from .io import write_exr, write_png
-    from .projection import project_latlong, render_latlong
-    from .scenes import procedural_sky, random_bandlimited, sphere_camera, sphere_scene
-    from .shading import DeferredShader, GBuffer
+    from .. import sh_basis
+    from ..brdf import GGX, Phong
+    from ..convolution import irradiance
+    from ..io import write_exr, write_png
+    from ..projection import project_latlong, render_latlong
+    from ..scenes import procedural_sky, random_bandlimited, sphere_camera, sphere_scene
+    from ..shading import DeferredShader, GBuffer
 
     H = args.env_height
     _check_order(args.l_max, "latlong", (3, H, 2 * H), "the procedural sky",
@@ -467,7 +467,7 @@ def cmd_demo(args) -> int:
     # plastic: a normalised Phong lobe; brushed metal: GGX with F0 = the specular colour.
     # The lighting is the map itself (an Environment): the planner picks per material SH,
     # split-sum or importance samples of a prefiltered chain to meet the tolerance.
-    from .environment import Environment
+    from ..environment import Environment
 
     env = Environment(sky.float())
     shader = DeferredShader(brdf={2: Phong(30.0), 3: GGX(0.5)})
@@ -516,9 +516,9 @@ def _preview(pixels, layout: str, coeffs, kind: str):
     original, mean of the channels) is red where positive, blue where negative, full at
     ±its 99th percentile of magnitude (the bar's labels). Returns the sRGB display image
     ``(3, h, 3w + bar)`` in [0, 1] and a caption."""
-    from .io import tonemap
-    from .projection import angular_directions, render_angular, render_cubemap, render_latlong
-    from .window import dering_lambda, window, window_factors
+    from ..io import tonemap
+    from ..projection import angular_directions, render_angular, render_cubemap, render_latlong
+    from ..window import dering_lambda, window, window_factors
 
     name = f"{kind} window"
     if kind == "none":
@@ -620,8 +620,8 @@ def _srgb_to_linear(x):
 
 
 def cmd_project(args) -> int:
-    from .io import write_png
-    from .projection import project_envmap
+    from ..io import write_png
+    from ..projection import project_envmap
 
     pixels, layout, path = _load_map(args.map, args.layout, args.frame)
     _check_order(args.l_max, layout, pixels.shape, path)
@@ -660,8 +660,8 @@ def _accurate_irradiance(pixels, layout: str, H: int):
     """The accurate irradiance ``(C, H, 2H)`` of a map on a lat-long grid:
     :meth:`torch_sh.Environment.irradiance` (exact clamped cosine to band 32, within 1 % of
     brute force on real maps)."""
-    from .environment import Environment
-    from .projection import latlong_directions
+    from ..environment import Environment
+    from ..projection import latlong_directions
 
     d = latlong_directions(H, 2 * H, dtype=pixels.dtype).reshape(-1, 3)
     return Environment(pixels, layout).irradiance(d)[0].T.reshape(-1, H, 2 * H)
@@ -670,7 +670,7 @@ def _accurate_irradiance(pixels, layout: str, H: int):
 def _relative_error(E, ref) -> tuple[float, float]:
     """Solid-angle weighted mean and max of ``|E − ref| / ref`` over lat-long maps
     ``(C, H, 2H)`` (``ref`` floored at 1e-6 of its peak, where a map is black)."""
-    from .projection import latlong_solid_angles
+    from ..projection import latlong_solid_angles
 
     rel = (E - ref).abs() / ref.clamp_min(1e-6 * float(ref.max()))
     w = latlong_solid_angles(*ref.shape[-2:], dtype=ref.dtype)
@@ -678,9 +678,9 @@ def _relative_error(E, ref) -> tuple[float, float]:
 
 
 def cmd_irradiance(args) -> int:
-    from .convolution import irradiance
-    from .io import write_exr, write_png
-    from .projection import project_envmap, render_latlong
+    from ..convolution import irradiance
+    from ..io import write_exr, write_png
+    from ..projection import project_envmap, render_latlong
 
     if args.window is not None and args.l_max is None:
         raise UserError(f"--window {args.window} shapes the truncated SH of --l-max; the "
@@ -724,7 +724,7 @@ def _parse_brdf(text: str | None, flag: str = "--brdf"):
     pixel from the G-buffer's channel) → a BRDF (None: diffuse)."""
     if text is None:
         return None
-    from .brdf import GGX, BlinnPhong, Phong
+    from ..brdf import GGX, BlinnPhong, Phong
 
     kinds = {"phong": Phong, "blinn": BlinnPhong, "ggx": GGX}
     name, _, value = text.partition(":")
@@ -760,7 +760,7 @@ def _parse_materials(items: list[str] | None) -> dict:
 def _channel_names(channels: str, field: str) -> str:
     """The EXR channel names ``channels`` (a preset or mapping) reads ``field`` from, e.g.
     ``GlossCol.R/G/B`` (Blender, any view layer) or ``specular.R/G/B``."""
-    from .data import _spec
+    from ..data import _spec
 
     def short(alt):  # N.x/N.y/N.z -> N.x/y/z
         head = alt[0].rpartition(".")[0]
@@ -774,7 +774,7 @@ def _channel_names(channels: str, field: str) -> str:
 def _gbuffer_reading(args) -> tuple[str, object]:
     """``--channels`` (joined; checked now, not in a worker) and ``--camera`` of a command
     that reads G-buffers."""
-    from .data import _spec, read_camera
+    from ..data import _spec, read_camera
 
     channels = " ".join(args.channels or ["torch_sh"])
     try:
@@ -1031,7 +1031,7 @@ def cmd_bench(args) -> int:
     REPORT.md and the page are rewritten as each script ends (a stopped run keeps what
     finished); each script's wall time goes to ``OUT/results/times.json``, and the next
     run's estimate reads it (else the checkout's ``benchmarks/results/times.json``)."""
-    root = Path(args.dir) if args.dir else Path(__file__).resolve().parents[1] / "benchmarks"
+    root = Path(args.dir) if args.dir else Path(__file__).resolve().parents[2] / "benchmarks"
     if not root.is_dir():
         raise UserError(f"benchmarks folder not found at {root} (run from a source checkout)")
     scripts = sorted(p for p in root.glob("*.py") if not p.name.startswith("_")
@@ -1053,7 +1053,7 @@ def cmd_bench(args) -> int:
         import importlib.util
 
         spec = importlib.util.spec_from_file_location("_torch_sh_report", Path(
-            __file__).resolve().parents[1] / "benchmarks" / "report.py")
+            __file__).resolve().parents[2] / "benchmarks" / "report.py")
         builder = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(builder)
     env = {**os.environ, "TORCH_SH_BENCH_JSON": str(results.resolve())}
@@ -1113,8 +1113,8 @@ def cmd_splat_transform(args) -> int:
         import plyfile
     except ImportError:
         raise UserError("needs plyfile: pip install 'torch_sh[splats]'") from None
-    from .rotation import rotation_from_axis_angle, rotation_from_quaternion
-    from .splats import transform_file
+    from ..rotation import rotation_from_axis_angle, rotation_from_quaternion
+    from ..splats import transform_file
 
     src, out = Path(args.ply), Path(args.out)
     if src.is_dir():
