@@ -17,7 +17,8 @@ import torch
 
 from tests.conftest import run_cli
 from torch_sh import cli
-from torch_sh.cli import main
+from torch_sh.cli import _common, main
+from torch_sh.cli import maps as cli_maps
 from torch_sh.io import read_exr, write_exr
 from torch_sh.scenes import procedural_sky, sphere_scene
 
@@ -189,8 +190,8 @@ def test_relight_every_render_gets_its_own_file(gbuffers, maps, tmp_path, capsys
 
 
 def test_plan_outputs_refuses_two_outputs_on_one_file(tmp_path):
-    with pytest.raises(cli.UserError, match="both"):
-        cli._plan_outputs([tmp_path / "a.exr", tmp_path / "b.exr", tmp_path / "A.exr"], False)
+    with pytest.raises(_common.UserError, match="both"):
+        _common._plan_outputs([tmp_path / "a.exr", tmp_path / "b.exr", tmp_path / "A.exr"], False)
     assert not any(tmp_path.iterdir())
 
 
@@ -234,7 +235,7 @@ def test_l_max_the_map_cannot_hold_is_refused_up_front(argv, sky_exr, tmp_path, 
 
 def test_l_max_over_the_memory_budget_is_refused_with_the_estimate(sky_exr, tmp_path,
                                                                     capsys, monkeypatch):
-    monkeypatch.setattr(cli, "_available_memory", lambda: 10_000)
+    monkeypatch.setattr(_common, "_available_memory", lambda: 10_000)
     before = _tree(tmp_path)
     code, _, err = _run(["project", sky_exr, "--l-max", "4", "--out", tmp_path / "p"], capsys)
     line = _one_line_error(code, err, "memory", "smaller --l-max")
@@ -327,7 +328,7 @@ def test_unwritable_folder_is_refused_before_writing(sky_exr, tmp_path, capsys, 
     locked = tmp_path / "locked"
     locked.mkdir()
     real = os.access
-    monkeypatch.setattr(cli.os, "access", lambda p, mode: real(p, mode)
+    monkeypatch.setattr(_common.os, "access", lambda p, mode: real(p, mode)
                         and os.path.realpath(p) != str(locked.resolve()))
     code, _, err = _run(["project", sky_exr, "--l-max", "2", "--out", locked / "sub" / "s"],
                         capsys)
@@ -495,7 +496,7 @@ def test_expected_exceptions_are_one_line(exc, sky_exr, capsys, monkeypatch):
     def boom(args):
         raise exc
 
-    monkeypatch.setattr(cli, "cmd_project", boom)
+    monkeypatch.setattr(cli_maps, "cmd_project", boom)
     code, _, err = _run(["project", sky_exr], capsys)
     _one_line_error(code, err, "torch-sh project:")
 
@@ -504,7 +505,7 @@ def test_unexpected_exceptions_keep_their_traceback(sky_exr, monkeypatch):
     def boom(args):
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr(cli, "cmd_project", boom)
+    monkeypatch.setattr(cli_maps, "cmd_project", boom)
     with pytest.raises(RuntimeError, match="a bug"):
         main(["project", str(sky_exr)])
 
@@ -628,7 +629,7 @@ def test_irradiance_defaults_to_the_accurate_map(tmp_path, capsys):
     assert code == 0, err
     E9 = read_exr(tmp_path / "b.irradiance.exr").pixels.double()
     assert float(((E9 - ref).abs() / ref).mean()) > 0.1
-    mean, peak = cli._relative_error(E9, E)
+    mean, peak = cli_maps._relative_error(E9, E)
     assert f"l_max 2 SH, nonnegative kernel: {100 * mean:.1f}% mean, {100 * peak:.0f}% max " \
            "off the accurate map" in out, out
 
@@ -645,7 +646,7 @@ def test_realdata_irradiance_cli_within_2_percent_of_brute_force(envmaps, tmp_pa
                              tmp_path / path.stem], capsys)
         assert code == 0, err
         E = read_exr(tmp_path / f"{path.stem}.irradiance.exr").pixels.double()
-        pixels, layout, _ = cli._load_map(str(path), None)  # the frame the command read
+        pixels, layout, _ = _common._load_map(str(path), None)  # the frame the command read
         ref = _brute_force_irradiance(pixels, layout, 32, block=4)
         rel = (E - ref).abs() / ref
         assert float(rel.mean()) < 0.02, (path.name, float(rel.mean()))

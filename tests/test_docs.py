@@ -135,7 +135,12 @@ def test_import_graph_shows_the_layout():
     assert below and all(imports.group(b)[0] == "internals" for b in below), below
     assert imports.group("torch_sh.maps")[0] == "maths"
     tools = {m for m in imports.modules() if imports.group(m)[0] == "tools"}
-    assert {"torch_sh.cli", "torch_sh.jobs"} <= tools
+    assert {"torch_sh.jobs", "torch_sh.cli.parser", "torch_sh.cli.relight",
+            "torch_sh.cli.jobs.relight", "torch_sh.cli.jobs.journal"} <= tools
+    # the commands run the jobs; the jobs never import a command
+    assert ("torch_sh.cli.relight", "torch_sh.cli.jobs.relight") in {(a, b) for a, b, _ in es}
+    assert not [(a, b) for a, b, _ in es if a.startswith("torch_sh.cli.jobs.")
+                and b.startswith("torch_sh.cli.") and not b.startswith("torch_sh.cli.jobs.")]
     assert not [(a, b) for a, b in solid if b in tools and a not in tools]
 
 

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from torch_sh import _extras, cli
+from torch_sh import _extras
+from torch_sh.cli import _common
 from torch_sh.cli.jobs import relight as jobs_relight
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,16 +33,16 @@ def test_available_memory_is_psutils(monkeypatch):
     psutil = pytest.importorskip("psutil")
     fake = types.SimpleNamespace(virtual_memory=lambda: types.SimpleNamespace(available=12345))
     monkeypatch.setitem(sys.modules, "psutil", fake)
-    assert cli._available_memory() == 12345
+    assert _common._available_memory() == 12345
     monkeypatch.setitem(sys.modules, "psutil", psutil)
-    real = cli._available_memory()
+    real = _common._available_memory()
     assert abs(real - psutil.virtual_memory().available) < 0.05 * real
 
 
 def test_available_memory_without_psutil_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "psutil", None)        # import psutil raises
     with pytest.raises(_extras.MissingExtra, match=r"install torch_sh\[cli\]"):
-        cli._available_memory()
+        _common._available_memory()
 
 
 @pytest.mark.parametrize("platform, maxrss", [("linux", 3 << 20), ("darwin", 3 << 30)])
