@@ -140,6 +140,12 @@ def _kernels():
         def copy_extensions_to_source(self):
             keep = self.extensions
             self.extensions = [e for e in keep if e.name not in self.failed]
+            # a fresh clone has no torch_sh/_kernels/ (git ignores it) and setuptools' copy
+            # does not make the folder: every family of `pip install -e .` failed there
+            build_py = self.get_finalized_command("build_py")
+            for ext in self.extensions:
+                package = ext.name.rsplit(".", 1)[0]
+                Path(build_py.get_package_dir(package)).mkdir(parents=True, exist_ok=True)
             try:
                 super().copy_extensions_to_source()
             finally:

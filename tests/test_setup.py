@@ -1,0 +1,51 @@
+"""setup.py's build of the fused kernels into the package (install and editable install)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _setup_module():
+    spec = importlib.util.spec_from_file_location("torch_sh_setup", ROOT / "setup.py")
+    setup = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(setup)                    # not __main__: setup() is not run
+    return setup
+
+
+def test_an_inplace_build_on_a_fresh_clone_installs_every_family(tmp_path, monkeypatch):
+    """``pip install -e .`` on a fresh clone (no torch_sh/_kernels/: git ignores it) puts
+    every family's library into the source tree and lists it in built.json: setuptools'
+    copy into the missing folder failed, and every family fell back to compiling at first
+    use."""
+    from setuptools import Distribution
+    from torch.utils.cpp_extension import BuildExtension
+
+    setup = _setup_module()
+    exts, command = setup._kernels()
+    monkeypatch.setattr(setup, "ROOT", tmp_path)      # built.json of the in-place build
+    monkeypatch.chdir(tmp_path)                       # setuptools copies relative to it
+    monkeypatch.setenv("TORCH_SH_CACHE_DIR", "off")
+    (tmp_path / "torch_sh").mkdir()
+
+    def fake_compile(self, ext):
+        target = Path(self.get_ext_fullpath(ext.name))
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(b"library of " + ext.name.encode())
+
+    monkeypatch.setattr(BuildExtension, "build_extensions",
+                        lambda self: [self.build_extension(e) for e in self.extensions])
+    monkeypatch.setattr(BuildExtension, "build_extension", fake_compile)
+    cmd = command(Distribution({"ext_modules": exts}))
+    cmd.initialize_options()
+    cmd.inplace = True
+    cmd.build_lib, cmd.build_temp = str(tmp_path / "build"), str(tmp_path / "tmp")
+    cmd.finalize_options()
+    cmd.run()
+    record = json.loads((tmp_path / "torch_sh" / "_kernels" / "built.json").read_text())
+    families = [e.name.rsplit(".", 1)[1] for e in exts]
+    assert sorted(record["families"]) == sorted(families)
+    for family, entry in record["families"].items():
+        library = tmp_path / "torch_sh" / "_kernels" / entry["file"]
+        assert library.read_bytes() == b"library of torch_sh._kernels." + family.encode()
