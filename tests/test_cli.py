@@ -304,17 +304,19 @@ def _setup_failure(kind, tmp_path, sky_exr):
         write_exr(tmp_path / "bad.exr", torch.ones(3, 4, 4))
         return ["relight", tmp_path / "bad.exr", "--envmap", sky_exr, "--out",
                 tmp_path / "o"], "N.x"
-    if kind == "map_too_small":  # also: the square-map note is not printed on failure
-        write_exr(tmp_path / "tiny.exr", _probe(8))
-        return ["relight", g, "--envmap", tmp_path / "tiny.exr", "--out", tmp_path / "o"], \
-            "too small"
+    if kind == "map_unusable":  # also: the square-map note is not printed on failure
+        probe = _probe(8)
+        probe[:, 3, 4] = -1.0  # a map of any size relights (test_a_tiny_map_relights); this not
+        write_exr(tmp_path / "bad_probe.exr", probe)
+        return ["relight", g, "--envmap", tmp_path / "bad_probe.exr", "--out",
+                tmp_path / "o"], "negative radiance"
     raise AssertionError(kind)
 
 
 @pytest.mark.parametrize("kind", ["out_is_a_file", "parent_is_a_file", "output_is_a_folder",
                                   "garbage_pt", "pt_not_tensors", "pt_batch_mismatch",
                                   "bad_brdf", "brdf_without_channels", "missing_map",
-                                  "gbuffer_without_normals", "map_too_small"])
+                                  "gbuffer_without_normals", "map_unusable"])
 def test_failures_are_one_line_and_leave_nothing_behind(kind, sky_exr, tmp_path, capsys):
     argv, needle = _setup_failure(kind, tmp_path, sky_exr)
     before = _tree(tmp_path)
@@ -322,6 +324,20 @@ def test_failures_are_one_line_and_leave_nothing_behind(kind, sky_exr, tmp_path,
     line = _one_line_error(code, err, needle)
     assert ".tmp" not in line  # no temporary file name leaks into the message
     assert _tree(tmp_path) == before
+
+
+def test_a_tiny_map_relights(tmp_path, capsys):
+    """A map too small for an 8-row prefiltered chain (an 8 x 8 probe: 4 rows per pi) gets an
+    8-row chain base (torch_sh.environment) and relights; it was refused as "too small"
+    before. The square-map note is printed once the run's checks passed."""
+    g = _gbuffer_pt(tmp_path / "g.pt")
+    write_exr(tmp_path / "tiny.exr", _probe(8))
+    code, _, err = _run(["relight", g, "--envmap", tmp_path / "tiny.exr", "--out",
+                         tmp_path / "o", "--no-png"], capsys)
+    assert code == 0, err
+    assert "read as an angular light probe" in err
+    img = read_exr(tmp_path / "o" / "tiny" / "g.exr").pixels
+    assert torch.isfinite(img).all() and img.max() > 0
 
 
 def test_unwritable_folder_is_refused_before_writing(sky_exr, tmp_path, capsys, monkeypatch):

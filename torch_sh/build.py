@@ -26,7 +26,18 @@ LEVELS = ("debug", "info", "warning", "error")
 
 
 def build_kernels(families=None, force: bool = False, out=sys.stdout) -> int:
-    """Build (or check) each family; one line each on ``out``. Returns the number that failed."""
+    """Build (or check) each family; one line each on ``out``. Returns the number that failed.
+
+    ``families``: names of :data:`torch_sh._fused.EXTENSIONS` (None: all). A family that
+    cannot be built is a line saying so (its eager path runs), not an exception:
+
+        >>> import io
+        >>> out = io.StringIO()
+        >>> build_kernels(["no-such-family"], out=out)
+        1
+        >>> print(out.getvalue().strip())  # doctest: +ELLIPSIS
+        no-such-family: FAILED after 0 s (...); the eager path runs
+    """
     failed = 0
     for ext in families or list(_fused.EXTENSIONS):
         t0 = time.perf_counter()
@@ -67,7 +78,19 @@ class _LogLevel(argparse.Action):
 
 
 def add_logging_options(parser: argparse.ArgumentParser) -> None:
-    """``--version``, ``-v`` (= ``--log-level info``) and ``--log-level LEVEL``."""
+    """``--version``, ``-v`` (= ``--log-level info``) and ``--log-level LEVEL``.
+
+    The level is set on the ``torch_sh`` logger as the option is parsed; without either
+    option it stays as it was (warnings only):
+
+        >>> import argparse
+        >>> ap = argparse.ArgumentParser(prog="mytool")
+        >>> add_logging_options(ap)
+        >>> ap.parse_args([]).log_level is None
+        True
+        >>> "--log-level LEVEL" in ap.format_help()
+        True
+    """
     from . import __version__
 
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -79,7 +102,20 @@ def add_logging_options(parser: argparse.ArgumentParser) -> None:
 
 
 def add_build_command(command) -> None:
-    """The CLI's ``build`` subcommand (``command(name, help, fn)`` makes a subparser)."""
+    """The CLI's ``build`` subcommand (``command(name, help, fn)`` makes a subparser).
+
+        >>> import argparse
+        >>> ap = argparse.ArgumentParser(prog="mytool")
+        >>> sub = ap.add_subparsers(dest="command")
+        >>> def command(name, help, fn):
+        ...     p = sub.add_parser(name, help=help)
+        ...     p.set_defaults(fn=fn)
+        ...     return p
+        >>> add_build_command(command)
+        >>> args = ap.parse_args(["build", "sh", "--force"])
+        >>> args.family, args.force  # args.fn(args) would build them: 0, or 1 if one failed
+        (['sh'], True)
+    """
     p = command("build", "build the fused CPU kernels now (where the install did not)",
                 lambda args: 1 if build_kernels(args.family, args.force) else 0)
     _options(p)
@@ -100,6 +136,14 @@ def _options(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv=None) -> int:
+    """``python -m torch_sh.build [FAMILY ...] [--force] [-v]``: :func:`build_kernels` of
+    the families named (all by default); returns the exit code, 1 if any build failed.
+    A family that is no kernel family is a usage error (argparse's exit code 2):
+
+        >>> main(["no-such-family"])  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        SystemExit: 2
+    """
     ap = argparse.ArgumentParser(prog="python -m torch_sh.build",
                                  description=__doc__.split("\n\n")[0])
     _options(ap)

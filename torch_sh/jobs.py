@@ -2,7 +2,7 @@
 
 The public module of the jobs behind ``torch-sh relight`` and ``torch-sh estimate`` (not
 deprecated: import them from here). Their code lives with the command line, in
-:mod:`torch_sh.cli.jobs` (job list and sharding, journal and manifest, relighting,
+``torch_sh.cli.jobs`` (job list and sharding, journal and manifest, relighting,
 estimation); this module re-exports its public names.
 
 * :func:`relight_dataset` renders every ``(G-buffer, map)`` job of a set (all pairs, or a
@@ -57,12 +57,9 @@ A run-level error (disk full) keeps the renders journalled so far. Set
 """
 
 from .cli.jobs import (  # noqa: F401 (public constants and helpers outside __all__ too)
-    FAIL_AFTER_ENV,
     GBUFFER_SUFFIXES,
     KERNELS,
     LAYOUTS,
-    LOCK,
-    MANIFEST,
     MAP_SUFFIXES,
     MAX_MAPS_PER_PASS,
     PLAN_OVER_READ,
@@ -89,6 +86,15 @@ from .cli.jobs import (  # noqa: F401 (public constants and helpers outside __al
     solve_lighting,
     unique_names,
 )
+from .cli.jobs import journal as _journal
+
+# documented here, the public module (their values are the journal's)
+#: Environment variable of the test hook: stop after this many outputs, as if killed.
+FAIL_AFTER_ENV = _journal.FAIL_AFTER_ENV
+#: The merged manifest, in the output folder; per-rank journals live in ``.torch_sh/``.
+MANIFEST = _journal.MANIFEST
+#: The lock file of a relight run in its output folder.
+LOCK = _journal.LOCK
 
 __all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "check_device",
            "read_job_list", "relight_dataset", "RelightSummary", "estimate_lighting", "max_workers",

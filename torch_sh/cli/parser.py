@@ -210,7 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "map, OUT/NAME.env.exr (default: diffuse least squares of SH)")
     p.add_argument("--material", action="append", default=None, metavar="ID=BRDF",
                    help="per material id, as relight takes it, e.g. --material 2=ggx:0.3 "
-                   "(pixels of other ids: diffuse only); fits an environment map")
+                   "(pixels of other ids: diffuse only); fits an environment map (default: "
+                   "--brdf for every glossy pixel; neither: diffuse least squares of SH)")
     p.add_argument("--envmap-size", default="32x64", metavar="HxW",
                    help="size of the fitted lat-long map (W = 2H), refused where far beyond "
                    "what the glossy pixels and the sharpest lobe resolve")
@@ -283,6 +284,9 @@ def _is_out_of_memory(e: BaseException) -> bool:
 
 
 def main(argv=None) -> int:
+    """Run ``torch-sh ARGV`` (``sys.argv[1:]`` by default); returns its exit code: 0, 1
+    (some jobs of a relight or estimate failed), 2 (a user mistake, one line on stderr) or
+    130 (Ctrl-C). Usage errors and ``--help`` exit through argparse's SystemExit."""
     args = build_parser().parse_args(argv)
     _notes.clear()
     with warnings.catch_warnings():

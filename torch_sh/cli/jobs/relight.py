@@ -606,13 +606,9 @@ class _Relight:
                     px, layout, path = self.maps_cache[mi]
                     try:
                         self.envs[key] = Environment(px.to(self.device, dtype), layout)
-                    except ValueError as e:
-                        msg = _first_line(e)
-                        if "chain_height" in msg:  # the prefiltered chain needs >= 8 rows
-                            msg = (f"a {px.shape[-1]}x{px.shape[-2]} {layout} map is too small"
-                                   f" to relight (lat-long needs H >= 8, angular S >= 16, "
-                                   f"cube faces S >= 4)")
-                        raise ValueError(f"{path}: {msg}") from None
+                    except ValueError as e:  # (a map of any size relights: below 8 rows
+                        # its chain gets an 8-row base) negative or NaN radiance, ...
+                        raise ValueError(f"{path}: {_first_line(e)}") from None
                 except Exception as e:
                     self.envs[key] = _first_line(e)
             self._phase(f"rendering under {Path(self.maps[mi]).name}")
