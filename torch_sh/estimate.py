@@ -100,7 +100,13 @@ def radiance_from_params(theta: Tensor) -> Tensor:
 
 def params_from_radiance(radiance: Tensor, floor: float = 1e-6) -> Tensor:
     """``θ = log max(L, floor · mean L)`` of a map ``(C, H, W)`` (zero and negative
-    texels raised to the floor). Not differentiated."""
+    texels raised to the floor). Not differentiated.
+
+    Example: the inverse of :func:`radiance_from_params` on a positive map:
+        >>> L = torch.rand(3, 8, 16, generator=torch.Generator().manual_seed(0)) + 0.1
+        >>> torch.allclose(radiance_from_params(params_from_radiance(L)), L)
+        True
+    """
     m = float(radiance.detach().clamp_min(0).mean())
     return torch.log(radiance.detach().clamp_min(max(floor * m, 1e-30)))
 
@@ -136,7 +142,14 @@ def smoothness(theta: Tensor) -> Tensor:
 
 def prior_energy(theta: Tensor, target: Tensor, weight: Tensor) -> Tensor:
     """``(1/4π) Σ_t Ω_t u_t (θ_t − θ⁰_t)²`` summed over channels: parameters and target
-    ``(C, H, W)``, per-texel weights ``u`` ``(H, W)`` in ``[0, 1]``. A scalar."""
+    ``(C, H, W)``, per-texel weights ``u`` ``(H, W)`` in ``[0, 1]``. A scalar.
+
+    Example: θ one above the target on every texel of 3 channels (the solid angles sum
+    to 4π):
+        >>> round(float(prior_energy(torch.ones(3, 8, 16), torch.zeros(3, 8, 16),
+        ...                          torch.ones(8, 16))), 4)
+        3.0
+    """
     C, H, W = theta.shape
     om = latlong_solid_angles(H, W, dtype=theta.dtype, device=theta.device)
     return ((theta - target) ** 2 * (om * weight)).sum() / (4 * math.pi)
@@ -145,7 +158,16 @@ def prior_energy(theta: Tensor, target: Tensor, weight: Tensor) -> Tensor:
 def diffuse_lighting(normal: Tensor, albedo: Tensor, radiance: Tensor) -> Tensor:
     """The l ≤ 2 least-squares radiance SH ``(C, 9)`` of diffuse pixels — normals
     ``(N, 3)``, albedo and radiance ``(N, C)`` — with the exact clamped-cosine kernel
-    (:func:`normal_equations`, :func:`solve_lighting`)."""
+    (:func:`normal_equations`, :func:`solve_lighting`).
+
+    Example: albedo 0.5 showing 0.5 everywhere is a uniform radiance 1, ``c₀₀ = √(4π)``:
+        >>> n = F.normalize(torch.randn(500, 3, generator=torch.Generator().manual_seed(0),
+        ...                             dtype=torch.float64), dim=-1)
+        >>> half = torch.full((500, 1), 0.5, dtype=torch.float64)
+        >>> c = diffuse_lighting(n, half, half)
+        >>> round(float(c[0, 0]), 4), bool(c[0, 1:].abs().max() < 1e-9)
+        (3.5449, True)
+    """
     AtA, Atb, _ = normal_equations(normal, albedo, radiance, 2, "exact")
     return solve_lighting(AtA, Atb)[0]
 
@@ -161,7 +183,13 @@ def diffuse_design(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> Ten
     compute. Normals are normalised; odd ``l >= 3`` have ``A_l = 0`` (invisible to a
     diffuse image). The shader's default diffuse term under an Environment (the map's
     irradiance, every band) is the exact kernel to all orders: a fit at ``l_max`` 4–8 on
-    normals that cover the sphere recovers the map's low bands."""
+    normals that cover the sphere recovers the map's low bands.
+
+    Example: the constant term is ``A₀ Y₀₀ / π = Y₀₀``:
+        >>> D = diffuse_design(torch.tensor([[0.0, 0.0, 1.0]]))
+        >>> tuple(D.shape), D.dtype, round(float(D[0, 0]), 4)
+        ((1, 9), torch.float64, 0.2821)
+    """
     from .basis import sh_basis
     from .convolution import irradiance
 
@@ -180,7 +208,14 @@ def normal_equations(normal: Tensor, albedo: Tensor, radiance: Tensor, l_max: in
     D @ c`` over ``N`` pixels: ``normal`` ``(N, 3)``, ``albedo``, ``radiance`` ``(N, C)``
     → ``AᵀA`` ``(C, K, K)``, ``Aᵀb`` ``(C, K)`` and ``bᵀb`` ``(C,)``, float64, with
     ``A_c = diag(albedo_c) D`` (:func:`diffuse_design`). Sums over images (and ranks) of
-    these are the normal equations of a fit shared by all of them."""
+    these are the normal equations of a fit shared by all of them.
+
+    Example: 500 pixels of one channel at l ≤ 2:
+        >>> n = torch.randn(500, 3, generator=torch.Generator().manual_seed(0))
+        >>> AtA, Atb, btb = normal_equations(n, torch.ones(500, 1), torch.ones(500, 1))
+        >>> tuple(AtA.shape), tuple(Atb.shape), tuple(btb.shape), AtA.dtype
+        ((1, 9, 9), (1, 9), (1,), torch.float64)
+    """
     D = diffuse_design(normal, l_max, kernel)
     a, b = albedo.double(), radiance.double()
     if a.shape != b.shape or a.ndim != 2 or a.shape[0] != D.shape[0]:
@@ -195,7 +230,15 @@ def solve_lighting(AtA: Tensor, Atb: Tensor) -> tuple[Tensor, list]:
     """Radiance SH ``(C, K)`` from normal equations (:func:`normal_equations`), and the
     rank of each channel's system: ``torch.linalg.lstsq`` (SVD driver ``gelsd``), so that
     coefficients no pixel constrains (odd ``l >= 3``, normals seen from one side only)
-    come out at the minimum norm instead of blowing up."""
+    come out at the minimum norm instead of blowing up.
+
+    Example: normals all around the sphere constrain all 9 coefficients:
+        >>> n = torch.randn(500, 3, generator=torch.Generator().manual_seed(0))
+        >>> c, rank = solve_lighting(*normal_equations(n, torch.ones(500, 1),
+        ...                                            torch.ones(500, 1))[:2])
+        >>> tuple(c.shape), rank
+        ((1, 9), [9])
+    """
     sol = torch.linalg.lstsq(AtA.cpu(), Atb.cpu()[..., None], driver="gelsd")
     return sol.solution[..., 0], [int(r) for r in sol.rank.reshape(-1).tolist()]
 
@@ -244,7 +287,14 @@ def band_leakage(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> Tenso
 
 def normal_coverage(normal: Tensor, degrees: float = 15.0) -> float:
     """Fraction of the sphere's directions within ``degrees`` of some normal ``(N, 3)`` (a
-    Fibonacci set of 2000 directions): about 0.5–0.6 for one camera view."""
+    Fibonacci set of 2000 directions): about 0.5–0.6 for one camera view.
+
+    Example: normals all around, and over the half facing +x:
+        >>> d = F.normalize(torch.randn(2000, 3, generator=torch.Generator().manual_seed(0),
+        ...                             dtype=torch.float64), dim=-1)
+        >>> round(normal_coverage(d), 2), round(normal_coverage(d[d[:, 0] > 0]), 2)
+        (1.0, 0.62)
+    """
     n = F.normalize(normal.detach().reshape(-1, 3).double(), dim=-1)
     if n.shape[0] > 20000:
         n = n[torch.linspace(0, n.shape[0] - 1, 20000).long()]
@@ -260,7 +310,16 @@ def normal_coverage(normal: Tensor, degrees: float = 15.0) -> float:
 def coverage_warning(normal: Tensor, l_max: int = 2, kernel: str = "exact") -> str | None:
     """One line where the normals ``(N, 3)`` leave bands of an order-``l_max`` diffuse fit
     unconstrained (:func:`band_leakage` above :data:`LEAK_LIMIT`), naming them; None where
-    every visible band is constrained. Bands the kernel cannot see are named apart."""
+    every visible band is constrained. Bands the kernel cannot see are named apart.
+
+    Example: normals all around need no warning; one side's do:
+        >>> d = F.normalize(torch.randn(2000, 3, generator=torch.Generator().manual_seed(0),
+        ...                             dtype=torch.float64), dim=-1)
+        >>> coverage_warning(d) is None
+        True
+        >>> coverage_warning(d[d[:, 0] > 0])[:65]
+        'the normals cover 62% of the sphere, too little for l_max=2: band'
+    """
     leak = band_leakage(normal, l_max, kernel)
     weak = [l for l, x in enumerate(leak.tolist()) if LEAK_LIMIT < x < math.inf]
     if not weak:
@@ -292,7 +351,12 @@ def resolved_rows(pixels: int, brdfs) -> int:
     """Rows of the finest lat-long map ``(H, 2H)`` that ``pixels`` glossy pixels of the
     given BRDFs resolve: texels no smaller than a quarter of the sharpest lobe's
     half-maximum width (≈ 2.57 α, GGX α), and at least one pixel per texel
-    (``2H² ≤ pixels``). 0 where nothing is glossy (diffuse images resolve l ≤ 2 only)."""
+    (``2H² ≤ pixels``). 0 where nothing is glossy (diffuse images resolve l ≤ 2 only).
+
+    Example: a GGX 0.25 lobe resolves 79 rows where pixels are plenty; 200 pixels, 10:
+        >>> resolved_rows(20000, [GGX(0.25, 1.0)]), resolved_rows(200, [GGX(0.25, 1.0)])
+        (79, 10)
+    """
     alphas = [float(equivalent_alpha(b.brdf if isinstance(b, BRDFTexture) else b))
               for b in brdfs if supports(b.brdf if isinstance(b, BRDFTexture) else b)]
     if pixels <= 0 or not brdfs:
@@ -325,6 +389,15 @@ class FittedEnvironment(Environment):
       prior and the diffuse pixels);
     * ``pixels`` fitted, ``roughness`` (material → fitted GGX roughness), ``history``
       (objective per step), ``stages`` (map sizes), ``seconds``.
+
+    Example: a fit is an Environment the shader takes as it is:
+        >>> import torch_sh
+        >>> s = torch_sh.scenes.sphere_scene(24, 40)
+        >>> g = torch_sh.GBuffer(**{k: s[k] for k in ("normal", "albedo", "mask", "view")})
+        >>> sky = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32))
+        >>> fit = fit_environment(torch_sh.DeferredShader()(g, sky), g, size=(8, 16), steps=5)
+        >>> isinstance(fit, torch_sh.Environment), tuple(fit.image.shape)
+        (True, (1, 3, 8, 16))
     """
 
     residual: float
@@ -556,6 +629,19 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
 
     Returns a :class:`FittedEnvironment` ``(1, C, H, W)`` (float64 maps for float64
     images, else float32), with its report.
+
+    Example: the map of a procedural sky from one render of the demo's spheres, glossy
+    and matte (under a second):
+        >>> import torch_sh
+        >>> s = torch_sh.scenes.sphere_scene(24, 40)
+        >>> g = torch_sh.GBuffer(**{k: s[k] for k in ("normal", "albedo", "mask", "view",
+        ...                                           "specular")})
+        >>> sky = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32))
+        >>> shader = torch_sh.DeferredShader(brdf=torch_sh.GGX(0.3, 1.0))
+        >>> fit = fit_environment(shader(g, sky).detach(), g, torch_sh.GGX(0.3, 1.0),
+        ...                       size=(8, 16), steps=30)
+        >>> tuple(fit.image.shape), fit.relative_error < 0.05, fit.stages
+        ((1, 3, 8, 16), True, [(8, 16)])
     """
     t0 = time.perf_counter()
     check_choice(optimizer, ("adam", "lbfgs"), "optimizer")
