@@ -69,7 +69,13 @@ def _keep(built: Path, kept: Path) -> None:
 
 
 def _fused():
-    """torch_sh/_fused.py on its own (the package's other imports need not be installed)."""
+    """torch_sh/_fused.py on its own (the package's other imports need not be installed),
+    or the package's own where this process imported it already (the tests): a second copy
+    would register its torch.library ops over the package's, and the package's compiled
+    calls would then run that copy (whose relative imports fail)."""
+    loaded = sys.modules.get("torch_sh._fused")
+    if loaded is not None and Path(loaded.__file__).resolve() == ROOT / "torch_sh" / "_fused.py":
+        return loaded
     spec = importlib.util.spec_from_file_location("_torch_sh_fused_setup",
                                                   ROOT / "torch_sh" / "_fused.py")
     module = importlib.util.module_from_spec(spec)

@@ -41,7 +41,14 @@ def _start(argv, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen([sys.executable, "-m", "torch_sh", *map(str, argv)], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_sigint_default)
+
+
+def _sigint_default():
+    """SIGINT as a terminal's job has it: a suite run in the background (``make test &``
+    from a script, some CI runners) ignores SIGINT, the children inherit that, Python then
+    installs no KeyboardInterrupt handler, and every Ctrl-C test read exit 0."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _wait_for(cond, proc, timeout=120.0):

@@ -4,6 +4,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -49,3 +51,25 @@ def test_an_inplace_build_on_a_fresh_clone_installs_every_family(tmp_path, monke
     for family, entry in record["families"].items():
         library = tmp_path / "torch_sh" / "_kernels" / entry["file"]
         assert library.read_bytes() == b"library of torch_sh._kernels." + family.encode()
+
+
+def test_reading_the_build_config_leaves_the_packages_ops_alone(fused):
+    """setup.py reads torch_sh/_fused.py for the extension list; in a process that imported
+    torch_sh (the tests), a second copy of the module re-registered every torch.library op
+    over the package's, and a compiled rotate of a non-rotation then failed inside that
+    copy ('attempted relative import with no known parent package') instead of refusing
+    it. Found when the full suite ran test_build before test_compile."""
+    import torch
+
+    from tests.conftest import require_family
+    from torch_sh import rotation
+
+    require_family(fused, "rotation")
+    _setup_module()._kernels()
+    f = torch.compile(rotation.rotate, fullgraph=True)
+    c = torch.randn(2, 1, 9, dtype=torch.float64)
+    R = torch.eye(3, dtype=torch.float64).repeat(2, 1, 1)
+    f(c, R)
+    R[1, 2, 2] = -1.0
+    with pytest.raises(ValueError, match="rotation"):
+        f(c, R)
