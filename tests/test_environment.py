@@ -384,3 +384,55 @@ def test_fused_irradiance_read_equals_the_eager_one(dtype, monkeypatch):
     keep = torch.arange(500) != 2
     tol = 1e-6 if dtype == torch.float32 else 1e-14
     torch.testing.assert_close(out[:, keep], ref[:, keep], rtol=tol, atol=0)
+
+
+def test_the_map_and_residual_chains_are_built_as_one_batch(monkeypatch, tmp_path):
+    """The planner asks for both chains of a kernel (split-sum / FIS with and without the
+    point lights); their map-independent kernel spectra are shared only when they are built
+    together (built one after the other, a 1k map's ~250 MB of spectra cycled through the
+    LRU and the second chain found none: 56 misses, 0 hits, 4 of 11 CPU s of a plan)."""
+    from torch_sh import environment as E
+
+    monkeypatch.setenv("TORCH_SH_CACHE_DIR", str(tmp_path))
+    built = []
+    real = E.PrefilteredChain.__init__
+
+    def counting(self, latlong, kernel="ggx"):
+        built.append(latlong.shape[0])
+        real(self, latlong, kernel)
+
+    monkeypatch.setattr(E.PrefilteredChain, "__init__", counting)
+    env = Environment(torch_sh.scenes.procedural_sky(32, 64))
+    plain, residual = env.chain("phong"), env.chain("phong", residual=True)
+    assert built == [2]                                   # one build, of both maps
+    monkeypatch.setattr(E.PrefilteredChain, "__init__", real)
+    base = env.latlong()
+    for got, want in ((plain, E.PrefilteredChain(base, "phong")),
+                      (residual, E.PrefilteredChain(base - env._excess(), "phong"))):
+        for a, b in zip(got.levels, want.levels):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6 * float(b.abs().max()))
+
+
+def test_chain_levels_built_in_threads_equal_the_serial_build():
+    """Without a graph to record, the levels are built side by side, one Python thread per
+    intra-op thread: bitwise the one-thread build, also under inference mode; a map that
+    requires grad is built serially and keeps its graph."""
+    img = torch_sh.scenes.procedural_sky(32, 64)[None]
+    n = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        serial = PrefilteredChain(img, "phong").levels
+        torch.set_num_threads(2)
+        threaded = PrefilteredChain(img, "phong").levels
+        with torch.inference_mode():
+            inference = PrefilteredChain(img.clone(), "phong").levels
+        leaf = img.clone().requires_grad_()
+        graph = PrefilteredChain(leaf, "phong").levels
+    finally:
+        torch.set_num_threads(n)
+    assert len(serial) == len(threaded) > 3
+    assert all(torch.equal(a, b) for a, b in zip(serial, threaded))
+    assert all(torch.equal(a, b) for a, b in zip(serial, inference))
+    assert all(lv.requires_grad for lv in graph[1:])
+    (g,) = torch.autograd.grad(graph[-1].sum(), leaf)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0

@@ -23,6 +23,7 @@ Convention: the library's (:doc:`/conventions`): z up; lat-long pixel ``(i, j)``
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import math
 import numbers
@@ -369,12 +370,32 @@ class PrefilteredChain:
             alphas.append(a)
             a *= _LEVEL_STEP
         alphas.append(1.0)
-        levels = [_pad_phi(latlong)]
+        # the levels are independent: where no graph is recorded, one Python thread per
+        # intra-op thread the caller allows builds them side by side (each op on one
+        # thread, so the same result as one by one, and no OpenMP waiting under load)
+        inference = torch.is_inference_mode_enabled()
+        workers = 1 if torch.is_grad_enabled() and latlong.requires_grad else max(
+            1, min(torch.get_num_threads(), len(alphas) - 1))
+
+        def level(a: float) -> Tensor:
+            return _pad_phi(_prefilter_level(
+                _area_downsample(src, _rows_for(H, a, _SOURCE_TEXELS_PER_FWHM)), a,
+                _rows_for(H, a, _TEXELS_PER_FWHM), kernel))
+
+        def in_thread(a: float) -> Tensor:
+            # grad and inference modes are per thread, and so is OpenMP's thread count: a
+            # new thread would run each op on every core (other bits, and the waiting)
+            torch.set_num_threads(1)
+            with torch.inference_mode(inference), torch.no_grad():
+                return level(a)
+
         with _one_thread():
-            for a in alphas[1:]:
-                levels.append(_pad_phi(_prefilter_level(
-                    _area_downsample(src, _rows_for(H, a, _SOURCE_TEXELS_PER_FWHM)), a,
-                    _rows_for(H, a, _TEXELS_PER_FWHM), kernel)))
+            if workers > 1:
+                with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+                    higher = list(pool.map(in_thread, alphas[1:]))
+            else:
+                higher = [level(a) for a in alphas[1:]]
+        levels = [_pad_phi(latlong), *higher]
         self.alphas = torch.tensor(alphas, dtype=torch.float64)
         self.levels = levels
         self._texel_major = None
@@ -692,10 +713,26 @@ class Environment:
             from . import maps, projection
 
             sources = (__file__, maps.__file__, projection.__file__)
-            stored = _diskcache.cached("chain", key, sources, lambda: (
-                lambda c: {"alphas": c.alphas, "levels": c.levels})(make()))
+            stored = _diskcache.cached("chain", key, sources,
+                                       lambda: self._chain_pair(kernel)[int(residual)])
             return PrefilteredChain.from_levels(stored["levels"], stored["alphas"], kernel)
         return self._cached(("chain", kernel, "residual" if residual else "map"), build)
+
+    def _chain_pair(self, kernel: str) -> tuple[dict, dict]:
+        """The map's and the residual's chain of a kernel (``{"alphas", "levels"}`` each),
+        built as one batch: every level's map-independent kernel spectra
+        (:func:`_kernel_spectra`) then serve both. Built one after the other, the second
+        found none of them cached: a 1k map's 14 levels hold ~250 MB of spectra, the LRU
+        bound, and the cyclic order evicted each before its reuse (56 misses, 0 hits while
+        planning a GGX material: 4 of its 11 CPU s)."""
+        def build():
+            base = self.latlong()
+            both = PrefilteredChain(torch.cat([base, base - self._excess()]), kernel)
+            B = base.shape[0]
+            return tuple({"alphas": both.alphas, "levels": [lv[part].clone() for lv in
+                                                            both.levels]}
+                         for part in (slice(0, B), slice(B, None)))
+        return self._cached(("chain pair", kernel), build)
 
     def _excess(self) -> Tensor:
         """Per texel of the lat-long base, the radiance above the light threshold τ
