@@ -19,7 +19,9 @@ Writes ``chain_storage.json`` (``--json``, else ``$TORCH_SH_BENCH_JSON``).
 from __future__ import annotations
 
 import argparse
+import re
 import sys
+from pathlib import Path
 
 import torch
 from _timing import json_path, markdown_table, run_info, table, write_json
@@ -37,20 +39,7 @@ static inline double thread_ns() {  // this thread's CPU time: a busy machine's 
   return t.tv_sec * 1e9 + t.tv_nsec;
 }
 
-static inline float fast_atan2(float y, float x) {  // as torch_sh/csrc/prefiltered.cpp
-  const float ax = std::abs(x), ay = std::abs(y);
-  const float hi = std::max(ax, ay), lo = std::min(ax, ay);
-  float t = hi > 0.0f ? lo / hi : 0.0f;
-  float base = 0.0f;
-  if (t > 0.41421356237f) { base = 0.78539816340f; t = (t - 1.0f) / (t + 1.0f); }
-  const float z = t * t;
-  float a = base + ((((8.05374449538e-2f * z - 1.38776856032e-1f) * z + 1.99777106478e-1f) * z -
-                     3.33329491539e-1f) * z * t + t);
-  if (ay > ax) a = 1.57079632679f - a;
-  if (x < 0.0f) a = 3.14159265359f - a;
-  if (y < 0.0f) a = -a;
-  return a;
-}
+FAST_ATAN2_SOURCE  // torch_sh/csrc/prefiltered.cpp's, read from it (fast_atan2 below)
 
 struct UV { int face; float u, v; };
 
@@ -138,6 +127,16 @@ std::vector<double> time_storage(torch::Tensor dirs, torch::Tensor level, int64_
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) { m.def("time_storage", &time_storage); }
 """
 
+def fast_atan2() -> str:
+    """The float32 ``fast_atan2`` of the prefiltered kernel's source, as it is there."""
+    src = (Path(__file__).resolve().parents[1] / "torch_sh" / "csrc" /
+           "prefiltered.cpp").read_text()
+    m = re.search(r"TSH_INLINE float fast_atan2\(float y, float x\) \{.*?\n\}\n", src, re.S)
+    if m is None:
+        raise RuntimeError("fast_atan2 not found in torch_sh/csrc/prefiltered.cpp")
+    return m.group(0).replace("TSH_INLINE", "static inline")
+
+
 STORAGES = [("lat-long 128×256", 0, 128, 256, 1), ("cube 6×74²", 1, 74, 74, 6),
             ("octahedral 181²", 2, 181, 181, 1)]
 
@@ -152,7 +151,8 @@ def main() -> int:
         args.repeats = 3
     from torch.utils.cpp_extension import load_inline
 
-    ext = load_inline("torch_sh_chain_storage_bench", SOURCE,
+    source = SOURCE.replace("FAST_ATAN2_SOURCE", fast_atan2())
+    ext = load_inline("torch_sh_chain_storage_bench", source,
                       extra_cflags=["-O3", "-fno-math-errno"])
     g = torch.Generator().manual_seed(0)
     dirs = torch.nn.functional.normalize(torch.randn(1 << (18 if args.quick else 20), 3,

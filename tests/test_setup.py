@@ -1,19 +1,11 @@
 """setup.py's build of the fused kernels into the package (install and editable install)."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _setup_module():
-    spec = importlib.util.spec_from_file_location("torch_sh_setup", ROOT / "setup.py")
-    setup = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(setup)                    # not __main__: setup() is not run
-    return setup
+from tests.test_packaging import _setup_module
 
 
 def test_an_inplace_build_on_a_fresh_clone_installs_every_family(tmp_path, monkeypatch):
