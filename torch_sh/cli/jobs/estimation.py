@@ -56,6 +56,18 @@ def expand_images(items) -> list[str]:
     return expand_inputs(out, (".exr",), "image")
 
 
+def _fit_inputs(images, gbuffers, out, shared: bool, name) -> tuple[list, list, list, Path]:
+    """The image and G-buffer paths of a fit, each image's G-buffer (:func:`pair_gbuffers`)
+    and ``OUT``; a shared fit's ``name`` checked."""
+    images, gbuffers = [str(p) for p in images], [str(p) for p in gbuffers]
+    if not images:
+        raise ValueError("no images to fit")
+    pair_gb = pair_gbuffers(images, gbuffers)
+    if shared:
+        check_stem(name)
+    return images, gbuffers, pair_gb, Path(out)
+
+
 def pair_gbuffers(images: list[str], gbuffers: list[str]) -> list[str]:
     """The G-buffer of each image: by name where every image's stem (less relight's
     ``-N``) is exactly one G-buffer's stem (relight's ``OUT/MAP/NAME.exr`` of G-buffer
@@ -171,13 +183,7 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
     check_choice(kernel, KERNELS, "kernel")
     L = check_l_max(l_max)
     _check_workers(workers)
-    images, gbuffers = [str(p) for p in images], [str(p) for p in gbuffers]
-    if not images:
-        raise ValueError("no images to fit")
-    pair_gb = pair_gbuffers(images, gbuffers)
-    out = Path(out)
-    if shared:
-        check_stem(name)
+    images, gbuffers, pair_gb, out = _fit_inputs(images, gbuffers, out, shared, name)
     names = estimate_names(images)
     files = [out / f"{n}.residual.exr" for n in names]
     if shared:
@@ -351,13 +357,7 @@ def estimate_environment(images, gbuffers, out, *, brdf, size=(32, 64), shared: 
 
     L = check_l_max(l_max)
     H, W = size
-    images, gbuffers = [str(p) for p in images], [str(p) for p in gbuffers]
-    if not images:
-        raise ValueError("no images to fit")
-    pair_gb = pair_gbuffers(images, gbuffers)
-    out = Path(out)
-    if shared:
-        check_stem(name)
+    images, gbuffers, pair_gb, out = _fit_inputs(images, gbuffers, out, shared, name)
     names = [name] if shared else estimate_names(images)
     files = [out / f"{n}.{e}" for n in names for e in ("env.exr", "sh.pt", "sh.json")]
     inputs = {os.path.realpath(p) for p in images + gbuffers}
