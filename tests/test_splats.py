@@ -842,7 +842,8 @@ def test_transform_file_reads_every_valid_layout(splats_kernel, monkeypatch, tmp
         assert [p.name for p in v.properties] == order
         if kind == "list property":
             assert all(np.array_equal(a, b) for a, b in zip(v["idx"], data["idx"]))
-    assert _cli("splat-transform", src, "--scale", 2.0, "--out", tmp_path / "cli.ply", "--quiet") == 0
+    assert _cli("splat-transform", src, "--scale", 2.0, "--out", tmp_path / "cli.ply",
+                "--quiet") == 0
     assert torch.equal(read_ply(tmp_path / "cli.ply").means, 2 * read_ply(src).means)
 
 

@@ -24,8 +24,14 @@ import math
 import torch
 from torch import Tensor
 
-from ._checks import (check_choice, check_coeffs, check_dirs, check_float_tensor,
-                      check_same_dtype, l_max_of)
+from ._checks import (
+    check_choice,
+    check_coeffs,
+    check_dirs,
+    check_float_tensor,
+    check_same_dtype,
+    l_max_of,
+)
 from .basis import band_index
 
 __all__ = ["condon_shortley_sign", "to_condon_shortley", "from_condon_shortley",

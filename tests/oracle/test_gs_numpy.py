@@ -58,8 +58,9 @@ def test_basis_is_orthonormal_on_exact_quadrature(degree):
 
 
 def test_basis_is_condon_shortley_real_sh():
-    """Every (l, m) column equals (-1)^m times the no-phase real SH of docs/conventions.md, evaluated by a
-    different algorithm (spherical angles + normalised Legendre recurrence in sh_numpy)."""
+    """Every (l, m) column equals (-1)^m times the no-phase real SH of docs/conventions.md,
+    evaluated by a different algorithm (spherical angles + normalised Legendre recurrence in
+    sh_numpy)."""
     np.testing.assert_allclose(g.gs_basis(DIRS, 4), o.cs_sign(4) * o.real_sh(DIRS, 4),
                                rtol=0, atol=1e-14)
 
