@@ -68,6 +68,18 @@ def _fit_inputs(images, gbuffers, out, shared: bool, name) -> tuple[list, list, 
     return images, gbuffers, pair_gb, Path(out)
 
 
+def _check_outputs(out: Path, files: list, inputs: list, overwrite: bool) -> None:
+    """Before anything is written: ``OUT`` can be a folder, no output is one of the
+    ``inputs``, and each output may be written (ValueError naming the first that fails)."""
+    real = {os.path.realpath(p) for p in inputs}
+    error = _check_folder(out, files[0]) or next(
+        (f"{f} is one of the inputs; choose another --out" for f in files
+         if os.path.realpath(f) in real), None) or next(
+        (e for e in (_check_target(f, lambda f: overwrite) for f in files) if e), None)
+    if error:
+        raise ValueError(error)
+
+
 def pair_gbuffers(images: list[str], gbuffers: list[str]) -> list[str]:
     """The G-buffer of each image: by name where every image's stem (less relight's
     ``-N``) is exactly one G-buffer's stem (relight's ``OUT/MAP/NAME.exr`` of G-buffer
@@ -190,13 +202,7 @@ def estimate_lighting(images, gbuffers, out, *, l_max: int = 2, shared: bool = F
         files += [out / f"{name}.sh.pt", out / f"{name}.sh.json"]
     else:
         files += [out / f"{n}.sh.{e}" for n in names for e in ("pt", "json")]
-    inputs = {os.path.realpath(p) for p in images + gbuffers}
-    error = _check_folder(out, files[0]) or next(
-        (f"{f} is one of the inputs; choose another --out" for f in files
-         if os.path.realpath(f) in inputs), None) or next(
-        (e for e in (_check_target(f, lambda f: overwrite) for f in files) if e), None)
-    if error:
-        raise ValueError(error)
+    _check_outputs(out, files, images + gbuffers, overwrite)
     t0 = time.perf_counter()
     group = _Group("cpu")
     made: list = []
@@ -360,13 +366,7 @@ def estimate_environment(images, gbuffers, out, *, brdf, size=(32, 64), shared: 
     images, gbuffers, pair_gb, out = _fit_inputs(images, gbuffers, out, shared, name)
     names = [name] if shared else estimate_names(images)
     files = [out / f"{n}.{e}" for n in names for e in ("env.exr", "sh.pt", "sh.json")]
-    inputs = {os.path.realpath(p) for p in images + gbuffers}
-    error = _check_folder(out, files[0]) or next(
-        (f"{f} is one of the inputs; choose another --out" for f in files
-         if os.path.realpath(f) in inputs), None) or next(
-        (e for e in (_check_target(f, lambda f: overwrite) for f in files) if e), None)
-    if error:
-        raise ValueError(error)
+    _check_outputs(out, files, images + gbuffers, overwrite)
     table = DeferredShader._brdf_table(brdf)
     roughness = {k: float(table[k].roughness) for k in fixed_roughness
                  if hasattr(table.get(k), "roughness")}
