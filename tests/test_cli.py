@@ -994,3 +994,21 @@ def test_relight_exposure_is_one_for_every_png(sky_exr, tmp_path, capsys):
         with pytest.raises(ValueError, match="exposure must be a finite number > 0 or None"):
             relight_dataset([g], [sky_exr], tmp_path / "y", exposure=bad)
     assert not (tmp_path / "y").exists()
+
+
+def test_repeated_list_options_add_up():
+    """``--envmap a --envmap b`` renders under both maps (the second replaced the first,
+    silently: a relight of two maps wrote one); the same for estimate's --gbuffer and
+    bench's --only."""
+    from torch_sh.cli import build_parser
+
+    p = build_parser()
+    args = p.parse_args(["relight", "g.exr", "--envmap", "a.hdr", "--envmap", "b.hdr", "c.hdr",
+                         "--out", "o/"])
+    assert args.envmap == ["a.hdr", "b.hdr", "c.hdr"]
+    args = p.parse_args(["estimate", "i.exr", "j.exr", "--gbuffer", "g.exr", "--gbuffer",
+                         "h.exr", "--out", "o/"])
+    assert args.gbuffer == ["g.exr", "h.exr"]
+    assert p.parse_args(["bench", "--only", "basis", "--only", "rotation"]).only == [
+        "basis", "rotation"]
+    assert p.parse_args(["relight", "g.exr", "--out", "o/"]).envmap is None

@@ -151,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(pixels of other ids: diffuse only; ggx:R is roughness R on every pixel "
                    "of the id, 2=ggx alone reads the G-buffer's roughness channel per pixel) "
                    "(default: --brdf for every glossy pixel)")
-    p.add_argument("--envmap", nargs="+", default=None,
+    p.add_argument("--envmap", nargs="+", action="extend", default=None,
                    help=f"maps, each {_MAP_HELP}, or folders / quoted globs of them (a :LAYOUT "
                    "suffix applies to every file it expands to); every G-buffer is rendered "
                    "under every map (default: the maps of --manifest)")
@@ -199,7 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("image", nargs="+", help="linear EXR images (R, G, B; A > 0 where the "
                    "surface is), files, folders or quoted globs; relight's output folder "
                    "(OUT/MAP/NAME.exr) is read through its map folders")
-    p.add_argument("--gbuffer", nargs="+", required=True, help="the G-buffer of each image: "
+    p.add_argument("--gbuffer", nargs="+", action="extend", required=True,
+                   help="the G-buffer of each image: "
                    "G-buffers named as the images (relight's NAME.exr of G-buffer NAME), else "
                    "in the same order, or one for every image; files, folders or quoted "
                    "globs; its albedo, normals and mask define the fit")
@@ -240,8 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="pass --quick to every script "
                    "(smaller sizes, fewer repeats; the run first prints its estimate from "
                    "the scripts' last timed runs: 43 min for all at load 15 on 2 cores)")
-    p.add_argument("--only", nargs="*", help="benchmark names, e.g. basis rotation "
-                   "(default: all)")
+    p.add_argument("--only", nargs="*", action="extend",
+                   help="benchmark names, e.g. basis rotation (default: all)")
     p.add_argument("--out", default="out/report", help="folder of REPORT.md, results/ (each "
                    "script's printed text and JSON) and index.html")
     p.add_argument("--report", action="store_true", help="also write OUT/index.html: one "
