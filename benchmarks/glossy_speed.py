@@ -26,8 +26,16 @@ Op counts per call are the profiler's event counts; the extension's build time i
    process with an empty disk cache, so the plan time includes the chains; with
    ``--contended`` beside 1 and 2 busy processes too. Targets ≤ 2 s per frame and per plan.
 
+5. ``--light-cut``: the point-light sum of the fused prefiltered kernel, exact against
+   the light cut (Lightcuts) at tolerances 3e-3, 1e-2 and 3e-2, on light grids of 64–512
+   rows of studio_small_03 (204–10,533 lights), a GGX 0.1 lobe (split-sum of the residual
+   plus the lights), float32, interleaved medians of 9 beside the floor (a fresh output);
+   the error is the cut's mean and largest relative difference from the exact sum.
+   ``prefiltered.LIGHT_CUT_MIN`` is where the cut starts to pay.
+
     python benchmarks/glossy_speed.py [--quick] [--contended] [--threads 2] [--json PATH]
     python benchmarks/glossy_speed.py --whole-frame [--contended] [--json PATH]
+    python benchmarks/glossy_speed.py --light-cut [--threads 1] [--json PATH]
 """
 
 from __future__ import annotations
@@ -250,6 +258,79 @@ def whole_frame(a) -> int:
     return 0
 
 
+def light_cut(a) -> int:
+    """Exact light sum against the light cut, by light count and tolerance (docstring, 5)."""
+    import statistics
+
+    from _timing import ENVMAPS, interleaved
+
+    import torch_sh
+    from torch_sh.brdf import GGX
+    from torch_sh.shading import prefiltered as pf
+
+    path = ENVMAPS / "studio_small_03_1k.hdr"
+    if not path.is_file():
+        print(f"skipping: {path} not found (set TORCH_SH_ENVMAPS)")
+        return 0
+    env = torch_sh.Environment.load(path)
+    env = torch_sh.Environment(env.image.float(), env.layout)
+    g = torch.Generator().manual_seed(0)
+    N = 2000 if a.quick else 4000
+    n = torch.nn.functional.normalize(torch.randn(N, 3, generator=g), dim=-1)
+    v = torch.nn.functional.normalize(n + 0.9 * torch.randn(N, 3, generator=g), dim=-1)
+    spec = torch.full((N, 3), 0.04)
+    brdf, tols = GGX(0.1), (3e-3, 1e-2, 3e-2)
+    rows_out, data = [], []
+    real_rows = pf.light_rows
+    try:
+        for grid in (64, 128, 256, 512):
+            pf.light_rows = lambda b, al, grid=grid: grid
+            M = env.lights(grid)[0].shape[1]
+
+            def shade(tol):
+                return pf.shade_prefiltered(env, brdf, n, v, spec, None, 0, lights=True,
+                                            light_tolerance=tol)
+            cut_min, pf.LIGHT_CUT_MIN = pf.LIGHT_CUT_MIN, 1  # the cut at every light count
+            try:
+                fns = {tol: (lambda tol=tol: shade(tol)) for tol in (0.0, *tols)}
+                fns["floor"] = lambda: torch.empty(1, N, 3).fill_(0)
+                t = interleaved(fns, 5 if a.quick else 9)
+                exact = shade(0.0).double()
+                for tol in tols:
+                    rel = (shade(tol).double() - exact).abs().sum(-1) / exact.abs().sum(-1)
+                    row = [grid, M, tol, t[tol] / N * 1e9, t[0.0] / t[tol], t[tol] / t["floor"],
+                           float(rel.mean()), float(rel.max())]
+                    rows_out.append(row)
+                    data.append(dict(zip(("grid_rows", "lights", "tolerance", "ns_per_pixel",
+                                          "speedup", "x_floor", "mean_rel_err", "max_rel_err"),
+                                         row), exact_ns_per_pixel=t[0.0] / N * 1e9))
+            finally:
+                pf.LIGHT_CUT_MIN = cut_min
+            print(f"grid {grid}: {M} lights, exact {t[0.0] / N * 1e9:.0f} ns/pixel, floor "
+                  f"{t['floor'] / N * 1e9:.1f} ns/pixel", flush=True)
+    finally:
+        pf.light_rows = real_rows
+    tables = [table(f"Point lights of studio_small_03 under a GGX 0.1 lobe: exact sum against "
+                    f"the light cut, {N:,} pixels, float32, {a.threads} threads "
+                    "(glossy_speed.py --light-cut)",
+                    ["grid rows", "lights", "tolerance", "ns per pixel", "× faster than exact",
+                     "× floor", "mean rel. error", "largest rel. error"], rows_out,
+                    note=f"the shader cuts from {pf.LIGHT_CUT_MIN} lights at tolerance "
+                         f"{pf.LIGHT_TOLERANCE:g}; median speed-up at 10,533 lights "
+                         f"{statistics.median(r[4] for r in rows_out if r[0] == 512):.1f}×",
+                    readme=True)]
+    for r in rows_out:
+        print(" | ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in r))
+    out = json_path(__file__, a.json)
+    if out:
+        write_json(out, {"name": "light_cut", "title": "Point lights: exact sum and light cut",
+                         "run": run_info(a.quick), "tables": tables,
+                         "notes": [f"load average at the end: {os.getloadavg()[0]:.2f} on "
+                                   f"{os.cpu_count()} CPUs"], "data": {"cells": data}})
+        print(f"wrote {out}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats, no eager frame")
@@ -259,12 +340,17 @@ def main(argv=None) -> int:
     ap.add_argument("--whole-frame", action="store_true",
                     help="issue 19's cells: all-glossy frames at the shader's defaults under "
                          "studio and grace, GGX 0.1/0.3/0.6 and Phong 60")
+    ap.add_argument("--light-cut", action="store_true",
+                    help="the point-light sum: exact against the light cut, by light count "
+                         "and tolerance (studio_small_03, GGX 0.1)")
     ap.add_argument("--frame-size", type=lambda t: tuple(int(x) for x in t.split("x")),
                     default=(135, 240), help="HxW of the --whole-frame frame")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     if a.whole_frame:
         return whole_frame(a)
+    if a.light_cut:
+        return light_cut(a)
     t0 = time.perf_counter()
     ok = _fused.load_extension("glossy")
     build = _fused.info("glossy")

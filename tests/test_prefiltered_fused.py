@@ -125,6 +125,64 @@ def test_fused_on_two_threads_equals_one(kernel):
     assert torch.equal(one, two)
 
 
+CUT_BRDFS = (GGX(0.1), Phong(400.0), BlinnPhong(800.0))
+
+
+@pytest.fixture(scope="module")
+def many_lights():
+    """A map whose light grid holds ~1,900 lights (over LIGHT_CUT_MIN: the light cut runs)
+    and pixels that see it from every side, grazing included."""
+    env = _env(F64, rows=128)
+    assert env.lights(256)[0].shape[1] >= prefiltered.LIGHT_CUT_MIN
+    return env, _pixels(F64)
+
+
+@pytest.mark.parametrize("brdf", CUT_BRDFS, ids=repr)
+def test_light_cut_within_its_tolerance(kernel, monkeypatch, many_lights, brdf):
+    """Lightcuts over ~1,900 lights: at tolerance 0 the kernel equals the eager exact sum;
+    above, the error falls with the tolerance, its mean stays below a quarter of it and its
+    largest below 5× (each kept cluster errs by at most the tolerance of the pixel; under
+    studio_small_03's 2,743 lights the mean is 0.19× and the largest 3.3× at 1e-2)."""
+    env, (n, v, spec, _) = many_lights
+    eager = _eager(monkeypatch, lambda: shade_prefiltered(env, brdf, n, v, spec, None, 0,
+                                                          lights=True))
+    exact = shade_prefiltered(env, brdf, n, v, spec, None, 0, lights=True, light_tolerance=0)
+    torch.testing.assert_close(exact, eager, rtol=0, atol=1e-11 * float(eager.abs().max()))
+    errors = []
+    for tol in (1e-4, 1e-3, 1e-2):
+        out = shade_prefiltered(env, brdf, n, v, spec, None, 0, lights=True,
+                                light_tolerance=tol)
+        rel = (out - exact).abs().sum(-1) / exact.abs().sum(-1)
+        assert float(rel.mean()) < tol / 4 and float(rel.max()) < 5 * tol, (tol, rel.max())
+        assert float(out.min()) >= 0
+        errors.append(float(rel.mean()))
+    assert errors[0] < errors[1] < errors[2]
+
+
+def test_light_cut_float32_threads_and_bad_tolerance(kernel, many_lights):
+    """The cut in float32 stays within its tolerance of the float64 exact sum, gives the
+    same result on one and two threads, and a negative or NaN tolerance is refused."""
+    env, (n, v, spec, _) = many_lights
+    exact = shade_prefiltered(env, GGX(0.1), n, v, spec, None, 8, lights=True,
+                              light_tolerance=0)
+    env32 = torch_sh.Environment(env.image.float())
+    args = (env32, GGX(0.1), n.float(), v.float(), spec.float(), None, 8)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = shade_prefiltered(*args, lights=True)
+        torch.set_num_threads(2)
+        two = shade_prefiltered(*args, lights=True)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one, two)
+    rel = (one.double() - exact).abs().sum(-1) / exact.abs().sum(-1)
+    assert float(rel.mean()) < prefiltered.LIGHT_TOLERANCE / 4
+    for bad in (-1e-3, float("nan"), float("inf"), True):
+        with pytest.raises(ValueError, match="light_tolerance"):
+            shade_prefiltered(*args, lights=True, light_tolerance=bad)
+
+
 def test_fused_path_is_taken_without_grad_and_eager_with(kernel, monkeypatch):
     env = _env(F64)
     n, v, spec, _ = _pixels(F64, N=16)
@@ -174,7 +232,7 @@ def test_registered_ops_check_their_inputs(kernel):
     F = torch.eye(3, dtype=F64).expand(4, 3, 3).contiguous()
     args = (F, a, a + 1, a, torch.ones(4, 3, 2, dtype=F64), torch.ones(4, 2, dtype=F64),
             torch.zeros(2, 2, dtype=F64), levels, a1, top, B, 0, 0.0, 1.0,
-            torch.zeros(B, 0, 3, dtype=F64), torch.zeros(B, 0, 3, dtype=F64))
+            torch.zeros(B, 0, 3, dtype=F64), torch.zeros(B, 0, 3, dtype=F64), 0.0)
     ops.fis_forward(*args)  # the valid call
     bad = list(args)
     bad[11] = 7
@@ -187,6 +245,10 @@ def test_registered_ops_check_their_inputs(kernel):
     bad = list(args)
     bad[15] = torch.zeros(B, 5, 3, dtype=F64)  # 5 light powers for 0 directions
     with pytest.raises(RuntimeError, match="lights"):
+        ops.fis_forward(*bad)
+    bad = list(args)
+    bad[16] = -1.0
+    with pytest.raises(RuntimeError, match="light_tol"):
         ops.fis_forward(*bad)
 
 

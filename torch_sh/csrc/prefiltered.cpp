@@ -11,12 +11,14 @@
 //     normals, Heitz 2018; Blinn–Phong cosˢ θh; Phong cosˢ about the mirror), turned to
 //     the world by Fᵀ, each read from the chain at the footprint α_f = √(bias/(4π k pdf)),
 //     the BRDF-weighted ratio estimate normalised by the exact DFG, plus (optionally) the
-//     exact sum over point lights Σ_m Φ_m f_p(ω_m, v) max(n·ω_m, 0); combined with the
-//     part weights: out[b, n, c] = Σ_p W[n, c, p] (dfg[n, p] est[b, n, c, p] + lights).
+//     sum over point lights Σ_m Φ_m f_p(ω_m, v) max(n·ω_m, 0) — exact for light_tol = 0,
+//     else through a light cut (LightTree below); combined with the part weights:
+//     out[b, n, c] = Σ_p W[n, c, p] (dfg[n, p] est[b, n, c, p] + lights).
 //
 // One pass per pixel, every sample and light in registers; the same expressions and order
 // as the eager path, so float64 agrees to ~1e-13 and float32 to its rounding (sums over
-// samples are accumulated in another order than the eager einsum).
+// samples are accumulated in another order than the eager einsum); a light cut
+// (light_tol > 0) departs from the exact sum by at most light_tol of the pixel per cluster.
 // Levels arrive texel-major, (H_j, W_j + 2, B·C) contiguous: one texel's B·C values are
 // one cache line or two. Threads take chunks of pixels from a shared counter (one fork/join
 // per call; a descheduled thread takes fewer chunks instead of holding the join).
@@ -305,11 +307,130 @@ TSH_INLINE void brdf_eval(int64_t lobe, T s_exp, T a2, T wx, T wy, T wz, T so, T
   f[1] = base * s;
 }
 
+// ---------------------------------------------------------------------------- light tree
+// Lightcuts (Walter et al. 2005) over the point lights of one map, for light_tol > 0: a
+// binary tree of cones (median splits of the directions along their widest axis), each
+// node holding its lights' summed power, a representative (its brightest light) and a
+// bounding cone. Per pixel, a cut of the tree is refined, largest bound first, until every
+// node's bound on its share of the pixel is at most light_tol × the pixel's running value;
+// each node of the cut adds its power at its representative's direction. A node's error
+// is at most its bound (the exact sum and the approximation both lie in [0, bound]).
+template <typename T>
+struct LightTree {
+  std::vector<T> axis, cos_g, sin_g, power, phi;  // per node: cone, Σ_c |Φ_c|, Φ (C)
+  std::vector<int64_t> rep, left;                 // left child (right = left + 1), −1: leaf
+  int64_t C = 0;
+};
+
+template <typename T>
+void tree_node(LightTree<T>& t, int64_t id, const T* d, const T* ph, int64_t* idx, int64_t cnt,
+               int64_t& next) {
+  const int64_t C = t.C;
+  T ax = 0, ay = 0, az = 0, best = -1, total = 0;
+  for (int64_t c = 0; c < C; ++c) t.phi[id * C + c] = T(0);
+  for (int64_t i = 0; i < cnt; ++i) {
+    const int64_t m = idx[i];
+    T I = 0;
+    for (int64_t c = 0; c < C; ++c) {
+      t.phi[id * C + c] += ph[m * C + c];
+      I += std::abs(ph[m * C + c]);
+    }
+    ax += I * d[3 * m];
+    ay += I * d[3 * m + 1];
+    az += I * d[3 * m + 2];
+    total += I;
+    if (I > best) {
+      best = I;
+      t.rep[id] = m;
+    }
+  }
+  const T len = std::sqrt(ax * ax + ay * ay + az * az);
+  if (!(len > T(1e-6) * total)) {  // no mean direction: the representative's
+    const int64_t m = t.rep[id];
+    ax = d[3 * m], ay = d[3 * m + 1], az = d[3 * m + 2];
+  } else {
+    ax /= len, ay /= len, az /= len;
+  }
+  T cg = 1;
+  for (int64_t i = 0; i < cnt; ++i) {
+    const int64_t m = idx[i];
+    cg = std::min(cg, ax * d[3 * m] + ay * d[3 * m + 1] + az * d[3 * m + 2]);
+  }
+  cg = std::max(cg - T(1e-6), T(-1));  // a little wider: rounding of the directions
+  t.axis[3 * id] = ax, t.axis[3 * id + 1] = ay, t.axis[3 * id + 2] = az;
+  t.cos_g[id] = cg;
+  t.sin_g[id] = std::sqrt(std::max(T(1) - cg * cg, T(0)));
+  t.power[id] = total;
+  t.left[id] = -1;
+  if (cnt == 1) return;
+  T lo[3] = {T(2), T(2), T(2)}, hi[3] = {T(-2), T(-2), T(-2)};
+  for (int64_t i = 0; i < cnt; ++i)
+    for (int k = 0; k < 3; ++k) {
+      lo[k] = std::min(lo[k], d[3 * idx[i] + k]);
+      hi[k] = std::max(hi[k], d[3 * idx[i] + k]);
+    }
+  int k = 0;
+  for (int j = 1; j < 3; ++j)
+    if (hi[j] - lo[j] > hi[k] - lo[k]) k = j;
+  const int64_t half = cnt / 2;
+  std::nth_element(idx, idx + half, idx + cnt,
+                   [&](int64_t a, int64_t b) { return d[3 * a + k] < d[3 * b + k]; });
+  const int64_t l = next;
+  next += 2;
+  t.left[id] = l;
+  tree_node(t, l, d, ph, idx, half, next);
+  tree_node(t, l + 1, d, ph, idx + half, cnt - half, next);
+}
+
+template <typename T>
+LightTree<T> light_tree(const T* d, const T* ph, int64_t M, int64_t C) {
+  LightTree<T> t;
+  t.C = C;
+  const int64_t nodes = std::max<int64_t>(2 * M - 1, 1);
+  t.axis.resize(3 * nodes);
+  t.cos_g.resize(nodes);
+  t.sin_g.resize(nodes);
+  t.power.resize(nodes);
+  t.phi.resize(nodes * C);
+  t.rep.resize(nodes);
+  t.left.resize(nodes);
+  std::vector<int64_t> idx(M);
+  for (int64_t m = 0; m < M; ++m) idx[m] = m;
+  int64_t next = 1;
+  if (M > 0) tree_node(t, 0, d, ph, idx.data(), M, next);
+  return t;
+}
+
+// Upper bound of W_p-weighted Σ_p f_p(ω, v) max(n·ω, 0) over the directions ω of a cone
+// (axis, γ): the half vector's angle to n is at least half ω's angle ψ to the mirror
+// direction r (spherical midpoints), and D and cosˢ fall with their angles; for GGX
+// G wz/(gi go) ≤ 1/(2 go), part 0's (1 − s) ≤ 1 and part 1's Schlick s = (1 − ω·h)⁵ is
+// largest at ω's widest angle to v. wmax[p] = max_c |W_pc|. 0 where the whole cone lies
+// below the horizon.
+template <typename T>
+TSH_INLINE T cone_bound(int64_t lobe, T e, T la2, T go, const T* axis, T cg, T sg, const T* n,
+                        const T* r, const T* v, const T* wmax) {
+  const T cn = axis[0] * n[0] + axis[1] * n[1] + axis[2] * n[2];
+  if (cg >= T(0) && cn <= -sg) return T(0);
+  const T ca = axis[0] * r[0] + axis[1] * r[1] + axis[2] * r[2];
+  const T cpsi = ca >= cg ? T(1) : ca * cg + std::sqrt(std::max(T(1) - ca * ca, T(0))) * sg;
+  if (lobe == kPhong) return wmax[0] * (e + T(2)) / T(2 * kPi) * std::pow(std::max(cpsi, T(0)), e);
+  const T c2 = std::max(T(0.5) * (T(1) + cpsi), T(0));  // cos² of the half vector's angle
+  if (lobe == kBlinnPhong) return wmax[0] * (e + T(8)) / T(8 * kPi) * std::pow(c2, T(0.5) * e);
+  const T q = T(1) + (la2 - T(1)) * c2;
+  const T cv = axis[0] * v[0] + axis[1] * v[1] + axis[2] * v[2];
+  const T cw = cv <= -cg ? T(-1) : cv * cg - std::sqrt(std::max(T(1) - cv * cv, T(0))) * sg;
+  const T s1 = T(1) - std::sqrt(std::max(T(0.5) * (T(1) + cw), T(0)));
+  const T smax = s1 * s1 * s1 * s1 * s1;
+  return la2 / (T(kPi) * q * q) / (T(2) * go) * (wmax[0] + wmax[1] * smax);
+}
+
 at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const at::Tensor& cos_o,
                        const at::Tensor& alpha, const at::Tensor& weights, const at::Tensor& dfg,
                        const at::Tensor& u, at::TensorList levels, double a1, double top,
                        int64_t B, int64_t lobe, double exponent, double bias,
-                       const at::Tensor& light_dirs, const at::Tensor& light_phi) {
+                       const at::Tensor& light_dirs, const at::Tensor& light_phi,
+                       double light_tol) {
   const auto dt = frames.scalar_type();
   TORCH_CHECK(dt == at::kFloat || dt == at::kDouble, "prefiltered kernel: float32 or float64, "
               "got ", dt);
@@ -345,6 +466,8 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
               "prefiltered kernel: lights (B, M, 3) and (B, M, C) contiguous, got ",
               light_dirs.sizes(), " and ", light_phi.sizes());
   const int64_t M = light_dirs.size(1);
+  TORCH_CHECK(light_tol >= 0 && std::isfinite(light_tol), "prefiltered kernel: light_tol "
+              "must be finite and >= 0 (0: every light exactly), got ", light_tol);
   auto out = at::empty({B, N, C}, frames.options());
   AT_DISPATCH_FLOATING_TYPES(dt, "fis_forward", [&] {
     using T = scalar_t;
@@ -368,8 +491,19 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
     }
     const T fp_scale = T(4 * kPi * double(K));
     const T fbias = T(bias);
+    const T tol = T(light_tol);
+    std::vector<LightTree<T>> trees;
+    if (M > 0 && light_tol > 0)
+      for (int64_t b = 0; b < B; ++b) trees.push_back(light_tree<T>(ldp + b * M * 3, lpp + b * M * C, M, C));
+    struct Cut {
+      T bound, val, fc[2];
+      int64_t node;
+    };
+    const auto by_bound = [](const Cut& x, const Cut& y) { return x.bound < y.bound; };
     parallel_pixels(N, 256, [&](int64_t i0, int64_t i1) {
       T num[2][kMaxBC], L[kMaxBC], est[2][kMaxBC];
+      std::vector<Cut> heap;
+      if (!trees.empty()) heap.reserve(M);
       for (int64_t n = i0; n < i1; ++n) {
         const T* F = Fp + 9 * n;  // rows t, b, n
         const T so = so_p[n], co = co_p[n], a = ap[n];
@@ -460,7 +594,74 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
           const T dv = dp[n * P + p];
           for (int64_t i = 0; i < BC; ++i) est[p][i] = dv * est[p][i];
         }
-        if (M > 0) {  // exact point lights, in the pixel's frame
+        if (M > 0 && tol > T(0)) {  // a light cut per map (LightTree)
+          const T la = lobe == kGGX ? std::max(a, T(0.02 * 0.02)) : a;
+          const T la2 = la * la;
+          const T go = co + std::sqrt(la2 + (T(1) - la2) * co * co);
+          const T nw[3] = {F[6], F[7], F[8]};
+          const T rw[3] = {co * F[6] - so * F[0], co * F[7] - so * F[1], co * F[8] - so * F[2]};
+          const T vw[3] = {so * F[0] + co * F[6], so * F[1] + co * F[7], so * F[2] + co * F[8]};
+          const T* Wn = wp + n * C * P;
+          T wmax[2] = {T(0), T(0)};  // max_c |W_pc|: a node's bound in the pixel's units
+          for (int64_t p = 0; p < P; ++p)
+            for (int64_t c = 0; c < C; ++c) wmax[p] = std::max(wmax[p], std::abs(Wn[c * P + p]));
+          for (int64_t b = 0; b < B; ++b) {
+            const LightTree<T>& tr = trees[b];
+            const T* db = ldp + b * M * 3;
+            // the pixel's running value: the residual's part, then the cut's (float64: nodes
+            // are taken out again)
+            double S = 0;
+            for (int64_t c = 0; c < C; ++c)
+              for (int64_t p = 0; p < P; ++p) S += Wn[c * P + p] * est[p][b * C + c];
+            heap.clear();
+            const auto visit = [&](int64_t id) {
+              const int64_t m = tr.rep[id];
+              const T dx = db[3 * m], dy = db[3 * m + 1], dz = db[3 * m + 2];
+              const T wz = F[6] * dx + F[7] * dy + F[8] * dz;
+              T f[2] = {T(0), T(0)};
+              if (wz > T(0)) {
+                const T wx = F[0] * dx + F[1] * dy + F[2] * dz;
+                const T wy = F[3] * dx + F[4] * dy + F[5] * dz;
+                brdf_eval(lobe, e, la2, wx, wy, wz, so, co, f);
+                f[0] *= wz;
+                f[1] *= wz;
+              }
+              const T* ph = tr.phi.data() + id * C;
+              T val = T(0);
+              for (int64_t c = 0; c < C; ++c)
+                for (int64_t p = 0; p < P; ++p) val += f[p] * Wn[c * P + p] * ph[c];
+              if (tr.left[id] < 0) {  // one light: exact
+                for (int64_t p = 0; p < P; ++p)
+                  if (f[p] != T(0))
+                    for (int64_t c = 0; c < C; ++c) est[p][b * C + c] += f[p] * ph[c];
+                S += val;
+                return;
+              }
+              const T bound = tr.power[id] * cone_bound(lobe, e, la2, go, &tr.axis[3 * id],
+                                                        tr.cos_g[id], tr.sin_g[id], nw, rw,
+                                                        vw, wmax);
+              if (!(bound > T(0))) return;  // the whole cone below the horizon
+              S += val;
+              heap.push_back({bound, val, {f[0], f[1]}, id});
+              std::push_heap(heap.begin(), heap.end(), by_bound);
+            };
+            visit(0);
+            while (!heap.empty() && heap.front().bound > light_tol * std::abs(S)) {
+              std::pop_heap(heap.begin(), heap.end(), by_bound);
+              const Cut top = heap.back();
+              heap.pop_back();
+              S -= top.val;
+              visit(tr.left[top.node]);
+              visit(tr.left[top.node] + 1);
+            }
+            for (const Cut& cut : heap) {
+              const T* ph = tr.phi.data() + cut.node * C;
+              for (int64_t p = 0; p < P; ++p)
+                if (cut.fc[p] != T(0))
+                  for (int64_t c = 0; c < C; ++c) est[p][b * C + c] += cut.fc[p] * ph[c];
+            }
+          }
+        } else if (M > 0) {  // exact point lights, in the pixel's frame
           const T la = lobe == kGGX ? std::max(a, T(0.02 * 0.02)) : a;
           const T la2 = la * la;
           for (int64_t b = 0; b < B; ++b) {
@@ -502,7 +703,7 @@ TORCH_LIBRARY(torch_sh_prefiltered, m) {
         "int batch) -> Tensor");
   m.def("fis_forward(Tensor frames, Tensor sin_o, Tensor cos_o, Tensor alpha, Tensor weights, "
         "Tensor dfg, Tensor u, Tensor[] levels, float a1, float top, int batch, int lobe, "
-        "float exponent, float bias, Tensor light_dirs, Tensor light_phi) -> Tensor");
+        "float exponent, float bias, Tensor light_dirs, Tensor light_phi, float light_tol) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(torch_sh_prefiltered, CPU, m) {

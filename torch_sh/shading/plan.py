@@ -552,7 +552,8 @@ def plan_material(px, tolerance: float) -> tuple[MaterialPlan, bool]:
     (:class:`~torch_sh.shading.methods.Pixels`): every method's candidates
     (:func:`torch_sh.shading.methods.candidates`) scored by :func:`mean_relative_error`
     against a converged reference — FIS with :data:`REFERENCE_SAMPLES` samples (lights
-    apart where the light grid resolves the lobe) under an Environment, else SH at the
+    apart, every one summed exactly, where the light grid resolves the lobe: a candidate's
+    light-cut error counts) under an Environment, else SH at the
     full order — then those within ``tolerance`` timed (:func:`measure_ms`), and the
     fastest chosen (:func:`choose_method`). Returns the plan and whether the lobe needs
     more SH bands than SH-coefficient lighting holds.
@@ -575,7 +576,8 @@ def plan_material(px, tolerance: float) -> tuple[MaterialPlan, bool]:
     with torch.no_grad():
         if env_like and supports(px.brdf):
             ref = shade_prefiltered(px.lighting, px.brdf, px.normal, px.view, px.specular,
-                                    px.roughness, REFERENCE_SAMPLES, lights=px.lights_ok)[:1]
+                                    px.roughness, REFERENCE_SAMPLES, lights=px.lights_ok,
+                                    light_tolerance=0.0)[:1]
         else:
             from .methods import sh
 

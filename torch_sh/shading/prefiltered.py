@@ -58,6 +58,13 @@ _MIN_COS = 1e-4  # n·v at the horizon (views below are clamped to it)
 _POINTS_PER_CHUNK = 1 << 19  # pixel × sample lookups per chunk
 #: FIS footprint scale: the filter's solid angle is this many times the sample's share.
 FOOTPRINT_BIAS = 1.0
+#: Light-cut tolerance of the fused kernel: each cluster of lights that the cut keeps adds
+#: at most this fraction of the pixel's value as error (Lightcuts, Walter et al. 2005).
+LIGHT_TOLERANCE = 1e-2
+#: Fewest lights that the fused kernel sums through a light cut: below, the exact loop is
+#: as fast (``benchmarks/glossy_speed.py --light-cut``: 0.74× at 204 lights, 1.4× at 727,
+#: 3.0× at 2,743, 7.1× at 10,533, at tolerance 1e-2).
+LIGHT_CUT_MIN = 512
 #: Most FIS samples per pixel (256 × the planner's 4096-sample reference).
 MAX_SAMPLES = 1 << 20
 
@@ -250,7 +257,8 @@ def _lobe_samples(brdf, sin_o: Tensor, cos_o: Tensor, alpha: Tensor, u: Tensor):
 
 
 def _fused_fis(env, chain, brdf, F: Tensor, sin_o: Tensor, cos_o: Tensor, alpha: Tensor,
-               W: Tensor, dfg: Tensor, k: int, lights: bool) -> Tensor | None:
+               W: Tensor, dfg: Tensor, k: int, lights: bool, light_tolerance: float
+               ) -> Tensor | None:
     """FIS (and its point lights) in one pass of the fused kernel, ``(B, N, C)``; None
     where it cannot serve (no kernel, another dtype or device, a gradient recorded)."""
     args = chain.fused_args(F, sin_o, cos_o, alpha, W, dfg)
@@ -270,7 +278,8 @@ def _fused_fis(env, chain, brdf, F: Tensor, sin_o: Tensor, cos_o: Tensor, alpha:
         F.contiguous(), sin_o.contiguous(), cos_o.contiguous(), alpha.contiguous(),
         W.expand(F.shape[0], -1, -1).contiguous(), dfg.contiguous(), u, *args,
         0 if isinstance(brdf, GGX) else 1 if isinstance(brdf, BlinnPhong) else 2, e,
-        FOOTPRINT_BIAS, dirs, phi)
+        FOOTPRINT_BIAS, dirs, phi,
+        light_tolerance if dirs.shape[1] >= LIGHT_CUT_MIN else 0.0)
 
 
 def _reflect_inputs(normal: Tensor, view: Tensor):
@@ -350,9 +359,10 @@ def _light_sum(env, brdf, F: Tensor, sin_o: Tensor, cos_o: Tensor, alpha: Tensor
     return torch.stack(out)
 
 
-def _check_inputs(env, normal, view, specular, roughness, samples, lights):
+def _check_inputs(env, normal, view, specular, roughness, samples, lights, light_tolerance):
     """The arguments of :func:`shade_prefiltered` checked (one-line TypeError/ValueError);
-    returns ``specular`` ``(N, C)`` (a ``(N, 1)`` one expanded to the map's C) and k."""
+    returns ``specular`` ``(N, C)`` (a ``(N, 1)`` one expanded to the map's C), k and the
+    light tolerance."""
     from ..environment import Environment
 
     if not isinstance(env, Environment):
@@ -379,12 +389,18 @@ def _check_inputs(env, normal, view, specular, roughness, samples, lights):
         raise ValueError(f"{want} {samples}")
     if not isinstance(lights, bool):
         raise TypeError(f"lights must be a bool, got {type(lights).__name__} {lights!r}")
-    return specular.expand(-1, env.channels), int(samples)
+    if light_tolerance is None:
+        light_tolerance = LIGHT_TOLERANCE
+    if (isinstance(light_tolerance, bool) or not isinstance(light_tolerance, numbers.Real)
+            or not 0 <= light_tolerance < math.inf):
+        raise ValueError(f"light_tolerance must be a finite number >= 0 (0: every light "
+                         f"exactly), got {light_tolerance!r}")
+    return specular.expand(-1, env.channels), int(samples), float(light_tolerance)
 
 
 def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
                       roughness: Tensor | None = None, samples: int = 0,
-                      lights: bool = False) -> Tensor:
+                      lights: bool = False, light_tolerance: float | None = None) -> Tensor:
     """Specular radiance of N pixels from a prefiltered chain: ``(B_e, N, C)``.
 
     ``normal``, ``view`` ``(N, 3)``; ``specular`` ``(N, C)`` (colour, or F0 for GGX,
@@ -400,7 +416,13 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     lobe), sum them exactly with the BRDF, and split-sum or importance-sample only the
     residual map, whose dynamic range is then small: what makes both converge under studio
     lights and suns (a lobe narrower than a light cell would alias: keep ``lights`` for
-    lobes the grid resolves, as the planner does).
+    lobes the grid resolves, as the planner does). ``light_tolerance`` (≥ 0; None:
+    :data:`LIGHT_TOLERANCE`): where there are at least :data:`LIGHT_CUT_MIN` lights, the
+    fused kernel sums them through a light cut (Lightcuts, Walter et al. 2005: a tree of
+    light clusters, refined per pixel, largest bound first, until each kept cluster's bound
+    on its share is at most this fraction of the pixel's value; a cluster adds its power
+    at its brightest light's direction); 0 sums every light exactly, as the eager path
+    always does.
 
     CPU float32/float64 calls that record no gradient run the fused kernel
     (``csrc/prefiltered.cpp``: one pass per pixel over its samples and lights); others,
@@ -420,7 +442,8 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     """
     if not supports(brdf):
         raise TypeError(f"the prefiltered path supports GGX, BlinnPhong and Phong, got {brdf!r}")
-    specular, k = _check_inputs(env, normal, view, specular, roughness, samples, lights)
+    specular, k, light_tolerance = _check_inputs(env, normal, view, specular, roughness,
+                                                 samples, lights, light_tolerance)
     N = normal.shape[0]
     if roughness is not None and isinstance(brdf, GGX):
         roughness = roughness.clamp(*DFG_ROUGHNESS)
@@ -433,7 +456,8 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
     refl = 2 * cos_o[:, None] * n - (cos_o[:, None] * n + sin_o[:, None] * t)     # mirror of v
     # split-sum reads GGX's own (Karis) chain for GGX; FIS footprints the compact one
     chain = env.chain("ggx" if k == 0 and isinstance(brdf, GGX) else "phong", residual=lights)
-    fused = _fused_fis(env, chain, brdf, F, sin_o, cos_o, alpha, W, dfg, k, lights)
+    fused = _fused_fis(env, chain, brdf, F, sin_o, cos_o, alpha, W, dfg, k, lights,
+                       light_tolerance)
     if fused is not None:
         return fused
     extra = None
