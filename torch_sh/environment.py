@@ -71,10 +71,10 @@ _TAIL_ALPHAS = {"ggx": 48.0, "phong": 6.0}
 IRRADIANCE_L, IRRADIANCE_ROWS = 32, 128
 #: Rows of the map the prefiltered levels are computed from (level 0 keeps the base's own).
 _FILTER_ROWS = 256
-_PREFILTER_ELEMENTS = 1 << 22
+_PREFILTER_ELEMENTS = 1 << 22  # kernel elements per chunk of output rows (64 MB complex)
 #: Solid-angle fraction of the sphere, brightest texels first, whose excess over the
 #: threshold is taken out of the map as point lights (:meth:`Environment.lights`).
-LIGHT_FRACTION = 0.03  # kernel elements per chunk of output rows (64 MB complex)
+LIGHT_FRACTION = 0.03
 
 
 # ----------------------------------------------------------------------------- layouts
