@@ -178,8 +178,11 @@ def test_light_cut_float32_threads_and_bad_tolerance(kernel, many_lights):
     assert torch.equal(one, two)
     rel = (one.double() - exact).abs().sum(-1) / exact.abs().sum(-1)
     assert float(rel.mean()) < prefiltered.LIGHT_TOLERANCE / 4
-    for bad in (-1e-3, float("nan"), float("inf"), True):
+    for bad in (-1e-3, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="light_tolerance"):
+            shade_prefiltered(*args, lights=True, light_tolerance=bad)
+    for bad in (True, "0.01"):
+        with pytest.raises(TypeError, match="light_tolerance"):
             shade_prefiltered(*args, lights=True, light_tolerance=bad)
 
 

@@ -391,10 +391,11 @@ def _check_inputs(env, normal, view, specular, roughness, samples, lights, light
         raise TypeError(f"lights must be a bool, got {type(lights).__name__} {lights!r}")
     if light_tolerance is None:
         light_tolerance = LIGHT_TOLERANCE
-    if (isinstance(light_tolerance, bool) or not isinstance(light_tolerance, numbers.Real)
-            or not 0 <= light_tolerance < math.inf):
-        raise ValueError(f"light_tolerance must be a finite number >= 0 (0: every light "
-                         f"exactly), got {light_tolerance!r}")
+    want = "light_tolerance must be a finite number >= 0 (0: every light exactly), got"
+    if isinstance(light_tolerance, bool) or not isinstance(light_tolerance, numbers.Real):
+        raise TypeError(f"{want} {type(light_tolerance).__name__} {light_tolerance!r}")
+    if not 0 <= light_tolerance < math.inf:
+        raise ValueError(f"{want} {light_tolerance!r}")
     return specular.expand(-1, env.channels), int(samples), float(light_tolerance)
 
 
