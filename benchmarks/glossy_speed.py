@@ -281,43 +281,41 @@ def light_cut(a) -> int:
     spec = torch.full((N, 3), 0.04)
     brdf, tols = GGX(0.1), (3e-3, 1e-2, 3e-2)
     rows_out, data = [], []
-    real_rows = pf.light_rows
-    try:
+    from unittest import mock
+
+    grid = 0
+    # every grid through the cut (LIGHT_CUT_MIN 1), the grid's rows whatever the lobe
+    with mock.patch.object(pf, "LIGHT_CUT_MIN", 1), \
+            mock.patch.object(pf, "light_rows", lambda brdf, alpha: grid):
         for grid in (64, 128, 256, 512):
-            pf.light_rows = lambda b, al, grid=grid: grid
             M = env.lights(grid)[0].shape[1]
 
             def shade(tol):
                 return pf.shade_prefiltered(env, brdf, n, v, spec, None, 0, lights=True,
                                             light_tolerance=tol)
-            cut_min, pf.LIGHT_CUT_MIN = pf.LIGHT_CUT_MIN, 1  # the cut at every light count
-            try:
-                fns = {tol: (lambda tol=tol: shade(tol)) for tol in (0.0, *tols)}
-                fns["floor"] = lambda: torch.empty(1, N, 3).fill_(0)
-                t = interleaved(fns, 5 if a.quick else 9)
-                exact = shade(0.0).double()
-                for tol in tols:
-                    rel = (shade(tol).double() - exact).abs().sum(-1) / exact.abs().sum(-1)
-                    row = [grid, M, tol, t[tol] / N * 1e9, t[0.0] / t[tol], t[tol] / t["floor"],
-                           float(rel.mean()), float(rel.max())]
-                    rows_out.append(row)
-                    data.append(dict(zip(("grid_rows", "lights", "tolerance", "ns_per_pixel",
-                                          "speedup", "x_floor", "mean_rel_err", "max_rel_err"),
-                                         row), exact_ns_per_pixel=t[0.0] / N * 1e9))
-            finally:
-                pf.LIGHT_CUT_MIN = cut_min
+            fns = {tol: (lambda tol=tol: shade(tol)) for tol in (0.0, *tols)}
+            fns["floor"] = lambda: torch.empty(1, N, 3).fill_(0)
+            t = interleaved(fns, 5 if a.quick else 9)
+            exact = shade(0.0).double()
+            for tol in tols:
+                rel = (shade(tol).double() - exact).abs().sum(-1) / exact.abs().sum(-1)
+                row = [grid, M, tol, t[tol] / N * 1e9, t[0.0] / t[tol], t[tol] / t["floor"],
+                       float(rel.mean()), float(rel.max())]
+                rows_out.append(row)
+                data.append(dict(zip(("grid_rows", "lights", "tolerance", "ns_per_pixel",
+                                      "speedup", "x_floor", "mean_rel_err", "max_rel_err"),
+                                     row), exact_ns_per_pixel=t[0.0] / N * 1e9))
             print(f"grid {grid}: {M} lights, exact {t[0.0] / N * 1e9:.0f} ns/pixel, floor "
                   f"{t['floor'] / N * 1e9:.1f} ns/pixel", flush=True)
-    finally:
-        pf.light_rows = real_rows
+    finest = [r for r in rows_out if r[0] == grid]
     tables = [table(f"Point lights of studio_small_03 under a GGX 0.1 lobe: exact sum against "
                     f"the light cut, {N:,} pixels, float32, {a.threads} threads "
                     "(glossy_speed.py --light-cut)",
                     ["grid rows", "lights", "tolerance", "ns per pixel", "× faster than exact",
                      "× floor", "mean rel. error", "largest rel. error"], rows_out,
                     note=f"the shader cuts from {pf.LIGHT_CUT_MIN} lights at tolerance "
-                         f"{pf.LIGHT_TOLERANCE:g}; median speed-up at 10,533 lights "
-                         f"{statistics.median(r[4] for r in rows_out if r[0] == 512):.1f}×",
+                         f"{pf.LIGHT_TOLERANCE:g}; median speed-up at {finest[0][1]:,} lights "
+                         f"{statistics.median(r[4] for r in finest):.1f}×",
                     readme=True)]
     for r in rows_out:
         print(" | ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in r))

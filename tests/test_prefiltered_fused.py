@@ -110,18 +110,24 @@ def test_nan_normal_gives_nan(kernel, monkeypatch):
         assert torch.isnan(out[:, 0]).all() and torch.isfinite(out[:, 1:]).all()
 
 
+def _on_one_and_two_threads(fn):
+    """``fn()`` run on one thread, then on two (the thread count restored after)."""
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = fn()
+        torch.set_num_threads(2)
+        return one, fn()
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_fused_on_two_threads_equals_one(kernel):
     """Chunks of pixels shared by two threads give the one-thread result exactly."""
     env = _env(F64)
     n, v, spec, rough = (t.repeat(20, *([1] * (t.ndim - 1))) for t in _pixels(F64))
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = shade_prefiltered(env, GGX(0.3), n, v, spec, rough, 8, lights=True)
-        torch.set_num_threads(2)
-        two = shade_prefiltered(env, GGX(0.3), n, v, spec, rough, 8, lights=True)
-    finally:
-        torch.set_num_threads(threads)
+    one, two = _on_one_and_two_threads(
+        lambda: shade_prefiltered(env, GGX(0.3), n, v, spec, rough, 8, lights=True))
     assert torch.equal(one, two)
 
 
@@ -167,14 +173,7 @@ def test_light_cut_float32_threads_and_bad_tolerance(kernel, many_lights):
                               light_tolerance=0)
     env32 = torch_sh.Environment(env.image.float())
     args = (env32, GGX(0.1), n.float(), v.float(), spec.float(), None, 8)
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = shade_prefiltered(*args, lights=True)
-        torch.set_num_threads(2)
-        two = shade_prefiltered(*args, lights=True)
-    finally:
-        torch.set_num_threads(threads)
+    one, two = _on_one_and_two_threads(lambda: shade_prefiltered(*args, lights=True))
     assert torch.equal(one, two)
     rel = (one.double() - exact).abs().sum(-1) / exact.abs().sum(-1)
     assert float(rel.mean()) < prefiltered.LIGHT_TOLERANCE / 4

@@ -414,7 +414,8 @@ TSH_INLINE T cone_bound(int64_t lobe, T e, T la2, T go, const T* axis, T cg, T s
   if (cg >= T(0) && cn <= -sg) return T(0);
   const T ca = axis[0] * r[0] + axis[1] * r[1] + axis[2] * r[2];
   const T cpsi = ca >= cg ? T(1) : ca * cg + std::sqrt(std::max(T(1) - ca * ca, T(0))) * sg;
-  if (lobe == kPhong) return wmax[0] * (e + T(2)) / T(2 * kPi) * std::pow(std::max(cpsi, T(0)), e);
+  if (lobe == kPhong)
+    return wmax[0] * (e + T(2)) / T(2 * kPi) * std::pow(std::max(cpsi, T(0)), e);
   const T c2 = std::max(T(0.5) * (T(1) + cpsi), T(0));  // cos² of the half vector's angle
   if (lobe == kBlinnPhong) return wmax[0] * (e + T(8)) / T(8 * kPi) * std::pow(c2, T(0.5) * e);
   const T q = T(1) + (la2 - T(1)) * c2;
@@ -423,6 +424,22 @@ TSH_INLINE T cone_bound(int64_t lobe, T e, T la2, T go, const T* axis, T cg, T s
   const T s1 = T(1) - std::sqrt(std::max(T(0.5) * (T(1) + cw), T(0)));
   const T smax = s1 * s1 * s1 * s1 * s1;
   return la2 / (T(kPi) * q * q) / (T(2) * go) * (wmax[0] + wmax[1] * smax);
+}
+
+// f_p(ω, v) max(n·ω, 0) per part of a light at world direction d, in the pixel's frame F
+// (rows t, b, n); false, with f = 0, where the light lies on or below the horizon
+template <typename T>
+TSH_INLINE bool light_response(int64_t lobe, T e, T la2, const T* F, const T* d, T so, T co,
+                               T* f) {
+  f[0] = f[1] = T(0);
+  const T wz = F[6] * d[0] + F[7] * d[1] + F[8] * d[2];
+  if (!(wz > T(0))) return false;
+  const T wx = F[0] * d[0] + F[1] * d[1] + F[2] * d[2];
+  const T wy = F[3] * d[0] + F[4] * d[1] + F[5] * d[2];
+  brdf_eval(lobe, e, la2, wx, wy, wz, so, co, f);
+  f[0] *= wz;
+  f[1] *= wz;
+  return true;
 }
 
 at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const at::Tensor& cos_o,
@@ -491,10 +508,10 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
     }
     const T fp_scale = T(4 * kPi * double(K));
     const T fbias = T(bias);
-    const T tol = T(light_tol);
     std::vector<LightTree<T>> trees;
     if (M > 0 && light_tol > 0)
-      for (int64_t b = 0; b < B; ++b) trees.push_back(light_tree<T>(ldp + b * M * 3, lpp + b * M * C, M, C));
+      for (int64_t b = 0; b < B; ++b)
+        trees.push_back(light_tree<T>(ldp + b * M * 3, lpp + b * M * C, M, C));
     struct Cut {
       T bound, val, fc[2];
       int64_t node;
@@ -594,9 +611,9 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
           const T dv = dp[n * P + p];
           for (int64_t i = 0; i < BC; ++i) est[p][i] = dv * est[p][i];
         }
-        if (M > 0 && tol > T(0)) {  // a light cut per map (LightTree)
-          const T la = lobe == kGGX ? std::max(a, T(0.02 * 0.02)) : a;
-          const T la2 = la * la;
+        const T la = lobe == kGGX ? std::max(a, T(0.02 * 0.02)) : a;  // the lights' lobe
+        const T la2 = la * la;
+        if (!trees.empty()) {  // a light cut per map (LightTree)
           const T go = co + std::sqrt(la2 + (T(1) - la2) * co * co);
           const T nw[3] = {F[6], F[7], F[8]};
           const T rw[3] = {co * F[6] - so * F[0], co * F[7] - so * F[1], co * F[8] - so * F[2]};
@@ -615,17 +632,8 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
               for (int64_t p = 0; p < P; ++p) S += Wn[c * P + p] * est[p][b * C + c];
             heap.clear();
             const auto visit = [&](int64_t id) {
-              const int64_t m = tr.rep[id];
-              const T dx = db[3 * m], dy = db[3 * m + 1], dz = db[3 * m + 2];
-              const T wz = F[6] * dx + F[7] * dy + F[8] * dz;
-              T f[2] = {T(0), T(0)};
-              if (wz > T(0)) {
-                const T wx = F[0] * dx + F[1] * dy + F[2] * dz;
-                const T wy = F[3] * dx + F[4] * dy + F[5] * dz;
-                brdf_eval(lobe, e, la2, wx, wy, wz, so, co, f);
-                f[0] *= wz;
-                f[1] *= wz;
-              }
+              T f[2];
+              light_response(lobe, e, la2, F, db + 3 * tr.rep[id], so, co, f);
               const T* ph = tr.phi.data() + id * C;
               T val = T(0);
               for (int64_t c = 0; c < C; ++c)
@@ -662,24 +670,15 @@ at::Tensor fis_forward(const at::Tensor& frames, const at::Tensor& sin_o, const 
             }
           }
         } else if (M > 0) {  // exact point lights, in the pixel's frame
-          const T la = lobe == kGGX ? std::max(a, T(0.02 * 0.02)) : a;
-          const T la2 = la * la;
           for (int64_t b = 0; b < B; ++b) {
             const T* db = ldp + b * M * 3;
             const T* pb = lpp + b * M * C;
             for (int64_t m = 0; m < M; ++m) {
-              const T dx = db[3 * m], dy = db[3 * m + 1], dz = db[3 * m + 2];
-              const T wz = F[6] * dx + F[7] * dy + F[8] * dz;
-              if (!(wz > T(0))) continue;
-              const T wx = F[0] * dx + F[1] * dy + F[2] * dz;
-              const T wy = F[3] * dx + F[4] * dy + F[5] * dz;
               T f[2];
-              brdf_eval(lobe, e, la2, wx, wy, wz, so, co, f);
-              const T cw = std::max(wz, T(0));
+              if (!light_response(lobe, e, la2, F, db + 3 * m, so, co, f)) continue;
               for (int64_t p = 0; p < P; ++p) {
-                const T fc = f[p] * cw;
-                if (fc == T(0)) continue;
-                for (int64_t c = 0; c < C; ++c) est[p][b * C + c] += fc * pb[m * C + c];
+                if (f[p] == T(0)) continue;
+                for (int64_t c = 0; c < C; ++c) est[p][b * C + c] += f[p] * pb[m * C + c];
               }
             }
           }
@@ -703,7 +702,8 @@ TORCH_LIBRARY(torch_sh_prefiltered, m) {
         "int batch) -> Tensor");
   m.def("fis_forward(Tensor frames, Tensor sin_o, Tensor cos_o, Tensor alpha, Tensor weights, "
         "Tensor dfg, Tensor u, Tensor[] levels, float a1, float top, int batch, int lobe, "
-        "float exponent, float bias, Tensor light_dirs, Tensor light_phi, float light_tol) -> Tensor");
+        "float exponent, float bias, Tensor light_dirs, Tensor light_phi, float light_tol) "
+        "-> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(torch_sh_prefiltered, CPU, m) {
