@@ -847,17 +847,23 @@ def test_transform_file_reads_every_valid_layout(splats_kernel, monkeypatch, tmp
     assert torch.equal(read_ply(tmp_path / "cli.ply").means, 2 * read_ply(src).means)
 
 
+def _refused(bad, msg: str, out) -> None:
+    """Reading ``bad`` and transforming it to ``out`` both raise ``msg``; ``out`` is not
+    written."""
+    with pytest.raises(ValueError, match=msg):
+        read_ply(bad)
+    with pytest.raises(ValueError, match=msg):
+        transform_file(bad, out, scale=2.0)
+    assert not out.exists()
+
+
 def test_negative_vertex_count_names_the_file(tmp_path):
     """Issue 22: ``element vertex -5`` gave numpy's "negative dimensions are not allowed"."""
     src = write_graphdeco(tmp_path / "ok.ply", graphdeco_table(5, 1))
     bad = tmp_path / "neg.ply"
     bad.write_bytes(src.read_bytes().replace(b"element vertex 5", b"element vertex -5"))
-    msg = r"neg\.ply: not a readable PLY file \(element 'vertex' has the negative count -5"
-    with pytest.raises(ValueError, match=msg):
-        read_ply(bad)
-    with pytest.raises(ValueError, match=msg):
-        transform_file(bad, tmp_path / "out.ply", scale=2.0)
-    assert not (tmp_path / "out.ply").exists()
+    _refused(bad, r"neg\.ply: not a readable PLY file \(element 'vertex' has the negative "
+                  r"count -5", tmp_path / "out.ply")
 
 
 def test_fused_overflow_message_counts_the_whole_batch(splats_kernel, monkeypatch):
@@ -916,12 +922,8 @@ def test_unparsable_files_and_folders_are_named(tmp_path):
     for name, data in cases.items():
         bad = tmp_path / name
         bad.write_bytes(data)
-        msg = rf"{name.replace('.', '[.]')}: not a readable PLY file \("
-        with pytest.raises(ValueError, match=msg):
-            read_ply(bad)
-        with pytest.raises(ValueError, match=msg):
-            transform_file(bad, tmp_path / "out.ply", scale=2.0)
-        assert not (tmp_path / "out.ply").exists()
+        _refused(bad, rf"{name.replace('.', '[.]')}: not a readable PLY file \(",
+                 tmp_path / "out.ply")
     (tmp_path / "folder").mkdir()
     for overwrite in (False, True):
         with pytest.raises(IsADirectoryError, match=r"folder: a folder; transform_file writes "

@@ -56,6 +56,7 @@ A run-level error (disk full) keeps the renders journalled so far. Set
 (tests).
 """
 
+from .cli import jobs as _jobs
 from .cli.jobs import (  # noqa: F401 (public constants and helpers outside __all__ too)
     GBUFFER_SUFFIXES,
     KERNELS,
@@ -96,9 +97,4 @@ MANIFEST = _journal.MANIFEST
 #: The lock file of a relight run in its output folder.
 LOCK = _journal.LOCK
 
-__all__ = ["expand_inputs", "unique_names", "output_stems", "check_stem", "check_device",
-           "read_job_list", "relight_dataset", "RelightSummary", "estimate_lighting", "max_workers",
-           "EstimateSummary", "estimate_environment", "expand_images", "pair_gbuffers",
-           "estimate_names",
-           "diffuse_design", "normal_equations", "solve_lighting", "choose_maps_per_pass",
-           "SimulatedKill", "FAIL_AFTER_ENV", "MANIFEST", "LOCK", "KERNELS"]
+__all__ = list(_jobs.__all__)  # the same public names as the implementation's package

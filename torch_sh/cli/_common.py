@@ -111,12 +111,17 @@ def _device(text: str) -> str:
     return text
 
 
-def _fraction(text: str) -> float:
-    """argparse ``type`` for a float in (0, 1)."""
+def _number(text: str) -> float:
+    """``text`` as a float, else the argparse error that says a number was expected."""
     try:
-        value = float(text)
+        return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def _fraction(text: str) -> float:
+    """argparse ``type`` for a float in (0, 1)."""
+    value = _number(text)
     if not 0 < value < 1:
         raise argparse.ArgumentTypeError(f"must be in (0, 1), got {value:g}")
     return value
@@ -124,10 +129,7 @@ def _fraction(text: str) -> float:
 
 def _positive(text: str) -> float:
     """argparse ``type`` for a finite float > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    value = _number(text)
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value:g}")
     return value
