@@ -414,7 +414,7 @@ def shade_prefiltered(env, brdf, normal: Tensor, view: Tensor, specular: Tensor,
 
     ``lights``: take the map's brightest texels out as point lights
     (:meth:`~torch_sh.environment.Environment.lights`, on a grid six cells across the
-    lobe), sum them exactly with the BRDF, and split-sum or importance-sample only the
+    lobe), sum them with the BRDF, and split-sum or importance-sample only the
     residual map, whose dynamic range is then small: what makes both converge under studio
     lights and suns (a lobe narrower than a light cell would alias: keep ``lights`` for
     lobes the grid resolves, as the planner does). ``light_tolerance`` (≥ 0; None:

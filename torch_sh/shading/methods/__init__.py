@@ -8,7 +8,7 @@ Every method module has the same small interface:
   a :class:`~torch_sh.shading.plan.MaterialPlan` of that method.
 
 :mod:`~.sh` (BRDF SH textures, Kautz, Sloan & Snyder 2002), :mod:`~.split_sum` (Karis 2013,
-with the map's brightest texels as exact point lights optionally) and :mod:`~.fis`
+with the map's brightest texels as point lights optionally) and :mod:`~.fis`
 (filtered importance sampling, Křivánek & Colbert 2008, likewise). The planner
 (:func:`torch_sh.shading.plan.plan_material`) scores each candidate on probe pixels and
 picks the fastest that meets the tolerance; the shader dispatches with :func:`shade`.

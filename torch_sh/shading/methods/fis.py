@@ -1,6 +1,6 @@
 """Filtered importance sampling (Křivánek & Colbert 2008): k fixed low-discrepancy samples
 of the lobe, each read from the chain at its footprint, normalised by the exact DFG;
-optionally of the map less its brightest texels, summed exactly as point lights
+optionally of the map less its brightest texels, summed as point lights
 (:func:`torch_sh.shading.prefiltered.shade_prefiltered`)."""
 
 from __future__ import annotations

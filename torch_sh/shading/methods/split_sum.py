@@ -1,6 +1,6 @@
 """Split-sum (Karis 2013): the prefiltered chain read once at the mirror direction, times
 the exact directional albedo (DFG); optionally of the map less its brightest texels, which
-are then summed exactly as point lights
+are then summed as point lights (exactly, or through a light cut where there are many)
 (:func:`torch_sh.shading.prefiltered.shade_prefiltered` with ``samples = 0``)."""
 
 from __future__ import annotations
