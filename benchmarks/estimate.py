@@ -11,7 +11,7 @@ interpolant, ~1e-4 accurate) renders
   Blender-style G-buffer of :func:`torch_sh.scenes.sphere_scene` (perspective camera,
   floor, matte, plastic and gold spheres; ``SCENE_SIZE``).
 
-:func:`torch_sh.estimate.fit_environment` recovers a 32×64 map from the two inputs; the
+:func:`torch_sh.estimate.fit_environment` recovers a 64×128 map from the two inputs; the
 novel renders are then shaded by ``DeferredShader`` at its defaults (tolerance 2 %) under
 the estimated map, under the true map, and under today's estimate (l ≤ 2 diffuse least
 squares from the matte sphere, shaded as SH coefficients), each against the reference:
@@ -19,8 +19,9 @@ mean relative error ``|Σ_c pred − Σ_c ref| / Σ_c ref`` over the covered pix
 estimated ≤ max(1.5 × true, true + 3 %).
 
 Fit time: two 256×256 inputs (glossy and matte) rendered by the shader from the true map
-(the exact reference would take ~10 min per image here), 32×64 map, 2 threads; median of
-``--repeats`` fits, wall and CPU seconds. Target ≤ 60 s.
+(the exact reference would take ~10 min per image here), 32×64 (the issue's size) and
+64×128 maps, 2 threads; median of ``--repeats`` fits, wall and CPU seconds. Target
+≤ 60 s.
 
 References are cached in ``benchmarks/out/estimate_cache`` (keyed by map, pixels and
 BRDF); the first run computes them in ``--jobs`` processes.
@@ -50,6 +51,7 @@ from tests.oracle import envmap_numpy as oracle_env  # noqa: E402
 from tests.oracle import sh_numpy as oracle  # noqa: E402
 from torch_sh.brdf import GGX  # noqa: E402
 from torch_sh.estimate import diffuse_lighting, fit_environment  # noqa: E402
+from torch_sh.maps import latlong_directions, latlong_solid_angles  # noqa: E402
 from torch_sh.scenes import MATERIALS, sphere_scene  # noqa: E402
 from torch_sh.shading.plan import mean_relative_error  # noqa: E402
 
@@ -58,14 +60,20 @@ CACHE = ROOT / "benchmarks" / "out" / "estimate_cache"
 MAPS = ["grace_latlong.exr", "venice_sunset_1k.hdr", "studio_small_03_1k.hdr",
         "grace_probe.hdr", "rnl_probe.hdr", "campus_probe.hdr"]
 MAP_ROWS = 64
-SIZE = (32, 64)
+#: the estimated map: the true map's own size (32×64 cannot hold studio's softboxes: the
+#: true map pooled to 32×64 is 27 % off on the glossy input itself)
+SIZE = (64, 128)
+#: map sizes of the fit-time table (the issue's 32×64, and SIZE)
+TIME_SIZES = ((32, 64), SIZE)
 IN_VIEW, NOVEL_VIEW = (1.0, 0.0, 0.0), (0.0, -1.0, 0.0)
-IN_SIZE, NOVEL_SIZE, SCENE_SIZE, TIME_SIZE = 52, 24, (30, 48), 256
+IN_SIZE, NOVEL_SIZE, SCENE_SIZE, TIME_SIZE = 128, 24, (30, 48), 256
 GLOSSY, MATTE = 0.25, 0.8
 REL_TOL = 2e-3
 #: novel materials: name → (albedo, GGX roughness or None, F0), spheres seen from NOVEL_VIEW
 NOVEL = {"GGX 0.5": (None, 0.5, 1.0), "GGX 0.15": (None, 0.15, 1.0),
          "plastic": (0.5, 0.35, 0.04)}
+#: blurs of the true map (vMF σ, degrees) tried for what the inputs cannot tell apart
+BLURS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -226,12 +234,43 @@ def l2_fit(gb, image) -> torch.Tensor:
                             image[0].permute(1, 2, 0)[m])[None].float()
 
 
+def blurred(env: torch.Tensor, degrees: float) -> torch.Tensor:
+    """The lat-long map ``(C, H, W)`` convolved with a von Mises–Fisher kernel of angular
+    width σ = ``degrees`` (``exp((cos γ − 1)/σ²)``, normalised per texel): a brute-force
+    sum over texel pairs (``(HW)²``, fine at 64×128)."""
+    C, H, W = env.shape
+    d = latlong_directions(H, W, dtype=torch.float64).reshape(-1, 3)
+    om = latlong_solid_angles(H, W, dtype=torch.float64).reshape(-1)
+    s = np.radians(degrees)
+    K = torch.exp((d @ d.T - 1) / (s * s)) * om
+    K = K / K.sum(1, keepdim=True)
+    return (env.double().reshape(C, -1) @ K.T).reshape(C, H, W).to(env.dtype)
+
+
+def indistinguishable(env, g_in, image_in, eps: float, targets: dict, ims: dict):
+    """What the glossy input cannot tell apart: the widest blur of the true map
+    (:data:`BLURS`) whose GGX input render moves by no more than ``eps`` (the fit's own
+    input residual), and each novel render's error under that blurred map. An estimate
+    that reproduces the inputs to ``eps`` may be that map."""
+    base = shade(g_in, GGX(GLOSSY), torch_sh.Environment(env.float()))
+    best = None
+    for deg in BLURS:
+        env_b = torch_sh.Environment(blurred(env.float(), deg))
+        if error(shade(g_in, GGX(GLOSSY), env_b), base, g_in.mask[0, 0]) > eps:
+            break
+        best = (deg, env_b)
+    if best is None:
+        return None, {}
+    return best[0], {t: error(shade(gb, brdf, best[1]), ims[t], gb.mask[0, 0])
+                     for t, (gb, brdf) in targets.items()}
+
+
 # ----------------------------------------------------------------------------- runs
 def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
     refs = {}
     for name, env in maps:  # map by map: each map's references are on disk when done
         refs.update(references(scene_jobs(name, env.numpy()), workers))
-    rows, pictures = [], {}
+    rows, blur_rows, pictures = [], [], {}
     targets = novel_targets()
     g_in = sphere_gbuffer(IN_SIZE, IN_VIEW, f0=1.0)
     m_in = sphere_gbuffer(IN_SIZE, IN_VIEW, albedo=MATTE)
@@ -242,6 +281,9 @@ def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
         fit = fit_environment([ims["glossy"], ims["matte"]], [g_in, m_in], GGX(GLOSSY), SIZE)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         l2 = l2_fit(m_in, ims["matte"])
+        deg, under = indistinguishable(env, g_in, ims["glossy"], fit.relative_error, targets,
+                                       ims)
+        goals = {}
         for tname, (gb, brdf) in targets.items():
             ref = ims[tname]
             mask = gb.mask[0, 0]
@@ -249,7 +291,7 @@ def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
             img_est = shade(gb, brdf, fit)
             e_est = error(img_est, ref, mask)
             e_l2 = error(shade(gb, brdf, l2), ref, mask)
-            goal = max(1.5 * e_true, e_true + 0.03)
+            goal = goals[tname] = max(1.5 * e_true, e_true + 0.03)
             rows.append([name, tname, 100 * e_est, 100 * e_true, 100 * e_l2, 100 * goal,
                          "yes" if e_est <= goal else "no", wall, cpu, fit.directions,
                          100 * fit.relative_error])
@@ -258,11 +300,17 @@ def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
             if tname == "GGX 0.5":
                 pictures[name] = (env, fit.image[0].double(), ims[tname], shade(gb, brdf, true),
                                   img_est)
-    return rows, pictures
+        blur_rows.append([name, 100 * fit.relative_error, deg if deg is not None else "-"]
+                         + [f"{100 * under[t]:.3g} ({'≤' if under[t] <= goals[t] else '>'} "
+                            f"{100 * goals[t]:.3g})" if t in under else "-" for t in targets])
+        emit(f"{name:22s} the input cannot tell the true map from its {deg}° blur: "
+             + ", ".join(f"{t} {100 * e:.2f}%" for t, e in under.items()))
+    return rows, blur_rows, pictures
 
 
 def fit_time(maps: list, repeats: int, emit) -> list:
-    """Median wall and CPU seconds of fits to two TIME_SIZE² shader renders, 2 threads."""
+    """Median wall and CPU seconds of fits to two TIME_SIZE² shader renders, 2 threads, at
+    each of TIME_SIZES."""
     torch.set_num_threads(2)
     g = sphere_gbuffer(TIME_SIZE, IN_VIEW, f0=1.0)
     m = sphere_gbuffer(TIME_SIZE, IN_VIEW, albedo=MATTE)
@@ -270,17 +318,18 @@ def fit_time(maps: list, repeats: int, emit) -> list:
     for name, env in maps:
         true = torch_sh.Environment(env.float())
         ims = [shade(g, GGX(GLOSSY), true), shade(m, None, true)]
-        walls, cpus, fit = [], [], None
-        for _ in range(repeats):
-            t0, c0 = time.perf_counter(), time.process_time()
-            fit = fit_environment(ims, [g, m], GGX(GLOSSY), SIZE)
-            walls.append(time.perf_counter() - t0)
-            cpus.append(time.process_time() - c0)
-        w, c = statistics.median(walls), statistics.median(cpus)
-        rows.append([name, int(fit.pixels), w, c, "yes" if w <= 60 else "no",
-                     100 * fit.relative_error])
-        emit(f"{name:22s} fit of 2 x {TIME_SIZE}^2 ({fit.pixels} px): {w:.1f} s wall, "
-             f"{c:.1f} s CPU")
+        for size in TIME_SIZES:
+            walls, cpus, fit = [], [], None
+            for _ in range(repeats):
+                t0, c0 = time.perf_counter(), time.process_time()
+                fit = fit_environment(ims, [g, m], GGX(GLOSSY), size)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+            w, c = statistics.median(walls), statistics.median(cpus)
+            rows.append([name, f"{size[0]}×{size[1]}", int(fit.pixels), w, c,
+                         "yes" if w <= 60 else "no", 100 * fit.relative_error])
+            emit(f"{name:22s} {size[0]}x{size[1]} fit of 2 x {TIME_SIZE}^2 ({fit.pixels} px): "
+                 f"{w:.1f} s wall, {c:.1f} s CPU")
     return rows
 
 
@@ -295,7 +344,7 @@ def figure(pictures: dict, path: Path) -> None:
     names = list(pictures)
     fig, axes = plt.subplots(len(names), 5, figsize=(13, 2.1 * len(names)), squeeze=False,
                              gridspec_kw={"width_ratios": [2, 2, 1, 1, 1]})
-    cols = ["true map", "estimated 32×64", "GGX 0.5, true map", "GGX 0.5, estimated",
+    cols = ["true map", f"estimated {SIZE[0]}×{SIZE[1]}", "GGX 0.5, true map", "GGX 0.5, estimated",
             "reference"]
 
     def tone(x, k):
@@ -360,7 +409,8 @@ def main(argv=None) -> int:
             "met", "fit s (wall)", "fit s (CPU)", "constrained texels", "input residual %"]
     about = ("Mean relative error of the pixel sums over the covered pixels, against the "
              "library's exact reference (`tests/oracle`). Estimated: `fit_environment` "
-             f"(32×64) from a GGX {GLOSSY} (F0 = 1) and a matte (albedo {MATTE}) sphere, "
+             f"({SIZE[0]}×{SIZE[1]}) from a GGX {GLOSSY} (F0 = 1) and a matte (albedo "
+             f"{MATTE}) sphere, "
              f"{IN_SIZE}² exact renders seen from +x; novel renders: spheres seen from −y "
              "(GGX 0.5, GGX 0.15, plastic: Lambert 0.5 + GGX 0.35 F0 0.04) and the "
              "Blender-style scene of `sphere_scene` (perspective, floor, plastic and gold "
@@ -368,12 +418,20 @@ def main(argv=None) -> int:
              f"{MAP_ROWS}×{2 * MAP_ROWS} map itself; l<=2: diffuse least squares of the matte "
              "sphere, shaded as SH. Every render by `DeferredShader` at its defaults. "
              "Target: estimated ≤ max(1.5 × true, true + 3 %).")
-    tcols = ["map", "pixels", "wall s", "CPU s", "<= 60 s", "input residual %"]
+    bcols = ["map", "input residual %", "blur °"] + [f"{t} under the blur % (target)"
+                                                      for t in NOVEL] + ["scene % (target)"]
+    bout = ("The widest von Mises–Fisher blur of the true map (σ, of "
+            f"{', '.join(f'{b:g}' for b in BLURS)}°) whose GGX {GLOSSY} input render moves by "
+            "no more than the fit's own input residual, and the novel renders' errors under "
+            "that blurred map (against the exact reference; the target in brackets). An "
+            "estimate that reproduces its inputs that well may be that map: where the "
+            "blurred map misses a target, no fit to these inputs can be sure to meet it.")
+    tcols = ["map", "map size", "pixels", "wall s", "CPU s", "<= 60 s", "input residual %"]
     tabout = (f"Two {TIME_SIZE}×{TIME_SIZE} sphere images (glossy, matte; shader renders), "
-              "32×64 map, `torch.set_num_threads(2)`; median of the repeats; CPU: "
-              "`time.process_time` of the process (all threads). Other jobs share the "
-              "machine: the CPU time is the figure to compare.")
-    def write(rows, trows):
+              "32×64 (the issue's size) and 64×128 maps, `torch.set_num_threads(2)`; median "
+              "of the repeats; CPU: `time.process_time` of the process (all threads). Other "
+              "jobs share the machine: the CPU time is the figure to compare.")
+    def write(rows, blur_rows, trows):
         """The figure and the Markdown summary of what is measured so far."""
         load = os.getloadavg()
         head = (f"torch {torch.__version__}, 2 threads, {os.cpu_count()} CPUs, load average "
@@ -382,6 +440,8 @@ def main(argv=None) -> int:
         text = ["# Lighting estimation benchmark (`benchmarks/estimate.py`)\n", head + "\n",
                 about + "\n", markdown_table(cols, rows),
                 f"\nTargets met: {met} of {len(rows)} novel renders.\n",
+                "\n## What the glossy input cannot tell apart\n", bout + "\n",
+                markdown_table(bcols, blur_rows),
                 "\n## Fit time\n", tabout + "\n",
                 markdown_table(tcols, trows) if trows else "(not measured in this run)"]
         Path(args.results).parent.mkdir(parents=True, exist_ok=True)
@@ -389,9 +449,11 @@ def main(argv=None) -> int:
         print("\n".join(text), flush=True)
 
     with recorded(__file__, args.json, result):
-        rows, pictures = accuracy(maps, args.jobs, emit)
+        rows, blur_rows, pictures = accuracy(maps, args.jobs, emit)
         result["tables"].append(table("Novel materials and views relit with the estimated "
                                       "map, vs the exact reference", cols, rows, about))
+        result["tables"].append(table("What the glossy input cannot tell apart", bcols,
+                                      blur_rows, bout))
         fig = Path(args.figure)
         figure(pictures, fig)
         if out is not None:
@@ -399,16 +461,16 @@ def main(argv=None) -> int:
             result["figures"] = [{"title": "Estimated maps", "file": rel, "caption":
                                   "true map, estimated map, and a GGX 0.5 sphere seen from "
                                   "a novel view relit with each, next to the reference"}]
-        write(rows, [])
+        write(rows, blur_rows, [])
         n_time = 0 if args.timing_maps <= 0 else 1 if args.quick else args.timing_maps
         trows = fit_time(maps[:n_time], 1 if args.quick else args.repeats, emit)
         if trows:
             result["tables"].append(table(
-                f"Fit time, two {TIME_SIZE}×{TIME_SIZE} images, 32×64 map, 2 threads", tcols,
+                f"Fit time, two {TIME_SIZE}×{TIME_SIZE} images, 2 threads", tcols,
                 trows, tabout))
         load = os.getloadavg()
         result["notes"] += [f"load average {load[0]:.1f} / {load[1]:.1f} at the end"]
-        write(rows, trows)
+        write(rows, blur_rows, trows)
     return 0
 
 
