@@ -50,7 +50,7 @@ import torch_sh  # noqa: E402
 from tests.oracle import envmap_numpy as oracle_env  # noqa: E402
 from tests.oracle import sh_numpy as oracle  # noqa: E402
 from torch_sh.brdf import GGX  # noqa: E402
-from torch_sh.estimate import diffuse_lighting, fit_environment  # noqa: E402
+from torch_sh.estimate import diffuse_lighting, fit_environment, image_residual  # noqa: E402
 from torch_sh.maps import latlong_directions, latlong_solid_angles  # noqa: E402
 from torch_sh.scenes import MATERIALS, sphere_scene  # noqa: E402
 from torch_sh.shading.plan import mean_relative_error  # noqa: E402
@@ -281,6 +281,8 @@ def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
         fit = fit_environment([ims["glossy"], ims["matte"]], [g_in, m_in], GGX(GLOSSY), SIZE)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         l2 = l2_fit(m_in, ims["matte"])
+        e_fit_true = image_residual(true, [ims["glossy"], ims["matte"]], [g_in, m_in],
+                                    GGX(GLOSSY))[1]
         deg, under = indistinguishable(env, g_in, ims["glossy"], fit.relative_error, targets,
                                        ims)
         goals = {}
@@ -300,7 +302,8 @@ def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
             if tname == "GGX 0.5":
                 pictures[name] = (env, fit.image[0].double(), ims[tname], shade(gb, brdf, true),
                                   img_est)
-        blur_rows.append([name, 100 * fit.relative_error, deg if deg is not None else "-"]
+        blur_rows.append([name, 100 * fit.relative_error, 100 * e_fit_true,
+                          deg if deg is not None else "-"]
                          + [f"{100 * under[t]:.3g} ({'≤' if under[t] <= goals[t] else '>'} "
                             f"{100 * goals[t]:.3g})" if t in under else "-" for t in targets])
         emit(f"{name:22s} the input cannot tell the true map from its {deg}° blur: "
@@ -418,14 +421,18 @@ def main(argv=None) -> int:
              f"{MAP_ROWS}×{2 * MAP_ROWS} map itself; l<=2: diffuse least squares of the matte "
              "sphere, shaded as SH. Every render by `DeferredShader` at its defaults. "
              "Target: estimated ≤ max(1.5 × true, true + 3 %).")
-    bcols = ["map", "input residual %", "blur °"] + [f"{t} under the blur % (target)"
-                                                      for t in NOVEL] + ["scene % (target)"]
-    bout = ("The widest von Mises–Fisher blur of the true map (σ, of "
+    bcols = (["map", "input residual %", "true map's input residual %", "blur °"]
+             + [f"{t} under the blur % (target)" for t in NOVEL] + ["scene % (target)"])
+    bout = ("Input residual: the fit's mean relative error on its two inputs "
+            "(`FittedEnvironment.relative_error`); the true map's: the same figure of the "
+            "true map (`image_residual`). Where the estimate's is the smaller, the fit "
+            "explains its inputs as well as the true map does, and what still differs between "
+            "the two maps is what the inputs do not determine. Blur: the widest von "
+            "Mises–Fisher blur of the true map (σ, of "
             f"{', '.join(f'{b:g}' for b in BLURS)}°) whose GGX {GLOSSY} input render moves by "
             "no more than the fit's own input residual, and the novel renders' errors under "
-            "that blurred map (against the exact reference; the target in brackets). An "
-            "estimate that reproduces its inputs that well may be that map: where the "
-            "blurred map misses a target, no fit to these inputs can be sure to meet it.")
+            "that blurred map (against the exact reference; the target in brackets): a map "
+            "the inputs cannot tell from the true one, and one fit among many.")
     tcols = ["map", "map size", "pixels", "wall s", "CPU s", "<= 60 s", "input residual %"]
     tabout = (f"Two {TIME_SIZE}×{TIME_SIZE} sphere images (glossy, matte; shader renders), "
               "32×64 (the issue's size) and 64×128 maps, `torch.set_num_threads(2)`; median "

@@ -99,6 +99,26 @@ def test_recovers_a_known_map_blurred_to_the_lobe_where_constrained(scene):
     assert fit.pixels == sum(int(g.mask.sum()) for g in gbs)
 
 
+def test_image_residual_scores_any_map_as_the_fit_scores_itself(scene):
+    true, images, gbs = scene
+    fit = estimate.fit_environment(images, gbs, GGX(0.5), (8, 16), steps=20)
+    res, rel = estimate.image_residual(fit, images, gbs, GGX(0.5))
+    assert res == pytest.approx(fit.residual, rel=1e-4)
+    assert rel == pytest.approx(fit.relative_error, rel=1e-4)
+    # the map that rendered the images (by the same methods) explains them exactly; a
+    # uniform map of the same mean does not, and a scale of the images' units changes nothing
+    assert max(estimate.image_residual(true, images, gbs, GGX(0.5))) < 1e-5
+    flat = torch_sh.Environment(torch.full_like(true.image, float(true.image.mean())))
+    assert estimate.image_residual(flat, images, gbs, GGX(0.5))[1] > 0.1
+    scaled = torch_sh.Environment(true.image * 1e3)
+    assert max(estimate.image_residual(scaled, [1e3 * i for i in images], gbs,
+                                       GGX(0.5))) < 1e-5
+    with pytest.raises(TypeError, match="env must be an Environment, got Tensor"):
+        estimate.image_residual(true.image, images, gbs, GGX(0.5))
+    with pytest.raises(ValueError, match="give one G-buffer per image"):
+        estimate.image_residual(true, images, gbs + gbs, GGX(0.5))
+
+
 def test_a_sphere_leaves_the_cap_behind_it_to_the_prior(scene):
     """Seen from +x, the glossy sphere constrains everything but the directions near −x
     (reflected only at grazing views); a matte sphere alone constrains no direction."""

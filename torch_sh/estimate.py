@@ -56,7 +56,7 @@ from .shading.gbuffer import _view_dirs
 from .shading.plan import FIS_SAMPLES, MaterialPlan
 from .shading.prefiltered import equivalent_alpha, lights_resolve, supports
 
-__all__ = ["fit_environment", "FittedEnvironment", "radiance_from_params",
+__all__ = ["fit_environment", "FittedEnvironment", "image_residual", "radiance_from_params",
            "params_from_radiance", "smoothness", "prior_energy",
            "diffuse_lighting", "resolved_rows", "diffuse_design", "normal_equations",
            "solve_lighting", "band_leakage", "normal_coverage", "coverage_warning", "KERNELS",
@@ -664,9 +664,7 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
     if dt not in (torch.float32, torch.float64):
         raise TypeError(f"images must be float32 or float64, got {dt}")
     C = pairs[0].image.shape[1]
-    shader = DeferredShader(brdf=brdf, tolerance=tolerance, camera_origin=camera_origin,
-                            texture_l_max=2 if all(supports(_raw(b)) for b in table.values())
-                            else 8, texture_resolution=8)
+    shader = _fit_shader(brdf, table, tolerance, camera_origin)
 
     # the diffuse l ≤ 2 solution: the prior's target and the first stage's start
     coeffs = _diffuse_solution(pairs, C)
@@ -724,6 +722,48 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
     out.history, out.stages = history, [(h, 2 * h) for h in sizes]
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def _fit_shader(brdf, table: dict, tolerance: float, camera_origin) -> DeferredShader:
+    """The fit's shader: BRDF textures at l ≤ 2 where every BRDF has a prefiltered path
+    (the texture is then only the planner's), else at l ≤ 8."""
+    return DeferredShader(brdf=brdf, tolerance=tolerance, camera_origin=camera_origin,
+                          texture_l_max=2 if all(supports(_raw(b)) for b in table.values())
+                          else 8, texture_resolution=8)
+
+
+def image_residual(env: Environment, images, gbuffers, brdf=None, *, tolerance: float = 0.02,
+                   camera_origin=None) -> tuple[float, float]:
+    """How well a map explains images: ``(residual, relative_error)`` of ``env`` against
+    ``images`` of ``gbuffers`` (arguments as :func:`fit_environment` takes them), the
+    figures a :class:`FittedEnvironment` reports of itself: the relative RMS ``‖r‖/‖I‖``
+    and the mean over fitted pixels of ``|Σ_c r| / Σ_c I``, the images shaded by the fit's
+    most accurate methods. Compare a fit with another map (e.g. the true one, where it is
+    known): a map that explains the images no worse is as good a fit.
+
+    Example: a fit's own figures (to float32 rounding), and the map that rendered the
+    image, which explains it exactly:
+        >>> import torch_sh
+        >>> s = torch_sh.scenes.sphere_scene(24, 40)
+        >>> g = torch_sh.GBuffer(**{k: s[k] for k in ("normal", "albedo", "mask", "view")})
+        >>> sky = torch_sh.Environment(torch_sh.scenes.procedural_sky(16, 32))
+        >>> img = torch_sh.DeferredShader()(g, sky)
+        >>> fit = fit_environment(img, g, size=(8, 16), steps=5)
+        >>> res, rel = image_residual(fit, img, g)
+        >>> round(res, 5) == round(fit.residual, 5), round(rel, 5) == round(fit.relative_error, 5)
+        (True, True)
+        >>> image_residual(sky, img, g)[1] < 1e-6
+        True
+    """
+    if not isinstance(env, Environment):
+        raise TypeError(f"env must be an Environment, got {type(env).__name__}")
+    pairs, scale = _pairs(images, gbuffers)
+    table = DeferredShader._brdf_table(brdf)
+    shader = _fit_shader(brdf, table, tolerance, camera_origin)
+    for p in pairs:  # back in the images' units: the env's (the figures are relative)
+        p.image = p.image * scale
+    with torch.no_grad():
+        return _report(pairs, shader, env, table, {})
 
 
 def _objective(theta, stage, plans, ratio, shader, table, rough, count, lam_s, lam_p,
