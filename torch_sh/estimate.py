@@ -4,13 +4,17 @@
 whose materials are known: it differentiates the :class:`~torch_sh.shading.DeferredShader`
 (diffuse and glossy terms) with respect to the map and descends on
 
-    mean_p Σ_c (w_p (I_p − Î_p(L)))² / C  +  λ_s E_smooth(log L)  +  λ_p E_prior(log L)
+    mean_p Σ_c ψ_δ(w_p (I_p − Î_p(L))) / C  +  λ_s E_smooth(log L)  +  λ_p E_prior(log L)
 
 * **parametrisation**: ``L = exp(θ)``, θ a lat-long image at the stage's size
   (:func:`radiance_from_params`; non-negative, and steps are relative, which suits HDR maps
   whose sun is 10⁴× the sky);
 * **data term**: relative residuals, ``w_p = 1/(Ī_p + 0.01 Ī)`` (``Ī_p`` the pixel's mean
-  over channels, ``Ī`` the mean over the fitted pixels); fitted pixels are those of the
+  over channels, ``Ī`` the mean over the fitted pixels), through the Charbonnier penalty
+  ``ψ_δ(r) = √(r² + δ²) − δ``, ``δ = ROBUST`` (``r²/2δ`` well below 1 %, ``|r|`` well
+  above: the few pixels the model renders worse, e.g. at grazing views, do not bend the
+  whole map, and the penalty is the mean relative error the fit reports and is judged
+  by); fitted pixels are those of the
   G-buffer's mask with a non-zero normal, a finite value in every channel and something to
   shade (albedo or specular);
 * **smoothness** ``E_smooth = (1/4π) ∫ |∇θ|² dΩ`` per channel (:func:`smoothness`: the
@@ -25,9 +29,10 @@ whose materials are known: it differentiates the :class:`~torch_sh.shading.Defer
 * **glossy term**: differentiated per material as split-sum (the prefiltered chain,
   linear in the map and cheap to differentiate; SH at the texture's order for BRDFs the
   prefiltered path does not know), times a per-pixel correction ``ρ = Î_shader / Î_split``
-  (``method="corrected"``): the shader's own render at its defaults (its planner's
-  methods, e.g. FIS for sharp lobes, no gradient) over the split-sum one, both under the
-  current map, renewed ``CORRECTIONS`` times in the last stage. At the fixed
+  (``method="corrected"``): the shader's most accurate render (:func:`_reference_plan`:
+  FIS with the most samples its planner offers, the brightest texels as point lights; no
+  gradient) over the split-sum one, both under the current map, renewed ``CORRECTIONS``
+  times in the last stage. At the fixed
   point the shader itself reproduces the images; split-sum alone is 5–10 % off at grazing
   views, which the map would absorb. ``method="split_sum"``: no correction;
 * optionally a GGX roughness per material (``fit_roughness``), where the G-buffer has no
@@ -77,7 +82,13 @@ WEIGHT_FLOOR = 0.01
 #: seen at ``n·v < GRAZING`` (beyond 75.5°) are left out.
 COVERAGE_FRACTION, COVERAGE_PIXELS, GRAZING = 0.1, 0.5, 0.25
 #: Corrections of the split-sum model by the shader's own render in the last stage.
-CORRECTIONS = 4
+CORRECTIONS = 12
+#: ... but no fewer steps (L-BFGS iterations) than this between two corrections.
+MIN_SEGMENT = 10
+#: δ of the data term's Charbonnier penalty (relative residual where it turns linear).
+ROBUST = 0.01
+#: Optimiser steps per stage by default.
+STEPS = 400
 _ROUGH_LO = 0.02
 #: Bound of θ = log L in units of the images' mean radiance (e^20 ≈ 5e8: beyond any sun
 #: at these sizes, and no float32 overflow in the shader).
@@ -599,7 +610,7 @@ def _constrained_texels(pairs, shader: DeferredShader, size: tuple) -> Tensor:
 
 # ----------------------------------------------------------------------------- the fit
 def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_weight=1e-6,
-                    prior_weight=1e-3, steps: int = 200, optimizer: str = "adam",
+                    prior_weight=1e-3, steps: int = STEPS, optimizer: str = "adam",
                     lr: float = 0.1, method: str = "corrected", fit_roughness=False,
                     tolerance: float = 0.02, camera_origin=None,
                     progress: bool = False) -> FittedEnvironment:
@@ -615,7 +626,7 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
             them (None: diffuse only; a BRDF; or ``{material_id: BRDF}``).
         size: ``(H, W)`` of the map, ``W = 2H``, ``H >= 8``.
         smoothness_weight, prior_weight: λ_s, λ_p (>= 0).
-        steps: optimiser steps per stage (Adam) or iterations (L-BFGS).
+        steps: optimiser steps per stage (Adam) or iterations (L-BFGS); :data:`STEPS`.
         optimizer: ``"adam"`` (lr ``lr`` on θ = log L, cosine-decayed per stage) or
             ``"lbfgs"`` (strong-Wolfe line search).
         method: ``"corrected"`` or ``"split_sum"`` (module docstring).
@@ -693,7 +704,8 @@ def fit_environment(images, gbuffers, brdf=None, size=(32, 64), *, smoothness_we
             params = [theta, *rough.values()]
             last = i == len(sizes) - 1
             run = _optimizer(params, optimizer, lr, steps)
-            for n in _segments(steps, CORRECTIONS if last and method == "corrected" else 1):
+            k = min(CORRECTIONS, steps // MIN_SEGMENT) if last and method == "corrected" else 1
+            for n in _segments(steps, k):
                 gbs = [_with_rough(p.gbuffer, table, rough) if free else p.gbuffer
                        for p in stage]
                 now = Environment(radiance_from_params(theta.detach()))
@@ -776,7 +788,7 @@ def _objective(theta, stage, plans, ratio, shader, table, rough, count, lam_s, l
             gb = _with_rough(p.gbuffer, table, rough) if rough else p.gbuffer
             pred = shader(gb, env, plan=plan)
             r = ((pred if rho is None else pred * rho) - p.image) * p.weight
-            data = data + (r * r).sum()
+            data = data + ((r * r + ROBUST ** 2).sqrt() - ROBUST).sum()
         return (data / count + lam_s * smoothness(theta)
                 + lam_p * prior_energy(theta, target, u))
     return objective

@@ -216,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--envmap-size", default="32x64", metavar="HxW",
                    help="size of the fitted lat-long map (W = 2H), refused where far beyond "
                    "what the glossy pixels and the sharpest lobe resolve")
-    p.add_argument("--steps", type=_int_arg(1), default=200,
+    p.add_argument("--steps", type=_int_arg(1), default=400,
                    help="optimiser steps per coarse-to-fine stage of a map fit")
     p.add_argument("--l-max", type=_int_arg(0), default=2,
                    help="SH order of the fitted lighting (a diffuse image shows l <= 2 well; "
