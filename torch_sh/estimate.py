@@ -30,11 +30,11 @@ whose materials are known: it differentiates the :class:`~torch_sh.shading.Defer
   linear in the map and cheap to differentiate; SH at the texture's order for BRDFs the
   prefiltered path does not know), times a per-pixel correction ``ρ = Î_shader / Î_split``
   (``method="corrected"``): the shader's most accurate render (:func:`_reference_plan`:
-  FIS with the most samples its planner offers, the brightest texels as point lights; no
-  gradient) over the split-sum one, both under the current map, renewed ``CORRECTIONS``
-  times in the last stage. At the fixed
-  point the shader itself reproduces the images; split-sum alone is 5–10 % off at grazing
-  views, which the map would absorb. ``method="split_sum"``: no correction;
+  FIS with ``CORRECTION_SAMPLES``, the brightest texels as point lights; no gradient)
+  over the split-sum one, both under the current map, renewed ``CORRECTIONS`` times in
+  the last stage. At the fixed point the shader itself reproduces the images; split-sum
+  alone is 5–10 % off at grazing views, which the map would absorb.
+  ``method="split_sum"``: no correction;
 * optionally a GGX roughness per material (``fit_roughness``), where the G-buffer has no
   roughness map.
 
@@ -65,7 +65,7 @@ __all__ = ["fit_environment", "FittedEnvironment", "image_residual", "radiance_f
            "params_from_radiance", "smoothness", "prior_energy",
            "diffuse_lighting", "resolved_rows", "diffuse_design", "normal_equations",
            "solve_lighting", "band_leakage", "normal_coverage", "coverage_warning", "KERNELS",
-           "METHODS", "MIN_ROWS"]
+           "METHODS", "MIN_ROWS", "STEPS"]
 
 #: Irradiance kernels of the diffuse least-squares fit (:func:`diffuse_design`).
 KERNELS = ("exact", "nonnegative")
@@ -85,6 +85,9 @@ COVERAGE_FRACTION, COVERAGE_PIXELS, GRAZING = 0.1, 0.5, 0.25
 CORRECTIONS = 12
 #: ... but no fewer steps (L-BFGS iterations) than this between two corrections.
 MIN_SEGMENT = 10
+#: FIS samples of the corrections and the report: 4× the planner's most (FIS_SAMPLES[-1]);
+#: on the benchmark's GGX 0.25 input under Grace 1.1 % off the exact integral, 256: 3.4 %.
+CORRECTION_SAMPLES = 4 * FIS_SAMPLES[-1]
 #: δ of the data term's Charbonnier penalty (relative residual where it turns linear).
 ROBUST = 0.01
 #: Optimiser steps per stage by default.
@@ -514,9 +517,9 @@ def _forced_plan(shader: DeferredShader, gb: GBuffer):
 
 def _reference_plan(shader: DeferredShader, gb: GBuffer, env: Environment):
     """The plan of ``gb`` with every glossy material shaded by the shader's most accurate
-    method: FIS with the most samples the planner offers (``FIS_SAMPLES[-1]``; the map's
-    brightest texels as point lights where its light grid resolves the lobe), SH at the
-    texture's order for BRDFs the prefiltered path does not know. Fixed, unlike the
+    method: FIS with :data:`CORRECTION_SAMPLES` samples (the map's brightest texels as
+    point lights where its light grid resolves the lobe), SH at the texture's order for
+    BRDFs the prefiltered path does not know. Fixed, unlike the
     planner's choice (the fastest within tolerance, by measured time: it varies from run to
     run, and so would the fit)."""
     plan = shader.plan(gb)
@@ -527,7 +530,7 @@ def _reference_plan(shader: DeferredShader, gb: GBuffer, env: Environment):
     for key, tex in plan.specular.textures.items():
         if supports(tex.brdf):
             a = torch.as_tensor(equivalent_alpha(tex.brdf), dtype=torch.float64).reshape(1)
-            methods[key] = MaterialPlan(key, "fis", samples=FIS_SAMPLES[-1],
+            methods[key] = MaterialPlan(key, "fis", samples=CORRECTION_SAMPLES,
                                         lights=lights_resolve(a, rows))
         else:
             methods[key] = MaterialPlan(key, "sh", l_max=tex.l_max)
