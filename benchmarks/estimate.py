@@ -247,7 +247,7 @@ def blurred(env: torch.Tensor, degrees: float) -> torch.Tensor:
     return (env.double().reshape(C, -1) @ K.T).reshape(C, H, W).to(env.dtype)
 
 
-def indistinguishable(env, g_in, image_in, eps: float, targets: dict, ims: dict):
+def indistinguishable(env, g_in, eps: float, targets: dict, ims: dict):
     """What the glossy input cannot tell apart: the widest blur of the true map
     (:data:`BLURS`) whose GGX input render moves by no more than ``eps`` (the fit's own
     input residual), and each novel render's error under that blurred map. An estimate
@@ -266,7 +266,7 @@ def indistinguishable(env, g_in, image_in, eps: float, targets: dict, ims: dict)
 
 
 # ----------------------------------------------------------------------------- runs
-def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
+def accuracy(maps: list, workers: int, emit) -> tuple[list, list, dict]:
     refs = {}
     for name, env in maps:  # map by map: each map's references are on disk when done
         refs.update(references(scene_jobs(name, env.numpy()), workers))
@@ -283,8 +283,7 @@ def accuracy(maps: list, workers: int, emit) -> tuple[list, dict]:
         l2 = l2_fit(m_in, ims["matte"])
         e_fit_true = image_residual(true, [ims["glossy"], ims["matte"]], [g_in, m_in],
                                     GGX(GLOSSY))[1]
-        deg, under = indistinguishable(env, g_in, ims["glossy"], fit.relative_error, targets,
-                                       ims)
+        deg, under = indistinguishable(env, g_in, fit.relative_error, targets, ims)
         goals = {}
         for tname, (gb, brdf) in targets.items():
             ref = ims[tname]
