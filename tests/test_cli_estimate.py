@@ -130,3 +130,12 @@ def test_one_view_warns_which_bands_are_unconstrained(tmp_path, capsys):
     code, _, err = run_cli(["estimate", tmp_path / "r2" / "sky", "--gbuffer", tmp_path / "gb",
                             "--shared", "--out", tmp_path / "e2", "--quiet"], capsys)
     assert code == 0 and "warning" not in err, err
+
+
+def test_steps_default_is_the_fits():
+    """The parser keeps its defaults as literals (no torch_sh.estimate import at start-up):
+    --steps must stay fit_environment's."""
+    from torch_sh.cli.parser import build_parser
+    from torch_sh.estimate import STEPS
+    args = build_parser().parse_args(["estimate", "img.exr", "--gbuffer", "gb.exr"])
+    assert args.steps == STEPS

@@ -13,10 +13,9 @@ whose materials are known: it differentiates the :class:`~torch_sh.shading.Defer
   over channels, ``Ī`` the mean over the fitted pixels), through the Charbonnier penalty
   ``ψ_δ(r) = √(r² + δ²) − δ``, ``δ = ROBUST`` (``r²/2δ`` well below 1 %, ``|r|`` well
   above: the few pixels the model renders worse, e.g. at grazing views, do not bend the
-  whole map, and the penalty is the mean relative error the fit reports and is judged
-  by); fitted pixels are those of the
-  G-buffer's mask with a non-zero normal, a finite value in every channel and something to
-  shade (albedo or specular);
+  whole map, and large residuals count as in a mean relative error); fitted pixels are
+  those of the G-buffer's mask with a non-zero normal, a finite value in every channel
+  and something to shade (albedo or specular);
 * **smoothness** ``E_smooth = (1/4π) ∫ |∇θ|² dΩ`` per channel (:func:`smoothness`: the
   Dirichlet energy of the log map, the same at every resolution);
 * **prior** ``E_prior = (1/4π) Σ_t Ω_t u_t (θ_t − θ⁰_t)²`` (:func:`prior_energy`) toward
