@@ -139,3 +139,19 @@ def test_the_project_command_writes_through_the_helper(tmp_path, monkeypatch):
     made = sorted(p.name for p in (tmp_path / "o").iterdir())
     assert made == ["sky.sh.json", "sky.sh.png", "sky.sh.pt"]
     assert sorted(n.split(".tmp")[0].rsplit(".", 1)[0][1:] for n in synced) == made
+
+
+def test_uninterrupted_holds_ctrl_c_to_the_end_of_the_block_and_restores_the_handler():
+    import signal
+
+    steps = []
+    with pytest.raises(KeyboardInterrupt):
+        with _atomic.uninterrupted():
+            os.kill(os.getpid(), signal.SIGINT)
+            steps.append("renamed")
+            steps.append("journalled")
+    assert steps == ["renamed", "journalled"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with _atomic.uninterrupted():  # no signal: nothing raised
+        steps.append("again")
+    assert steps[-1] == "again"

@@ -21,6 +21,8 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
+import signal
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
@@ -105,6 +107,39 @@ def write_text(path, text: str, encoding: str = "utf-8") -> None:
     """Write ``text`` to ``path`` atomically (``encoding``, default UTF-8)."""
     with atomic_open(path, "w", encoding=encoding) as f:
         f.write(text)
+
+
+@contextlib.contextmanager
+def uninterrupted() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) back until the block is done, then raise its
+    KeyboardInterrupt: a render renamed into place and its journal record are one step, so
+    that an interrupted run's count of kept renders is the files it left. Elsewhere than in
+    the main thread, or where SIGINT is not Python's default handler, the block runs as it
+    is (only the main thread can set a handler).
+
+    Example: the interrupt comes after the block's last line:
+        >>> done = []
+        >>> try:
+        ...     with uninterrupted():
+        ...         os.kill(os.getpid(), signal.SIGINT)
+        ...         done.append("rest of the block")
+        ... except KeyboardInterrupt:
+        ...     done.append("interrupted")
+        >>> done
+        ['rest of the block', 'interrupted']
+    """
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    caught: list = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            raise KeyboardInterrupt
 
 
 def open_journal(path) -> IO:

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..._atomic import open_journal, write_text
+from ..._atomic import open_journal, uninterrupted, write_text
 from .joblist import (
     _batch_size,
     _check_workers,
@@ -808,19 +808,20 @@ class _Relight:
                 self._fail(u, [job[:4] + ([k],)], _first_line(e))
                 return
             sha = _sha256(staged["exr"])
-            for e in exts:
-                os.replace(staged[e], self.out / f"{stems[k]}.{e}")
             g, m = self.gbuffers[u.g], self.maps[mi]
             rec = {"stem": stems[k], "exr": f"{stems[k]}.exr", "gbuffer": g,
                    "gbuffer_stamp": self._stamp(g), "item": k, "map": m,
                    "map_stamp": self._stamp(m),
                    "rotation": None if rot is None else rot.tolist(), "sha256": sha,
                    "params": self.phash, "rank": self.g.rank, "run": self.run_id}
-            for e in exts:
-                st = os.stat(self.out / f"{stems[k]}.{e}")
-                rec[e], rec[f"{e}_bytes"], rec[f"{e}_mtime_ns"] = \
-                    f"{stems[k]}.{e}", st.st_size, st.st_mtime_ns
-            self._log({"written": rec})
+            with uninterrupted():  # a Ctrl-C: after the record, not between rename and it
+                for e in exts:
+                    os.replace(staged[e], self.out / f"{stems[k]}.{e}")
+                for e in exts:
+                    st = os.stat(self.out / f"{stems[k]}.{e}")
+                    rec[e], rec[f"{e}_bytes"], rec[f"{e}_mtime_ns"] = \
+                        f"{stems[k]}.{e}", st.st_size, st.st_mtime_ns
+                self._log({"written": rec})
         self.written += 1
         if hasattr(self.bar, "update"):
             self.bar.update(1)
